@@ -1,0 +1,1 @@
+"""Dataset and camera sources that become one session MCAP (one module per source)."""
