@@ -1,0 +1,253 @@
+"""The SLAM configuration: one typed object with the paper's defaults and per-dataset presets.
+
+Resolution order: defaults → preset of the session's source format → YAML file → dotted
+``key=value`` overrides. ``Config.to_dict()`` is the fully resolved form that a run records.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import yaml
+
+
+@dataclass
+class InputConfig:
+    """How the replayer prepares frames before the SLAM sees them."""
+
+    scale: float = 1.0  # resolution scale; intrinsics are scaled to match
+    undistort: bool = True  # undistort inputs whose calibration has distortion (TUM fr1/fr2)
+
+
+@dataclass
+class TrackingConfig:
+    """Frame-to-map tracking (paper Sec. Tracking; lrs from the authors' code)."""
+
+    max_iterations: int = 120  # n_iter
+    converge_threshold: float = 1e-4  # stop when ||tau|| < this after a step
+    lr_translation: float = 0.001
+    lr_rotation: float = 0.0025
+    lr_exposure: float = 0.01  # per-frame gain/offset
+    weight_decay: float = 0.01  # AdamW
+    depth_weight: float = 5.0  # lambda_d, per dataset
+    opacity_mask: float = 0.95  # M_o = [O > this]
+    exposure: bool = True  # optimise per-frame exposure gain/offset
+
+
+@dataclass
+class KeyframeConfig:
+    """Keyframe selection by covisibility and distance (paper Sec. Tracking)."""
+
+    covisibility: float = 0.9  # c_k: new keyframe when S(current, last keyframe) < c_k
+    distance: float = 0.15  # d_k metres: or when the camera centre moved more than this
+    visibility: float = 0.5  # a splat is visible when its contribution C_k > this
+
+
+@dataclass
+class SplatInitConfig:
+    """New splats from a keyframe (paper Sec. Mapping; sampling and depth range from the authors' code)."""
+
+    sample_fraction: float = 0.1  # share of valid pixels that become splats
+    first_sample_fraction: float = 0.1  # the same for the first keyframe
+    depth_min: float = 0.1
+    depth_max: float = 5.0
+    opacity: float = 0.99
+    min_scale: float = 1e-3  # floor of the nearest-neighbour scale (metres)
+
+
+@dataclass
+class MappingConfig:
+    """Back-end optimisation, pruning and the active/inactive state update."""
+
+    first_iterations: int = 300  # on the first keyframe
+    iterations: int = 15  # per keyframe message
+    ssim_weight: float = 0.125  # colour loss (1-w)·L1 + w·(1-SSIM)
+    depth_weight: float = 0.5  # w_d
+    normal_weight: float = 0.02  # w_n
+    n_active: int = 3  # N_a keyframes per iteration for M_A
+    n_inactive: int = 2  # N_i keyframes per iteration for M_I
+    voxel_size: float = 0.05  # r_h
+    lr_means: float = 1.92e-4
+    lr_colors: float = 0.0025
+    lr_opacities: float = 0.05
+    lr_scales: float = 0.0005
+    lr_quats: float = 0.001
+    inactive_after: int = 12  # keyframes without observation before a splat turns inactive
+    prune_contribution: float = 0.5  # splats of a sampled keyframe with contribution below are removed
+    prune_max_scale: float = 0.5  # metres
+    prune_min_opacity: float = 0.1
+    prune_keyframes: int = 1  # historical keyframes sampled for pruning per keyframe message
+
+
+@dataclass
+class LoopConfig:
+    """Loop detection, relocalization, pose graph and map correction (paper Sec. Loop, Correction)."""
+
+    enabled: bool = True
+    similarity_threshold: float = 0.025  # s_r
+    revisit_area: float = 0.5  # a_v: share of pixels with inactive opacity > 0.95
+    overlap_depth: float = 0.05  # tau_d metres
+    overlap_ratio: float = 0.5  # delta_o
+    tracking_error: float = 0.045  # epsilon_t metres, per dataset
+    min_inliers: int = 30  # RANSAC inliers needed for a relocalization
+    min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older
+    reactivation_keyframes: int = 5  # T
+    pgo_max_iterations: int = 50
+    odometry_sigma_rotation_deg: float = 0.03
+    odometry_sigma_translation: float = 0.01
+    loop_sigma_rotation_deg: float = 0.03
+    loop_sigma_translation: float = 0.01
+
+
+@dataclass
+class RealtimeConfig:
+    """The free-running mode: frames paced by stamps, dropped when tracking lags."""
+
+    max_lag_s: float = 0.1  # drop a frame when it is this much later than its due time
+
+
+@dataclass
+class RecordConfig:
+    """What the SLAM emits beyond the required events."""
+
+    map_every_iteration: bool = False  # debug: a map delta after every mapping iteration
+    snapshot_every: int = 10  # a full map snapshot every this many map syncs (0: never)
+
+
+@dataclass
+class Config:
+    """Everything a run needs; ``to_dict()`` is what the run records."""
+
+    seed: int = 0
+    threads: int = 2  # torch intra-op threads in each process
+    device: str = "auto"  # "auto" (CUDA when available), "cpu", "cuda", "cuda:N"
+    render_backend: str = "auto"  # slam.render backend
+    mode: str = "deterministic"  # or "realtime"
+    backend_process: bool = True  # back-end in a spawned process; False: same process (tests)
+    preset: str = "default"
+    input: InputConfig = field(default_factory=InputConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    splat_init: SplatInitConfig = field(default_factory=SplatInitConfig)
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    record: RecordConfig = field(default_factory=RecordConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def override(self, assignments: Iterable[str]) -> "Config":
+        """Apply dotted ``key=value`` strings (values parsed as YAML scalars, types checked)."""
+        for a in assignments:
+            key, sep, raw = a.partition("=")
+            if not sep:
+                raise ValueError(f"config override {a!r} is not key=value")
+            _set(self, key.strip(), yaml.safe_load(raw))
+        self.validate()
+        return self
+
+    def update(self, values: dict[str, Any]) -> "Config":
+        """Apply a nested mapping (as read from YAML)."""
+        for key, value in _flatten(values):
+            _set(self, key, value)
+        self.validate()
+        return self
+
+    def validate(self) -> None:
+        if self.mode not in ("deterministic", "realtime"):
+            raise ValueError(f"config mode: {self.mode!r} is not 'deterministic' or 'realtime'")
+        if self.threads < 1:
+            raise ValueError("config threads: must be >= 1")
+        if not self.input.scale > 0:
+            raise ValueError("config input.scale: must be > 0")
+        if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
+            raise ValueError(f"config device: {self.device!r} is not auto, cpu or cuda[:N]")
+
+
+# Per-dataset values from the paper and the authors' code (PAPER.md): the tracking depth weight
+# lambda_d and the loop acceptance threshold epsilon_t; TUM also uses larger tracking lrs.
+# RealSense follows TUM (a comparable consumer depth sensor); synthetic data is noise-free like Replica.
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "replica": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
+    "synthetic": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
+    "tum": {
+        "tracking": {"depth_weight": 1.0, "lr_rotation": 0.003, "lr_translation": 0.0015},
+        "loop": {"tracking_error": 0.045},
+    },
+    "scannet": {"tracking": {"depth_weight": 5.0}, "loop": {"tracking_error": 0.045}},
+    "realsense": {
+        "tracking": {"depth_weight": 1.0, "lr_rotation": 0.003, "lr_translation": 0.0015},
+        "loop": {"tracking_error": 0.045},
+    },
+}
+
+
+def load_config(
+    source_format: str | None = None,
+    yaml_path: str | Path | None = None,
+    overrides: Iterable[str] = (),
+) -> Config:
+    """Defaults → preset for ``source_format`` → YAML file → overrides."""
+    cfg = Config()
+    preset = (source_format or "default").lower()
+    if preset not in PRESETS:
+        raise ValueError(f"no config preset for source format {source_format!r} (known: {', '.join(PRESETS)})")
+    cfg.preset = preset
+    cfg.update(PRESETS[preset])
+    if yaml_path is not None:
+        data = yaml.safe_load(Path(yaml_path).read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"config file {yaml_path}: top level must be a mapping")
+        cfg.update(data)
+    cfg.override(overrides)
+    return cfg
+
+
+def _flatten(values: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+    for k, v in values.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.extend(_flatten(v, key + "."))
+        else:
+            out.append((key, v))
+    return out
+
+
+def _set(cfg: Config, key: str, value: Any) -> None:
+    obj: Any = cfg
+    parts = key.split(".")
+    for i, part in enumerate(parts):
+        if not dataclasses.is_dataclass(obj):
+            raise ValueError(f"unknown config key {key!r}")
+        hints = typing.get_type_hints(type(obj))
+        if part not in hints:
+            raise ValueError(f"unknown config key {key!r}")
+        if i < len(parts) - 1:
+            obj = getattr(obj, part)
+            continue
+        expected = hints[part]
+        if dataclasses.is_dataclass(expected):
+            raise ValueError(f"config key {key!r} is a section, not a value")
+        setattr(obj, part, _coerce(key, value, expected))
+
+
+def _coerce(key: str, value: Any, expected: type) -> Any:
+    if expected is bool:
+        if isinstance(value, bool):
+            return value
+    elif expected is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+    elif expected is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+    elif expected is str:
+        if isinstance(value, str):
+            return value
+    raise ValueError(f"config key {key!r}: expected {expected.__name__}, got {value!r}")
