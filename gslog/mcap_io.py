@@ -1,0 +1,400 @@
+"""MCAP writing and reading for every gslog file (sessions and runs): ROS 2 profile, ros2msg, CDR.
+
+Writer (``McapWriter``)
+    with McapWriter(path, {"gslog.session": {...}}, schemas={name: ros2msg_text}) as w:
+        w.write(topic, schema_name, log_time_ns, msg_dict)
+- profile ``ros2``, schemas ``ros2msg`` (any definition text, custom ones with arrays included),
+  messages CDR-encoded by mcap_ros2; one channel per topic, zstd chunks (``compression="none"``
+  or ``"lz4"`` on request).
+- Standard schemas from ``gslog.messages.SCHEMAS`` are known without registering them; others are
+  registered with ``register_schema(name, text)`` (or the ``schemas`` argument) before use.
+- Message dicts may hold numpy arrays: uint8 arrays become ``uint8[]`` bytes, others lists.
+- The open chunk is closed and flushed to the OS at least once per ``flush_interval_s`` of wall
+  time (default 0.5 s, by a background thread even while nothing is written), so a SIGKILLed
+  file keeps every message written more than a second before the kill. ``flush_interval_s=None``
+  turns this off (chunk boundaries then depend only on sizes).
+- Context manager: a normal exit or KeyboardInterrupt finishes a valid file (summary, footer).
+  On any other exception the output is removed, unless ``keep_on_error=True`` (the run recorder
+  keeps what it recorded), in which case the file is finished too.
+- Metadata records: the constructor's ``metadata`` (name -> {str: str}) and ``add_metadata``.
+
+Reader (``McapReader``)
+    with McapReader(path) as r: r.metadata, r.topic_counts(), r.messages(topics=...)
+- ``messages()`` yields ``(topic, log_time_ns, msg)`` in log-time order (ties in file order);
+  ``msg`` is mcap_ros2's decoded object (attribute access: ``msg.header.stamp.sec``, ``msg.data``).
+- A truncated file (a killed writer: no summary or footer, maybe a partial last record) is read
+  from the start, keeping every complete chunk; ``r.truncated`` is then True. Messages of such a
+  file are held (still encoded) in memory to sort them.
+- ``recover(src, dst)`` rewrites a truncated (or any) file into a valid one (``gslog recover``).
+"""
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import CompressionType
+from mcap.writer import Writer as _RawWriter
+from mcap_ros2 import __version__ as _mcap_ros2_version
+from mcap_ros2._dynamic import serialize_dynamic
+from mcap_ros2.decoder import DecoderFactory
+
+from gslog.errors import InputError
+from gslog.messages import SCHEMAS as STANDARD_SCHEMAS
+
+PROFILE = "ros2"
+_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+
+
+def _library() -> str:
+    from importlib.metadata import version
+
+    try:
+        gslog_version = version("gslog")
+    except Exception:  # not installed: running from a source tree
+        gslog_version = "0"
+    return f"gslog/{gslog_version} mcap-ros2-support/{_mcap_ros2_version}"
+
+
+def _plain(value: Any) -> Any:
+    """Message dict values the CDR encoder accepts: numpy arrays and scalars become bytes/lists/floats."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return value.tobytes() if value.dtype == np.uint8 else value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class McapWriter:
+    """A ROS 2 MCAP file being written; see the module docstring for the guarantees."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        metadata: dict[str, dict[str, str]] | None = None,
+        *,
+        schemas: dict[str, str] | None = None,
+        keep_on_error: bool = False,
+        flush_interval_s: float | None = 0.5,
+        chunk_size: int = 4 * 1024 * 1024,
+        compression: str = "zstd",
+    ):
+        self.path = Path(path)
+        self.keep_on_error = keep_on_error
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}")
+        if self.path.parent and not self.path.parent.exists():
+            raise InputError(self.path, "output folder does not exist")
+        self._stream = open(self.path, "wb")
+        self._w = _RawWriter(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+        self._w.start(profile=PROFILE, library=_library())
+        self._lock = threading.RLock()
+        self._texts: dict[str, str] = {}
+        self._schema_ids: dict[str, int] = {}
+        self._encoders: dict[str, Any] = {}
+        self._channels: dict[str, tuple[int, str]] = {}
+        self._pending = False  # messages in the open chunk not yet flushed to the OS
+        self._closed = False
+        self.message_count = 0
+        for name, text in (schemas or {}).items():
+            self.register_schema(name, text)
+        for name, data in (metadata or {}).items():
+            self.add_metadata(name, data)
+        self._stop = threading.Event()
+        self._flusher = None
+        if flush_interval_s is not None:
+            self._flusher = threading.Thread(
+                target=self._flush_loop, args=(flush_interval_s,), name="mcap-flush", daemon=True
+            )
+            self._flusher.start()
+
+    # --- schemas and channels ---------------------------------------------------------------
+    def register_schema(self, name: str, text: str) -> None:
+        """Register a ros2msg definition under ``name`` (e.g. "gslog_msgs/msg/MapDelta")."""
+        with self._lock:
+            if name in self._texts:
+                if self._texts[name] != text:
+                    raise ValueError(f"schema {name} registered twice with different definitions")
+                return
+            encoders = serialize_dynamic(name, text)
+            if name not in encoders:
+                raise ValueError(f"schema text does not define {name}")
+            self._schema_ids[name] = self._w.register_schema(name, SchemaEncoding.ROS2, text.encode())
+            self._texts[name] = text
+            self._encoders[name] = encoders[name]
+
+    def _channel(self, topic: str, schema_name: str) -> int:
+        known = self._channels.get(topic)
+        if known is not None:
+            if known[1] != schema_name:
+                raise ValueError(f"topic {topic} has schema {known[1]}, not {schema_name}")
+            return known[0]
+        if schema_name not in self._texts:
+            if schema_name not in STANDARD_SCHEMAS:
+                raise ValueError(f"schema {schema_name} is not registered")
+            self.register_schema(schema_name, STANDARD_SCHEMAS[schema_name])
+        cid = self._w.register_channel(topic, MessageEncoding.CDR, self._schema_ids[schema_name])
+        self._channels[topic] = (cid, schema_name)
+        return cid
+
+    # --- writing ----------------------------------------------------------------------------
+    def write(self, topic: str, schema_name: str, log_time_ns: int, msg: dict,
+              publish_time_ns: int | None = None) -> None:
+        """Encode ``msg`` (a dict following the schema) to CDR and add it at ``log_time_ns``."""
+        with self._lock:
+            self._channel(topic, schema_name)
+            data = self._encoders[schema_name](_plain(msg))
+            self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
+
+    def write_encoded(self, topic: str, schema_name: str, log_time_ns: int, data: bytes,
+                      publish_time_ns: int | None = None) -> None:
+        """Add an already CDR-encoded message (used by ``recover`` to copy without re-encoding)."""
+        with self._lock:
+            self._channel(topic, schema_name)
+            self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
+
+    def _add(self, topic, schema_name, log_time_ns, data, publish_time_ns):
+        if self._closed:
+            raise ValueError(f"{self.path}: writer is closed")
+        cid = self._channels[topic][0]
+        log_time_ns = int(log_time_ns)
+        pub = log_time_ns if publish_time_ns is None else int(publish_time_ns)
+        self._w.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=pub)
+        self._pending = True
+        self.message_count += 1
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record; values are converted to str."""
+        with self._lock:
+            self._w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+            self._stream.flush()
+
+    def flush(self) -> None:
+        """Close the open chunk and hand everything written so far to the OS."""
+        with self._lock:
+            if self._closed:
+                return
+            if self._pending:
+                # mcap's Writer closes chunks only by size; close it now so the data is on disk.
+                self._w._Writer__finalize_chunk()
+                self._pending = False
+            self._stream.flush()
+
+    def _flush_loop(self, interval: float) -> None:
+        while not self._stop.wait(interval):
+            self.flush()
+
+    # --- finishing --------------------------------------------------------------------------
+    def close(self) -> None:
+        """Finish a valid file: last chunk, summary, footer."""
+        self._stop_flusher()
+        with self._lock:
+            if self._closed:
+                return
+            self._w.finish()
+            self._stream.close()
+            self._closed = True
+
+    def discard(self) -> None:
+        """Stop writing and remove the output file."""
+        self._stop_flusher()
+        with self._lock:
+            if not self._closed:
+                self._stream.close()
+                self._closed = True
+        self.path.unlink(missing_ok=True)
+
+    def _stop_flusher(self) -> None:
+        self._stop.set()
+        if self._flusher is not None and self._flusher is not threading.current_thread():
+            self._flusher.join()
+
+    def __enter__(self) -> "McapWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None or issubclass(exc_type, KeyboardInterrupt) or self.keep_on_error:
+            self.close()
+        else:
+            self.discard()
+
+
+# --- reading --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RawMessage:
+    """An encoded message with its channel's topic and schema."""
+
+    topic: str
+    schema: Schema
+    log_time_ns: int
+    publish_time_ns: int
+    data: bytes
+
+
+class McapReader:
+    """Reads a gslog (or any ROS 2) MCAP file, finished or truncated."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(self.path, "no such file")
+        self._file = open(self.path, "rb")
+        try:
+            self._reader = make_reader(self._file, decoder_factories=[DecoderFactory()])
+            header = self._reader.get_header()
+        except (McapError, EOFError, ValueError, OSError) as e:
+            self._file.close()
+            raise InputError(self.path, f"not an MCAP file ({type(e).__name__})") from None
+        self.profile = header.profile
+        self._summary = None
+        try:
+            self._summary = self._reader.get_summary()
+        except Exception:  # truncated or damaged footer/summary: fall back to a stream scan
+            self._summary = None
+        self.truncated = self._summary is None
+        self._scan: _Scan | None = None
+        self._decoders = DecoderFactory()
+
+    # scanning a file without a usable summary, from its first byte
+    def _scanned(self) -> "_Scan":
+        if self._scan is None:
+            self._scan = _Scan.read(self.path)
+        return self._scan
+
+    @property
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Metadata records by name (a later record of the same name wins)."""
+        if self.truncated:
+            return {m.name: dict(m.metadata) for m in self._scanned().metadata}
+        out = {}
+        for m in self._reader.iter_metadata():
+            out[m.name] = dict(m.metadata)
+        return out
+
+    def topic_counts(self) -> dict[str, int]:
+        """Message count per topic."""
+        if self.truncated:
+            return dict(Counter(m.topic for m in self._scanned().messages))
+        s = self._summary
+        counts = Counter()
+        for cid, n in (s.statistics.channel_message_counts if s.statistics else {}).items():
+            counts[s.channels[cid].topic] += n
+        if not counts and s.statistics is None:
+            counts = Counter(ch.topic for _, ch, _ in self._reader.iter_messages())
+        return dict(counts)
+
+    def topic_schemas(self) -> dict[str, str]:
+        """Schema name per topic."""
+        if self.truncated:
+            return {m.topic: m.schema.name for m in self._scanned().messages}
+        s = self._summary
+        return {ch.topic: s.schemas[ch.schema_id].name for ch in s.channels.values()}
+
+    def time_range(self) -> tuple[int, int] | None:
+        """(first, last) log time in ns, or None for a file without messages."""
+        if self.truncated:
+            msgs = self._scanned().messages
+            return (min(m.log_time_ns for m in msgs), max(m.log_time_ns for m in msgs)) if msgs else None
+        st = self._summary.statistics
+        if st is None or st.message_count == 0:
+            return None
+        return st.message_start_time, st.message_end_time
+
+    def raw_messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+        """Encoded messages in log-time order (ties in file order)."""
+        topics = None if topics is None else set(topics)
+        if self.truncated:
+            for m in self._scanned().messages:
+                if topics is None or m.topic in topics:
+                    yield m
+            return
+        for schema, channel, message in self._reader.iter_messages(
+            topics=None if topics is None else list(topics), log_time_order=True
+        ):
+            yield RawMessage(channel.topic, schema, message.log_time, message.publish_time, message.data)
+
+    def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+        """Decoded ``(topic, log_time_ns, msg)`` in log-time order."""
+        for m in self.raw_messages(topics):
+            decode = self._decoders.decoder_for(MessageEncoding.CDR, m.schema)
+            if decode is None:
+                raise InputError(self.path, f"topic {m.topic}: schema {m.schema.name} is not ros2msg/CDR")
+            yield m.topic, m.log_time_ns, decode(m.data)
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> "McapReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass
+class _Scan:
+    """What a front-to-back read of a file found: every complete record before the first bad byte."""
+
+    schemas: dict[int, Schema]
+    channels: dict[int, Channel]
+    metadata: list[Metadata]
+    messages: list[RawMessage]
+
+    @classmethod
+    def read(cls, path: Path) -> "_Scan":
+        schemas, channels, metadata, messages = {}, {}, [], []
+        with open(path, "rb") as f:
+            reader = StreamReader(f, skip_magic=False, emit_chunks=True)
+            records = reader.records
+            while True:
+                try:
+                    record = next(records)
+                    inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
+                except StopIteration:
+                    break
+                except Exception:  # a partial or damaged record: the file ends before it
+                    break
+                for r in inner:
+                    if isinstance(r, Schema):
+                        schemas[r.id] = r
+                    elif isinstance(r, Channel):
+                        channels[r.id] = r
+                    elif isinstance(r, Metadata):
+                        metadata.append(r)
+                    elif isinstance(r, Message) and r.channel_id in channels:
+                        ch = channels[r.channel_id]
+                        messages.append(RawMessage(ch.topic, schemas[ch.schema_id], r.log_time,
+                                                   r.publish_time, bytes(r.data)))
+        messages.sort(key=lambda m: m.log_time_ns)  # stable: ties keep file order
+        return cls(schemas, channels, metadata, messages)
+
+
+def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict[str, int]:
+    """Rewrite ``src`` (truncated or not) into a valid MCAP ``dst``; returns the per-topic counts."""
+    src, dst = Path(src), Path(dst)
+    if dst.exists() and src.resolve() == dst.resolve():
+        raise InputError(dst, "output must differ from the input")
+    with McapReader(src) as r:
+        meta = r.metadata
+        with McapWriter(dst, meta, flush_interval_s=None) as w:
+            texts = {}
+            for m in r.raw_messages():
+                if m.schema.name not in texts:
+                    texts[m.schema.name] = m.schema.data.decode()
+                    w.register_schema(m.schema.name, texts[m.schema.name])
+                w.write_encoded(m.topic, m.schema.name, m.log_time_ns, m.data, m.publish_time_ns)
+        return r.topic_counts()

@@ -1,0 +1,263 @@
+"""Session files: writing a converters.base.Source to one .mcap, and reading it back as RGB-D frames.
+
+Writing: ``write_session(source, out_path, color_format=None)`` writes, per frame and at the frame's
+sensor time (log time = header stamp, ns):
+- colour on ``COLOR_TOPIC`` as sensor_msgs/Image rgb8 (raw, lossless), or on
+  ``COLOR_COMPRESSED_TOPIC`` as sensor_msgs/CompressedImage when ``color_format`` is "jpeg"/"png"
+  or when the source hands over already-encoded bytes (kept byte for byte);
+- depth on ``DEPTH_TOPIC`` as sensor_msgs/Image: 16UC1 millimetres when the source depth is uint16
+  with a 1 mm unit, else 32FC1 metres (uint16 raw converted by ``depth_to_metres``); non-finite or
+  negative depth is written as 0 (invalid);
+- sensor_msgs/CameraInfo on ``COLOR_INFO_TOPIC`` and ``DEPTH_INFO_TOPIC`` (same calibration: depth is
+  aligned to colour);
+- ground truth, when the frame has it: geometry_msgs/PoseStamped camera-to-world on
+  ``GROUND_TRUTH_TOPIC`` (frame "world") and a tf2_msgs/TFMessage world -> camera_color_optical_frame
+  on ``TF_TOPIC``.
+Metadata records ``gslog.session`` (``SESSION_KEYS``; written first, then again complete after the
+last frame: a reader takes the last) and ``gslog.source`` (SourceInfo.extra). Frame stamps must
+increase strictly.
+The writer discards the output on an error and finishes it on Ctrl-C (gslog.mcap_io).
+
+Reading: ``open_session(path) -> SessionReader`` with ``.calibration``, ``.metadata``,
+``.frame_count``, ``.has_ground_truth``, ``.ground_truth()`` -> (stamps_ns int64 (M,), poses
+(M,4,4) camera-to-world) and ``.frames()`` yielding ``SessionFrame(index, stamp_ns, color HxWx3
+uint8 RGB, depth HxW float32 metres (0 = invalid), gt_pose 4x4 or None)``. A frame is a colour
+message; depth and ground truth are matched to it by equal stamp. Truncated sessions (a killed
+recording) are read too, up to their last complete chunk.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import cv2
+import numpy as np
+
+from converters.base import Calibration, Source, SourceInfo
+from gslog import messages as M
+from gslog.errors import InputError
+from gslog.mcap_io import McapReader, McapWriter
+
+FORMAT_VERSION = "1"
+SESSION_METADATA = "gslog.session"
+SOURCE_METADATA = "gslog.source"
+SESSION_KEYS = (
+    "format_version", "source_format", "sequence", "converter_version", "depth_units",
+    "depth_encoding", "color_encoding", "input_hash", "frame_count", "ground_truth_poses",
+)
+MM = 0.001
+
+
+def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Raw depth units -> float32 metres (the one conversion used for writing and for tests)."""
+    if raw.dtype == np.float32:
+        d = raw.copy()
+    else:
+        d = (raw.astype(np.float64) * depth_scale).astype(np.float32)
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    return d
+
+
+def _converter_version(info: SourceInfo) -> str:
+    from importlib.metadata import version
+
+    try:
+        v = version("gslog")
+    except Exception:
+        v = "0"
+    return f"gslog {v} converters.{info.source_format}"
+
+
+def _check_frame(info: SourceInfo, i: int, color, depth, color_format) -> None:
+    k = info.calibration.intrinsics
+    where = f"{info.sequence} frame {i}"
+    if depth.shape != (k.height, k.width):
+        raise InputError(where, f"depth is {depth.shape[1]}x{depth.shape[0]}, calibration is {k.width}x{k.height}")
+    if color_format is None and (color.shape[:2] != (k.height, k.width) or color.ndim != 3 or color.dtype != np.uint8):
+        raise InputError(where, f"colour is {color.shape} {color.dtype}, expected {k.height}x{k.width}x3 uint8")
+
+
+def _encode_color(rgb: np.ndarray, fmt: str, jpeg_quality: int) -> bytes:
+    ext, params = (".jpg", [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]) if fmt == "jpeg" else (".png", [])
+    ok, buf = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
+    if not ok:
+        raise ValueError(f"could not encode colour as {fmt}")
+    return buf.tobytes()
+
+
+def write_session(
+    source: Source,
+    out_path: str | os.PathLike,
+    *,
+    color_format: str | None = None,
+    jpeg_quality: int = 95,
+    on_frame: Callable[[int], None] | None = None,
+) -> dict:
+    """Write every frame of ``source`` to ``out_path``; returns {"frames", "ground_truth", "path"}.
+
+    ``color_format``: None (raw rgb8), "jpeg" or "png". ``on_frame(i)`` is called after each frame
+    (progress bars). Raises InputError (and leaves no file) when a frame is bad.
+    """
+    if color_format not in (None, "jpeg", "png"):
+        raise ValueError("color_format must be None, 'jpeg' or 'png'")
+    info = source.info
+    out_path = Path(out_path)
+    depth_mm = info.depth_scale == MM
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "source_format": info.source_format,
+        "sequence": info.sequence,
+        "converter_version": _converter_version(info),
+        "depth_units": "millimetres" if depth_mm else "metres",
+        "depth_encoding": "16UC1" if depth_mm else "32FC1",
+        "input_hash": info.input_hash,
+    }
+    if info.frame_count is not None:
+        meta["frame_count"] = str(info.frame_count)
+    n = n_gt = 0
+    color_enc = last_t = None
+    # Session metadata goes first (a killed recording keeps it) and again, complete, at the end.
+    with McapWriter(out_path, {SESSION_METADATA: meta, SOURCE_METADATA: dict(info.extra)}) as w:
+        for i, f in enumerate(source.frames()):
+            t = int(f.stamp_ns)
+            if last_t is not None and t <= last_t:
+                raise InputError(f"{info.sequence} frame {i}", f"stamp {t} ns is not after the previous {last_t} ns")
+            last_t = t
+            _check_frame(info, i, f.color, f.depth, f.color_format)
+            if f.color_format is not None or color_format is not None:
+                fmt = f.color_format or color_format
+                data = f.color if f.color_format is not None else _encode_color(f.color, fmt, jpeg_quality)
+                w.write(M.COLOR_COMPRESSED_TOPIC, M.COMPRESSED_IMAGE, t,
+                        M.compressed_image(t, M.COLOR_OPTICAL_FRAME, data, fmt))
+                enc = fmt
+            else:
+                w.write(M.COLOR_TOPIC, M.IMAGE, t, M.image(t, M.COLOR_OPTICAL_FRAME, f.color))
+                enc = "rgb8"
+            if color_enc is not None and enc != color_enc:
+                raise InputError(f"{info.sequence} frame {i}", f"colour changes from {color_enc} to {enc}")
+            color_enc = enc
+            if depth_mm and f.depth.dtype != np.uint16:
+                raise InputError(f"{info.sequence} frame {i}", "depth unit is 1 mm but depth is not uint16")
+            depth = f.depth if depth_mm else depth_to_metres(f.depth, info.depth_scale)
+            w.write(M.DEPTH_TOPIC, M.IMAGE, t, M.image(t, M.COLOR_OPTICAL_FRAME, depth))
+            cam = M.camera_info(t, M.COLOR_OPTICAL_FRAME, info.calibration)
+            w.write(M.COLOR_INFO_TOPIC, M.CAMERA_INFO, t, cam)
+            w.write(M.DEPTH_INFO_TOPIC, M.CAMERA_INFO, t, cam)
+            if f.gt_pose is not None:
+                T = np.asarray(f.gt_pose, dtype=np.float64)
+                w.write(M.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, t, M.pose_stamped(t, M.WORLD_FRAME, T))
+                w.write(M.TF_TOPIC, M.TF_MESSAGE, t, M.tf_message(t, M.WORLD_FRAME, M.COLOR_OPTICAL_FRAME, T))
+                n_gt += 1
+            n += 1
+            if on_frame is not None:
+                on_frame(i)
+        if n == 0:
+            raise InputError(info.sequence, "no frames to record")
+        meta.update(color_encoding=color_enc, frame_count=str(n), ground_truth_poses=str(n_gt))
+        w.add_metadata(SESSION_METADATA, meta)
+    return {"frames": n, "ground_truth": n_gt, "path": str(out_path)}
+
+
+@dataclass
+class SessionFrame:
+    """One frame read back from a session."""
+
+    index: int
+    stamp_ns: int
+    color: np.ndarray
+    depth: np.ndarray
+    gt_pose: np.ndarray | None
+
+
+def _decode_compressed(msg, where) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(where, f"colour is not a decodable {msg.format} image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _depth_metres(msg) -> np.ndarray:
+    a = M.image_array(msg)
+    if msg.encoding in ("16UC1", "mono16"):
+        return depth_to_metres(a, MM)
+    return depth_to_metres(a.astype(np.float32), 1.0)
+
+
+class SessionReader:
+    """A session .mcap opened for reading; see the module docstring."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._mcap = McapReader(self.path)
+        meta = self._mcap.metadata
+        self.metadata: dict[str, str] = dict(meta.get(SESSION_METADATA, {}))
+        self.source_metadata: dict[str, str] = dict(meta.get(SOURCE_METADATA, {}))
+        counts = self._mcap.topic_counts()
+        self.topic_counts = counts
+        if M.COLOR_TOPIC in counts:
+            self.color_topic = M.COLOR_TOPIC
+        elif M.COLOR_COMPRESSED_TOPIC in counts:
+            self.color_topic = M.COLOR_COMPRESSED_TOPIC
+        else:
+            raise InputError(self.path, f"not a session: no {M.COLOR_TOPIC} messages")
+        if M.DEPTH_TOPIC not in counts:
+            raise InputError(self.path, f"not a session: no {M.DEPTH_TOPIC} messages")
+        # A truncated file may hold colour whose depth was cut off: count complete frames only.
+        self.frame_count = min(counts[self.color_topic], counts[M.DEPTH_TOPIC])
+        self.has_ground_truth = counts.get(M.GROUND_TRUTH_TOPIC, 0) > 0
+        info = next(self._mcap.messages([M.COLOR_INFO_TOPIC]), None)
+        if info is None:
+            raise InputError(self.path, f"not a session: no {M.COLOR_INFO_TOPIC} messages")
+        self.calibration: Calibration = M.calibration_from_camera_info(info[2])
+        self.truncated = self._mcap.truncated
+
+    def ground_truth(self) -> tuple[np.ndarray, np.ndarray]:
+        """(stamps_ns int64 (M,), poses (M,4,4) float64 camera-to-world) from the ground-truth topic."""
+        stamps, poses = [], []
+        for _, t, msg in self._mcap.messages([M.GROUND_TRUTH_TOPIC]):
+            stamps.append(t)
+            poses.append(M.pose_matrix(msg.pose))
+        return np.array(stamps, dtype=np.int64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
+
+    def frames(self) -> Iterator[SessionFrame]:
+        """Frames in time order: colour + depth (+ ground truth) sharing one stamp."""
+        topics = [self.color_topic, M.DEPTH_TOPIC, M.GROUND_TRUTH_TOPIC]
+        cur_t, parts, index = None, {}, 0
+        for topic, t, msg in self._mcap.messages(topics):
+            if cur_t is not None and t != cur_t:
+                frame = self._assemble(index, cur_t, parts)
+                if frame is not None:
+                    yield frame
+                    index += 1
+                parts = {}
+            cur_t = t
+            parts[topic] = msg
+        if cur_t is not None:
+            frame = self._assemble(index, cur_t, parts)
+            if frame is not None:
+                yield frame
+
+    def _assemble(self, index: int, t: int, parts: dict) -> SessionFrame | None:
+        cmsg, dmsg = parts.get(self.color_topic), parts.get(M.DEPTH_TOPIC)
+        if cmsg is None or dmsg is None:
+            return None
+        where = f"{self.path} frame {index}"
+        color = _decode_compressed(cmsg, where) if self.color_topic == M.COLOR_COMPRESSED_TOPIC else M.image_array(cmsg)
+        gt = parts.get(M.GROUND_TRUTH_TOPIC)
+        return SessionFrame(index, t, color, _depth_metres(dmsg), None if gt is None else M.pose_matrix(gt.pose))
+
+    def close(self) -> None:
+        self._mcap.close()
+
+    def __enter__(self) -> "SessionReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_session(path: str | os.PathLike) -> SessionReader:
+    """Open a session .mcap (InputError when it is missing or not a session)."""
+    return SessionReader(path)

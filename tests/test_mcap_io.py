@@ -1,0 +1,140 @@
+"""The MCAP layer: ROS 2 encoding round trip, custom schemas, truncated files, recover, error handling."""
+import time
+
+import numpy as np
+import pytest
+
+from gslog import messages as M
+from gslog.errors import InputError
+from gslog.mcap_io import McapReader, McapWriter, recover
+
+DELTA = "gslog_msgs/msg/MapDelta"
+DELTA_TEXT = M.msgdef(
+    "uint32 frame\nfloat32[] values\nItem[] items\n",
+    ("gslog_msgs/Item", "string name\nfloat64 v\n"),
+)
+
+
+def _write(path, n=20, **kw):
+    rng = np.random.default_rng(1)
+    with McapWriter(path, {"test": {"k": "v"}}, schemas={DELTA: DELTA_TEXT}, **kw) as w:
+        for i in range(n):
+            img = rng.integers(0, 256, (24, 32, 3), dtype=np.uint8)
+            w.write(M.COLOR_TOPIC, M.IMAGE, 1000 + i, M.image(1000 + i, "cam", img))
+            w.write("/delta", DELTA, 1000 + i, {"frame": i, "values": np.arange(3, dtype=np.float32) + i,
+                                                 "items": [{"name": f"n{i}", "v": i / 2}]})
+    return w
+
+
+def test_round_trip_custom_schema_and_order(tmp_path):
+    p = tmp_path / "a.mcap"
+    _write(p)
+    with McapReader(p) as r:
+        assert not r.truncated
+        assert r.metadata == {"test": {"k": "v"}}
+        assert r.topic_counts() == {M.COLOR_TOPIC: 20, "/delta": 20}
+        assert r.topic_schemas()["/delta"] == DELTA
+        assert r.time_range() == (1000, 1019)
+        times = [t for _, t, _ in r.messages()]
+        assert times == sorted(times)
+        deltas = [m for topic, _, m in r.messages(["/delta"])]
+    assert [d.frame for d in deltas] == list(range(20))
+    assert deltas[3].values == [3.0, 4.0, 5.0] and deltas[3].items[0].name == "n3"
+
+
+def test_image_arrays_round_trip(tmp_path):
+    rng = np.random.default_rng(2)
+    arrays = [rng.integers(0, 256, (5, 7, 3), dtype=np.uint8), rng.integers(0, 65536, (5, 7), dtype=np.uint16),
+              rng.random((5, 7), dtype=np.float32)]
+    p = tmp_path / "img.mcap"
+    with McapWriter(p) as w:
+        for i, a in enumerate(arrays):
+            w.write(f"/img{i}", M.IMAGE, i, M.image(i, "cam", a))
+    with McapReader(p) as r:
+        back = {topic: M.image_array(m) for topic, _, m in r.messages()}
+    for i, a in enumerate(arrays):
+        assert back[f"/img{i}"].dtype == a.dtype
+        np.testing.assert_array_equal(back[f"/img{i}"], a)
+
+
+def test_truncated_file_keeps_complete_chunks_and_recovers(tmp_path):
+    p = tmp_path / "full.mcap"
+    # tiny chunks: each message closes one, so a cut keeps all messages before the cut chunk
+    _write(p, n=40, chunk_size=1, flush_interval_s=None)
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    with McapReader(cut) as r:
+        assert r.truncated
+        counts = r.topic_counts()
+        assert r.metadata == {"test": {"k": "v"}}
+        frames = [m.frame for _, _, m in r.messages(["/delta"])]
+    assert 10 < counts[M.COLOR_TOPIC] < 40
+    assert frames == list(range(len(frames)))
+    fixed = tmp_path / "fixed.mcap"
+    assert recover(cut, fixed) == counts
+    with McapReader(fixed) as r:
+        assert not r.truncated and r.topic_counts() == counts and r.metadata == {"test": {"k": "v"}}
+
+
+def test_periodic_flush_puts_data_on_disk(tmp_path):
+    p = tmp_path / "live.mcap"
+    w = McapWriter(p, flush_interval_s=0.1)
+    w.write(M.COLOR_TOPIC, M.IMAGE, 5, M.image(5, "cam", np.zeros((4, 4, 3), np.uint8)))
+    time.sleep(0.5)  # no further writes: the background flush must still close the chunk
+    with McapReader(p) as r:  # the file has no footer yet
+        assert r.truncated and r.topic_counts() == {M.COLOR_TOPIC: 1}
+    w.close()
+
+
+def test_error_removes_output_unless_kept(tmp_path):
+    p = tmp_path / "bad.mcap"
+    with pytest.raises(RuntimeError):
+        with McapWriter(p) as w:
+            w.write(M.COLOR_TOPIC, M.IMAGE, 1, M.image(1, "cam", np.zeros((4, 4, 3), np.uint8)))
+            raise RuntimeError("boom")
+    assert not p.exists()
+    with pytest.raises(RuntimeError):
+        with McapWriter(p, keep_on_error=True) as w:
+            w.write(M.COLOR_TOPIC, M.IMAGE, 1, M.image(1, "cam", np.zeros((4, 4, 3), np.uint8)))
+            raise RuntimeError("boom")
+    with McapReader(p) as r:
+        assert not r.truncated and r.topic_counts() == {M.COLOR_TOPIC: 1}
+
+
+def test_keyboard_interrupt_finishes_file(tmp_path):
+    p = tmp_path / "int.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        with McapWriter(p) as w:
+            w.write(M.COLOR_TOPIC, M.IMAGE, 1, M.image(1, "cam", np.zeros((4, 4, 3), np.uint8)))
+            raise KeyboardInterrupt
+    with McapReader(p) as r:
+        assert not r.truncated and r.topic_counts() == {M.COLOR_TOPIC: 1}
+
+
+def test_schema_misuse_and_bad_files(tmp_path):
+    with McapWriter(tmp_path / "x.mcap") as w:
+        with pytest.raises(ValueError, match="not registered"):
+            w.write("/x", "pkg/msg/Unknown", 0, {})
+        w.register_schema(DELTA, DELTA_TEXT)
+        with pytest.raises(ValueError, match="different"):
+            w.register_schema(DELTA, "uint8 x\n")
+    with pytest.raises(InputError, match="no such file"):
+        McapReader(tmp_path / "missing.mcap")
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"hello, not an mcap")
+    with pytest.raises(InputError, match="not an MCAP"):
+        McapReader(junk)
+
+
+def test_reads_rosbag2_file():
+    """A file written by rosbag2 (shared real data) reads through the same layer."""
+    from pathlib import Path
+
+    p = Path(__file__).resolve().parents[2] / "shared/data/real/evo_mcap_example/nav2_turtlebot.mcap"
+    if not p.exists():
+        pytest.skip(f"{p} not present")
+    with McapReader(p) as r:
+        counts = r.topic_counts()
+        topic, _, msg = next(r.messages(["/tf"]))
+    assert counts["/tf"] > 0 and hasattr(msg, "transforms")
