@@ -1,0 +1,236 @@
+"""A built-in RGB-D source with exact ground truth: an analytic ray caster of a textured box room.
+
+The room (6 x 6 x 2.8 m, z up) holds five boxes. Every face carries its own procedural texture
+(multi-octave value noise mixed between two colours, times a soft checker / stripe / dot pattern),
+lit by one point light, so there are corners for ORB and smooth gradients for photometric
+tracking. Depth is the exact z-distance (float32 metres); optional Gaussian noise is seeded per
+frame. The camera (OpenCV axes, ~60 degree horizontal field of view) follows either
+- "loop": a closed ellipse with gentle yaw/pitch/roll; frame N would equal frame 0, so the last
+  frames revisit the first (at 60 frames a step is <= 4 cm and <= 4 degrees), or
+- "open": a sweep across the room that never comes back to a place.
+The same arguments give the same frames, bit for bit.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from typing import Iterator
+
+import numpy as np
+
+from converters.base import Calibration, SourceFrame, SourceInfo
+from slam.types import Intrinsics
+
+ROOM_LO = np.array([-3.0, -3.0, 0.0])
+ROOM_HI = np.array([3.0, 3.0, 2.8])
+# (centre, size) of the boxes in the room, metres
+BOXES = [
+    ((0.0, 1.2, 0.4), (1.0, 0.6, 0.8)),
+    ((-1.4, 1.5, 0.6), (0.5, 0.5, 1.2)),
+    ((1.3, 0.9, 0.25), (0.6, 0.8, 0.5)),
+    ((0.9, 2.4, 1.1), (0.5, 0.4, 0.5)),
+    ((-0.9, -2.0, 0.35), (0.7, 0.6, 0.7)),
+]
+LIGHT = np.array([0.4, 0.2, 2.6])
+TRAJECTORIES = ("loop", "open")
+_NOISE_GRID = 64
+
+
+def look_at(position, forward, roll: float = 0.0) -> np.ndarray:
+    """Camera-to-world 4x4 (OpenCV axes: x right, y down, z forward) with world z up."""
+    f = np.asarray(forward, float) / np.linalg.norm(forward)
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(f, x)
+    c, s = math.cos(roll), math.sin(roll)
+    x, y = c * x + s * y, -s * x + c * y
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, f, position
+    return T
+
+
+def _direction(yaw: float, pitch: float) -> np.ndarray:
+    """Viewing direction: yaw about world z from +y (positive turns left), pitch up from level."""
+    return np.array([-math.sin(yaw) * math.cos(pitch), math.cos(yaw) * math.cos(pitch), math.sin(pitch)])
+
+
+def trajectory(kind: str, n: int) -> np.ndarray:
+    """(n, 4, 4) camera-to-world poses of the named trajectory."""
+    if kind not in TRAJECTORIES:
+        raise ValueError(f"trajectory must be one of {TRAJECTORIES}, not {kind!r}")
+    poses = []
+    for i in range(n):
+        if kind == "loop":
+            phi = 2 * math.pi * i / n
+            pos = [0.3 * math.sin(phi), -0.8 + 0.2 * (1 - math.cos(phi)), 1.3 + 0.05 * math.sin(2 * phi)]
+            yaw = math.radians(15) * math.sin(phi)
+            pitch = math.radians(-15 + 6 * math.sin(2 * phi))
+            roll = math.radians(3) * math.sin(phi)
+        else:
+            s = i / max(n - 1, 1)
+            pos = [-1.0 + 2.0 * s, -1.2 + 0.4 * s, 1.2 + 0.2 * s]
+            yaw = math.radians(20 - 40 * s)
+            pitch = math.radians(-12)
+            roll = 0.0
+        poses.append(look_at(pos, _direction(yaw, pitch), roll))
+    return np.array(poses)
+
+
+class _Textures:
+    """Per-surface procedural albedo from one seeded noise grid (each surface reads its own part)."""
+
+    def __init__(self, n_surfaces: int, seed: int):
+        rng = np.random.default_rng(seed)
+        self.grid = rng.random((_NOISE_GRID, _NOISE_GRID))
+        self.offset = rng.uniform(0, _NOISE_GRID, (n_surfaces, 2))
+        self.color_a = rng.uniform(0.15, 0.95, (n_surfaces, 3))
+        self.color_b = rng.uniform(0.15, 0.95, (n_surfaces, 3))
+        self.pattern = rng.integers(0, 3, n_surfaces)  # 0 checker, 1 stripes, 2 dots
+        self.period = rng.uniform(0.25, 0.6, n_surfaces)
+        self.angle = rng.uniform(0, math.pi, n_surfaces)
+
+    def _noise(self, u, v):
+        """Bilinear value noise with smoothstep weights, wrapping on the grid."""
+        u0, v0 = np.floor(u), np.floor(v)
+        fu, fv = u - u0, v - v0
+        fu, fv = fu * fu * (3 - 2 * fu), fv * fv * (3 - 2 * fv)
+        i0 = u0.astype(np.int64) % _NOISE_GRID
+        j0 = v0.astype(np.int64) % _NOISE_GRID
+        i1, j1 = (i0 + 1) % _NOISE_GRID, (j0 + 1) % _NOISE_GRID
+        g = self.grid
+        top = g[i0, j0] * (1 - fu) + g[i1, j0] * fu
+        bottom = g[i0, j1] * (1 - fu) + g[i1, j1] * fu
+        return top * (1 - fv) + bottom * fv
+
+    def albedo(self, sid, u, v):
+        """RGB albedo in [0, 1] at face coordinates (u, v) metres on surfaces ``sid``."""
+        ou, ov = self.offset[sid, 0], self.offset[sid, 1]
+        n = 0.0
+        for octave, (freq, amp) in enumerate(((2.0, 0.5), (5.0, 0.3), (13.0, 0.2))):
+            n = n + amp * self._noise(u * freq + ou + 17 * octave, v * freq + ov + 31 * octave)
+        n = np.clip(2.2 * (n - 0.5) + 0.5, 0.0, 1.0)  # stretch: blotches of both colours
+        base = self.color_a[sid] * (1 - n[:, None]) + self.color_b[sid] * n[:, None]
+        p = self.period[sid]
+        ca, sa = np.cos(self.angle[sid]), np.sin(self.angle[sid])
+        ru, rv = (ca * u - sa * v) / p, (sa * u + ca * v) / p
+        soft = lambda x: 0.5 + 0.5 * np.tanh(4.0 * x)  # noqa: E731 - soft edges against aliasing
+        checker = soft(np.sin(2 * np.pi * ru) * np.sin(2 * np.pi * rv))
+        stripes = soft(np.sin(2 * np.pi * ru))
+        du, dv = ru - np.round(ru), rv - np.round(rv)
+        dots = soft(3.0 * (0.3 - np.sqrt(du * du + dv * dv)))
+        kind = self.pattern[sid]
+        pattern = np.where(kind == 0, checker, np.where(kind == 1, stripes, dots))
+        return base * (0.6 + 0.4 * pattern[:, None])
+
+
+class _Room:
+    """Ray casting against the room's inside and the boxes' outsides."""
+
+    def __init__(self, seed: int):
+        lo = [np.array(c) - np.array(s) / 2 for c, s in BOXES]
+        hi = [np.array(c) + np.array(s) / 2 for c, s in BOXES]
+        self.box_lo, self.box_hi = np.array(lo), np.array(hi)
+        self.textures = _Textures(6 * (1 + len(BOXES)), seed)
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray):
+        """Distance t along ``dirs`` (N,3) to the first hit, its surface id and outward normal axis."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dirs
+            # room interior: leave through the nearest far slab
+            t_far = np.maximum((ROOM_LO - origin) * inv, (ROOM_HI - origin) * inv)
+            axis = np.argmin(t_far, axis=1)
+            t = t_far[np.arange(len(dirs)), axis]
+            side = (dirs[np.arange(len(dirs)), axis] > 0).astype(np.int64)
+            sid = axis * 2 + side
+            normal_sign = np.where(side == 1, -1.0, 1.0)  # room normals point inwards
+            for b in range(len(BOXES)):
+                t1 = (self.box_lo[b] - origin) * inv
+                t2 = (self.box_hi[b] - origin) * inv
+                tn, tx = np.minimum(t1, t2), np.maximum(t1, t2)
+                tmin = np.maximum(np.maximum(tn[:, 0], tn[:, 1]), tn[:, 2])
+                tmax = np.minimum(np.minimum(tx[:, 0], tx[:, 1]), tx[:, 2])
+                hit = (tmax >= tmin) & (tmin > 1e-6) & (tmin < t)
+                if not hit.any():
+                    continue
+                a = np.argmax(tn[hit], axis=1)
+                d_a = dirs[hit][np.arange(hit.sum()), a]
+                t[hit] = tmin[hit]
+                axis[hit] = a
+                s = (d_a < 0).astype(np.int64)  # entering through the face that faces the ray
+                sid[hit] = 6 * (b + 1) + a * 2 + s
+                normal_sign[hit] = np.where(s == 1, 1.0, -1.0)
+        return t, sid, axis, normal_sign
+
+    def shade(self, points, sid, axis, normal_sign):
+        """uint8 RGB of hit points: textured albedo times ambient + diffuse point light."""
+        tangent = np.array([[1, 2], [0, 2], [0, 1]])[axis]
+        rows = np.arange(len(points))
+        u, v = points[rows, tangent[:, 0]], points[rows, tangent[:, 1]]
+        albedo = self.textures.albedo(sid, u, v)
+        to_light = LIGHT - points
+        dist2 = np.einsum("ij,ij->i", to_light, to_light)
+        cos = normal_sign * to_light[rows, axis] / np.sqrt(dist2)
+        light = 0.35 + 0.9 * np.clip(cos, 0, None) / (1.0 + 0.05 * dist2)
+        return np.clip(albedo * light[:, None] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+
+def default_intrinsics(width: int, height: int, hfov_deg: float = 60.0) -> Intrinsics:
+    f = width / (2 * math.tan(math.radians(hfov_deg) / 2))
+    return Intrinsics(fx=f, fy=f, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)
+
+
+class SyntheticSource:
+    """converters.base.Source of the synthetic room; frames are rendered on demand."""
+
+    def __init__(self, frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0,
+                 seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0):
+        if frames < 1 or width < 8 or height < 8 or fps <= 0 or depth_noise < 0:
+            raise ValueError("synthetic: frames >= 1, width/height >= 8, fps > 0, depth_noise >= 0")
+        self.n, self.fps, self.seed, self.depth_noise = frames, fps, seed, depth_noise
+        self.poses = trajectory(trajectory_kind, frames)
+        self.intrinsics = default_intrinsics(width, height)
+        self._room = _Room(seed)
+        params = dict(frames=frames, width=width, height=height, fps=fps, seed=seed,
+                      trajectory=trajectory_kind, depth_noise=depth_noise)
+        digest = hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()
+        self.info = SourceInfo(
+            source_format="synthetic",
+            sequence=f"synthetic_{trajectory_kind}_{width}x{height}_seed{seed}",
+            calibration=Calibration(self.intrinsics),
+            depth_scale=1.0,
+            input_hash=f"sha256:{digest}",
+            frame_count=frames,
+            extra={k: str(v) for k, v in params.items()},
+        )
+        k = self.intrinsics
+        uu, vv = np.meshgrid(np.arange(k.width), np.arange(k.height))
+        self._rays_cam = np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(uu, float)], -1).reshape(-1, 3)
+
+    def render(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(colour HxWx3 uint8, noiseless depth HxW float32 metres) seen from camera-to-world ``T_wc``."""
+        k = self.intrinsics
+        origin = T_wc[:3, 3]
+        dirs = self._rays_cam @ T_wc[:3, :3].T
+        t, sid, axis, nsign = self._room.cast(origin, dirs)
+        points = origin + t[:, None] * dirs
+        color = self._room.shade(points, sid, axis, nsign).reshape(k.height, k.width, 3)
+        # rays have unit z in the camera, so the ray parameter is the depth
+        return color, t.reshape(k.height, k.width).astype(np.float32)
+
+    def stamp_ns(self, i: int) -> int:
+        return int(round(i * 1e9 / self.fps))
+
+    def frames(self) -> Iterator[SourceFrame]:
+        for i, T in enumerate(self.poses):
+            color, depth = self.render(T)
+            if self.depth_noise > 0:
+                rng = np.random.default_rng([self.seed, i])
+                depth = np.maximum(depth + rng.normal(0, self.depth_noise, depth.shape).astype(np.float32), 0)
+            yield SourceFrame(self.stamp_ns(i), color, depth, T.copy())
+
+
+def open_synthetic(frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0, seed: int = 0,
+                   trajectory: str = "loop", depth_noise: float = 0.0) -> SyntheticSource:
+    """The synthetic source; ``trajectory`` "loop" or "open", ``depth_noise`` std in metres."""
+    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise)

@@ -1,0 +1,241 @@
+"""TUM RGB-D benchmark folders (rgb.txt, depth.txt, groundtruth.txt, rgb/, depth/) as a Source.
+
+- Pairs: colour and depth are associated exactly as TUM's ``associate.py``: every (rgb, depth)
+  stamp pair closer than ``max_dt`` seconds is a candidate; candidates are taken greedily in order
+  of increasing time difference (ties by rgb then depth stamp), each stamp used at most once; the
+  pairs are then sorted by rgb stamp. A frame's stamp is its colour stamp.
+- Ground truth: interpolated at the colour stamp (linear in translation, slerp in rotation)
+  between the two ground-truth samples around it, when they are at most ``GT_MAX_GAP_S`` apart;
+  frames outside the ground truth, or in a gap, have none.
+- Camera: fr1 / fr2 / fr3 intrinsics and distortion (TUM's published calibration) chosen from the
+  ``freiburgN`` in the folder name, or ``camera=`` a name ("fr1", "fr2", "fr3", "ros") or a
+  converters.base.Calibration. Depth: uint16 PNG, metres = raw / depth_factor (5000).
+"""
+from __future__ import annotations
+
+import hashlib
+import re
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.errors import InputError
+from slam.types import Intrinsics
+
+DEPTH_FACTOR = 5000.0
+GT_MAX_GAP_S = 0.05
+CAMERAS = {
+    "fr1": Calibration(Intrinsics(517.306408, 516.469215, 318.643040, 255.313989, 640, 480),
+                       "plumb_bob", (0.262383, -0.953104, -0.005358, 0.002628, 1.163314)),
+    "fr2": Calibration(Intrinsics(520.908620, 521.007327, 325.141442, 249.701764, 640, 480),
+                       "plumb_bob", (0.231222, -0.784899, -0.003257, -0.000105, 0.917205)),
+    "fr3": Calibration(Intrinsics(535.4, 539.2, 320.1, 247.6, 640, 480)),
+    "ros": Calibration(Intrinsics(525.0, 525.0, 319.5, 239.5, 640, 480)),
+}
+
+
+def read_file_list(path: Path) -> dict[str, list[str]]:
+    """``stamp -> fields`` of a TUM list file, as associate.py reads it (commas/tabs = spaces, # = comment).
+
+    Keys stay the stamp strings as written, so names and nanosecond stamps are exact.
+    """
+    if not path.is_file():
+        raise InputError(path, "missing (not a TUM RGB-D folder?)")
+    out = {}
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        fields = line.replace(",", " ").replace("\t", " ").split()
+        if not fields or fields[0].startswith("#") or len(fields) < 2:
+            continue
+        try:
+            float(fields[0])
+        except ValueError:
+            raise InputError(path, f"line {n}: stamp {fields[0]!r} is not a number") from None
+        out[fields[0]] = fields[1:]
+    return out
+
+
+def associate(first: list[str], second: list[str], max_dt: float = 0.02, offset: float = 0.0) -> list[tuple[str, str]]:
+    """TUM associate.py's greedy one-to-one matching of two stamp lists (strings); sorted by ``first``."""
+    a = np.array([float(x) for x in first])
+    b = np.array([float(x) for x in second])
+    order_b = np.argsort(b, kind="stable")
+    bs = b[order_b] + offset
+    cand_d, cand_i, cand_j = [], [], []
+    for i, t in enumerate(a):
+        lo = np.searchsorted(bs, t - max_dt, side="left")
+        hi = np.searchsorted(bs, t + max_dt, side="right")
+        for k in range(lo, hi):
+            d = abs(t - bs[k])
+            if d < max_dt:
+                cand_d.append(d)
+                cand_i.append(i)
+                cand_j.append(order_b[k])
+    if not cand_d:
+        return []
+    cand_d, cand_i, cand_j = np.array(cand_d), np.array(cand_i), np.array(cand_j)
+    # associate.py sorts (diff, a, b) tuples: by difference, then by the stamps' values
+    order = np.lexsort((b[cand_j], a[cand_i], cand_d))
+    used_a, used_b, matches = set(), set(), []
+    for k in order:
+        i, j = cand_i[k], cand_j[k]
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            matches.append((i, j))
+    matches.sort(key=lambda ij: (a[ij[0]], b[ij[1]]))
+    return [(first[i], second[j]) for i, j in matches]
+
+
+def stamp_to_ns(stamp: str) -> int:
+    """Exact integer nanoseconds of a decimal seconds string."""
+    try:
+        return int(Decimal(stamp) * 1_000_000_000)
+    except InvalidOperation:
+        raise ValueError(f"not a time stamp: {stamp!r}") from None
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
+    if np.dot(q0, q1) < 0:
+        q1 = -q1
+    d = float(np.clip(np.dot(q0, q1), -1.0, 1.0))
+    if d > 0.9995:
+        q = q0 + s * (q1 - q0)
+    else:
+        th = np.arccos(d)
+        q = (np.sin((1 - s) * th) * q0 + np.sin(s * th) * q1) / np.sin(th)
+    return q / np.linalg.norm(q)
+
+
+def _pose(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    from gslog.messages import quaternion_to_rotation
+
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_rotation(q)
+    T[:3, 3] = t
+    return T
+
+
+class GroundTruth:
+    """TUM groundtruth.txt (stamp tx ty tz qx qy qz qw), interpolated at query stamps."""
+
+    def __init__(self, path: Path):
+        rows = read_file_list(path)
+        keys = sorted(rows, key=float)
+        try:
+            self.stamps = np.array([float(k) for k in keys])
+            vals = np.array([[float(x) for x in rows[k][:7]] for k in keys])
+        except ValueError:
+            raise InputError(path, "ground-truth rows must be: stamp tx ty tz qx qy qz qw") from None
+        if vals.ndim != 2 or vals.shape[1] != 7:
+            raise InputError(path, "ground-truth rows must be: stamp tx ty tz qx qy qz qw")
+        self.t, self.q = vals[:, :3], vals[:, 3:]
+
+    def at(self, stamp: float) -> np.ndarray | None:
+        i = int(np.searchsorted(self.stamps, stamp, side="right"))
+        if i == 0 or i == len(self.stamps):
+            return _pose(self.t[i - 1], self.q[i - 1]) if i and stamp == self.stamps[i - 1] else None
+        t0, t1 = self.stamps[i - 1], self.stamps[i]
+        if t1 - t0 > GT_MAX_GAP_S:
+            return None
+        s = (stamp - t0) / (t1 - t0)
+        return _pose(self.t[i - 1] + s * (self.t[i] - self.t[i - 1]), _slerp(self.q[i - 1], self.q[i], s))
+
+
+def _camera_from_name(folder: Path, camera) -> tuple[Calibration, str]:
+    if isinstance(camera, Calibration):
+        return camera, "given"
+    if camera is None:
+        m = re.search(r"freiburg([123])", folder.resolve().name)
+        if m is None:
+            raise InputError(folder, "cannot tell fr1/fr2/fr3 from the folder name; pass a camera (--camera)")
+        camera = f"fr{m.group(1)}"
+    if camera not in CAMERAS:
+        raise InputError(folder, f"unknown TUM camera {camera!r} (one of {', '.join(CAMERAS)})")
+    return CAMERAS[camera], camera
+
+
+def read_color(path: Path) -> np.ndarray:
+    """HxWx3 uint8 RGB of an image file (InputError when missing or unreadable)."""
+    if not path.is_file():
+        raise InputError(path, "missing image")
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(path, "not a readable image")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_depth_png(path: Path) -> np.ndarray:
+    """HxW uint16 raw depth of a 16-bit PNG (InputError when missing, unreadable or not 16-bit)."""
+    if not path.is_file():
+        raise InputError(path, "missing depth image")
+    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if d is None:
+        raise InputError(path, "not a readable image")
+    if d.dtype != np.uint16 or d.ndim != 2:
+        raise InputError(path, f"depth must be a 16-bit single-channel PNG, not {d.dtype} x{1 if d.ndim == 2 else d.shape[2]}")
+    return d
+
+
+class TumSource:
+    """converters.base.Source over a TUM RGB-D sequence folder; see the module docstring."""
+
+    def __init__(self, folder, max_dt: float = 0.02, camera=None, depth_factor: float = DEPTH_FACTOR):
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise InputError(self.folder, "no such folder")
+        rgb = read_file_list(self.folder / "rgb.txt")
+        depth = read_file_list(self.folder / "depth.txt")
+        self.pairs = [(a, rgb[a][0], b, depth[b][0]) for a, b in associate(list(rgb), list(depth), max_dt)]
+        if not self.pairs:
+            raise InputError(self.folder, f"no rgb/depth pairs within {max_dt} s")
+        for _, rp, _, dp in self.pairs:
+            for p in (self.folder / rp, self.folder / dp):
+                if not p.is_file():
+                    raise InputError(p, "missing image listed in rgb.txt/depth.txt")
+        gt_path = self.folder / "groundtruth.txt"
+        self.ground_truth = GroundTruth(gt_path) if gt_path.is_file() else None
+        calibration, cam_name = _camera_from_name(self.folder, camera)
+        first = read_color(self.folder / self.pairs[0][1])
+        k = calibration.intrinsics
+        if first.shape[:2] != (k.height, k.width):
+            raise InputError(self.folder / self.pairs[0][1],
+                             f"image is {first.shape[1]}x{first.shape[0]}, camera {cam_name} is {k.width}x{k.height}")
+        h = hashlib.sha256()
+        for name in ("rgb.txt", "depth.txt", "groundtruth.txt"):
+            if (self.folder / name).is_file():
+                h.update((self.folder / name).read_bytes())
+        for _, rp, _, dp in self.pairs:
+            h.update(f"{rp}:{(self.folder / rp).stat().st_size};{dp}:{(self.folder / dp).stat().st_size}".encode())
+        self.depth_factor = depth_factor
+        self.info = SourceInfo(
+            source_format="tum",
+            sequence=self.folder.resolve().name,
+            calibration=calibration,
+            depth_scale=1.0 / depth_factor,
+            input_hash=f"sha256:{h.hexdigest()}",
+            frame_count=len(self.pairs),
+            extra={"camera": cam_name, "max_dt": str(max_dt), "depth_factor": str(depth_factor),
+                   "ground_truth": "interpolated" if self.ground_truth else "none"},
+        )
+
+    def frames(self) -> Iterator[SourceFrame]:
+        for rgb_stamp, rp, _, dp in self.pairs:
+            color = read_color(self.folder / rp)
+            depth = read_depth_png(self.folder / dp)
+            if depth.shape != color.shape[:2]:
+                raise InputError(self.folder / dp, f"depth is {depth.shape[1]}x{depth.shape[0]}, colour {color.shape[1]}x{color.shape[0]}")
+            gt = self.ground_truth.at(float(rgb_stamp)) if self.ground_truth else None
+            yield SourceFrame(stamp_to_ns(rgb_stamp), color, depth, gt)
+
+
+def open_tum(folder, max_dt: float = 0.02, camera=None, depth_factor: float = DEPTH_FACTOR) -> TumSource:
+    """A TUM RGB-D sequence folder as a Source (``camera``: None = from the name, a name, or a Calibration)."""
+    return TumSource(folder, max_dt, camera, depth_factor)
+
+
+def is_tum_folder(folder: Path) -> bool:
+    return (folder / "rgb.txt").is_file() and (folder / "depth.txt").is_file()
