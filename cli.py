@@ -15,6 +15,100 @@ def gslog() -> None:
 
 
 # --- data in: record / info / recover -------------------------------------------------------
+def _intrinsics_option(text: str | None):
+    """--intrinsics "fx,fy,cx,cy[,k1,k2,p1,p2,k3]" -> (values) or None."""
+    if text is None:
+        return None
+    try:
+        vals = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise click.BadParameter("numbers separated by commas", param_hint="--intrinsics") from None
+    if len(vals) not in (4, 9):
+        raise click.BadParameter("fx,fy,cx,cy or fx,fy,cx,cy,k1,k2,p1,p2,k3", param_hint="--intrinsics")
+    return vals
+
+
+@gslog.command()
+@click.argument("source")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Session file to write (.mcap).")
+@click.option("--format", "fmt", type=click.Choice(["tum", "replica", "scannet"]), default=None,
+              help="Dataset folder format (detected when left out).")
+@click.option("--start", type=click.IntRange(min=0), default=0, show_default=True, help="First source frame.")
+@click.option("--end", type=click.IntRange(min=1), default=None, help="Stop before this source frame.")
+@click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True, help="Keep every N-th frame.")
+@click.option("--scale", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="Resolution scale (intrinsics scaled to match).")
+@click.option("--frames", type=click.IntRange(min=1), default=None,
+              help="synthetic: frame count (60); realsense: stop after N; datasets: at most N.")
+@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="realsense live: stop after this many seconds.")
+@click.option("--width", type=click.IntRange(min=8), default=None, help="synthetic (160) / realsense (640) width.")
+@click.option("--height", type=click.IntRange(min=8), default=None, help="synthetic (120) / realsense (480) height.")
+@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Frame rate: synthetic, Replica (30), realsense live (30).")
+@click.option("--seed", type=int, default=0, show_default=True, help="synthetic: texture and noise seed.")
+@click.option("--trajectory", type=click.Choice(["loop", "open"]), default="loop", show_default=True,
+              help="synthetic: closed loop or never-revisiting path.")
+@click.option("--depth-noise", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="synthetic: Gaussian depth noise std (m).")
+@click.option("--max-dt", type=click.FloatRange(min=0, min_open=True), default=0.02, show_default=True,
+              help="TUM: rgb-depth association window (s).")
+@click.option("--camera", type=click.Choice(["fr1", "fr2", "fr3", "ros"]), default=None,
+              help="TUM: camera calibration (default from the folder name).")
+@click.option("--intrinsics", default=None,
+              help="TUM: calibration 'fx,fy,cx,cy[,k1,k2,p1,p2,k3]' (size from the images).")
+@click.option("--depth-factor", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="TUM: raw depth units per metre (5000).")
+@click.option("--color", "color", type=click.Choice(["raw", "jpeg", "png"]), default="raw", show_default=True,
+              help="Colour as raw rgb8 Image or CompressedImage.")
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True)
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def record(source, output, fmt, start, end, stride, scale, frames, duration, width, height, fps, seed, trajectory,
+           depth_noise, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, no_progress):
+    """Convert SOURCE into a session .mcap.
+
+    SOURCE: a TUM RGB-D / Replica / exported ScanNet folder, a ScanNet .sens, a RealSense .bag/.db3,
+    'realsense' (live camera; Ctrl-C stops) or 'synthetic' (built-in textured room).
+    """
+    from gslog.record import SourceOptions, record as record_session
+
+    vals = _intrinsics_option(intrinsics)
+    cam = tuple(vals) if vals is not None else camera
+    opts = SourceOptions(frames=frames, duration_s=duration, width=width, height=height, fps=fps, seed=seed,
+                         trajectory=trajectory, depth_noise=depth_noise, max_dt=max_dt, camera=cam,
+                         depth_factor=depth_factor)
+    try:
+        result = record_session(source, output, fmt=fmt, opts=opts, start=start, end=end, stride=stride,
+                                scale=scale, color_format=None if color == "raw" else color,
+                                jpeg_quality=jpeg_quality, progress=not no_progress)
+    except KeyboardInterrupt:
+        click.echo(f"gslog: interrupted; frames recorded so far are in {output}", err=True)
+        raise
+    gt = f", ground truth for {result['ground_truth']}" if result["ground_truth"] else ", no ground truth"
+    click.echo(f"{result['path']}: {result['frames']} frames{gt}")
+
+
+@gslog.command()
+@click.argument("file", type=click.Path())
+@click.option("--json", "as_json", is_flag=True, help="Print JSON.")
+def info(file, as_json):
+    """Describe an .mcap: frames, duration, resolution, intrinsics, topics, ground truth, metadata."""
+    from gslog.info import file_info, format_info, to_json
+
+    d = file_info(file)
+    click.echo(to_json(d) if as_json else format_info(d))
+
+
+@gslog.command()
+@click.argument("broken", type=click.Path())
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Valid .mcap to write.")
+def recover(broken, output):
+    """Rewrite a truncated .mcap (a killed recording or run) into a valid file."""
+    from gslog.mcap_io import recover as recover_file
+
+    counts = recover_file(broken, output)
+    click.echo(f"{output}: recovered {sum(counts.values())} messages on {len(counts)} topics")
+
 
 
 # --- replay: run / export -----------------------------------------------------------------

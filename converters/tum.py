@@ -8,8 +8,8 @@
   between the two ground-truth samples around it, when they are at most ``GT_MAX_GAP_S`` apart;
   frames outside the ground truth, or in a gap, have none.
 - Camera: fr1 / fr2 / fr3 intrinsics and distortion (TUM's published calibration) chosen from the
-  ``freiburgN`` in the folder name, or ``camera=`` a name ("fr1", "fr2", "fr3", "ros") or a
-  converters.base.Calibration. Depth: uint16 PNG, metres = raw / depth_factor (5000).
+  ``freiburgN`` in the folder name, or ``camera=`` a name ("fr1", "fr2", "fr3", "ros"), a
+  converters.base.Calibration, or values (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) for the image size. Depth: uint16 PNG, metres = raw / depth_factor (5000).
 """
 from __future__ import annotations
 
@@ -145,9 +145,16 @@ class GroundTruth:
         return _pose(self.t[i - 1] + s * (self.t[i] - self.t[i - 1]), _slerp(self.q[i - 1], self.q[i], s))
 
 
-def _camera_from_name(folder: Path, camera) -> tuple[Calibration, str]:
+def _camera(folder: Path, camera, size: tuple[int, int]) -> tuple[Calibration, str]:
+    """(calibration, how it was chosen) from a Calibration, a name, (fx, fy, cx, cy[, 5 distortion]) or None."""
     if isinstance(camera, Calibration):
         return camera, "given"
+    if isinstance(camera, (tuple, list)):
+        if len(camera) not in (4, 9):
+            raise InputError(folder, "camera values must be fx, fy, cx, cy[, k1, k2, p1, p2, k3]")
+        fx, fy, cx, cy = (float(v) for v in camera[:4])
+        dist = tuple(float(v) for v in camera[4:]) or (0.0,) * 5
+        return Calibration(Intrinsics(fx, fy, cx, cy, size[0], size[1]), "plumb_bob", dist), "given"
     if camera is None:
         m = re.search(r"freiburg([123])", folder.resolve().name)
         if m is None:
@@ -198,8 +205,8 @@ class TumSource:
                     raise InputError(p, "missing image listed in rgb.txt/depth.txt")
         gt_path = self.folder / "groundtruth.txt"
         self.ground_truth = GroundTruth(gt_path) if gt_path.is_file() else None
-        calibration, cam_name = _camera_from_name(self.folder, camera)
         first = read_color(self.folder / self.pairs[0][1])
+        calibration, cam_name = _camera(self.folder, camera, (first.shape[1], first.shape[0]))
         k = calibration.intrinsics
         if first.shape[:2] != (k.height, k.width):
             raise InputError(self.folder / self.pairs[0][1],

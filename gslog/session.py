@@ -87,6 +87,61 @@ def _encode_color(rgb: np.ndarray, fmt: str, jpeg_quality: int) -> bytes:
     return buf.tobytes()
 
 
+class _FrameWriter:
+    """Writes the messages of one frame after another and keeps the counts for the metadata."""
+
+    def __init__(self, w: McapWriter, info: SourceInfo, color_format: str | None, jpeg_quality: int):
+        self.w, self.info, self.color_format, self.jpeg_quality = w, info, color_format, jpeg_quality
+        self.depth_mm = info.depth_scale == MM
+        self.n = self.n_gt = 0
+        self.color_enc = self.last_t = None
+        self.meta = {
+            "format_version": FORMAT_VERSION,
+            "source_format": info.source_format,
+            "sequence": info.sequence,
+            "converter_version": _converter_version(info),
+            "depth_units": "millimetres" if self.depth_mm else "metres",
+            "depth_encoding": "16UC1" if self.depth_mm else "32FC1",
+            "input_hash": info.input_hash,
+        }
+        if info.frame_count is not None:
+            self.meta["frame_count"] = str(info.frame_count)
+
+    def final_meta(self, interrupted: bool) -> dict:
+        return self.meta | {"color_encoding": self.color_enc, "frame_count": str(self.n),
+                            "ground_truth_poses": str(self.n_gt), "interrupted": str(interrupted).lower()}
+
+    def add(self, i: int, f) -> None:
+        info, w = self.info, self.w
+        where = f"{info.sequence} frame {i}"
+        t = int(f.stamp_ns)
+        if self.last_t is not None and t <= self.last_t:
+            raise InputError(where, f"stamp {t} ns is not after the previous {self.last_t} ns")
+        _check_frame(info, i, f.color, f.depth, f.color_format)
+        if self.depth_mm and f.depth.dtype != np.uint16:
+            raise InputError(where, "depth unit is 1 mm but depth is not uint16")
+        fmt = f.color_format or self.color_format or "rgb8"
+        if self.color_enc is not None and fmt != self.color_enc:
+            raise InputError(where, f"colour changes from {self.color_enc} to {fmt}")
+        if fmt == "rgb8":
+            w.write(M.COLOR_TOPIC, M.IMAGE, t, M.image(t, M.COLOR_OPTICAL_FRAME, f.color))
+        else:
+            data = f.color if f.color_format is not None else _encode_color(f.color, fmt, self.jpeg_quality)
+            w.write(M.COLOR_COMPRESSED_TOPIC, M.COMPRESSED_IMAGE, t, M.compressed_image(t, M.COLOR_OPTICAL_FRAME, data, fmt))
+        depth = f.depth if self.depth_mm else depth_to_metres(f.depth, info.depth_scale)
+        w.write(M.DEPTH_TOPIC, M.IMAGE, t, M.image(t, M.COLOR_OPTICAL_FRAME, depth))
+        cam = M.camera_info(t, M.COLOR_OPTICAL_FRAME, info.calibration)
+        w.write(M.COLOR_INFO_TOPIC, M.CAMERA_INFO, t, cam)
+        w.write(M.DEPTH_INFO_TOPIC, M.CAMERA_INFO, t, cam)
+        if f.gt_pose is not None:
+            T = np.asarray(f.gt_pose, dtype=np.float64)
+            w.write(M.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, t, M.pose_stamped(t, M.WORLD_FRAME, T))
+            w.write(M.TF_TOPIC, M.TF_MESSAGE, t, M.tf_message(t, M.WORLD_FRAME, M.COLOR_OPTICAL_FRAME, T))
+            self.n_gt += 1
+        self.color_enc, self.last_t = fmt, t
+        self.n += 1
+
+
 def write_session(
     source: Source,
     out_path: str | os.PathLike,
@@ -98,66 +153,33 @@ def write_session(
     """Write every frame of ``source`` to ``out_path``; returns {"frames", "ground_truth", "path"}.
 
     ``color_format``: None (raw rgb8), "jpeg" or "png". ``on_frame(i)`` is called after each frame
-    (progress bars). Raises InputError (and leaves no file) when a frame is bad.
+    (progress bars). Raises InputError (and leaves no file) when a frame is bad; on Ctrl-C the
+    frames so far are kept in a finished file (none: no file) and KeyboardInterrupt propagates.
     """
     if color_format not in (None, "jpeg", "png"):
         raise ValueError("color_format must be None, 'jpeg' or 'png'")
     info = source.info
     out_path = Path(out_path)
-    depth_mm = info.depth_scale == MM
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "source_format": info.source_format,
-        "sequence": info.sequence,
-        "converter_version": _converter_version(info),
-        "depth_units": "millimetres" if depth_mm else "metres",
-        "depth_encoding": "16UC1" if depth_mm else "32FC1",
-        "input_hash": info.input_hash,
-    }
-    if info.frame_count is not None:
-        meta["frame_count"] = str(info.frame_count)
-    n = n_gt = 0
-    color_enc = last_t = None
-    # Session metadata goes first (a killed recording keeps it) and again, complete, at the end.
-    with McapWriter(out_path, {SESSION_METADATA: meta, SOURCE_METADATA: dict(info.extra)}) as w:
-        for i, f in enumerate(source.frames()):
-            t = int(f.stamp_ns)
-            if last_t is not None and t <= last_t:
-                raise InputError(f"{info.sequence} frame {i}", f"stamp {t} ns is not after the previous {last_t} ns")
-            last_t = t
-            _check_frame(info, i, f.color, f.depth, f.color_format)
-            if f.color_format is not None or color_format is not None:
-                fmt = f.color_format or color_format
-                data = f.color if f.color_format is not None else _encode_color(f.color, fmt, jpeg_quality)
-                w.write(M.COLOR_COMPRESSED_TOPIC, M.COMPRESSED_IMAGE, t,
-                        M.compressed_image(t, M.COLOR_OPTICAL_FRAME, data, fmt))
-                enc = fmt
+    with McapWriter(out_path) as w:
+        fw = _FrameWriter(w, info, color_format, jpeg_quality)
+        # Session metadata goes first (a killed recording keeps it) and again, complete, at the end.
+        w.add_metadata(SESSION_METADATA, fw.meta)
+        w.add_metadata(SOURCE_METADATA, dict(info.extra))
+        try:
+            for i, f in enumerate(source.frames()):
+                fw.add(i, f)
+                if on_frame is not None:
+                    on_frame(i)
+        except KeyboardInterrupt:
+            if fw.n == 0:
+                w.discard()
             else:
-                w.write(M.COLOR_TOPIC, M.IMAGE, t, M.image(t, M.COLOR_OPTICAL_FRAME, f.color))
-                enc = "rgb8"
-            if color_enc is not None and enc != color_enc:
-                raise InputError(f"{info.sequence} frame {i}", f"colour changes from {color_enc} to {enc}")
-            color_enc = enc
-            if depth_mm and f.depth.dtype != np.uint16:
-                raise InputError(f"{info.sequence} frame {i}", "depth unit is 1 mm but depth is not uint16")
-            depth = f.depth if depth_mm else depth_to_metres(f.depth, info.depth_scale)
-            w.write(M.DEPTH_TOPIC, M.IMAGE, t, M.image(t, M.COLOR_OPTICAL_FRAME, depth))
-            cam = M.camera_info(t, M.COLOR_OPTICAL_FRAME, info.calibration)
-            w.write(M.COLOR_INFO_TOPIC, M.CAMERA_INFO, t, cam)
-            w.write(M.DEPTH_INFO_TOPIC, M.CAMERA_INFO, t, cam)
-            if f.gt_pose is not None:
-                T = np.asarray(f.gt_pose, dtype=np.float64)
-                w.write(M.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, t, M.pose_stamped(t, M.WORLD_FRAME, T))
-                w.write(M.TF_TOPIC, M.TF_MESSAGE, t, M.tf_message(t, M.WORLD_FRAME, M.COLOR_OPTICAL_FRAME, T))
-                n_gt += 1
-            n += 1
-            if on_frame is not None:
-                on_frame(i)
-        if n == 0:
+                w.add_metadata(SESSION_METADATA, fw.final_meta(interrupted=True))
+            raise
+        if fw.n == 0:
             raise InputError(info.sequence, "no frames to record")
-        meta.update(color_encoding=color_enc, frame_count=str(n), ground_truth_poses=str(n_gt))
-        w.add_metadata(SESSION_METADATA, meta)
-    return {"frames": n, "ground_truth": n_gt, "path": str(out_path)}
+        w.add_metadata(SESSION_METADATA, fw.final_meta(interrupted=False))
+    return {"frames": fw.n, "ground_truth": fw.n_gt, "path": str(out_path)}
 
 
 @dataclass
