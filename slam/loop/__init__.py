@@ -1,0 +1,1 @@
+"""Loop closure: appearance retrieval over keyframes and metric relocalization."""

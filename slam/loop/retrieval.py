@@ -1,0 +1,279 @@
+"""Appearance retrieval over keyframes: which old keyframe does the current frame look like?
+
+``LoopDetector`` is the interface the SLAM talks to; a learned detector (e.g. MASt3R features with
+ASMK, as in the paper) can implement it later. The default, ``OrbBowDetector``, needs no weights:
+
+Scheme — a selective match kernel over binary words (SMK, Tolias et al. 2013, the non-aggregated
+sibling of the ASMK the paper uses), with a DBoW2-style vocabulary (Gálvez-López & Tardós 2012):
+- ORB descriptors (256 bit) of every keyframe are stored.
+- The vocabulary is a hierarchical k-majority tree (``branching``^``depth`` leaves = words): k-means
+  on Hamming distance with bitwise-majority centres, k-means++ seeding from a seeded generator.
+- It is trained online on the keyframes' own descriptors, at fixed points of the keyframe count —
+  whenever the count has doubled since the last training (1, 2, 4, 8, ...) until
+  ``freeze_after`` keyframes, then never again — and every stored keyframe is re-encoded. Training
+  and scores therefore depend only on the sequence of keyframes added: same input, same scores.
+- Two images are compared word by word: every pair of descriptors (a, b) that fall in the same
+  word w contributes idf_w · σ(h(a, b)), σ(h) = (1 − h/h_t)^α for Hamming distance h < h_t, else 0.
+  The kernel is normalised by both images' self-similarity, so s ∈ [0, 1]. The Hamming test inside
+  each word is what makes it selective: a plain word histogram (tried first) scores unrelated
+  images of one room almost as high as overlapping ones, because coarse words collide at random.
+- idf_w = ln(1 + N / n_w) over the N keyframes at training time (a word in every keyframe keeps a
+  small positive weight, so the smoothed form works from the second keyframe on).
+
+A query ranks all keyframes except the ``exclude_recent`` most recently added ones (those are
+the current neighbourhood, not a loop).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from slam.loop.features import FrameFeatures, OrbParams, extract_orb
+from slam.types import Intrinsics
+
+
+@dataclass(frozen=True)
+class LoopCandidate:
+    """A keyframe proposed as a loop, with its appearance similarity to the query."""
+
+    kf_id: int
+    similarity: float
+
+
+class LoopDetector(Protocol):
+    """What the SLAM needs from a place-recognition back-end."""
+
+    def add_keyframe(self, kf_id: int, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> None:
+        """Index a new keyframe (uint8 RGB, float32 metres)."""
+
+    def query(
+        self, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, top_k: int | None = None
+    ) -> list[LoopCandidate]:
+        """Keyframes ranked by similarity to this frame, best first, without the most recent ones."""
+
+
+@dataclass(frozen=True)
+class RetrievalParams:
+    """Settings of the ORB bag-of-words detector."""
+
+    orb: OrbParams = field(default_factory=OrbParams)
+    branching: int = 10  # k of the k-majority tree
+    depth: int = 3  # levels: up to branching**depth words
+    kmeans_iterations: int = 10
+    max_train_descriptors: int = 50_000  # evenly strided subsample used for training
+    freeze_after: int = 64  # no retraining once this many keyframes were seen at a training
+    exclude_recent: int = 5  # the last keyframes added are never candidates
+    min_similarity: float = 0.0  # candidates below are dropped (the SLAM applies its s_r)
+    hamming_threshold: int = 64  # h_t: descriptor pairs farther apart than this do not count
+    selectivity: float = 3.0  # alpha
+    seed: int = 0
+
+
+class OrbBowDetector:
+    """ORB binary words + selective match kernel, vocabulary trained online (module docstring)."""
+
+    def __init__(self, params: RetrievalParams = RetrievalParams()):
+        self.params = params
+        self._ids: list[int] = []
+        self._features: dict[int, FrameFeatures] = {}
+        self._vocab: _Vocabulary | None = None
+        self._trained_at = 0
+        self._encoded: dict[int, _Encoded] = {}
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    def features(self, kf_id: int) -> FrameFeatures:
+        """The ORB features stored for a keyframe (reusable by relocalization)."""
+        return self._features[kf_id]
+
+    def add_keyframe(self, kf_id: int, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> None:
+        self.add_features(kf_id, extract_orb(color, self.params.orb))
+
+    def add_features(self, kf_id: int, feats: FrameFeatures) -> None:
+        """Index a keyframe from already extracted ORB features."""
+        if kf_id in self._features:
+            raise ValueError(f"keyframe {kf_id} is already indexed")
+        self._ids.append(kf_id)
+        self._features[kf_id] = feats
+        n = len(self._ids)
+        if self._trained_at < self.params.freeze_after and n >= 2 * self._trained_at:
+            self._train()
+        else:
+            self._encoded[kf_id] = self._vocab.encode(feats.descriptors)
+
+    def query(
+        self, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, top_k: int | None = None
+    ) -> list[LoopCandidate]:
+        return self.query_features(extract_orb(color, self.params.orb), top_k)
+
+    def query_features(self, feats: FrameFeatures, top_k: int | None = None) -> list[LoopCandidate]:
+        """``query`` from already extracted ORB features."""
+        pool = self._ids[: max(len(self._ids) - self.params.exclude_recent, 0)]
+        if not pool:
+            return []
+        q = self._vocab.encode(feats.descriptors)
+        out = [LoopCandidate(k, self._vocab.similarity(q, self._encoded[k])) for k in pool]
+        out = [c for c in out if c.similarity >= self.params.min_similarity]
+        out.sort(key=lambda c: (-c.similarity, c.kf_id))
+        return out if top_k is None else out[:top_k]
+
+    def similarity(self, kf_a: int, kf_b: int) -> float:
+        """Score between two indexed keyframes."""
+        return self._vocab.similarity(self._encoded[kf_a], self._encoded[kf_b])
+
+    def _train(self) -> None:
+        p = self.params
+        descs = [self._features[k].descriptors for k in self._ids]
+        data = np.concatenate(descs) if descs else np.zeros((0, 32), np.uint8)
+        if len(data) > p.max_train_descriptors:
+            data = data[np.linspace(0, len(data) - 1, p.max_train_descriptors).astype(int)]
+        tree = _train_tree(data, p.branching, p.depth, p.kmeans_iterations, np.random.default_rng(p.seed))
+        words = [tree.words(d) for d in descs]
+        n_docs = len(words)
+        df = np.zeros(tree.n_words)
+        for w in words:
+            df[np.unique(w)] += 1
+        idf = np.log1p(n_docs / np.maximum(df, 1))
+        self._vocab = _Vocabulary(tree, idf, p.hamming_threshold, p.selectivity)
+        self._trained_at = n_docs
+        self._encoded = {k: self._vocab.encode(self._features[k].descriptors, w) for k, w in zip(self._ids, words)}
+
+
+@dataclass
+class _Tree:
+    """Hierarchical k-majority tree; node 0 is the root, leaves carry word ids."""
+
+    centers: list[np.ndarray]  # per node: (32,) uint8 packed 256-bit centre (root's unused)
+    children: list[list[int]]
+    word_of: list[int]  # per node: word id for leaves, -1 otherwise
+
+    @property
+    def n_words(self) -> int:
+        return max(self.word_of) + 1
+
+    def words(self, descriptors: np.ndarray) -> np.ndarray:
+        """Word id of each (N, 32) uint8 descriptor."""
+        node = np.zeros(len(descriptors), int)
+        while True:
+            inner = np.array([len(self.children[n]) > 0 for n in node], bool)
+            if not inner.any():
+                break
+            for n in np.unique(node[inner]):
+                sel = node == n
+                kids = self.children[n]
+                centers = np.stack([self.centers[c] for c in kids])
+                node[sel] = np.array(kids)[np.argmin(_hamming(descriptors[sel], centers), axis=1)]
+        return np.array([self.word_of[n] for n in node], int)
+
+
+@dataclass
+class _Encoded:
+    """An image in vocabulary terms: descriptors sorted by word, and its self-similarity."""
+
+    words: np.ndarray  # (N,) sorted word ids
+    descriptors: np.ndarray  # (N, 32) in the same order
+    self_score: float
+
+
+@dataclass
+class _Vocabulary:
+    tree: _Tree
+    idf: np.ndarray
+    hamming_threshold: int
+    selectivity: float
+
+    def encode(self, descriptors: np.ndarray, words: np.ndarray | None = None) -> _Encoded:
+        w = self.tree.words(descriptors) if words is None else words
+        order = np.argsort(w, kind="stable")
+        e = _Encoded(w[order], descriptors[order], 0.0)
+        e.self_score = self._kernel(e, e)
+        return e
+
+    def similarity(self, a: _Encoded, b: _Encoded) -> float:
+        if a.self_score <= 0 or b.self_score <= 0:
+            return 0.0
+        return self._kernel(a, b) / float(np.sqrt(a.self_score * b.self_score))
+
+    def _kernel(self, a: _Encoded, b: _Encoded) -> float:
+        """Σ over same-word descriptor pairs of idf_w · σ(Hamming distance)."""
+        lo = np.searchsorted(b.words, a.words, "left")
+        count = np.searchsorted(b.words, a.words, "right") - lo
+        total = int(count.sum())
+        if total == 0:
+            return 0.0
+        ia = np.repeat(np.arange(len(a.words)), count)
+        ib = np.repeat(lo, count) + np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+        h = np.bitwise_count(a.descriptors[ia] ^ b.descriptors[ib]).sum(axis=1)
+        s = np.where(h < self.hamming_threshold, 1.0 - h / self.hamming_threshold, 0.0) ** self.selectivity
+        return float((s * self.idf[a.words[ia]]).sum())
+
+
+def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, m) Hamming distances between (n, 32) and (m, 32) packed uint8 descriptors."""
+    return np.bitwise_count(a[:, None, :] ^ b[None, :, :]).sum(axis=2, dtype=np.int64)
+
+
+def _kmajority(bits: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """k-means on Hamming distance with bitwise-majority centres, k-means++ seeded.
+
+    bits: (n, 32) packed descriptors; returns (k', 32) packed centres (k' <= k) and assignments.
+    """
+    first = int(rng.integers(len(bits)))
+    centers = [bits[first]]
+    d = _hamming(bits, centers[0][None])[:, 0].astype(float)
+    for _ in range(1, k):
+        w = d**2
+        if w.sum() == 0:
+            break
+        nxt = int(rng.choice(len(bits), p=w / w.sum()))
+        centers.append(bits[nxt])
+        d = np.minimum(d, _hamming(bits, bits[nxt][None])[:, 0])
+    C = np.stack(centers)
+    assign = np.argmin(_hamming(bits, C), axis=1)
+    for _ in range(iterations):
+        for j in range(len(C)):
+            members = bits[assign == j]
+            if len(members):
+                C[j] = np.packbits(np.unpackbits(members, axis=1).mean(axis=0) >= 0.5)
+        new = np.argmin(_hamming(bits, C), axis=1)
+        if np.array_equal(new, assign):
+            break
+        assign = new
+    return C, assign
+
+
+def _train_tree(descriptors: np.ndarray, k: int, depth: int, iterations: int, rng: np.random.Generator) -> _Tree:
+    bits = descriptors
+    tree = _Tree(centers=[np.zeros(32, np.uint8)], children=[[]], word_of=[-1])
+
+    def grow(node: int, members: np.ndarray, level: int) -> None:
+        if level == depth or len(members) <= k:
+            return
+        C, assign = _kmajority(members, k, iterations, rng)
+        for j in range(len(C)):
+            child = len(tree.centers)
+            tree.centers.append(C[j])
+            tree.children.append([])
+            tree.word_of.append(-1)
+            tree.children[node].append(child)
+            grow(child, members[assign == j], level + 1)
+
+    grow(0, bits, 0)
+    if not tree.children[0]:  # too few descriptors to split: one word per descriptor
+        for b in bits:
+            tree.centers.append(b)
+            tree.children.append([])
+            tree.word_of.append(-1)
+            tree.children[0].append(len(tree.centers) - 1)
+    if not tree.children[0]:  # no descriptors at all: the root is the only word
+        tree.word_of[0] = 0
+        return tree
+    leaf = 0
+    for n in range(len(tree.centers)):
+        if n and not tree.children[n]:
+            tree.word_of[n] = leaf
+            leaf += 1
+    return tree
