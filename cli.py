@@ -166,7 +166,7 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
                         ground_truth=ground_truth)
     click.echo(to_json(result) if as_json else format_report(result))
     if not result.within_tolerance:
-        raise click.exceptions.Exit(1)
+        sys.exit(1)  # click returns (does not raise) Exit codes under standalone_mode=False
 
 
 
