@@ -173,6 +173,8 @@ class Tolerances:
                 if not isinstance(value, bool):
                     raise InputError(where, f"tolerance {key!r} must be true or false, got {value!r}")
             else:
+                if isinstance(value, bool):
+                    raise InputError(where, f"tolerance {key!r} must be a number, got {value!r}")
                 try:
                     value = float(value)
                 except (TypeError, ValueError):

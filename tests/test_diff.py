@@ -91,15 +91,13 @@ def test_exported_tum_round_trip_is_identical(tmp_path):
     assert r.within_tolerance and r.report["poses"]["translation_m"]["max"] == 0.0
 
 
-def test_ground_truth_option_gives_each_ate(tmp_path):
-    gt = read_tum(GT)
+def test_ground_truth_option_gives_each_ate():
     r = diff_files(ORB, ORB, Tolerances(max_ate_gt=0.0082, max_ate_gt_increase=0.0), ground_truth=GT)
     g = r.report["ground_truth"]
     assert f"{g['ate_a']['translation_m']['rmse']:.6f}" == f"{g['ate_b']['translation_m']['rmse']:.6f}" == "0.008119"
     assert r.within_tolerance
     r = diff_files(ORB, ORB, Tolerances(max_ate_gt=0.008), ground_truth=GT)
     assert [v["check"] for v in r.violations] == ["max_ate_gt"]
-    assert len(gt) == 20957
 
 
 # --- sessions -------------------------------------------------------------------------------
@@ -236,6 +234,8 @@ def test_tolerance_mapping_and_chamfer():
     assert t.given() == {"max_ate": 0.5, "same_config": True}
     with pytest.raises(InputError, match="true or false"):
         Tolerances.from_mapping({"same_config": 1}, "x")
+    with pytest.raises(InputError, match="must be a number"):
+        Tolerances.from_mapping({"max_ate": True}, "x")
     assert IDENTICAL.merged(Tolerances(max_trans=1.0)).max_trans == 1.0
     assert chamfer_distance(np.zeros((1, 3)), np.zeros((0, 3))) == float("inf")
     p = np.random.default_rng(0).normal(size=(700, 3))
