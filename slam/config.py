@@ -140,6 +140,19 @@ class Config:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "Config":
+        """The inverse of ``to_dict`` (e.g. a config recorded in a run)."""
+        return cls().update(values)
+
+    def torch_device(self) -> str:
+        """The compute device: "auto" is CUDA when available, else the CPU."""
+        if self.device == "auto":
+            import torch
+
+            return "cuda" if torch.cuda.is_available() else "cpu"
+        return self.device
+
     def override(self, assignments: Iterable[str]) -> "Config":
         """Apply dotted ``key=value`` strings (values parsed as YAML scalars, types checked)."""
         for a in assignments:

@@ -243,7 +243,7 @@ def diff_maps(old: SplatArrays, new: SplatArrays) -> tuple[SplatArrays, np.ndarr
             continue
         a, b = getattr(common_new, name), getattr(common_old, name)
         d = a != b
-        changed |= d.reshape(len(d), -1).any(axis=1) if d.ndim > 1 else d
+        changed |= d.reshape(len(d), -1).any(axis=1) if d.ndim > 1 and len(d) else d.reshape(len(d))
     updated = common_new.take(changed)
     flip = common_new.active != common_old.active
     activated = common_new.ids[flip & common_new.active & ~changed]

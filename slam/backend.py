@@ -1,0 +1,140 @@
+"""The back-end: turns keyframe messages into map work and answers with events, ending in a map sync.
+
+It runs in a spawned process (``backend_main``) or in the caller's process (tests); the code is the
+same. Every answer's last map delta has ``synced=True``: that is the map the front-end takes.
+"""
+from __future__ import annotations
+
+import queue
+import time
+import traceback
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from slam.config import Config
+from slam.events import MapDelta, MapSnapshot, SplatArrays, Timing, diff_maps
+from slam.mapping import Keyframe, Mapper, frame_tensors
+from slam.types import Intrinsics
+
+
+@dataclass
+class KeyframeMessage:
+    keyframe_id: int
+    frame_index: int
+    stamp_ns: int
+    color: np.ndarray  # (H,W,3) uint8
+    depth: np.ndarray  # (H,W) float32 metres
+    T_wc: np.ndarray  # (4,4) float64 tracked pose
+
+
+@dataclass
+class StopMessage:
+    """Finish: answer with the back-end's final map."""
+
+
+@dataclass
+class Reply:
+    events: list
+    answers_keyframe: bool = False  # the answer to a KeyframeMessage (ends in its map sync)
+    final_map: SplatArrays | None = None
+    error: str | None = None
+
+
+def configure_process(cfg: Config) -> None:
+    """Thread count and seeds; called in each process."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+
+
+class BackEnd:
+    def __init__(self, cfg: Config, K: Intrinsics):
+        self.cfg = cfg
+        self.device = torch.device(cfg.torch_device())
+        self.mapper = Mapper(cfg, K, self.device)
+        self._last = SplatArrays.empty()
+        self._sequence = 0
+        self._syncs = 0
+        self._last_kf: KeyframeMessage | None = None
+
+    def handle(self, msg) -> Reply:
+        if isinstance(msg, KeyframeMessage):
+            return Reply(self.keyframe(msg), answers_keyframe=True)
+        if isinstance(msg, StopMessage):
+            return Reply([], final_map=self.mapper.map.export())
+        raise TypeError(f"unknown back-end message {type(msg).__name__}")
+
+    def keyframe(self, msg: KeyframeMessage) -> list:
+        t0 = time.perf_counter()
+        color, depth = frame_tensors(msg.color, msg.depth, self.device)
+        kf = Keyframe(msg.keyframe_id, msg.frame_index, msg.stamp_ns, color, depth, msg.color, msg.depth,
+                      np.asarray(msg.T_wc, dtype=np.float64))
+        first = not self.mapper.keyframes
+        self._last_kf = msg
+        events: list = []
+        on_iteration = None
+        if self.cfg.record.map_every_iteration:
+            def on_iteration(i: int, loss: float) -> None:
+                events.append(self._delta(msg, "iteration", False, 1, loss))
+        n_iter, loss = self.mapper.integrate(kf, on_iteration)
+        if self.cfg.record.map_every_iteration:
+            n_iter, loss = 0, float("nan")  # already reported per iteration
+        events += self._sync(msg, "init" if first else "keyframe", n_iter, loss)
+        events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", (time.perf_counter() - t0) * 1e3))
+        return events
+
+    def refine(self) -> list:
+        """Realtime idle work: one more block of iterations on stored keyframes, then a sync."""
+        msg = self._last_kf
+        t0 = time.perf_counter()
+        loss = self.mapper.optimise(self.cfg.mapping.iterations)
+        events = self._sync(msg, "refine", self.cfg.mapping.iterations, loss)
+        events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", (time.perf_counter() - t0) * 1e3))
+        return events
+
+    def _sync(self, msg: KeyframeMessage, reason: str, n_iter: int, loss: float) -> list:
+        events = [self._delta(msg, reason, True, n_iter, loss)]
+        self._syncs += 1
+        every = self.cfg.record.snapshot_every
+        if every > 0 and self._syncs % every == 0:
+            events.append(MapSnapshot(msg.stamp_ns, events[0].sequence, self._last))
+        return events
+
+    def _delta(self, msg: KeyframeMessage, reason: str, synced: bool, n_iter: int, loss: float) -> MapDelta:
+        new = self.mapper.map.export()
+        added, removed, updated, activated, deactivated = diff_maps(self._last, new)
+        self._last = new
+        d = MapDelta(
+            stamp_ns=msg.stamp_ns, frame_index=msg.frame_index, keyframe_id=msg.keyframe_id,
+            sequence=self._sequence, synced=synced, reason=reason, added=added, removed_ids=removed,
+            updated=updated, activated_ids=activated, deactivated_ids=deactivated,
+            n_splats=len(new), n_active=int(new.active.sum()), iterations=n_iter, loss=loss,
+        )
+        self._sequence += 1
+        return d
+
+
+def backend_main(cfg_dict: dict, K: Intrinsics, requests, replies) -> None:
+    """Entry point of the spawned back-end process."""
+    cfg = Config.from_dict(cfg_dict)
+    configure_process(cfg)
+    backend = BackEnd(cfg, K)
+    realtime = cfg.mode == "realtime"
+    while True:
+        try:
+            if realtime and backend.mapper.keyframes:
+                try:
+                    msg = requests.get_nowait()
+                except queue.Empty:
+                    replies.put(Reply(backend.refine()))
+                    continue
+            else:
+                msg = requests.get()
+            reply = backend.handle(msg)
+        except Exception:  # reported to the front-end, which raises it
+            replies.put(Reply([], error=traceback.format_exc()))
+            return
+        replies.put(reply)
+        if isinstance(msg, StopMessage):
+            return

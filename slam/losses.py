@@ -1,0 +1,121 @@
+"""Losses of tracking and mapping (paper Eqs. tracking loss, L_c, L_D, L_n, L_m) and their masks."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from slam.types import Intrinsics
+
+
+def pixel_rays(K: Intrinsics, device=None) -> torch.Tensor:
+    """(H,W,3) unit camera-space ray directions through the pixel centres."""
+    v, u = torch.meshgrid(
+        torch.arange(K.height, dtype=torch.float32, device=device),
+        torch.arange(K.width, dtype=torch.float32, device=device),
+        indexing="ij",
+    )
+    d = torch.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, torch.ones_like(u)], dim=-1)
+    return d / d.norm(dim=-1, keepdim=True)
+
+
+def normal_mask(normal: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+    """M_n: pixels whose rendered normal faces the camera.
+
+    Splat normals point toward the camera that created them (splat_init), so front-facing means
+    N_r·r < 0; the paper writes the same test with the opposite normal sign. Pixels without any
+    splat (zero normal) are excluded.
+    """
+    return (normal * rays).sum(-1) < 0
+
+
+def tracking_residual(
+    color_r: torch.Tensor,
+    depth_r: torch.Tensor,
+    color: torch.Tensor,
+    depth: torch.Tensor,
+    depth_weight: float,
+) -> torch.Tensor:
+    """Per-pixel L_I + λ_d·L_D (depth term only where the measured depth is valid)."""
+    l_i = (color_r - color).abs().mean(-1)
+    l_d = torch.where(depth > 0, (depth_r - depth).abs(), torch.zeros_like(depth))
+    return l_i + depth_weight * l_d
+
+
+def tracking_mask(opacity: torch.Tensor, normal: torch.Tensor, rays: torch.Tensor, opacity_threshold: float) -> torch.Tensor:
+    """M_n · M_o (no gradient)."""
+    with torch.no_grad():
+        return normal_mask(normal, rays) & (opacity > opacity_threshold)
+
+
+def masked_depth_error(depth_r, depth, opacity, normal, rays, opacity_threshold: float) -> float:
+    """e_t: mean over all pixels of M_n·M_o·|D_r − D| (valid measured depth only)."""
+    m = tracking_mask(opacity, normal, rays, opacity_threshold) & (depth > 0)
+    return float(torch.where(m, (depth_r - depth).abs(), torch.zeros_like(depth)).mean())
+
+
+def _gaussian_window(size: int = 11, sigma: float = 1.5, device=None) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float32, device=device) - (size - 1) / 2
+    g = torch.exp(-(x * x) / (2 * sigma * sigma))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :]).expand(3, 1, size, size).contiguous()
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM of two (H,W,3) images in [0,1] (11×11 Gaussian window, σ = 1.5)."""
+    x = a.permute(2, 0, 1).unsqueeze(0)
+    y = b.permute(2, 0, 1).unsqueeze(0)
+    w = _gaussian_window(device=a.device).to(a.dtype)
+    pad = w.shape[-1] // 2
+    mu_x = F.conv2d(x, w, padding=pad, groups=3)
+    mu_y = F.conv2d(y, w, padding=pad, groups=3)
+    sxx = F.conv2d(x * x, w, padding=pad, groups=3) - mu_x * mu_x
+    syy = F.conv2d(y * y, w, padding=pad, groups=3) - mu_y * mu_y
+    sxy = F.conv2d(x * y, w, padding=pad, groups=3) - mu_x * mu_y
+    c1, c2 = 0.01**2, 0.03**2
+    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x * mu_x + mu_y * mu_y + c1) * (sxx + syy + c2))
+    return s.mean()
+
+
+def depth_to_normals(depth: torch.Tensor, K: Intrinsics) -> tuple[torch.Tensor, torch.Tensor]:
+    """N_D from a depth image: cross product of central differences of the back-projected points,
+    oriented toward the camera; returns (normals (H,W,3), defined mask (H,W))."""
+    h, w = depth.shape
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=depth.dtype, device=depth.device),
+        torch.arange(w, dtype=depth.dtype, device=depth.device),
+        indexing="ij",
+    )
+    P = torch.stack([(u - K.cx) / K.fx * depth, (v - K.cy) / K.fy * depth, depth], dim=-1)
+    dx = P[1:-1, 2:] - P[1:-1, :-2]
+    dy = P[2:, 1:-1] - P[:-2, 1:-1]
+    n = torch.cross(dx, dy, dim=-1)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = torch.where((n * P[1:-1, 1:-1]).sum(-1, keepdim=True) > 0, -n, n)
+    valid = depth > 0
+    ok = valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+    normals = F.pad(n.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
+    mask = F.pad(ok, (1, 1, 1, 1))
+    return normals, mask
+
+
+def mapping_loss(
+    color_r: torch.Tensor,
+    depth_r: torch.Tensor,
+    normal_r: torch.Tensor,
+    opacity_r: torch.Tensor,
+    color: torch.Tensor,
+    depth: torch.Tensor,
+    K: Intrinsics,
+    ssim_weight: float,
+    depth_weight: float,
+    normal_weight: float,
+) -> torch.Tensor:
+    """L_m = (1−w)·L1 + w·(1−SSIM) + w_d·L_D + w_n·L_n, each a mean over the image."""
+    l_c = (1 - ssim_weight) * (color_r - color).abs().mean() + ssim_weight * (1 - ssim(color_r, color))
+    has_depth = (depth > 0) & (opacity_r.detach() > 1e-3)
+    l_d = torch.where(has_depth, (depth_r - depth).abs(), torch.zeros_like(depth)).mean()
+    n_d, ok = depth_to_normals(depth_r, K)
+    ok = ok & has_depth
+    n_r = normal_r / normal_r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    l_n = torch.where(ok, 1 - (n_d * n_r).sum(-1), torch.zeros_like(depth)).mean()
+    return l_c + depth_weight * l_d + normal_weight * l_n

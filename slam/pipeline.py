@@ -1,0 +1,177 @@
+"""The SLAM system: front-end in the caller's process, back-end in a spawned one, exchanging messages.
+
+    with SlamPipeline(config, intrinsics) as slam:
+        for frame in frames:
+            events = slam.process(frame)
+        events = slam.finish()        # slam.backend_map: the back-end's final map
+
+Deterministic mode (default): after each keyframe the front-end waits for the back-end's answer,
+which ends in a map sync, so every frame is tracked against a map fixed by the input and config
+alone. Realtime mode: frames are paced by their stamps, the back-end answers (and keeps refining)
+when it can, and frames that arrive while tracking lags behind the clock are dropped.
+"""
+from __future__ import annotations
+
+import queue
+import time
+
+import torch.multiprocessing as mp
+
+from slam.backend import BackEnd, KeyframeMessage, Reply, StopMessage, backend_main, configure_process
+from slam.config import Config
+from slam.events import DroppedFrame, MapDelta, SplatArrays
+from slam.frontend import FrontEnd
+from slam.types import Frame, Intrinsics
+
+
+class _InProcessLink:
+    """The back-end called directly (same code, no process); answers are queued in order."""
+
+    def __init__(self, cfg: Config, K: Intrinsics):
+        self._backend = BackEnd(cfg, K)
+        self._replies: list[Reply] = []
+
+    def send(self, msg) -> None:
+        self._replies.append(self._backend.handle(msg))
+
+    def recv(self, block: bool) -> Reply | None:
+        return self._replies.pop(0) if self._replies else None
+
+    def close(self) -> None:
+        self._replies.clear()
+
+
+class _ProcessLink:
+    """The back-end in a spawned process, talking through two queues."""
+
+    def __init__(self, cfg: Config, K: Intrinsics):
+        ctx = mp.get_context("spawn")
+        self._requests = ctx.Queue()
+        self._replies = ctx.Queue()
+        self._proc = ctx.Process(target=backend_main, args=(cfg.to_dict(), K, self._requests, self._replies),
+                                 name="slam-backend", daemon=True)
+        self._proc.start()
+
+    def send(self, msg) -> None:
+        self._requests.put(msg)
+
+    def recv(self, block: bool) -> Reply | None:
+        while True:
+            try:
+                return self._replies.get(timeout=1.0) if block else self._replies.get_nowait()
+            except queue.Empty:
+                if not block:
+                    return None
+                if not self._proc.is_alive():
+                    raise RuntimeError(f"SLAM back-end process exited with code {self._proc.exitcode}")
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            self._proc.terminate()
+        self._proc.join(timeout=10)
+        self._requests.close()
+        self._replies.close()
+
+
+class SlamPipeline:
+    def __init__(self, config: Config, intrinsics: Intrinsics):
+        config.validate()
+        self.config = config
+        self.intrinsics = intrinsics
+        configure_process(config)
+        self.frontend = FrontEnd(config, intrinsics)
+        self._link = _ProcessLink(config, intrinsics) if config.backend_process else _InProcessLink(config, intrinsics)
+        self._realtime = config.mode == "realtime"
+        self._outstanding = 0  # keyframe messages not yet answered
+        self._clock0: tuple[float, int] | None = None  # (wall time, stamp_ns) of the first frame
+        self.backend_map: SplatArrays | None = None
+        self._finished = False
+
+    def __enter__(self) -> "SlamPipeline":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def frontend_map(self) -> SplatArrays:
+        """The map the front-end tracks against (the last sync)."""
+        return self.frontend.map
+
+    def process(self, frame: Frame) -> list:
+        """Track one frame; returns the events it caused, back-end answers included."""
+        if self._finished:
+            raise RuntimeError("SlamPipeline.process after finish")
+        if (frame.intrinsics.width, frame.intrinsics.height) != (self.intrinsics.width, self.intrinsics.height):
+            raise ValueError(f"frame {frame.index} is {frame.intrinsics.width}x{frame.intrinsics.height}, "
+                             f"the pipeline was made for {self.intrinsics.width}x{self.intrinsics.height}")
+        events: list = []
+        if self._realtime:
+            if self._pace(frame):
+                return [DroppedFrame(frame.stamp_ns, frame.index)]
+            events += self._drain(block=False)
+        tracked, decision = self.frontend.track(frame)
+        events += tracked
+        if decision.is_keyframe:
+            self._link.send(KeyframeMessage(decision.keyframe_id, frame.index, frame.stamp_ns,
+                                            frame.color, frame.depth, tracked[0].T_wc))
+            self._outstanding += 1
+            if not self._realtime or not self.frontend.has_map:
+                events += self._drain(block=True)
+        return events
+
+    def finish(self) -> list:
+        """Stop the back-end after it answered everything; keeps its final map in ``backend_map``."""
+        if self._finished:
+            return []
+        events = self._drain(block=True) if self._outstanding else []
+        self._link.send(StopMessage())
+        while True:
+            reply = self._recv(block=True)
+            events += reply.events
+            if reply.final_map is not None:
+                self.backend_map = reply.final_map
+                break
+        self._finished = True
+        self.close()
+        return events
+
+    def close(self) -> None:
+        self._link.close()
+
+    # --- internals ---------------------------------------------------------------------------
+
+    def _recv(self, block: bool) -> Reply | None:
+        reply = self._link.recv(block)
+        if reply is not None and reply.error is not None:
+            raise RuntimeError(f"SLAM back-end failed:\n{reply.error}")
+        return reply
+
+    def _drain(self, block: bool) -> list:
+        """Apply the back-end's answers. Blocking: until every keyframe message is answered."""
+        events: list = []
+        while True:
+            if block and self._outstanding == 0:
+                break
+            reply = self._recv(block)
+            if reply is None:
+                break
+            for e in reply.events:
+                if isinstance(e, MapDelta):
+                    self.frontend.apply(e)
+            if reply.answers_keyframe:
+                self._outstanding -= 1
+            events += reply.events
+        return events
+
+    def _pace(self, frame: Frame) -> bool:
+        """Realtime: wait until the frame is due; True when it is too late and must be dropped."""
+        now = time.monotonic()
+        if self._clock0 is None:
+            self._clock0 = (now, frame.stamp_ns)
+            return False
+        due = self._clock0[0] + (frame.stamp_ns - self._clock0[1]) * 1e-9
+        if now < due:
+            time.sleep(due - now)
+            return False
+        return now - due > self.config.realtime.max_lag_s

@@ -1,0 +1,123 @@
+"""New splats from a keyframe: sampled valid pixels lifted with depth, oriented by depth-gradient normals.
+
+Only pixels with a finite depth in [depth_min, depth_max] whose four neighbours also have valid depth
+(so the normal is defined) can become splats; the sample is drawn with the caller's seeded generator.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from slam.config import SplatInitConfig
+from slam.geometry import rotmat_to_quat
+from slam.types import Intrinsics
+
+
+@dataclass
+class SplatCandidates:
+    """Splat parameters in world space, one row per sampled pixel."""
+
+    means: np.ndarray  # (N,3) float32
+    quats: np.ndarray  # (N,4) wxyz
+    scales: np.ndarray  # (N,2)
+    colors: np.ndarray  # (N,3) in [0,1]
+    opacities: np.ndarray  # (N,)
+    distances: np.ndarray  # (N,) distance to the keyframe's camera centre
+
+    def take(self, mask: np.ndarray) -> "SplatCandidates":
+        return SplatCandidates(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
+
+
+def valid_depth(depth: np.ndarray, cfg: SplatInitConfig) -> np.ndarray:
+    d = np.asarray(depth)
+    return np.isfinite(d) & (d >= cfg.depth_min) & (d <= cfg.depth_max)
+
+
+def backproject(depth: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """(H,W) depth → (H,W,3) camera-space points (pixel centres at integer coordinates)."""
+    h, w = depth.shape
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    z = np.where(np.isfinite(depth), depth, 0.0).astype(np.float64)
+    return np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=-1)
+
+
+def depth_normals(points: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """N_D = ∇x P × ∇y P (central differences), oriented toward the camera; (normals, defined mask)."""
+    n = np.zeros_like(points)
+    ok = np.zeros(valid.shape, dtype=bool)
+    dx = points[1:-1, 2:] - points[1:-1, :-2]
+    dy = points[2:, 1:-1] - points[:-2, 1:-1]
+    c = np.cross(dx, dy)
+    norm = np.linalg.norm(c, axis=-1)
+    inner = valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1] & (norm > 0)
+    c = c / np.maximum(norm, 1e-30)[..., None]
+    flip = (c * points[1:-1, 1:-1]).sum(-1) > 0
+    c[flip] *= -1
+    n[1:-1, 1:-1] = c
+    ok[1:-1, 1:-1] = inner
+    return n, ok
+
+
+def nearest_neighbour_distance(points: np.ndarray, chunk: int = 2048) -> np.ndarray:
+    """Distance of each point to its nearest other point (exact, chunked)."""
+    p = torch.as_tensor(points, dtype=torch.float64)
+    n = len(p)
+    if n < 2:
+        return np.full(n, np.inf)
+    out = torch.empty(n, dtype=torch.float64)
+    for s in range(0, n, chunk):
+        d = torch.cdist(p[s : s + chunk], p)
+        d[torch.arange(d.shape[0]), torch.arange(s, s + d.shape[0])] = float("inf")
+        out[s : s + chunk] = d.min(dim=1).values
+    return out.numpy()
+
+
+def init_splats(
+    color: np.ndarray,
+    depth: np.ndarray,
+    K: Intrinsics,
+    T_wc: np.ndarray,
+    cfg: SplatInitConfig,
+    rng: np.random.Generator,
+    sample_fraction: float,
+) -> SplatCandidates:
+    """Splats for a random ``sample_fraction`` of the keyframe's valid pixels (world coordinates)."""
+    valid = valid_depth(depth, cfg)
+    P = backproject(depth, K)
+    normals, ok = depth_normals(P, valid)
+    pix = np.flatnonzero(ok.reshape(-1))
+    k = int(round(sample_fraction * len(pix)))
+    if k == 0:
+        return SplatCandidates(
+            np.zeros((0, 3), np.float32), np.zeros((0, 4), np.float32), np.zeros((0, 2), np.float32),
+            np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32),
+        )
+    pix = np.sort(rng.choice(pix, size=k, replace=False))
+    pc = P.reshape(-1, 3)[pix]
+    nc = normals.reshape(-1, 3)[pix]
+    R_wc, t_wc = T_wc[:3, :3].astype(np.float64), T_wc[:3, 3].astype(np.float64)
+    pw = pc @ R_wc.T + t_wc
+    nw = nc @ R_wc.T
+    # random tangent directions perpendicular to the normal
+    r = rng.standard_normal((k, 3))
+    tu = r - (r * nw).sum(-1, keepdims=True) * nw
+    bad = np.linalg.norm(tu, axis=-1) < 1e-6
+    axis = np.where(np.abs(nw[bad, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    tu[bad] = np.cross(nw[bad], axis)
+    tu /= np.linalg.norm(tu, axis=-1, keepdims=True)
+    tv = np.cross(nw, tu)
+    R = np.stack([tu, tv, nw], axis=-1)  # columns t_u, t_v, t_n
+    quats = rotmat_to_quat(torch.as_tensor(R)).numpy()
+    s = np.maximum(nearest_neighbour_distance(pw), cfg.min_scale)
+    s = np.minimum(s, 10 * np.median(s))  # isolated samples must not become huge disks
+    cols = color.reshape(-1, 3)[pix].astype(np.float32) / 255.0
+    return SplatCandidates(
+        means=pw.astype(np.float32),
+        quats=quats.astype(np.float32),
+        scales=np.repeat(s[:, None], 2, axis=1).astype(np.float32),
+        colors=cols,
+        opacities=np.full(k, cfg.opacity, dtype=np.float32),
+        distances=np.linalg.norm(pc, axis=-1).astype(np.float32),
+    )

@@ -1,0 +1,87 @@
+"""Frame-to-map tracking: AdamW on the pose tangent τ (and exposure), splats frozen (paper Sec. Tracking).
+
+Each step renders the active map at Exp(τ)·T_cw, takes the masked loss
+mean_p M_n·M_o·(|a·I_r + b − I| + λ_d |D_r − D|), steps AdamW, folds τ into the pose
+(T_cw ← Exp(τ)·T_cw) and resets τ to zero; it stops when ‖τ‖ < threshold or after n_iter steps.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from slam.config import TrackingConfig
+from slam.losses import tracking_mask, tracking_residual
+from slam.render import Camera, Splats, render
+from slam.render.se3 import se3_exp
+from slam.types import Intrinsics
+
+
+@dataclass
+class TrackingResult:
+    T_cw: torch.Tensor  # (4,4) float64 world-to-camera
+    iterations: int
+    loss: float  # loss of the last iteration
+    converged: bool
+    exposure: np.ndarray  # (2,) log-gain a, offset b
+    contribution: torch.Tensor  # (N,) per-splat contribution at the last rendered pose
+
+
+def track(
+    splats: Splats,
+    K: Intrinsics,
+    T_cw: torch.Tensor,
+    color: torch.Tensor,
+    depth: torch.Tensor,
+    rays: torch.Tensor,
+    cfg: TrackingConfig,
+    backend: str = "auto",
+    max_iterations: int | None = None,
+) -> TrackingResult:
+    """Refine ``T_cw`` (float64, 4×4) so the rendering of ``splats`` matches ``color`` (H,W,3 in [0,1]) and ``depth``."""
+    dtype, device = splats.means.dtype, splats.means.device
+    T = T_cw.to(torch.float64).clone()
+    rho = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
+    phi = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
+    expo = torch.zeros(2, dtype=dtype, device=device, requires_grad=True)
+    groups = [
+        {"params": [rho], "lr": cfg.lr_translation},
+        {"params": [phi], "lr": cfg.lr_rotation},
+    ]
+    if cfg.exposure:
+        groups.append({"params": [expo], "lr": cfg.lr_exposure})
+    opt = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
+    n_pix = K.width * K.height
+    n_max = cfg.max_iterations if max_iterations is None else max_iterations
+    loss_value, converged, it = float("nan"), False, 0
+    contribution = torch.zeros(len(splats), dtype=dtype, device=device)
+    for it in range(1, n_max + 1):
+        tau = torch.cat([rho, phi])
+        cam = Camera.from_intrinsics(K, T.to(dtype))
+        out = render(splats, cam, tau=tau, backend=backend)
+        col = torch.exp(expo[0]) * out.color + expo[1]
+        mask = tracking_mask(out.opacity, out.normal, rays, cfg.opacity_mask)
+        residual = tracking_residual(col, out.depth, color, depth, cfg.depth_weight)
+        loss = torch.where(mask, residual, torch.zeros_like(residual)).sum() / n_pix
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        loss_value = float(loss.detach())
+        contribution = out.contribution
+        with torch.no_grad():
+            step = torch.cat([rho, phi]).to(torch.float64)
+            T = se3_exp(step) @ T
+            rho.zero_()
+            phi.zero_()
+        if float(step.norm()) < cfg.converge_threshold:
+            converged = True
+            break
+    return TrackingResult(
+        T_cw=T,
+        iterations=it,
+        loss=loss_value,
+        converged=converged,
+        exposure=expo.detach().cpu().numpy().astype(np.float64),
+        contribution=contribution,
+    )
