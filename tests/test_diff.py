@@ -124,7 +124,7 @@ class _TinySource:
             yield SourceFrame(1_000_000_000 + i * 33_333_333, color, depth, gt_pose=pose)
 
 
-def test_session_inputs(tmp_path):
+def test_session_inputs(tmp_path, monkeypatch, capsys):
     base = tmp_path / "a.mcap"
     write_session(_TinySource(), base)
     write_session(_TinySource(), tmp_path / "same.mcap")
@@ -154,6 +154,13 @@ def test_session_inputs(tmp_path):
     assert "first divergence: t=1.066666666 s on /camera/aligned_depth_to_color/image_raw" in format_report(r)
     # the pose tolerance alone accepts it
     assert diff_files(base, tmp_path / "depth.mcap", Tolerances(max_trans=0.0, max_rot=1e-9)).within_tolerance
+    # from the command line
+    code, out, _ = run_cli(monkeypatch, capsys, base, tmp_path / "kick.mcap", "--json")
+    assert code == 1 and json.loads(out)["divergence"]["stamp_ns"] == int(gt.stamps_ns[3])
+    assert run_cli(monkeypatch, capsys, base, tmp_path / "kick.mcap", "--max-trans", "0.011")[0] == 0
+    # an MCAP that is not a gslog file (rosbag2's nav2 example)
+    code, _, err = run_cli(monkeypatch, capsys, base, EVO.parent / "evo_mcap_example" / "nav2_turtlebot.mcap")
+    assert code == 2 and "without gslog session metadata" in err
 
 
 # --- run-record comparisons (keyframes, loops, map, config) ---------------------------------
