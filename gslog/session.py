@@ -13,8 +13,9 @@ sensor time (log time = header stamp, ns):
 - ground truth, when the frame has it: geometry_msgs/PoseStamped camera-to-world on
   ``GROUND_TRUTH_TOPIC`` (frame "world") and a tf2_msgs/TFMessage world -> camera_color_optical_frame
   on ``TF_TOPIC``.
-Metadata records ``gslog.session`` (``SESSION_KEYS``; written first, then again complete after the
-last frame: a reader takes the last) and ``gslog.source`` (SourceInfo.extra). Frame stamps must
+Metadata records ``gslog.session`` (``SESSION_KEYS``, written before the first frame),
+``gslog.source`` (SourceInfo.extra) and ``gslog.session_summary`` (``SUMMARY_KEYS``, after the last
+frame or on Ctrl-C; absent from a killed recording). Frame stamps must
 increase strictly.
 The writer discards the output on an error and finishes it on Ctrl-C (gslog.mcap_io).
 
@@ -43,10 +44,12 @@ from gslog.mcap_io import McapReader, McapWriter
 FORMAT_VERSION = "1"
 SESSION_METADATA = "gslog.session"
 SOURCE_METADATA = "gslog.source"
+SUMMARY_METADATA = "gslog.session_summary"
 SESSION_KEYS = (
     "format_version", "source_format", "sequence", "converter_version", "depth_units",
-    "depth_encoding", "color_encoding", "input_hash", "frame_count", "ground_truth_poses",
+    "depth_encoding", "input_hash", "expected_frames",
 )
+SUMMARY_KEYS = ("frame_count", "ground_truth_poses", "color_encoding", "interrupted")
 MM = 0.001
 
 
@@ -105,11 +108,11 @@ class _FrameWriter:
             "input_hash": info.input_hash,
         }
         if info.frame_count is not None:
-            self.meta["frame_count"] = str(info.frame_count)
+            self.meta["expected_frames"] = str(info.frame_count)
 
-    def final_meta(self, interrupted: bool) -> dict:
-        return self.meta | {"color_encoding": self.color_enc, "frame_count": str(self.n),
-                            "ground_truth_poses": str(self.n_gt), "interrupted": str(interrupted).lower()}
+    def summary(self, interrupted: bool) -> dict:
+        return {"frame_count": str(self.n), "ground_truth_poses": str(self.n_gt),
+                "color_encoding": self.color_enc, "interrupted": str(interrupted).lower()}
 
     def add(self, i: int, f) -> None:
         info, w = self.info, self.w
@@ -162,7 +165,7 @@ def write_session(
     out_path = Path(out_path)
     with McapWriter(out_path) as w:
         fw = _FrameWriter(w, info, color_format, jpeg_quality)
-        # Session metadata goes first (a killed recording keeps it) and again, complete, at the end.
+        # What is known up front goes first (a killed recording keeps it); the counts go last.
         w.add_metadata(SESSION_METADATA, fw.meta)
         w.add_metadata(SOURCE_METADATA, dict(info.extra))
         try:
@@ -174,11 +177,11 @@ def write_session(
             if fw.n == 0:
                 w.discard()
             else:
-                w.add_metadata(SESSION_METADATA, fw.final_meta(interrupted=True))
+                w.add_metadata(SUMMARY_METADATA, fw.summary(interrupted=True))
             raise
         if fw.n == 0:
             raise InputError(info.sequence, "no frames to record")
-        w.add_metadata(SESSION_METADATA, fw.final_meta(interrupted=False))
+        w.add_metadata(SUMMARY_METADATA, fw.summary(interrupted=False))
     return {"frames": fw.n, "ground_truth": fw.n_gt, "path": str(out_path)}
 
 
@@ -214,7 +217,8 @@ class SessionReader:
         self.path = Path(path)
         self._mcap = McapReader(self.path)
         meta = self._mcap.metadata
-        self.metadata: dict[str, str] = dict(meta.get(SESSION_METADATA, {}))
+        # session facts and the closing summary in one dict
+        self.metadata: dict[str, str] = dict(meta.get(SESSION_METADATA, {})) | dict(meta.get(SUMMARY_METADATA, {}))
         self.source_metadata: dict[str, str] = dict(meta.get(SOURCE_METADATA, {}))
         counts = self._mcap.topic_counts()
         self.topic_counts = counts

@@ -1,0 +1,32 @@
+"""Shared test fixtures: where the real third-party data lies, and how to run the CLI."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_REAL = REPO.parent / "shared" / "data" / "real"
+
+
+@pytest.fixture
+def real_data():
+    """Path of ../shared/data/real (skips when this checkout has no shared data beside it)."""
+    if not SHARED_REAL.is_dir():
+        pytest.skip(f"real test data not present at {SHARED_REAL}")
+    return SHARED_REAL
+
+
+def run_gslog(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
+    """Run the `gslog` command (this checkout's cli.py) and capture its output."""
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=kw.pop("cwd", REPO), env=env,
+                          capture_output=True, text=True, timeout=timeout, **kw)
+
+
+@pytest.fixture
+def gslog_cli():
+    return run_gslog
