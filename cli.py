@@ -173,7 +173,7 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
 def main() -> None:
     """Entry point: bad input is one line on stderr and exit code 2, never a traceback."""
     try:
-        gslog.main(standalone_mode=False)
+        sys.exit(gslog.main(standalone_mode=False) or 0)
     except InputError as e:
         click.echo(f"gslog: error: {e}", err=True)
         sys.exit(2)
