@@ -181,6 +181,8 @@ def record(source: str, output: str | os.PathLike, *, fmt: str | None = None, op
 
     from gslog.session import write_session
 
+    # converters report unreadable images themselves, in one line; OpenCV's own log would add more
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     out = Path(output)
     if out.is_dir():
         raise InputError(out, "output is a folder; give a file name such as session.mcap")

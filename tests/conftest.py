@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
@@ -27,6 +28,27 @@ def run_gslog(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=timeout, **kw)
 
 
+@dataclass
+class CliResult:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
 @pytest.fixture
-def gslog_cli():
-    return run_gslog
+def gslog_cli(capsys, monkeypatch):
+    """Run ``cli.main()`` in this process (as the console script does) and capture its output."""
+    import cli
+
+    def run(*args) -> CliResult:
+        capsys.readouterr()
+        monkeypatch.setattr(sys, "argv", ["gslog", *map(str, args)])
+        code = 0
+        try:
+            cli.main()
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        out, err = capsys.readouterr()
+        return CliResult(code, out, err)
+
+    return run
