@@ -176,8 +176,9 @@ def relocalize(
     res.sigma_translation = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
     res.sigma_rotation_deg = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:])[-1], 0.0))))
     res.coverage = _coverage(uv_c[inl], current_depth.shape)
-    res.overlap, res.overlap_of_frame, res.photometric_ncc = _overlap(
-        candidate_depth, candidate_color, Kk, current_depth, current_color, Kc, np.linalg.inv(T), params
+    res.overlap, res.overlap_of_frame, res.photometric_ncc = overlap_scores(
+        candidate_depth, candidate_color, candidate_intrinsics,
+        current_depth, current_color, current_intrinsics, np.linalg.inv(T), params,
     )
 
     checks = [
@@ -308,30 +309,37 @@ def _inliers(geo: _Correspondences, T: np.ndarray, p: RelocalizationParams) -> n
 
 
 def _ransac_kabsch(geo: _Correspondences, p: RelocalizationParams) -> np.ndarray | None:
-    """Best 3-point Kabsch hypothesis by inlier count (ties: lower summed clipped error)."""
+    """Best 3-point Kabsch hypothesis by inlier count (ties: lower summed clipped error).
+
+    Hypotheses are drawn in chunks of 100 from a generator seeded with ``p.seed``; sampling stops
+    once the best inlier ratio makes a clean sample certain at 99.9 % (or at ``ransac_iterations``).
+    """
     n = len(geo.X_c)
     rng = np.random.default_rng(p.seed)
-    idx = np.stack([rng.choice(n, 3, replace=False) for _ in range(p.ransac_iterations)])
-    A, B = geo.X_c[idx], geo.X_k[idx]
-    # reject near-degenerate samples: points closer than 5 cm or nearly collinear
-    e1, e2 = A[:, 1] - A[:, 0], A[:, 2] - A[:, 0]
-    area = np.linalg.norm(np.cross(e1, e2), axis=1)
-    span = np.minimum(np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1))
-    keep = (span > 0.05) & (area > 0.05 * 0.05)
-    if not keep.any():
-        return None
-    T = _kabsch(A[keep], B[keep])
-    best_T, best_key = None, None
-    for chunk in range(0, len(T), 200):
-        Tc = T[chunk:chunk + 200]
-        ek, ec, ez = _errors(geo, Tc)
+    best_T, best_key, drawn, needed = None, None, 0, p.ransac_iterations
+    while drawn < min(needed, p.ransac_iterations):
+        idx = rng.integers(0, n, size=(100, 3))
+        drawn += 100
+        A, B = geo.X_c[idx], geo.X_k[idx]
+        # skip degenerate samples: repeated, closer than 5 cm or nearly collinear points
+        e1, e2 = A[:, 1] - A[:, 0], A[:, 2] - A[:, 0]
+        area = np.linalg.norm(np.cross(e1, e2), axis=1)
+        span = np.minimum(np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1))
+        distinct = (idx[:, 0] != idx[:, 1]) & (idx[:, 0] != idx[:, 2]) & (idx[:, 1] != idx[:, 2])
+        keep = distinct & (span > 0.05) & (area > 0.05 * 0.05)
+        if not keep.any():
+            continue
+        T = _kabsch(A[keep], B[keep])
+        ek, ec, ez = _errors(geo, T)
         inl = (ek < p.reprojection_px) & (ec < p.reprojection_px) & (ez < p.depth_tolerance * geo.X_k[None, :, 2])
         count = inl.sum(axis=1)
         cost = np.where(inl, ek + ec, 2 * p.reprojection_px).sum(axis=1)
         order = np.lexsort((cost, -count))[0]
         key = (-int(count[order]), float(cost[order]))
         if best_key is None or key < best_key:
-            best_key, best_T = key, Tc[order]
+            best_key, best_T = key, T[order]
+            w = -best_key[0] / n
+            needed = np.log(1e-3) / np.log(1 - w**3) if 0 < w < 1 else 0
     return best_T
 
 
@@ -404,17 +412,22 @@ def _coverage(uv: np.ndarray, shape: tuple[int, int], cells: int = 8) -> float:
     return len(set(zip(gx.tolist(), gy.tolist()))) / cells**2
 
 
-def _overlap(
+def overlap_scores(
     src_depth: np.ndarray,
     src_color: np.ndarray,
-    Ks: np.ndarray,
+    src_intrinsics: Intrinsics,
     dst_depth: np.ndarray,
     dst_color: np.ndarray,
-    Kd: np.ndarray,
+    dst_intrinsics: Intrinsics,
     T_dst_src: np.ndarray,
-    p: RelocalizationParams,
+    p: RelocalizationParams = RelocalizationParams(),
 ) -> tuple[float, float, float]:
-    """Warp src's valid-depth pixels into dst: (O_lc, share of all src pixels, grey NCC on the overlap)."""
+    """Warp src's valid-depth pixels into dst with ``T_dst_src`` (src camera → dst camera).
+
+    Returns (O_lc, the same count over all valid src pixels, grey-value NCC over the agreeing
+    pixels) — see ``RelocalizationResult``. Usable again after the SLAM refined a pose.
+    """
+    Ks, Kd = src_intrinsics.matrix(), dst_intrinsics.matrix()
     s = p.overlap_stride
     d = src_depth[::s, ::s].astype(np.float64)
     vv, uu = np.nonzero((d >= p.depth_min) & (d <= p.depth_max))
