@@ -25,6 +25,12 @@ def render(splats: Splats, camera: Camera, tau: torch.Tensor | None = None, back
     T_cw = camera.world_to_camera.to(dtype=dtype, device=device)
     if tau is not None:
         T_cw = se3_exp(tau.to(dtype=dtype, device=device)) @ T_cw
+    if backend == "reference":
+        return render_reference(splats, camera, T_cw)
+    from . import cpu
+
     if backend == "cpu":
-        raise RuntimeError("the compiled CPU renderer is not built yet")
+        return cpu.render_cpu(splats, camera, T_cw)
+    if device.type == "cpu" and dtype == torch.float32 and cpu.available():
+        return cpu.render_cpu(splats, camera, T_cw)
     return render_reference(splats, camera, T_cw)

@@ -1,0 +1,700 @@
+// The compiled CPU twin of slam/render/reference.py: fused projection, 16×16 tiles with
+// depth-ordered splat lists, splat-outer / pixel-inner raster with one tile row per 16-lane vector,
+// and a hand-written backward that walks each tile back to front. Every reduction runs in a fixed
+// order (per (splat, tile) partials, then per splat in tile order, then per fixed block of splats),
+// with no atomics, so identical inputs give bit-identical outputs and gradients whatever the
+// thread count. An AVX-512 path is chosen at compile time; a portable 16-float path builds anywhere.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <numeric>
+#include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
+namespace {
+
+constexpr int TS = 16;        // tile side; a tile row is one 16-lane vector
+constexpr int REC = 20;       // floats per projected splat
+constexpr int GREC = 20;      // floats per (splat, tile) gradient partial
+constexpr int BLOCK = 256;    // splats per fixed reduction block
+
+// ---------------------------------------------------------------- 16-lane float vectors
+#if defined(__AVX512F__)
+constexpr const char* kSimd = "avx512";
+struct VF { __m512 v; };
+struct VI { __m512i v; };
+using MK = __mmask16;
+static inline VF vset(float a) { return {_mm512_set1_ps(a)}; }
+static inline VF vload(const float* p) { return {_mm512_load_ps(p)}; }
+static inline void vstore(float* p, VF a) { _mm512_store_ps(p, a.v); }
+static inline void vstore_m(float* p, MK m, VF a) { _mm512_mask_store_ps(p, m, a.v); }
+static inline VF operator+(VF a, VF b) { return {_mm512_add_ps(a.v, b.v)}; }
+static inline VF operator-(VF a, VF b) { return {_mm512_sub_ps(a.v, b.v)}; }
+static inline VF operator*(VF a, VF b) { return {_mm512_mul_ps(a.v, b.v)}; }
+static inline VF fma(VF a, VF b, VF c) { return {_mm512_fmadd_ps(a.v, b.v, c.v)}; }
+static inline VF vmin(VF a, VF b) { return {_mm512_min_ps(a.v, b.v)}; }
+static inline MK lt(VF a, VF b) { return _mm512_cmp_ps_mask(a.v, b.v, _CMP_LT_OQ); }
+static inline MK le(VF a, VF b) { return _mm512_cmp_ps_mask(a.v, b.v, _CMP_LE_OQ); }
+static inline MK ge(VF a, VF b) { return _mm512_cmp_ps_mask(a.v, b.v, _CMP_GE_OQ); }
+static inline MK ne(VF a, VF b) { return _mm512_cmp_ps_mask(a.v, b.v, _CMP_NEQ_OQ); }
+static inline VF zm(MK m, VF a) { return {_mm512_maskz_mov_ps(m, a.v)}; }
+static inline VF sel(MK m, VF a, VF b) { return {_mm512_mask_blend_ps(m, b.v, a.v)}; }
+static inline float hsum(VF a) { return _mm512_reduce_add_ps(a.v); }
+static inline VF rcp(VF a) {
+  __m512 r = _mm512_rcp14_ps(a.v);
+  return {_mm512_mul_ps(r, _mm512_fnmadd_ps(a.v, r, _mm512_set1_ps(2.0f)))};
+}
+// exp for x <= 0 (Cephes expf polynomial, 2^n by scalef)
+static inline VF vexp(VF x) {
+  __m512 a = _mm512_max_ps(x.v, _mm512_set1_ps(-87.0f));
+  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(a, _mm512_set1_ps(1.44269504088896341f)),
+                                  _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), a);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
+  __m512 p = _mm512_set1_ps(1.9875691500e-4f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.3981999507e-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.3334519073e-3f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894e-2f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459e-1f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
+  p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
+  return {_mm512_scalef_ps(p, n)};
+}
+static inline VF iota() {
+  return {_mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)};
+}
+static inline VI viload(const int32_t* p) { return {_mm512_load_si512(p)}; }
+static inline MK ile(int32_t a, VI b) { return _mm512_cmple_epi32_mask(_mm512_set1_epi32(a), b.v); }
+static inline void istore_m(int32_t* p, MK m, int32_t a) { _mm512_mask_store_epi32(p, m, _mm512_set1_epi32(a)); }
+static inline int popc(MK m) { return __builtin_popcount(static_cast<unsigned>(m)); }
+#else
+constexpr const char* kSimd = "portable";
+struct VF { float v[16]; };
+struct VI { int32_t v[16]; };
+using MK = uint32_t;
+#define GSLOG_LANES for (int l = 0; l < 16; ++l)
+static inline VF vset(float a) { VF r; GSLOG_LANES r.v[l] = a; return r; }
+static inline VF vload(const float* p) { VF r; GSLOG_LANES r.v[l] = p[l]; return r; }
+static inline void vstore(float* p, VF a) { GSLOG_LANES p[l] = a.v[l]; }
+static inline void vstore_m(float* p, MK m, VF a) { GSLOG_LANES if (m >> l & 1u) p[l] = a.v[l]; }
+static inline VF operator+(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] + b.v[l]; return r; }
+static inline VF operator-(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] - b.v[l]; return r; }
+static inline VF operator*(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] * b.v[l]; return r; }
+static inline VF fma(VF a, VF b, VF c) { VF r; GSLOG_LANES r.v[l] = std::fma(a.v[l], b.v[l], c.v[l]); return r; }
+static inline VF vmin(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] < b.v[l] ? a.v[l] : b.v[l]; return r; }
+static inline MK lt(VF a, VF b) { MK m = 0; GSLOG_LANES m |= MK(a.v[l] < b.v[l]) << l; return m; }
+static inline MK le(VF a, VF b) { MK m = 0; GSLOG_LANES m |= MK(a.v[l] <= b.v[l]) << l; return m; }
+static inline MK ge(VF a, VF b) { MK m = 0; GSLOG_LANES m |= MK(a.v[l] >= b.v[l]) << l; return m; }
+static inline MK ne(VF a, VF b) { MK m = 0; GSLOG_LANES m |= MK(a.v[l] < b.v[l] || a.v[l] > b.v[l]) << l; return m; }
+static inline VF zm(MK m, VF a) { VF r; GSLOG_LANES r.v[l] = (m >> l & 1u) ? a.v[l] : 0.0f; return r; }
+static inline VF sel(MK m, VF a, VF b) { VF r; GSLOG_LANES r.v[l] = (m >> l & 1u) ? a.v[l] : b.v[l]; return r; }
+static inline float hsum(VF a) {  // pairwise, a fixed order
+  float t[16];
+  GSLOG_LANES t[l] = a.v[l];
+  for (int w = 8; w > 0; w >>= 1)
+    for (int l = 0; l < w; ++l) t[l] += t[l + w];
+  return t[0];
+}
+static inline VF rcp(VF a) { VF r; GSLOG_LANES r.v[l] = 1.0f / a.v[l]; return r; }
+static inline VF vexp(VF x) { VF r; GSLOG_LANES r.v[l] = std::exp(std::max(x.v[l], -87.0f)); return r; }
+static inline VF iota() { VF r; GSLOG_LANES r.v[l] = float(l); return r; }
+static inline VI viload(const int32_t* p) { VI r; GSLOG_LANES r.v[l] = p[l]; return r; }
+static inline MK ile(int32_t a, VI b) { MK m = 0; GSLOG_LANES m |= MK(a <= b.v[l]) << l; return m; }
+static inline void istore_m(int32_t* p, MK m, int32_t a) { GSLOG_LANES if (m >> l & 1u) p[l] = a; }
+static inline int popc(MK m) { return __builtin_popcount(m); }
+#undef GSLOG_LANES
+#endif
+
+// ---------------------------------------------------------------- small 3-vector helpers (double)
+struct V3 { double x, y, z; };
+static inline V3 operator+(V3 a, V3 b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+static inline V3 operator*(double s, V3 a) { return {s * a.x, s * a.y, s * a.z}; }
+static inline double dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+static inline V3 cross(V3 a, V3 b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
+
+struct Params {
+  double fx, fy, cx, cy;
+  int W, H;
+  double near, amax, amin, tmin, filt;
+  double Rcw[9], tcw[3];
+};
+
+// Camera-space geometry of one splat, in double: what the forward projects and the backward re-derives.
+struct Geo {
+  double qn[4], qnorm;  // unit quaternion wxyz and |q|
+  double R[9];          // splat rotation (world), row-major
+  double Rc[9];         // R_cw · R
+  V3 mu_c;
+  V3 r0, r1, r2;        // rows of T = K·[s_u t_uc, s_v t_vc, μ_c]
+};
+
+static inline void geometry(const Params& P, const float* mean, const float* quat, const float* scale, Geo& g) {
+  double w = quat[0], x = quat[1], y = quat[2], z = quat[3];
+  g.qnorm = std::sqrt(w * w + x * x + y * y + z * z);
+  double inv = g.qnorm > 0 ? 1.0 / g.qnorm : 0.0;
+  w *= inv; x *= inv; y *= inv; z *= inv;
+  g.qn[0] = w; g.qn[1] = x; g.qn[2] = y; g.qn[3] = z;
+  double* R = g.R;
+  R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
+  R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
+  R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j)
+      g.Rc[3 * i + j] = P.Rcw[3 * i] * R[j] + P.Rcw[3 * i + 1] * R[3 + j] + P.Rcw[3 * i + 2] * R[6 + j];
+  const double* A = P.Rcw;
+  g.mu_c = {A[0] * mean[0] + A[1] * mean[1] + A[2] * mean[2] + P.tcw[0],
+            A[3] * mean[0] + A[4] * mean[1] + A[5] * mean[2] + P.tcw[1],
+            A[6] * mean[0] + A[7] * mean[1] + A[8] * mean[2] + P.tcw[2]};
+  const double su = scale[0], sv = scale[1];
+  V3 tu = {su * g.Rc[0], su * g.Rc[3], su * g.Rc[6]};
+  V3 tv = {sv * g.Rc[1], sv * g.Rc[4], sv * g.Rc[7]};
+  const V3& m = g.mu_c;
+  g.r0 = {P.fx * tu.x + P.cx * tu.z, P.fx * tv.x + P.cx * tv.z, P.fx * m.x + P.cx * m.z};
+  g.r1 = {P.fy * tu.y + P.cy * tu.z, P.fy * tv.y + P.cy * tv.z, P.fy * m.y + P.cy * m.z};
+  g.r2 = {tu.z, tv.z, m.z};
+}
+
+// Frustum culling and the pixel box of the α ≥ 1/255 support; mirrors reference.support_box.
+static inline bool support_box(const Params& P, const Geo& g, double o, int32_t* box) {
+  const double lnv = std::log(255.0 * o);
+  const double Tw2 = g.r2.z;
+  if (!(Tw2 > P.near) || !(lnv > 0)) return false;
+  const double r3 = 2.0 * lnv;
+  const V3 Tu = {g.r0.x, g.r1.x, g.r2.x}, Tv = {g.r0.y, g.r1.y, g.r2.y}, Tw = {g.r0.z, g.r1.z, g.r2.z};
+  auto dual = [&](int i, int j) {
+    const double* u = &Tu.x; const double* v = &Tv.x; const double* t = &Tw.x;
+    return r3 * (u[i] * u[j] + v[i] * v[j]) - t[i] * t[j];
+  };
+  const double d22 = dual(2, 2);
+  if (!(d22 < 0)) return false;
+  const double r2 = std::sqrt(lnv);
+  const int size[2] = {P.W, P.H};
+  for (int axis = 0; axis < 2; ++axis) {
+    const double c = dual(axis, 2) / d22;
+    const double half = std::sqrt(std::max(c * c - dual(axis, axis) / d22, 0.0));
+    const double centre = (&Tw.x)[axis] / Tw2;
+    const double pad = 0.01 + 1e-3 * std::max(half, r2);
+    double lo = std::min(c - half, centre - r2) - pad, hi = std::max(c + half, centre + r2) + pad;
+    const double s = size[axis];
+    lo = std::isnan(lo) ? s : std::min(std::max(lo, -1.0), s);
+    hi = std::isnan(hi) ? -1.0 : std::min(std::max(hi, -1.0), s);
+    box[2 * axis] = std::max(0, int(std::ceil(lo)));
+    box[2 * axis + 1] = std::min(size[axis] - 1, int(std::floor(hi)));
+    if (box[2 * axis] > box[2 * axis + 1]) return false;
+  }
+  return true;
+}
+
+static Params make_params(const at::Tensor& viewmat, double fx, double fy, double cx, double cy, int64_t W,
+                          int64_t H, double near, double amax, double amin, double tmin, double filt) {
+  Params P{fx, fy, cx, cy, int(W), int(H), near, amax, amin, tmin, filt, {}, {}};
+  auto vm = viewmat.to(at::kDouble).contiguous();
+  const double* m = vm.data_ptr<double>();
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) P.Rcw[3 * i + j] = m[4 * i + j];
+    P.tcw[i] = m[4 * i + 3];
+  }
+  return P;
+}
+
+// Work over [0, n) in fixed blocks of BLOCK on all threads; the blocks, not the threads, fix the order.
+template <class F>
+static void for_blocks(int64_t n, F&& f) {
+  const int64_t nb = (n + BLOCK - 1) / BLOCK;
+  at::parallel_for(0, nb, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t b = b0; b < b1; ++b) f(b, b * BLOCK, std::min(n, (b + 1) * BLOCK));
+  });
+}
+
+// Run f(tile) over tiles, biggest lists first, handing tiles to threads dynamically.
+template <class F>
+static void for_tiles(const std::vector<int32_t>& order, F&& f) {
+  std::atomic<int64_t> next{0};
+  const int64_t nt = int64_t(order.size());
+  const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nt));
+  at::parallel_for(0, nthreads, 1, [&](int64_t, int64_t) {
+    for (int64_t i = next.fetch_add(1); i < nt; i = next.fetch_add(1)) f(order[i]);
+  });
+}
+
+struct alignas(64) TileState {
+  float T[256], a0[256], a1[256], a2[256], a3[256], a4[256], a5[256], a6[256], a7[256], tfin[256];
+  int32_t last[256];
+};
+
+std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor colors,
+                                at::Tensor opacities, at::Tensor viewmat, double fx, double fy, double cx, double cy,
+                                int64_t W, int64_t H, double near, double amax, double amin, double tmin,
+                                double filt) {
+  const Params P = make_params(viewmat, fx, fy, cx, cy, W, H, near, amax, amin, tmin, filt);
+  means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous();
+  colors = colors.contiguous(); opacities = opacities.contiguous();
+  const int64_t N = means.size(0);
+  const float* mp = means.data_ptr<float>(); const float* qp = quats.data_ptr<float>();
+  const float* sp = scales.data_ptr<float>(); const float* cp = colors.data_ptr<float>();
+  const float* op = opacities.data_ptr<float>();
+  const auto fopt = means.options();
+  const auto iopt = fopt.dtype(at::kInt);
+
+  // 1. fused projection and culling, per splat
+  std::vector<float> rec_all(size_t(N) * REC);
+  std::vector<int32_t> box_all(size_t(N) * 4);
+  at::Tensor visible = at::empty({N}, fopt.dtype(at::kBool));
+  bool* vis = visible.data_ptr<bool>();
+  for_blocks(N, [&](int64_t, int64_t k0, int64_t k1) {
+    for (int64_t k = k0; k < k1; ++k) {
+      Geo g;
+      geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, g);
+      int32_t* b = box_all.data() + 4 * k;
+      vis[k] = support_box(P, g, op[k], b);
+      if (!vis[k]) continue;
+      const V3 A = cross(g.r1, g.r2), B = cross(g.r2, g.r0), C = cross(g.r0, g.r1);
+      float* r = rec_all.data() + REC * k;
+      r[0] = A.x; r[1] = A.y; r[2] = A.z; r[3] = B.x; r[4] = B.y; r[5] = B.z; r[6] = C.x; r[7] = C.y; r[8] = C.z;
+      r[9] = dot(g.r0, A);
+      r[10] = g.r0.z / g.r2.z; r[11] = g.r1.z / g.r2.z; r[12] = g.r2.z; r[13] = op[k];
+      r[14] = cp[3 * k]; r[15] = cp[3 * k + 1]; r[16] = cp[3 * k + 2];
+      r[17] = g.Rc[2]; r[18] = g.Rc[5]; r[19] = g.Rc[8];
+    }
+  });
+
+  // 2. compact the visible splats, give each its (splat, tile) entries, bin them in depth order
+  std::vector<int32_t> vis_idx;
+  for (int64_t k = 0; k < N; ++k) if (vis[k]) vis_idx.push_back(int32_t(k));
+  const int64_t V = int64_t(vis_idx.size());
+  const int ntx = int((W + TS - 1) / TS), nty = int((H + TS - 1) / TS), ntiles = ntx * nty;
+  at::Tensor rec = at::empty({V, REC}, fopt), box = at::empty({V, 4}, iopt);
+  at::Tensor entry_off = at::empty({V + 1}, iopt);
+  float* rp = rec.data_ptr<float>(); int32_t* bp = box.data_ptr<int32_t>(); int32_t* eoff = entry_off.data_ptr<int32_t>();
+  eoff[0] = 0;
+  for (int64_t v = 0; v < V; ++v) {
+    const int64_t k = vis_idx[v];
+    std::memcpy(rp + REC * v, rec_all.data() + REC * k, sizeof(float) * REC);
+    std::memcpy(bp + 4 * v, box_all.data() + 4 * k, sizeof(int32_t) * 4);
+    const int32_t* b = bp + 4 * v;
+    eoff[v + 1] = eoff[v] + (b[1] / TS - b[0] / TS + 1) * (b[3] / TS - b[2] / TS + 1);
+  }
+  const int64_t E = eoff[V];
+  std::vector<int32_t> by_depth(V);
+  std::iota(by_depth.begin(), by_depth.end(), 0);
+  std::stable_sort(by_depth.begin(), by_depth.end(),
+                   [&](int32_t a, int32_t b) { return rp[REC * a + 12] < rp[REC * b + 12]; });
+  at::Tensor tile_off = at::zeros({ntiles + 1}, iopt), tile_entries = at::empty({E}, iopt);
+  at::Tensor entry_splat = at::empty({E}, iopt);
+  int32_t* toff = tile_off.data_ptr<int32_t>(); int32_t* tent = tile_entries.data_ptr<int32_t>();
+  int32_t* esplat = entry_splat.data_ptr<int32_t>();
+  for (int64_t v = 0; v < V; ++v) {
+    const int32_t* b = bp + 4 * v;
+    for (int ty = b[2] / TS; ty <= b[3] / TS; ++ty)
+      for (int tx = b[0] / TS; tx <= b[1] / TS; ++tx) toff[ty * ntx + tx + 1]++;
+  }
+  for (int t = 0; t < ntiles; ++t) toff[t + 1] += toff[t];
+  {
+    std::vector<int32_t> fill(toff, toff + ntiles);
+    for (int32_t v : by_depth) {
+      const int32_t* b = bp + 4 * v;
+      int32_t e = eoff[v];
+      for (int ty = b[2] / TS; ty <= b[3] / TS; ++ty)
+        for (int tx = b[0] / TS; tx <= b[1] / TS; ++tx, ++e) {
+          tent[fill[ty * ntx + tx]++] = e;
+          esplat[e] = v;
+        }
+    }
+  }
+
+  // 3. raster, tile by tile
+  at::Tensor color = at::empty({H, W, 3}, fopt), depth = at::empty({H, W}, fopt);
+  at::Tensor normal = at::empty({H, W, 3}, fopt), opacity = at::empty({H, W}, fopt);
+  at::Tensor t_final = at::empty({H, W}, fopt), last_out = at::empty({H, W}, iopt);
+  std::vector<float> contrib_part(static_cast<size_t>(E));
+  float* colp = color.data_ptr<float>(); float* dep = depth.data_ptr<float>(); float* nop = normal.data_ptr<float>();
+  float* opp = opacity.data_ptr<float>(); float* tfp = t_final.data_ptr<float>(); int32_t* lop = last_out.data_ptr<int32_t>();
+  std::vector<int32_t> tile_order(ntiles);
+  std::iota(tile_order.begin(), tile_order.end(), 0);
+  std::stable_sort(tile_order.begin(), tile_order.end(),
+                   [&](int32_t a, int32_t b) { return toff[a + 1] - toff[a] > toff[b + 1] - toff[b]; });
+  const float famax = P.amax, famin = P.amin, ftmin = P.tmin, ffilt = P.filt;
+  for_tiles(tile_order, [&](int32_t t) {
+    TileState s;
+    const int X0 = (t % ntx) * TS, Y0 = (t / ntx) * TS;
+    const int tw = std::min<int>(TS, W - X0), th = std::min<int>(TS, H - Y0);
+    for (int q = 0; q < 256; ++q) {
+      s.T[q] = 1.0f; s.a0[q] = s.a1[q] = s.a2[q] = s.a3[q] = s.a4[q] = s.a5[q] = s.a6[q] = 0.0f;
+      s.tfin[q] = -1.0f; s.last[q] = -1;
+    }
+    int alive = tw * th;
+    const VF lane = iota(), zero = vset(0.0f);
+    const int begin = toff[t], end = toff[t + 1];
+    int li = begin;
+    for (; li < end && alive > 0; ++li) {
+      const int32_t e = tent[li];
+      const float* r = rp + REC * esplat[e];
+      const int32_t* b = bp + 4 * esplat[e];
+      const int x0 = std::max(b[0], X0) - X0, x1 = std::min(b[1], X0 + TS - 1) - X0;
+      const int y0 = std::max(b[2], Y0) - Y0, y1 = std::min(b[3], Y0 + TS - 1) - Y0;
+      const MK colm = MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u));
+      const float c0 = float(double(r[0]) * X0 + double(r[3]) * Y0 + r[6]);
+      const float c1 = float(double(r[1]) * X0 + double(r[4]) * Y0 + r[7]);
+      const float c2 = float(double(r[2]) * X0 + double(r[5]) * Y0 + r[8]);
+      const VF A0 = vset(r[0]), A1 = vset(r[1]), A2 = vset(r[2]);
+      const VF cxl = vset(r[10] - X0), det = vset(r[9]), zc = vset(r[12]), o = vset(r[13]);
+      const VF col0 = vset(r[14]), col1 = vset(r[15]), col2 = vset(r[16]);
+      const VF n0 = vset(r[17]), n1 = vset(r[18]), n2 = vset(r[19]);
+      const float cyl = r[11] - Y0;
+      const int32_t idx = li - begin;
+      VF acc = zero;
+      for (int j = y0; j <= y1; ++j) {
+        const int q = j * TS;
+        const VF Tv = vload(s.T + q);
+        MK m = colm & lt(zero, Tv);
+        if (!m) continue;
+        const float jf = float(j);
+        const VF p0 = fma(A0, lane, vset(r[3] * jf + c0));
+        const VF p1 = fma(A1, lane, vset(r[4] * jf + c1));
+        const VF p2 = fma(A2, lane, vset(r[5] * jf + c2));
+        m &= ne(p2, zero);
+        const VF inv = rcp(p2);
+        const VF u = p0 * inv, v = p1 * inv;
+        const VF rho3 = fma(u, u, v * v);
+        const VF dx = lane - cxl;
+        const float dy = jf - cyl;
+        const VF rho2 = vset(ffilt) * fma(dx, dx, vset(dy * dy));
+        const VF G = vexp(vset(-0.5f) * vmin(rho3, rho2));
+        const VF al = vmin(vset(famax), o * G);
+        m &= ge(al, vset(famin));
+        if (!m) continue;
+        const VF w = al * Tv;
+        const VF Tn = Tv - w;
+        const MK term = m & lt(Tn, vset(ftmin));
+        const MK cont = m & ~term;
+        if (term) {
+          vstore_m(s.tfin + q, term, Tv);
+          vstore_m(s.T + q, term, zero);
+          alive -= popc(term);
+        }
+        if (!cont) continue;
+        const VF z = sel(le(rho3, rho2), det * inv, zc);
+        vstore_m(s.T + q, cont, Tn);
+        vstore_m(s.a0 + q, cont, fma(w, col0, vload(s.a0 + q)));
+        vstore_m(s.a1 + q, cont, fma(w, col1, vload(s.a1 + q)));
+        vstore_m(s.a2 + q, cont, fma(w, col2, vload(s.a2 + q)));
+        vstore_m(s.a3 + q, cont, fma(w, z, vload(s.a3 + q)));
+        vstore_m(s.a4 + q, cont, fma(w, n0, vload(s.a4 + q)));
+        vstore_m(s.a5 + q, cont, fma(w, n1, vload(s.a5 + q)));
+        vstore_m(s.a6 + q, cont, fma(w, n2, vload(s.a6 + q)));
+        istore_m(s.last + q, cont, idx);
+        acc = acc + zm(cont, w);
+      }
+      contrib_part[e] = hsum(acc);
+    }
+    for (; li < end; ++li) contrib_part[tent[li]] = 0.0f;
+    for (int j = 0; j < th; ++j)
+      for (int i = 0; i < tw; ++i) {
+        const int q = j * TS + i;
+        const int64_t p = int64_t(Y0 + j) * W + X0 + i;
+        const float tf = s.tfin[q] >= 0.0f ? s.tfin[q] : s.T[q];
+        const float O = 1.0f - tf;
+        colp[3 * p] = s.a0[q]; colp[3 * p + 1] = s.a1[q]; colp[3 * p + 2] = s.a2[q];
+        dep[p] = O > 0.0f ? s.a3[q] / O : 0.0f;
+        nop[3 * p] = s.a4[q]; nop[3 * p + 1] = s.a5[q]; nop[3 * p + 2] = s.a6[q];
+        opp[p] = O; tfp[p] = tf; lop[p] = s.last[q];
+      }
+  });
+
+  // 4. per-splat contribution, summed over its tiles in order
+  at::Tensor contribution = at::empty({N}, fopt);
+  float* ctp = contribution.data_ptr<float>();
+  std::vector<int32_t> vis_of(N, -1);
+  for (int64_t v = 0; v < V; ++v) vis_of[vis_idx[v]] = int32_t(v);
+  for_blocks(N, [&](int64_t, int64_t k0, int64_t k1) {
+    for (int64_t k = k0; k < k1; ++k) {
+      const int32_t v = vis_of[k];
+      double sum = 0.0;
+      if (v >= 0) for (int32_t e = eoff[v]; e < eoff[v + 1]; ++e) sum += contrib_part[e];
+      ctp[k] = float(sum);
+    }
+  });
+  at::Tensor vis_t = at::from_blob(vis_idx.data(), {V}, iopt).clone();
+  return {color, depth, normal, opacity, contribution, visible,
+          rec, box, vis_t, entry_off, tile_off, tile_entries, entry_splat, t_final, last_out};
+}
+
+// Backward of the raster: per (splat, tile) gradient partials of the projected quantities. An empty
+// output gradient (numel 0) means zero.
+// Layout of a partial: ΣgP(3) Σi·gP(3) Σj·gP(3) (gP = ∂L/∂p at local pixel (i, j)), ∂det, ∂z_centre,
+// Σ∂ρ2·dx, Σ∂ρ2·dy, ∂opacity, ∂colour(3), ∂normal(3).
+static void raster_backward(const Params& P, const float* rp, const int32_t* bp, const int32_t* toff,
+                            const int32_t* tent, const int32_t* esplat, const float* tfp, const int32_t* lop,
+                            const float* opp, const float* dep, const at::Tensor& g_color,
+                            const at::Tensor& g_depth, const at::Tensor& g_normal, const at::Tensor& g_opacity,
+                            float* part) {
+  const int W = P.W, H = P.H, ntx = (W + TS - 1) / TS, nty = (H + TS - 1) / TS, ntiles = ntx * nty;
+  auto ptr = [](const at::Tensor& g) { return g.numel() > 0 ? g.data_ptr<float>() : nullptr; };
+  const float* gcp = ptr(g_color);
+  const float* gdp = ptr(g_depth);
+  const float* gnp = ptr(g_normal);
+  const float* gop = ptr(g_opacity);
+  std::vector<int32_t> tile_order(ntiles);
+  std::iota(tile_order.begin(), tile_order.end(), 0);
+  std::stable_sort(tile_order.begin(), tile_order.end(),
+                   [&](int32_t a, int32_t b) { return toff[a + 1] - toff[a] > toff[b + 1] - toff[b]; });
+  const float famax = P.amax, famin = P.amin, ffilt = P.filt;
+  for_tiles(tile_order, [&](int32_t t) {
+    TileState s;  // T, a0..a2 gC, a3 g(Σwz), a4..a6 gN, a7 gO', tfin = Q
+    const int X0 = (t % ntx) * TS, Y0 = (t / ntx) * TS;
+    const int tw = std::min(TS, W - X0), th = std::min(TS, H - Y0);
+    int maxlast = -1;
+    for (int q = 0; q < 256; ++q) {
+      s.T[q] = 0.0f; s.a0[q] = s.a1[q] = s.a2[q] = s.a3[q] = s.a4[q] = s.a5[q] = s.a6[q] = s.a7[q] = 0.0f;
+      s.tfin[q] = 0.0f; s.last[q] = -1;
+    }
+    for (int j = 0; j < th; ++j)
+      for (int i = 0; i < tw; ++i) {
+        const int q = j * TS + i;
+        const int64_t p = int64_t(Y0 + j) * W + X0 + i;
+        s.T[q] = tfp[p]; s.last[q] = lop[p];
+        maxlast = std::max(maxlast, lop[p]);
+        if (gcp) { s.a0[q] = gcp[3 * p]; s.a1[q] = gcp[3 * p + 1]; s.a2[q] = gcp[3 * p + 2]; }
+        if (gnp) { s.a4[q] = gnp[3 * p]; s.a5[q] = gnp[3 * p + 1]; s.a6[q] = gnp[3 * p + 2]; }
+        float go = gop ? gop[p] : 0.0f;
+        const float O = opp[p];
+        if (gdp && O > 0.0f) {  // depth = Σwz / O
+          s.a3[q] = gdp[p] / O;
+          go -= gdp[p] * dep[p] / O;
+        }
+        s.a7[q] = go;
+      }
+    const int begin = toff[t], end = toff[t + 1];
+    for (int li = begin + maxlast + 1; li < end; ++li) std::memset(part + size_t(GREC) * tent[li], 0, sizeof(float) * GREC);
+    const VF lane = iota(), zero = vset(0.0f), one = vset(1.0f);
+    for (int li = begin + maxlast; li >= begin; --li) {
+      const int32_t e = tent[li];
+      const float* r = rp + REC * esplat[e];
+      const int32_t* b = bp + 4 * esplat[e];
+      const int x0 = std::max(b[0], X0) - X0, x1 = std::min(b[1], X0 + TS - 1) - X0;
+      const int y0 = std::max(b[2], Y0) - Y0, y1 = std::min(b[3], Y0 + TS - 1) - Y0;
+      const MK colm = MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u));
+      const float c0 = float(double(r[0]) * X0 + double(r[3]) * Y0 + r[6]);
+      const float c1 = float(double(r[1]) * X0 + double(r[4]) * Y0 + r[7]);
+      const float c2 = float(double(r[2]) * X0 + double(r[5]) * Y0 + r[8]);
+      const VF A0 = vset(r[0]), A1 = vset(r[1]), A2 = vset(r[2]);
+      const VF cxl = vset(r[10] - X0), det = vset(r[9]), zc = vset(r[12]), o = vset(r[13]);
+      const VF col0 = vset(r[14]), col1 = vset(r[15]), col2 = vset(r[16]);
+      const VF n0 = vset(r[17]), n1 = vset(r[18]), n2 = vset(r[19]);
+      const float cyl = r[11] - Y0;
+      const int32_t idx = li - begin;
+      VF s10 = zero, s11 = zero, s12 = zero, sx0 = zero, sx1 = zero, sx2 = zero, sy0 = zero, sy1 = zero, sy2 = zero;
+      VF gdet = zero, gzc = zero, gcx = zero, gcy = zero, gop_ = zero;
+      VF gc0 = zero, gc1 = zero, gc2 = zero, gn0 = zero, gn1 = zero, gn2 = zero;
+      for (int j = y0; j <= y1; ++j) {
+        const int q = j * TS;
+        MK m = colm & ile(idx, viload(s.last + q));
+        if (!m) continue;
+        const float jf = float(j);
+        const VF p0 = fma(A0, lane, vset(r[3] * jf + c0));
+        const VF p1 = fma(A1, lane, vset(r[4] * jf + c1));
+        const VF p2 = fma(A2, lane, vset(r[5] * jf + c2));
+        m &= ne(p2, zero);
+        const VF inv = rcp(p2);
+        const VF u = p0 * inv, v = p1 * inv;
+        const VF rho3 = fma(u, u, v * v);
+        const VF dx = lane - cxl;
+        const float dy = jf - cyl;
+        const VF rho2 = vset(ffilt) * fma(dx, dx, vset(dy * dy));
+        const VF G = vexp(vset(-0.5f) * vmin(rho3, rho2));
+        const VF oG = o * G;
+        const VF al = vmin(vset(famax), oG);
+        m &= ge(al, vset(famin));
+        if (!m) continue;
+        const MK s3 = le(rho3, rho2);
+        const VF z = sel(s3, det * inv, zc);
+        const VF Tafter = vload(s.T + q);
+        const VF Tk = Tafter * rcp(one - al);
+        const VF w = zm(m, al * Tk);
+        const VF gC0 = vload(s.a0 + q), gC1 = vload(s.a1 + q), gC2 = vload(s.a2 + q), gD = vload(s.a3 + q);
+        const VF gN0 = vload(s.a4 + q), gN1 = vload(s.a5 + q), gN2 = vload(s.a6 + q), gO = vload(s.a7 + q);
+        const VF gv = fma(gC0, col0, fma(gC1, col1, fma(gC2, col2, fma(gN0, n0, fma(gN1, n1, fma(gN2, n2, fma(gD, z, gO)))))));
+        const VF Q = vload(s.tfin + q);
+        const VF diff = gv - Q;
+        vstore_m(s.tfin + q, m, fma(al, diff, Q));
+        vstore_m(s.T + q, m, Tk);
+        const VF ga = zm(m, Tk * diff);
+        gc0 = fma(w, gC0, gc0); gc1 = fma(w, gC1, gc1); gc2 = fma(w, gC2, gc2);
+        gn0 = fma(w, gN0, gn0); gn1 = fma(w, gN1, gn1); gn2 = fma(w, gN2, gn2);
+        const VF gz = w * gD;
+        const MK unclamped = lt(oG, vset(famax));
+        gop_ = fma(zm(unclamped, ga), G, gop_);
+        const VF grho = vset(-0.5f) * G * zm(unclamped, ga * o);
+        const VF grho3 = zm(s3, grho), grho2 = grho - grho3;
+        const VF gz3 = zm(s3, gz);
+        gdet = fma(gz3, inv, gdet);
+        gzc = gzc + (gz - gz3);
+        const VF two_g3_inv = vset(2.0f) * grho3 * inv;
+        const VF gp0 = two_g3_inv * u, gp1 = two_g3_inv * v;
+        const VF gp2 = vset(-1.0f) * fma(two_g3_inv, rho3, gz3 * z * inv);
+        const VF jv = vset(jf);
+        s10 = s10 + gp0; s11 = s11 + gp1; s12 = s12 + gp2;
+        sx0 = fma(gp0, lane, sx0); sx1 = fma(gp1, lane, sx1); sx2 = fma(gp2, lane, sx2);
+        sy0 = fma(gp0, jv, sy0); sy1 = fma(gp1, jv, sy1); sy2 = fma(gp2, jv, sy2);
+        gcx = fma(grho2, dx, gcx); gcy = fma(grho2, vset(dy), gcy);
+      }
+      float* g = part + size_t(GREC) * e;
+      g[0] = hsum(s10); g[1] = hsum(s11); g[2] = hsum(s12);
+      g[3] = hsum(sx0); g[4] = hsum(sx1); g[5] = hsum(sx2);
+      g[6] = hsum(sy0); g[7] = hsum(sy1); g[8] = hsum(sy2);
+      g[9] = hsum(gdet); g[10] = hsum(gzc); g[11] = hsum(gcx); g[12] = hsum(gcy); g[13] = hsum(gop_);
+      g[14] = hsum(gc0); g[15] = hsum(gc1); g[16] = hsum(gc2);
+      g[17] = hsum(gn0); g[18] = hsum(gn1); g[19] = hsum(gn2);
+    }
+  });
+}
+
+// d(rotation of unit quaternion)/dq contracted with gR (row-major).
+static inline void quat_backward(const double* q, const double* G, double* gq) {
+  const double w = q[0], x = q[1], y = q[2], z = q[3];
+  gq[0] = 2 * (-z * G[1] + y * G[2] + z * G[3] - x * G[5] - y * G[6] + x * G[7]);
+  gq[1] = 2 * (y * G[1] + z * G[2] + y * G[3] - 2 * x * G[4] - w * G[5] + z * G[6] + w * G[7] - 2 * x * G[8]);
+  gq[2] = 2 * (-2 * y * G[0] + x * G[1] + w * G[2] + x * G[3] + z * G[5] - w * G[6] + z * G[7] - 2 * y * G[8]);
+  gq[3] = 2 * (-2 * z * G[0] - w * G[1] + x * G[2] + w * G[3] - 2 * z * G[4] + y * G[5] + x * G[6] + y * G[7]);
+}
+
+std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor viewmat,
+                                 double fx, double fy, double cx, double cy, int64_t W, int64_t H, double near,
+                                 double amax, double amin, double tmin, double filt, at::Tensor rec, at::Tensor box,
+                                 at::Tensor vis_idx, at::Tensor entry_off, at::Tensor tile_off,
+                                 at::Tensor tile_entries, at::Tensor entry_splat, at::Tensor t_final,
+                                 at::Tensor last, at::Tensor opacity, at::Tensor depth, at::Tensor g_color,
+                                 at::Tensor g_depth, at::Tensor g_normal, at::Tensor g_opacity, bool need_splats,
+                                 bool need_pose) {
+  const Params P = make_params(viewmat, fx, fy, cx, cy, W, H, near, amax, amin, tmin, filt);
+  means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous();
+  g_color = g_color.contiguous(); g_depth = g_depth.contiguous();
+  g_normal = g_normal.contiguous(); g_opacity = g_opacity.contiguous();
+  const int64_t N = means.size(0), V = vis_idx.size(0), E = tile_entries.size(0);
+  const auto fopt = means.options();
+  const int32_t* eoff = entry_off.data_ptr<int32_t>();
+  const int32_t* bp = box.data_ptr<int32_t>();
+  const int32_t* vidx = vis_idx.data_ptr<int32_t>();
+  std::vector<float> part(static_cast<size_t>(E) * GREC);
+  raster_backward(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
+                  entry_splat.data_ptr<int32_t>(), t_final.data_ptr<float>(), last.data_ptr<int32_t>(),
+                  opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color, g_depth, g_normal, g_opacity,
+                  part.data());
+
+  at::Tensor g_means, g_quats, g_scales, g_colors, g_opac;
+  float *gm = nullptr, *gq = nullptr, *gs = nullptr, *gc = nullptr, *go = nullptr;
+  if (need_splats) {
+    g_means = at::zeros({N, 3}, fopt); g_quats = at::zeros({N, 4}, fopt); g_scales = at::zeros({N, 2}, fopt);
+    g_colors = at::zeros({N, 3}, fopt); g_opac = at::zeros({N}, fopt);
+    gm = g_means.data_ptr<float>(); gq = g_quats.data_ptr<float>(); gs = g_scales.data_ptr<float>();
+    gc = g_colors.data_ptr<float>(); go = g_opac.data_ptr<float>();
+  }
+  const float* mp = means.data_ptr<float>(); const float* qp = quats.data_ptr<float>(); const float* sp = scales.data_ptr<float>();
+  const int64_t nblocks = (V + BLOCK - 1) / BLOCK;
+  std::vector<double> pose_part(size_t(nblocks) * 12, 0.0);
+  for_blocks(V, [&](int64_t blk, int64_t v0, int64_t v1) {
+    double* pp = pose_part.data() + 12 * blk;
+    for (int64_t v = v0; v < v1; ++v) {
+      const int64_t k = vidx[v];
+      const int32_t* b = bp + 4 * v;
+      const int tx0 = b[0] / TS, ntxs = b[1] / TS - tx0 + 1, ty0 = b[2] / TS;
+      double gA[3] = {0, 0, 0}, gB[3] = {0, 0, 0}, gC[3] = {0, 0, 0}, sc[11] = {0};
+      for (int32_t e = eoff[v]; e < eoff[v + 1]; ++e) {
+        const float* g = part.data() + size_t(GREC) * e;
+        const int jj = e - eoff[v];
+        const double X0 = double((tx0 + jj % ntxs) * TS), Y0 = double((ty0 + jj / ntxs) * TS);
+        for (int c = 0; c < 3; ++c) {
+          gA[c] += X0 * g[c] + g[3 + c];
+          gB[c] += Y0 * g[c] + g[6 + c];
+          gC[c] += g[c];
+        }
+        for (int c = 0; c < 11; ++c) sc[c] += g[9 + c];
+      }
+      const double gdet = sc[0], gzc = sc[1], gcx = -2.0 * P.filt * sc[2], gcy = -2.0 * P.filt * sc[3];
+      Geo geo;
+      geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, geo);
+      const V3 r0 = geo.r0, r1 = geo.r1, r2 = geo.r2;
+      const V3 GA = {gA[0], gA[1], gA[2]}, GB = {gB[0], gB[1], gB[2]}, GC = {gC[0], gC[1], gC[2]};
+      // A = r1×r2, B = r2×r0, C = r0×r1, det = r0·(r1×r2)
+      V3 g0 = cross(GB, r2) + cross(r1, GC) + gdet * cross(r1, r2);
+      V3 g1 = cross(r2, GA) + cross(GC, r0) + gdet * cross(r2, r0);
+      V3 g2 = cross(GA, r1) + cross(r0, GB) + gdet * cross(r0, r1);
+      // centre (Tw0/Tw2, Tw1/Tw2) and centre depth Tw2
+      const double Tw2 = r2.z, pcx = r0.z / Tw2, pcy = r1.z / Tw2;
+      g0.z += gcx / Tw2; g1.z += gcy / Tw2; g2.z += gzc - (gcx * pcx + gcy * pcy) / Tw2;
+      // T = K·M, M = [s_u t_uc, s_v t_vc, μ_c]: ∂M rows
+      const V3 m0 = P.fx * g0, m1 = P.fy * g1, m2 = P.cx * g0 + P.cy * g1 + g2;
+      const double su = sp[2 * k], sv = sp[2 * k + 1];
+      const double* Rc = geo.Rc;
+      const V3 tuc = {Rc[0], Rc[3], Rc[6]}, tvc = {Rc[1], Rc[4], Rc[7]};
+      const V3 gMu = {m0.x, m1.x, m2.x}, gMv = {m0.y, m1.y, m2.y}, gmu_c = {m0.z, m1.z, m2.z};
+      const V3 gtn = {sc[8], sc[9], sc[10]};
+      double gRc[9];  // ∂L/∂R_c, columns t_uc, t_vc, t_nc
+      const V3 gtu = su * gMu, gtv = sv * gMv;
+      gRc[0] = gtu.x; gRc[3] = gtu.y; gRc[6] = gtu.z;
+      gRc[1] = gtv.x; gRc[4] = gtv.y; gRc[7] = gtv.z;
+      gRc[2] = gtn.x; gRc[5] = gtn.y; gRc[8] = gtn.z;
+      const double* Rcw = P.Rcw;
+      if (need_pose) {  // ∂R_cw += ∂R_c·Rᵀ + ∂μ_c·μᵀ, ∂t_cw += ∂μ_c
+        const float* mu = mp + 3 * k;
+        const double gmc[3] = {gmu_c.x, gmu_c.y, gmu_c.z};
+        for (int i = 0; i < 3; ++i) {
+          for (int j = 0; j < 3; ++j) {
+            double acc = gmc[i] * mu[j];
+            for (int l = 0; l < 3; ++l) acc += gRc[3 * i + l] * geo.R[3 * j + l];
+            pp[3 * i + j] += acc;
+          }
+          pp[9 + i] += gmc[i];
+        }
+      }
+      if (need_splats) {
+        double gR[9];  // R_cwᵀ·∂R_c
+        for (int i = 0; i < 3; ++i)
+          for (int j = 0; j < 3; ++j)
+            gR[3 * i + j] = Rcw[i] * gRc[j] + Rcw[3 + i] * gRc[3 + j] + Rcw[6 + i] * gRc[6 + j];
+        double gqn[4];
+        quat_backward(geo.qn, gR, gqn);
+        const double proj = geo.qn[0] * gqn[0] + geo.qn[1] * gqn[1] + geo.qn[2] * gqn[2] + geo.qn[3] * gqn[3];
+        for (int c = 0; c < 4; ++c) gq[4 * k + c] = float((gqn[c] - geo.qn[c] * proj) / geo.qnorm);
+        gm[3 * k] = float(Rcw[0] * gmu_c.x + Rcw[3] * gmu_c.y + Rcw[6] * gmu_c.z);
+        gm[3 * k + 1] = float(Rcw[1] * gmu_c.x + Rcw[4] * gmu_c.y + Rcw[7] * gmu_c.z);
+        gm[3 * k + 2] = float(Rcw[2] * gmu_c.x + Rcw[5] * gmu_c.y + Rcw[8] * gmu_c.z);
+        gs[2 * k] = float(dot(tuc, gMu));
+        gs[2 * k + 1] = float(dot(tvc, gMv));
+        go[k] = float(sc[4]);
+        gc[3 * k] = float(sc[5]); gc[3 * k + 1] = float(sc[6]); gc[3 * k + 2] = float(sc[7]);
+      }
+    }
+  });
+  at::Tensor g_view;
+  if (need_pose) {
+    double tot[12] = {0};
+    for (int64_t b = 0; b < nblocks; ++b)
+      for (int c = 0; c < 12; ++c) tot[c] += pose_part[12 * b + c];
+    g_view = at::zeros({4, 4}, fopt);
+    float* gv = g_view.data_ptr<float>();
+    for (int i = 0; i < 3; ++i) {
+      for (int j = 0; j < 3; ++j) gv[4 * i + j] = float(tot[3 * i + j]);
+      gv[4 * i + 3] = float(tot[9 + i]);
+    }
+  }
+  return {g_means, g_quats, g_scales, g_colors, g_opac, g_view};
+}
+
+std::string simd() { return kSimd; }
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("forward", &forward, "2DGS raster forward (CPU)");
+  m.def("backward", &backward, "2DGS raster backward (CPU)");
+  m.def("simd", &simd, "the SIMD path compiled in");
+}
