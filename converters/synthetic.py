@@ -37,44 +37,47 @@ TRAJECTORIES = ("loop", "open")
 _NOISE_GRID = 64
 
 
-def look_at(position, forward, roll: float = 0.0) -> np.ndarray:
-    """Camera-to-world 4x4 (OpenCV axes: x right, y down, z forward) with world z up."""
-    f = np.asarray(forward, float) / np.linalg.norm(forward)
+def look_at(position, forward, roll=0.0) -> np.ndarray:
+    """Camera-to-world 4x4 (OpenCV axes: x right, y down, z forward) with world z up.
+
+    Broadcasts: ``position``/``forward`` (..., 3) and ``roll`` (...) give (..., 4, 4).
+    """
+    f = np.asarray(forward, float)
+    f = f / np.linalg.norm(f, axis=-1, keepdims=True)
     x = np.cross(f, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
+    x = x / np.linalg.norm(x, axis=-1, keepdims=True)
     y = np.cross(f, x)
-    c, s = math.cos(roll), math.sin(roll)
+    c, s = np.cos(roll)[..., None], np.sin(roll)[..., None]
     x, y = c * x + s * y, -s * x + c * y
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, f, position
+    T = np.zeros(f.shape[:-1] + (4, 4))
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2], T[..., :3, 3] = x, y, f, position
+    T[..., 3, 3] = 1.0
     return T
 
 
-def _direction(yaw: float, pitch: float) -> np.ndarray:
+def _direction(yaw, pitch) -> np.ndarray:
     """Viewing direction: yaw about world z from +y (positive turns left), pitch up from level."""
-    return np.array([-math.sin(yaw) * math.cos(pitch), math.cos(yaw) * math.cos(pitch), math.sin(pitch)])
+    return np.stack([-np.sin(yaw) * np.cos(pitch), np.cos(yaw) * np.cos(pitch), np.sin(pitch)], -1)
 
 
 def trajectory(kind: str, n: int) -> np.ndarray:
     """(n, 4, 4) camera-to-world poses of the named trajectory."""
     if kind not in TRAJECTORIES:
         raise ValueError(f"trajectory must be one of {TRAJECTORIES}, not {kind!r}")
-    poses = []
-    for i in range(n):
-        if kind == "loop":
-            phi = 2 * math.pi * i / n
-            pos = [0.3 * math.sin(phi), -0.8 + 0.2 * (1 - math.cos(phi)), 1.3 + 0.05 * math.sin(2 * phi)]
-            yaw = math.radians(15) * math.sin(phi)
-            pitch = math.radians(-15 + 6 * math.sin(2 * phi))
-            roll = math.radians(3) * math.sin(phi)
-        else:
-            s = i / max(n - 1, 1)
-            pos = [-1.0 + 2.0 * s, -1.2 + 0.4 * s, 1.2 + 0.2 * s]
-            yaw = math.radians(20 - 40 * s)
-            pitch = math.radians(-12)
-            roll = 0.0
-        poses.append(look_at(pos, _direction(yaw, pitch), roll))
-    return np.array(poses)
+    i = np.arange(n, dtype=float)
+    if kind == "loop":
+        phi = 2 * np.pi * i / n
+        pos = np.stack([0.3 * np.sin(phi), -0.8 + 0.2 * (1 - np.cos(phi)), 1.3 + 0.05 * np.sin(2 * phi)], -1)
+        yaw = np.radians(15) * np.sin(phi)
+        pitch = np.radians(-15 + 6 * np.sin(2 * phi))
+        roll = np.radians(3) * np.sin(phi)
+    else:
+        s = i / max(n - 1, 1)
+        pos = np.stack([-1.0 + 2.0 * s, -1.2 + 0.4 * s, 1.2 + 0.2 * s], -1)
+        yaw = np.radians(20 - 40 * s)
+        pitch = np.full(n, np.radians(-12))
+        roll = np.zeros(n)
+    return look_at(pos, _direction(yaw, pitch), roll)
 
 
 class _Textures:
