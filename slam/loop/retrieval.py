@@ -6,8 +6,10 @@ ASMK, as in the paper) can implement it later. The default, ``OrbBowDetector``, 
 Scheme — a selective match kernel over binary words (SMK, Tolias et al. 2013, the non-aggregated
 sibling of the ASMK the paper uses), with a DBoW2-style vocabulary (Gálvez-López & Tardós 2012):
 - ORB descriptors (256 bit) of every keyframe are stored.
-- The vocabulary is a hierarchical k-majority tree (``branching``^``depth`` leaves = words): k-means
-  on Hamming distance with bitwise-majority centres, k-means++ seeding from a seeded generator.
+- The vocabulary is a hierarchical k-majority tree (up to ``branching``^``depth`` leaves = words):
+  k-means on Hamming distance with bitwise-majority centres, k-means++ seeding from a seeded
+  generator; a node is split only while its children get ``min_word_descriptors`` descriptors on
+  average, so a small training set gives a coarser vocabulary instead of words of one descriptor.
 - It is trained online on the keyframes' own descriptors, at fixed points of the keyframe count —
   whenever the count has doubled since the last training (1, 2, 4, 8, ...) until
   ``freeze_after`` keyframes, then never again — and every stored keyframe is re-encoded. Training
@@ -62,6 +64,7 @@ class RetrievalParams:
     branching: int = 10  # k of the k-majority tree
     depth: int = 3  # levels: up to branching**depth words
     kmeans_iterations: int = 10
+    min_word_descriptors: int = 10  # a node is split only if each child gets this many on average
     max_train_descriptors: int = 50_000  # evenly strided subsample used for training
     freeze_after: int = 64  # no retraining once this many keyframes were seen at a training
     exclude_recent: int = 5  # the last keyframes added are never candidates
@@ -130,7 +133,8 @@ class OrbBowDetector:
         data = np.concatenate(descs) if descs else np.zeros((0, 32), np.uint8)
         if len(data) > p.max_train_descriptors:
             data = data[np.linspace(0, len(data) - 1, p.max_train_descriptors).astype(int)]
-        tree = _train_tree(data, p.branching, p.depth, p.kmeans_iterations, np.random.default_rng(p.seed))
+        tree = _train_tree(data, p.branching, p.depth, p.kmeans_iterations, p.min_word_descriptors,
+                           np.random.default_rng(p.seed))
         words = [tree.words(d) for d in descs]
         n_docs = len(words)
         df = np.zeros(tree.n_words)
@@ -206,14 +210,16 @@ class _Vocabulary:
             return 0.0
         ia = np.repeat(np.arange(len(a.words)), count)
         ib = np.repeat(lo, count) + np.arange(total) - np.repeat(np.cumsum(count) - count, count)
-        h = np.bitwise_count(a.descriptors[ia] ^ b.descriptors[ib]).sum(axis=1)
+        h = np.bitwise_count(a.descriptors[ia].view(np.uint64) ^ b.descriptors[ib].view(np.uint64)).sum(axis=1)
         s = np.where(h < self.hamming_threshold, 1.0 - h / self.hamming_threshold, 0.0) ** self.selectivity
         return float((s * self.idf[a.words[ia]]).sum())
 
 
 def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(n, m) Hamming distances between (n, 32) and (m, 32) packed uint8 descriptors."""
-    return np.bitwise_count(a[:, None, :] ^ b[None, :, :]).sum(axis=2, dtype=np.int64)
+    a64 = np.ascontiguousarray(a).view(np.uint64)  # 4 words of 64 bits: 8x fewer popcounts
+    b64 = np.ascontiguousarray(b).view(np.uint64)
+    return np.bitwise_count(a64[:, None, :] ^ b64[None, :, :]).sum(axis=2, dtype=np.int64)
 
 
 def _kmajority(bits: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -233,11 +239,14 @@ def _kmajority(bits: np.ndarray, k: int, iterations: int, rng: np.random.Generat
         d = np.minimum(d, _hamming(bits, bits[nxt][None])[:, 0])
     C = np.stack(centers)
     assign = np.argmin(_hamming(bits, C), axis=1)
+    unpacked = np.unpackbits(bits, axis=1)
     for _ in range(iterations):
-        for j in range(len(C)):
-            members = bits[assign == j]
-            if len(members):
-                C[j] = np.packbits(np.unpackbits(members, axis=1).mean(axis=0) >= 0.5)
+        order = np.argsort(assign, kind="stable")
+        members = unpacked[order]
+        labels, starts, counts = np.unique(assign[order], return_index=True, return_counts=True)
+        for label, start, count in zip(labels, starts, counts):
+            ones = members[start:start + count].sum(axis=0, dtype=np.int32)  # members with each bit set
+            C[label] = np.packbits(2 * ones >= count)
         new = np.argmin(_hamming(bits, C), axis=1)
         if np.array_equal(new, assign):
             break
@@ -245,12 +254,14 @@ def _kmajority(bits: np.ndarray, k: int, iterations: int, rng: np.random.Generat
     return C, assign
 
 
-def _train_tree(descriptors: np.ndarray, k: int, depth: int, iterations: int, rng: np.random.Generator) -> _Tree:
+def _train_tree(
+    descriptors: np.ndarray, k: int, depth: int, iterations: int, min_per_word: int, rng: np.random.Generator
+) -> _Tree:
     bits = descriptors
     tree = _Tree(centers=[np.zeros(32, np.uint8)], children=[[]], word_of=[-1])
 
     def grow(node: int, members: np.ndarray, level: int) -> None:
-        if level == depth or len(members) <= k:
+        if level == depth or len(members) < max(k * min_per_word, k + 1):
             return
         C, assign = _kmajority(members, k, iterations, rng)
         for j in range(len(C)):
@@ -262,13 +273,7 @@ def _train_tree(descriptors: np.ndarray, k: int, depth: int, iterations: int, rn
             grow(child, members[assign == j], level + 1)
 
     grow(0, bits, 0)
-    if not tree.children[0]:  # too few descriptors to split: one word per descriptor
-        for b in bits:
-            tree.centers.append(b)
-            tree.children.append([])
-            tree.word_of.append(-1)
-            tree.children[0].append(len(tree.centers) - 1)
-    if not tree.children[0]:  # no descriptors at all: the root is the only word
+    if not tree.children[0]:  # too few descriptors to split: one word, the kernel compares all pairs
         tree.word_of[0] = 0
         return tree
     leaf = 0

@@ -1,0 +1,102 @@
+"""Appearance retrieval: on real frames the most similar keyframe is the overlapping one."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from slam.loop import LoopCandidate, LoopDetector, OrbBowDetector, RetrievalParams, extract_orb
+from slam.types import Intrinsics
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "slambook2_rgbd"
+KINECT = Intrinsics(518.0, 519.0, 325.5, 253.5, 640, 480)
+ALL = RetrievalParams(exclude_recent=0)
+
+
+def _colors(folder):
+    root = REAL / folder
+    if not root.is_dir():
+        pytest.skip(f"real test data not present at {root}")
+    return [cv2.cvtColor(cv2.imread(str(root / "color" / f"{i}.png")), cv2.COLOR_BGR2RGB) for i in range(1, 6)]
+
+
+@pytest.fixture(scope="module")
+def kinect():
+    """ORB features of the five slambook2 ch5 Kinect frames, keyed 1..5 like their files."""
+    return {i + 1: extract_orb(c) for i, c in enumerate(_colors("ch5_rgbd_kinect"))}
+
+
+def _detector(features, ids, params=ALL):
+    det = OrbBowDetector(params)
+    for i in ids:
+        det.add_features(i, features[i])
+    return det
+
+
+def test_held_out_kinect_frame_retrieves_its_overlapping_neighbour(kinect):
+    # frames 4 and 5 overlap most (0.67 of depth agrees under the true poses); 1 overlaps 2 most
+    det = _detector(kinect, [1, 2, 3, 4])
+    ranked = det.query_features(kinect[5])
+    print("query 5:", [(c.kf_id, round(c.similarity, 4)) for c in ranked])
+    assert [c.kf_id for c in ranked][0] == 4
+    det = _detector(kinect, [2, 3, 4, 5])
+    ranked = det.query_features(kinect[1])
+    print("query 1:", [(c.kf_id, round(c.similarity, 4)) for c in ranked])
+    assert ranked[0].kf_id == 2
+    assert all(0.0 <= c.similarity <= 1.0 for c in ranked)
+    assert [c.similarity for c in ranked] == sorted((c.similarity for c in ranked), reverse=True)
+
+
+def test_kinect_similarity_follows_the_sequence(kinect):
+    det = _detector(kinect, [1, 2, 3, 4, 5])
+    best = {}
+    for a in range(1, 6):
+        others = {b: det.similarity(a, b) for b in range(1, 6) if b != a}
+        best[a] = max(others, key=others.get)
+        assert det.similarity(a, a) == pytest.approx(1.0)
+    print("best match per keyframe:", best)
+    assert best == {1: 2, 2: 3, 3: 4, 4: 5, 5: 4}
+
+
+def test_icl_nuim_frames_1_and_3_find_each_other():
+    # of the five ICL-NUIM frames only 1 and 3 share textured surfaces (frames 4, 5 show bare walls)
+    features = {i + 1: extract_orb(c) for i, c in enumerate(_colors("ch12_dense_rgbd_iclnuim/data"))}
+    det = _detector(features, [1, 2, 4, 5])
+    assert det.query_features(features[3])[0].kf_id == 1
+    det = _detector(features, [2, 3, 4, 5])
+    assert det.query_features(features[1])[0].kf_id == 3
+
+
+def test_most_recent_keyframes_are_never_candidates(kinect):
+    det = _detector(kinect, [1, 2, 3, 4, 5], RetrievalParams(exclude_recent=2))
+    assert {c.kf_id for c in det.query_features(kinect[5])} == {1, 2, 3}
+    assert [c.kf_id for c in det.query_features(kinect[5], top_k=1)] == [3]
+    few = _detector(kinect, [1, 2], RetrievalParams(exclude_recent=2))
+    assert few.query_features(kinect[5]) == []
+    high = _detector(kinect, [1, 2, 3, 4], RetrievalParams(exclude_recent=0, min_similarity=0.05))
+    assert [c.kf_id for c in high.query_features(kinect[5])] == [4]
+
+
+def test_scores_are_deterministic_across_runs_and_thread_counts():
+    colors = _colors("ch5_rgbd_kinect")
+    before = cv2.getNumThreads()
+    runs = []
+    try:
+        for threads in (1, 2):
+            cv2.setNumThreads(threads)
+            det: LoopDetector = OrbBowDetector(ALL)
+            for i, c in enumerate(colors[:4]):
+                det.add_keyframe(i, c, np.zeros(c.shape[:2], np.float32), KINECT)
+            runs.append(det.query(colors[4], np.zeros(colors[4].shape[:2], np.float32), KINECT))
+    finally:
+        cv2.setNumThreads(before)
+    assert runs[0] == runs[1]
+    assert all(isinstance(c, LoopCandidate) for c in runs[0])
+
+
+def test_duplicate_keyframe_is_refused(kinect):
+    det = _detector(kinect, [1])
+    with pytest.raises(ValueError, match="already indexed"):
+        det.add_features(1, kinect[1])
