@@ -51,6 +51,7 @@ def _intrinsics_option(text: str | None):
               help="synthetic: closed loop or never-revisiting path.")
 @click.option("--depth-noise", type=click.FloatRange(min=0), default=0.0, show_default=True,
               help="synthetic: Gaussian depth noise std (m).")
+@click.option("--depth-mm", is_flag=True, help="synthetic: depth as uint16 millimetres (like a RealSense).")
 @click.option("--max-dt", type=click.FloatRange(min=0, min_open=True), default=0.02, show_default=True,
               help="TUM: rgb-depth association window (s).")
 @click.option("--camera", type=click.Choice(["fr1", "fr2", "fr3", "ros"]), default=None,
@@ -64,7 +65,7 @@ def _intrinsics_option(text: str | None):
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def record(source, output, fmt, start, end, stride, scale, frames, duration, width, height, fps, seed, trajectory,
-           depth_noise, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, no_progress):
+           depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, no_progress):
     """Convert SOURCE into a session .mcap.
 
     SOURCE: a TUM RGB-D / Replica / exported ScanNet folder, a ScanNet .sens, a RealSense .bag/.db3,
@@ -75,7 +76,7 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
     vals = _intrinsics_option(intrinsics)
     cam = tuple(vals) if vals is not None else camera
     opts = SourceOptions(frames=frames, duration_s=duration, width=width, height=height, fps=fps, seed=seed,
-                         trajectory=trajectory, depth_noise=depth_noise, max_dt=max_dt, camera=cam,
+                         trajectory=trajectory, depth_noise=depth_noise, depth_mm=depth_mm, max_dt=max_dt, camera=cam,
                          depth_factor=depth_factor)
     try:
         result = record_session(source, output, fmt=fmt, opts=opts, start=start, end=end, stride=stride,
@@ -167,6 +168,31 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
     click.echo(to_json(result) if as_json else format_report(result))
     if not result.within_tolerance:
         sys.exit(1)  # click returns (does not raise) Exit codes under standalone_mode=False
+
+
+@gslog.command()
+@click.argument("file", type=click.Path())
+@click.option("--save", type=click.Path(dir_okay=False), default=None, help="Write the recording to this .rrd file.")
+@click.option("--spawn", is_flag=True, help="Open the Rerun viewer (the default when neither --save nor --serve is given).")
+@click.option("--serve", is_flag=True, help="Serve a web viewer until Ctrl-C.")
+@click.option("--session", "session_path", type=click.Path(), default=None,
+              help="Run files: the session to take images from (default: the one the run names).")
+@click.option("--no-render", is_flag=True, help="Run files: do not render the map at keyframes.")
+@click.option("--grpc-port", type=click.IntRange(1, 65535), default=9876, show_default=True,
+              help="Port of the viewer's gRPC server (--spawn, --serve).")
+@click.option("--web-port", type=click.IntRange(1, 65535), default=9090, show_default=True,
+              help="Port of the web viewer (--serve).")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port, no_progress):
+    """Show a session or run .mcap in Rerun (colour, depth, trajectories, map, loops, decisions, plots)."""
+    from gslog.view import Output, view as view_file
+
+    output = Output(save=save, spawn=spawn or not (save or serve), serve=serve, grpc_port=grpc_port,
+                    web_port=web_port)
+    result = view_file(file, output, session=session_path, render_keyframes=not no_render,
+                       progress=not no_progress,
+                       on_serve=lambda url: click.echo(f"serving the web viewer at {url} (Ctrl-C stops)"))
+    click.echo(f"{file}: {result['kind']}, {result['frames']} frames" + (f" -> {save}" if save else ""))
 
 
 

@@ -3,8 +3,8 @@
 The room (6 x 6 x 2.8 m, z up) holds five boxes. Every face carries its own procedural texture
 (multi-octave value noise mixed between two colours, times a soft checker / stripe / dot pattern),
 lit by one point light, so there are corners for ORB and smooth gradients for photometric
-tracking. Depth is the exact z-distance (float32 metres); optional Gaussian noise is seeded per
-frame. The camera (OpenCV axes, ~60 degree horizontal field of view) follows either
+tracking. Depth is the exact z-distance (float32 metres; or rounded to uint16 millimetres on request); optional
+Gaussian noise is seeded per frame. The camera (OpenCV axes, ~60 degree horizontal field of view) follows either
 - "loop": a closed ellipse with gentle yaw/pitch/roll; frame N would equal frame 0, so the last
   frames revisit the first (at 60 frames a step is <= 4 cm and <= 4 degrees), or
 - "open": a sweep across the room that never comes back to a place.
@@ -187,21 +187,21 @@ class SyntheticSource:
     """converters.base.Source of the synthetic room; frames are rendered on demand."""
 
     def __init__(self, frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0,
-                 seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0):
+                 seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False):
         if frames < 1 or width < 8 or height < 8 or fps <= 0 or depth_noise < 0:
             raise ValueError("synthetic: frames >= 1, width/height >= 8, fps > 0, depth_noise >= 0")
-        self.n, self.fps, self.seed, self.depth_noise = frames, fps, seed, depth_noise
+        self.n, self.fps, self.seed, self.depth_noise, self.depth_mm = frames, fps, seed, depth_noise, depth_mm
         self.poses = trajectory(trajectory_kind, frames)
         self.intrinsics = default_intrinsics(width, height)
         self._room = _Room(seed)
         params = dict(frames=frames, width=width, height=height, fps=fps, seed=seed,
-                      trajectory=trajectory_kind, depth_noise=depth_noise)
+                      trajectory=trajectory_kind, depth_noise=depth_noise, depth_mm=depth_mm)
         digest = hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()
         self.info = SourceInfo(
             source_format="synthetic",
             sequence=f"synthetic_{trajectory_kind}_{width}x{height}_seed{seed}",
             calibration=Calibration(self.intrinsics),
-            depth_scale=1.0,
+            depth_scale=0.001 if depth_mm else 1.0,
             input_hash=f"sha256:{digest}",
             frame_count=frames,
             extra={k: str(v) for k, v in params.items()},
@@ -230,10 +230,13 @@ class SyntheticSource:
             if self.depth_noise > 0:
                 rng = np.random.default_rng([self.seed, i])
                 depth = np.maximum(depth + rng.normal(0, self.depth_noise, depth.shape).astype(np.float32), 0)
+            if self.depth_mm:
+                depth = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
             yield SourceFrame(self.stamp_ns(i), color, depth, T.copy())
 
 
 def open_synthetic(frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0, seed: int = 0,
-                   trajectory: str = "loop", depth_noise: float = 0.0) -> SyntheticSource:
-    """The synthetic source; ``trajectory`` "loop" or "open", ``depth_noise`` std in metres."""
-    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise)
+                   trajectory: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False) -> SyntheticSource:
+    """The synthetic source; ``trajectory`` "loop" or "open", ``depth_noise`` std in metres,
+    ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact float32 metres."""
+    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise, depth_mm)

@@ -42,6 +42,7 @@ class SourceOptions:
     seed: int = 0
     trajectory: str = "loop"
     depth_noise: float = 0.0
+    depth_mm: bool = False  # synthetic: uint16 millimetre depth
     max_dt: float = 0.02  # TUM association window
     camera: str | Calibration | None = None  # TUM camera
     depth_factor: float | None = None  # TUM depth factor
@@ -79,7 +80,7 @@ def open_source(source: str, fmt: str | None = None, opts: SourceOptions | None 
         try:
             return open_synthetic(frames=opts.frames or 60, width=opts.width or 160, height=opts.height or 120,
                                   fps=opts.fps or 30.0, seed=opts.seed, trajectory=opts.trajectory,
-                                  depth_noise=opts.depth_noise)
+                                  depth_noise=opts.depth_noise, depth_mm=opts.depth_mm)
         except ValueError as e:
             raise InputError("synthetic", str(e)) from None
     if source == "realsense":

@@ -99,3 +99,22 @@ def test_bad_arguments():
         open_synthetic(0)
     with pytest.raises(ValueError, match="trajectory"):
         open_synthetic(trajectory="spiral")
+
+
+def test_millimetre_depth_option():
+    exact = next(open_synthetic(2, 32, 24).frames())
+    s = open_synthetic(2, 32, 24, depth_mm=True)
+    mm = next(s.frames())
+    assert s.info.depth_scale == 0.001 and mm.depth.dtype == np.uint16
+    np.testing.assert_array_equal(mm.depth, np.round(exact.depth * 1000).astype(np.uint16))
+
+
+def test_embedded_sample_session_opens():
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
+    with open_session(sample) as s:
+        assert s.frame_count >= 60 and s.has_ground_truth
+        assert s.metadata["source_format"] == "synthetic"
+        f = next(s.frames())
+        assert f.color.shape == (240, 320, 3) and f.depth.dtype == np.float32
