@@ -1,0 +1,472 @@
+"""`gslog view`: a session or run MCAP as a Rerun recording with a default blueprint.
+
+Entities (the world frame is the file's world; the camera uses OpenCV axes, x right, y down, z forward):
+
+- ``world/camera``: Transform3D per frame (a run: the tracked pose; a session: ground truth) and a
+  static Pinhole; ``world/camera/color`` (Image) and ``world/camera/depth`` (DepthImage, metres)
+  are the session's input frames.
+- ``world/trajectory/ground_truth``: LineStrips3D (static); ``world/ground_truth/camera``:
+  Transform3D per frame (runs).
+- ``world/trajectory/estimated``: LineStrips3D, the tracked poses up to the frame (runs).
+- ``world/keyframes``: Points3D of the keyframe centres, after each keyframe and each pose-graph
+  correction; ``world/loops``: LineStrips3D, the accepted loop edges between those centres.
+- ``world/map/active``, ``world/map/inactive``: GaussianSplats3D, the map rebuilt from the run's
+  deltas at every map sync (inactive splats greyed and fainter).
+- ``keyframe/render/color``, ``keyframe/render/depth``: the rebuilt map rendered at the keyframe's
+  pose with slam.render at every map sync.
+- ``plots/...``: Scalars (tracking loss and iterations, ATE so far, splat counts, mapping loss and
+  iterations, fps and stage times); ``log/decisions``: TextLog of keyframe, loop, pose-graph and
+  dropped-frame decisions.
+
+Timelines: ``frame`` (sequence, the frame index) and ``sensor_time`` (timestamp, the frame's
+sensor time). Wall-clock log time is turned off.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from gslog import metrics
+from gslog.errors import InputError
+from gslog.trajectory import Trajectory
+from slam.events import (
+    DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult,
+    SplatArrays, Timing, apply_map_delta,
+)
+from slam.types import Intrinsics
+
+APPLICATION_ID = "gslog"
+FRAME_TIMELINE = "frame"
+TIME_TIMELINE = "sensor_time"
+
+WORLD = "world"
+CAMERA = "world/camera"
+COLOR = "world/camera/color"
+DEPTH = "world/camera/depth"
+GT_CAMERA = "world/ground_truth/camera"
+GT_TRAJECTORY = "world/trajectory/ground_truth"
+EST_TRAJECTORY = "world/trajectory/estimated"
+KEYFRAMES = "world/keyframes"
+LOOPS = "world/loops"
+MAP_ACTIVE = "world/map/active"
+MAP_INACTIVE = "world/map/inactive"
+RENDER = "keyframe/render"
+RENDER_COLOR = "keyframe/render/color"
+RENDER_DEPTH = "keyframe/render/depth"
+PLOTS = "plots"
+DECISIONS = "log/decisions"
+
+EST_COLOR = (255, 140, 0)
+GT_COLOR = (60, 200, 90)
+KEYFRAME_COLOR = (255, 220, 60)
+LOOP_COLOR = (230, 50, 230)
+INACTIVE_TINT = np.array([120, 120, 140], np.float32)  # inactive splats are pulled towards this grey
+SPLAT_THICKNESS = 0.02  # normal-axis std of a 2D splat drawn as a 3D Gaussian, relative to its smaller scale
+
+
+# --- sinks and blueprint --------------------------------------------------------------------
+@dataclass(frozen=True)
+class Output:
+    """Where a recording goes: an .rrd file, a spawned native viewer, and/or a served web viewer."""
+
+    save: str | os.PathLike | None = None
+    spawn: bool = False
+    serve: bool = False
+    grpc_port: int = 9876
+    web_port: int = 9090
+
+
+def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple[rr.RecordingStream, str | None]:
+    """A recording stream writing to every sink ``output`` asks for; returns it and the served URL, if any."""
+    if output.save is None and not output.spawn and not output.serve:
+        raise ValueError("no output: give save, spawn or serve")
+    rec = rr.RecordingStream(APPLICATION_ID)
+    rec.set_log_time_enabled(False)
+    sinks, url = [], None
+    if output.save is not None:
+        sinks.append(rr.FileSink(str(output.save)))
+    if output.spawn:
+        rr.spawn(port=output.grpc_port, connect=False)
+        sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{output.grpc_port}/proxy"))
+    if output.serve:
+        server = rr.GrpcServerSink(port=output.grpc_port + 1 if output.spawn else output.grpc_port)
+        sinks.append(server)
+        url = server.uri
+    rec.set_sinks(*sinks, default_blueprint=blueprint)
+    rec.send_recording_name(name)
+    if output.serve:
+        rr.serve_web_viewer(web_port=output.web_port, open_browser=False, connect_to=url)
+    return rec, url
+
+
+def _panels() -> list:
+    # Panels start collapsed to leave room for the views; the collapsed time panel still scrubs.
+    return [rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+            rrb.TimePanel(state="collapsed", timeline=FRAME_TIMELINE)]
+
+
+def session_blueprint() -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin=WORLD, name="3D"),
+            rrb.Vertical(
+                rrb.Spatial2DView(origin=CAMERA, contents="$origin/color", name="colour"),
+                rrb.Spatial2DView(origin=CAMERA, contents="$origin/depth", name="depth"),
+            ),
+            column_shares=[3, 2],
+        ),
+        *_panels(),
+    )
+
+
+def run_blueprint() -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops"),
+                rrb.TextLogView(origin=DECISIONS, name="decisions"),
+                row_shares=[3, 1],
+            ),
+            rrb.Vertical(
+                rrb.Grid(
+                    rrb.Spatial2DView(origin=CAMERA, contents="$origin/color", name="input colour"),
+                    rrb.Spatial2DView(origin=CAMERA, contents="$origin/depth", name="input depth"),
+                    rrb.Spatial2DView(origin=RENDER, contents="$origin/color", name="rendered colour (keyframes)"),
+                    rrb.Spatial2DView(origin=RENDER, contents="$origin/depth", name="rendered depth (keyframes)"),
+                    grid_columns=2,
+                ),
+                rrb.Grid(
+                    rrb.TimeSeriesView(origin=f"{PLOTS}/tracking", name="tracking"),
+                    rrb.TimeSeriesView(origin=f"{PLOTS}/ate", name="ATE so far (m)"),
+                    rrb.TimeSeriesView(origin=f"{PLOTS}/map", name="splats"),
+                    rrb.TimeSeriesView(origin=f"{PLOTS}/timing", name="fps and stage times"),
+                    grid_columns=2,
+                ),
+                row_shares=[1, 1],
+            ),
+            column_shares=[3, 2],
+        ),
+        *_panels(),
+    )
+
+
+# --- shared logging helpers -----------------------------------------------------------------
+def set_frame_time(rec: rr.RecordingStream, stamp_ns: int, frame: int | None) -> None:
+    """Put the next log calls at this sensor time (and frame index, when known)."""
+    rec.reset_time()
+    rec.set_time(TIME_TIMELINE, timestamp=np.datetime64(int(stamp_ns), "ns"))
+    if frame is not None:
+        rec.set_time(FRAME_TIMELINE, sequence=int(frame))
+
+
+def transform(T_wc: np.ndarray) -> rr.Transform3D:
+    T = np.asarray(T_wc, dtype=np.float64)
+    return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
+
+
+def pinhole(k: Intrinsics) -> rr.Pinhole:
+    # Rerun puts pixel centres at +0.5 (a pixel covers [i, i+1]); gslog (OpenCV) at integers.
+    return rr.Pinhole(focal_length=[k.fx, k.fy], principal_point=[k.cx + 0.5, k.cy + 0.5],
+                      resolution=[k.width, k.height], camera_xyz=rr.ViewCoordinates.RDF,
+                      image_plane_distance=0.25)
+
+
+def world_coordinates(poses: np.ndarray) -> rr.ViewCoordinates | None:
+    """The world axis closest to the cameras' mean "up" (-y of the optical frame), as Rerun view coordinates."""
+    if len(poses) == 0:
+        return None
+    up = -np.asarray(poses)[:, :3, 1].mean(axis=0)
+    if not np.linalg.norm(up) > 1e-6:
+        return None
+    axis = int(np.argmax(np.abs(up)))
+    name = "XYZ"[axis] + ("_UP" if up[axis] > 0 else "_DOWN")
+    return getattr(rr.ViewCoordinates, f"RIGHT_HAND_{name}")
+
+
+def log_world(rec: rr.RecordingStream, poses: np.ndarray) -> None:
+    coords = world_coordinates(poses)
+    if coords is not None:
+        rec.log(WORLD, coords, static=True)
+
+
+def log_ground_truth(rec: rr.RecordingStream, gt: Trajectory | None) -> None:
+    if gt is not None and len(gt):
+        rec.log(GT_TRAJECTORY, rr.LineStrips3D([gt.positions], colors=[GT_COLOR], radii=[0.004]), static=True)
+
+
+def log_frame_images(rec: rr.RecordingStream, color: np.ndarray, depth: np.ndarray) -> None:
+    rec.log(COLOR, rr.Image(color, color_model="RGB"))
+    rec.log(DEPTH, rr.DepthImage(depth, meter=1.0))
+
+
+def splats_archetype(splats: SplatArrays, inactive: bool) -> rr.GaussianSplats3D:
+    """Flat 3D Gaussians for 2D splats: scales (s_u, s_v, thin), rotation wxyz -> xyzw, RGBA with opacity."""
+    s = splats.scales
+    scales = np.concatenate([s, SPLAT_THICKNESS * s.min(axis=1, keepdims=True)], axis=1)
+    rgb = np.clip(splats.colors, 0.0, 1.0) * 255.0
+    alpha = splats.opacities
+    if inactive:
+        rgb = 0.4 * rgb + 0.6 * INACTIVE_TINT
+        alpha = 0.5 * alpha
+    rgba = np.concatenate([rgb, 255.0 * alpha[:, None]], axis=1).round().astype(np.uint8)
+    return rr.GaussianSplats3D(centers=splats.means, scales=scales, quaternions=splats.quats[:, [1, 2, 3, 0]],
+                               colors=rgba)
+
+
+# --- session view ---------------------------------------------------------------------------
+def log_session(rec: rr.RecordingStream, session, progress: bool = False) -> dict:
+    """Every frame of an open SessionReader: camera at ground truth, colour, depth; returns counts."""
+    from tqdm import tqdm
+
+    k = session.calibration.intrinsics
+    gt = Trajectory(*session.ground_truth()) if session.has_ground_truth else None
+    if gt is not None:
+        log_world(rec, gt.poses)
+    log_ground_truth(rec, gt)
+    rec.log(CAMERA, pinhole(k), static=True)
+    n = 0
+    for f in tqdm(session.frames(), total=session.frame_count, disable=not progress, desc="view", unit="frame"):
+        set_frame_time(rec, f.stamp_ns, f.index)
+        if f.gt_pose is not None:
+            rec.log(CAMERA, transform(f.gt_pose))
+        log_frame_images(rec, f.color, f.depth)
+        n += 1
+    return {"kind": "session", "frames": n, "ground_truth": 0 if gt is None else len(gt)}
+
+
+# --- run view -------------------------------------------------------------------------------
+def render_map(splats: SplatArrays, k: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The map rendered at camera pose ``T_wc``: (colour HxWx3 uint8, depth HxW float32 metres, 0 = nothing)."""
+    import torch
+
+    from slam.render import Camera, Splats, render
+
+    def t(a):
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+
+    with torch.no_grad():
+        out = render(Splats(t(splats.means), t(splats.quats), t(splats.scales), t(splats.colors), t(splats.opacities)),
+                     Camera.from_intrinsics(k, t(np.linalg.inv(T_wc))))
+    color = (out.color.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).numpy()
+    return color, out.depth.numpy().astype(np.float32)
+
+
+class RunLogger:
+    """Logs SLAM events in recorded order, rebuilding the map from the deltas as it goes.
+
+    ``ground_truth`` enables the ATE-so-far plot; ``intrinsics`` (with ``render_keyframes``) the
+    rendered colour and depth at each map sync.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, ground_truth: Trajectory | None = None,
+                 intrinsics: Intrinsics | None = None, render_keyframes: bool = True):
+        self.rec, self.gt, self.k = rec, ground_truth, intrinsics
+        self.render_keyframes = render_keyframes and intrinsics is not None
+        self.map = SplatArrays.empty()
+        self.frame_of_stamp: dict[int, int] = {}
+        self.pose_of_frame: dict[int, np.ndarray] = {}
+        self.est_stamps: list[int] = []
+        self.est_positions: list[np.ndarray] = []
+        self.keyframe_poses: dict[int, np.ndarray] = {}
+        self.edges: list[tuple[int, int]] = []
+        self.counts = {"poses": 0, "keyframes": 0, "map_syncs": 0, "renders": 0, "loop_candidates": 0,
+                       "loop_edges": 0, "pose_graph": 0, "dropped": 0}
+        self._handlers = {PoseEstimate: self._pose, KeyframeDecision: self._keyframe, MapDelta: self._map_delta,
+                          LoopCandidate: self._loop_candidate, LoopEdge: self._loop_edge,
+                          PoseGraphResult: self._pose_graph, DroppedFrame: self._dropped, Timing: self._timing}
+
+    def log(self, event) -> None:
+        handler = self._handlers.get(type(event))
+        if handler is not None:  # MapSnapshot only speeds up rebuilds; the deltas carry the same map
+            handler(event)
+
+    def _at(self, stamp_ns: int, frame: int | None = None) -> None:
+        set_frame_time(self.rec, stamp_ns, self.frame_of_stamp.get(int(stamp_ns)) if frame is None else frame)
+
+    def _text(self, text: str, level: str) -> None:
+        self.rec.log(DECISIONS, rr.TextLog(text, level=level))
+
+    def _scalar(self, name: str, value: float) -> None:
+        if np.isfinite(value):
+            self.rec.log(f"{PLOTS}/{name}", rr.Scalars(float(value)))
+
+    def _pose(self, e: PoseEstimate) -> None:
+        self.frame_of_stamp[int(e.stamp_ns)] = int(e.frame_index)
+        self.pose_of_frame[int(e.frame_index)] = np.asarray(e.T_wc, np.float64)
+        self.est_stamps.append(int(e.stamp_ns))
+        self.est_positions.append(np.asarray(e.T_wc, np.float64))
+        self._at(e.stamp_ns, e.frame_index)
+        self.rec.log(CAMERA, transform(e.T_wc))
+        poses = np.stack(self.est_positions)
+        self.rec.log(EST_TRAJECTORY, rr.LineStrips3D([poses[:, :3, 3]], colors=[EST_COLOR], radii=[0.004]))
+        self._scalar("tracking/loss", e.loss)
+        self._scalar("tracking/iterations", e.iterations)
+        if self.gt is not None:
+            try:
+                res = metrics.ate(Trajectory(np.array(self.est_stamps, np.int64), poses), self.gt, "se3")
+            except ValueError:  # too few or collinear poses to align yet
+                res = None
+            if res is not None:
+                self._scalar("ate/rmse", res.rmse)
+        self.counts["poses"] += 1
+
+    def _log_keyframes(self) -> None:
+        ids = sorted(self.keyframe_poses)
+        centres = np.array([self.keyframe_poses[i][:3, 3] for i in ids]).reshape(-1, 3)
+        self.rec.log(KEYFRAMES, rr.Points3D(centres, colors=[KEYFRAME_COLOR], radii=[0.015],
+                                            labels=[f"KF{i}" for i in ids], show_labels=False))
+        strips = [[self.keyframe_poses[a][:3, 3], self.keyframe_poses[b][:3, 3]] for a, b in self.edges
+                  if a in self.keyframe_poses and b in self.keyframe_poses]
+        if self.edges:
+            self.rec.log(LOOPS, rr.LineStrips3D(strips, colors=[LOOP_COLOR], radii=[0.006],
+                                                labels=[f"KF{a}-KF{b}" for a, b in self.edges]))
+
+    def _keyframe(self, e: KeyframeDecision) -> None:
+        self.frame_of_stamp.setdefault(int(e.stamp_ns), int(e.frame_index))
+        self._at(e.stamp_ns, e.frame_index)
+        scores = f"covisibility {e.covisibility:.3f}, distance {e.distance:.3f} m"
+        if not e.is_keyframe:
+            self._text(f"frame {e.frame_index}: not a keyframe ({scores})", "DEBUG")
+            return
+        self._text(f"frame {e.frame_index}: keyframe {e.keyframe_id} ({e.reason}; {scores})", "INFO")
+        pose = self.pose_of_frame.get(int(e.frame_index))
+        if pose is not None:
+            self.keyframe_poses[int(e.keyframe_id)] = pose
+            self._log_keyframes()
+        self.counts["keyframes"] += 1
+
+    def _map_delta(self, e: MapDelta) -> None:
+        self.map = apply_map_delta(self.map, e)
+        self._at(e.stamp_ns, e.frame_index)
+        self._scalar("mapping/iterations", e.iterations)
+        self._scalar("mapping/loss", e.loss)
+        if not e.synced:
+            return
+        active = self.map.take(self.map.active)
+        inactive = self.map.take(~self.map.active)
+        self.rec.log(MAP_ACTIVE, splats_archetype(active, inactive=False))
+        self.rec.log(MAP_INACTIVE, splats_archetype(inactive, inactive=True))
+        self._scalar("map/total", len(self.map))
+        self._scalar("map/active", len(active))
+        self._scalar("map/inactive", len(inactive))
+        self.counts["map_syncs"] += 1
+        pose = self.keyframe_poses.get(int(e.keyframe_id), self.pose_of_frame.get(int(e.frame_index)))
+        if self.render_keyframes and pose is not None and len(self.map):
+            color, depth = render_map(self.map, self.k, pose)
+            self.rec.log(RENDER_COLOR, rr.Image(color, color_model="RGB"))
+            self.rec.log(RENDER_DEPTH, rr.DepthImage(depth, meter=1.0))
+            self.counts["renders"] += 1
+
+    def _loop_candidate(self, e: LoopCandidate) -> None:
+        self._at(e.stamp_ns, e.frame_index)
+        verdict = "accepted" if e.accepted else "rejected"
+        self._text(f"loop KF{e.keyframe_id} -> KF{e.candidate_keyframe_id} ({e.trigger}) {verdict}: {e.reason}; "
+                   f"similarity {e.similarity:.3f}, inliers {e.inliers}, overlap {e.overlap:.3f}, "
+                   f"tracking error {e.tracking_error:.4f}", "INFO" if e.accepted else "WARN")
+        self.counts["loop_candidates"] += 1
+
+    def _loop_edge(self, e: LoopEdge) -> None:
+        self._at(e.stamp_ns)
+        self.edges.append((int(e.from_keyframe), int(e.to_keyframe)))
+        self._text(f"loop edge KF{e.from_keyframe} - KF{e.to_keyframe} added", "INFO")
+        self._log_keyframes()
+        self.counts["loop_edges"] += 1
+
+    def _pose_graph(self, e: PoseGraphResult) -> None:
+        self._at(e.stamp_ns)
+        moved = np.linalg.norm(e.poses_after[:, :3, 3] - e.poses_before[:, :3, 3], axis=1) if len(e.keyframe_ids) else [0.0]
+        for kf, pose in zip(e.keyframe_ids.tolist(), e.poses_after):
+            self.keyframe_poses[int(kf)] = np.asarray(pose, np.float64)
+        self._text(f"pose graph: error {e.error_before:.6g} -> {e.error_after:.6g} in {e.iterations} iterations; "
+                   f"{len(e.keyframe_ids)} keyframes moved up to {float(np.max(moved)):.4f} m", "INFO")
+        self._log_keyframes()
+        self.counts["pose_graph"] += 1
+
+    def _dropped(self, e: DroppedFrame) -> None:
+        self.frame_of_stamp.setdefault(int(e.stamp_ns), int(e.frame_index))
+        self._at(e.stamp_ns, e.frame_index)
+        self._text(f"frame {e.frame_index} dropped: tracking behind the sensor clock", "WARN")
+        self.counts["dropped"] += 1
+
+    def _timing(self, e: Timing) -> None:
+        self._at(e.stamp_ns, e.frame_index)
+        self._scalar(f"timing/{e.stage}_ms", e.wall_ms)
+        if e.stage == "tracking" and e.wall_ms > 0:
+            self._scalar("timing/fps", 1000.0 / e.wall_ms)
+
+    def log_session_frames(self, frames: Iterable) -> int:
+        """The input colour, depth and ground-truth camera of the session frames this run tracked."""
+        n = 0
+        for f in frames:
+            frame = self.frame_of_stamp.get(int(f.stamp_ns))
+            if frame is None:
+                continue
+            set_frame_time(self.rec, f.stamp_ns, frame)
+            log_frame_images(self.rec, f.color, f.depth)
+            if f.gt_pose is not None:
+                self.rec.log(GT_CAMERA, transform(f.gt_pose))
+            n += 1
+        return n
+
+
+def log_run(rec: rr.RecordingStream, events: Iterable, *, frames: Iterable | None = None,
+            intrinsics: Intrinsics | None = None, ground_truth: Trajectory | None = None,
+            render_keyframes: bool = True) -> dict:
+    """A run's events (in recorded order) and, when given, the session frames it tracked; returns counts."""
+    log_ground_truth(rec, ground_truth)
+    if intrinsics is not None:
+        rec.log(CAMERA, pinhole(intrinsics), static=True)
+    logger = RunLogger(rec, ground_truth, intrinsics, render_keyframes)
+    for e in events:
+        logger.log(e)
+    log_world(rec, ground_truth.poses if ground_truth is not None else np.array(list(logger.pose_of_frame.values())))
+    images = logger.log_session_frames(frames) if frames is not None else 0
+    return {"kind": "run", "frames": logger.counts["poses"], **logger.counts, "images": images}
+
+
+# --- the command ----------------------------------------------------------------------------
+def web_viewer_url(output: Output, grpc_url: str) -> str:
+    from urllib.parse import quote
+
+    local = grpc_url.replace("://0.0.0.0:", "://127.0.0.1:")  # the server listens on every interface
+    return f"http://127.0.0.1:{output.web_port}/?url={quote(local, safe='')}"
+
+
+def serve_until_interrupted(url: str, on_serve: Callable[[str], None] | None) -> None:
+    """Keep the process (and with it the served recording) alive until Ctrl-C."""
+    if on_serve is not None:
+        on_serve(url)
+    try:
+        while True:
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        pass
+
+
+def view(path, output: Output, *, session=None, render_keyframes: bool = True, progress: bool = True,
+         on_serve: Callable[[str], None] | None = None) -> dict:
+    """Log a session or run MCAP to the sinks of ``output``; returns counts of what was logged.
+
+    ``session`` overrides the session a run names (runs only). With ``output.serve`` this returns
+    after Ctrl-C, having called ``on_serve(web viewer URL)`` once everything was logged.
+    """
+    from gslog.session import open_session
+
+    path = Path(path)
+    if session is not None:
+        raise InputError(session, "--session applies to run files; this is a session")
+    with open_session(path) as s:
+        rec, grpc_url = open_recording(output, session_blueprint(), path.name)
+        summary = log_session(rec, s, progress=progress)
+    rec.flush()
+    result = {"path": str(path), **summary}
+    if output.serve:
+        serve_until_interrupted(web_viewer_url(output, grpc_url), on_serve)
+    return result

@@ -1,0 +1,289 @@
+"""gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows."""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import urllib.request
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+import rerun.chunk as rc
+
+from converters.synthetic import open_synthetic
+from gslog import view as V
+from gslog.session import open_session, write_session
+from gslog.trajectory import Trajectory, matrix_to_quat_xyzw
+from slam.events import (
+    DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays,
+    Timing,
+)
+from tests.conftest import REPO
+
+N_FRAMES, W, H = 8, 48, 36
+KEYFRAME_AT = (0, 3, 6)
+
+
+def rrd_rows(path) -> dict[str, dict[str, int]]:
+    """entity path -> component -> rows holding it (static rows under the key "static:<component>")."""
+    out: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+    for chunk in rc.RrdReader(path).store().stream():
+        rb = chunk.to_record_batch()
+        for name in rb.schema.names:
+            if ":" not in name or name.startswith("rerun.") or name in chunk.timeline_names:
+                continue
+            col = rb.column(name)
+            out[chunk.entity_path][("static:" if chunk.is_static else "") + name] += len(col) - col.null_count
+    return out
+
+
+def rrd_timelines(path) -> set[str]:
+    return {t for chunk in rc.RrdReader(path).store().stream() for t in chunk.timeline_names}
+
+
+@pytest.fixture(scope="module")
+def session_path(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("view") / "session.mcap"
+    write_session(open_synthetic(frames=N_FRAMES, width=W, height=H), path)
+    return path
+
+
+# --- sessions -------------------------------------------------------------------------------
+def test_session_view_from_cli(session_path, tmp_path, gslog_cli):
+    rrd = tmp_path / "s.rrd"
+    r = gslog_cli("view", session_path, "--save", rrd, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert f"session, {N_FRAMES} frames" in r.stdout
+    rows = rrd_rows(rrd)
+    assert rows["/world/camera"]["Transform3D:translation"] == N_FRAMES  # the ground-truth pose of every frame
+    assert rows["/world/camera"]["static:Pinhole:image_from_camera"] == 1
+    assert rows["/world/camera/color"]["Image:buffer"] == N_FRAMES
+    assert rows["/world/camera/depth"]["DepthImage:buffer"] == N_FRAMES
+    assert rows["/world/camera/depth"]["DepthImage:meter"] == N_FRAMES
+    assert rows["/world/trajectory/ground_truth"]["static:LineStrips3D:strips"] == 1
+    assert {"frame", "sensor_time"} <= rrd_timelines(rrd)
+    assert "log_time" not in rrd_timelines(rrd)  # no wall-clock timeline
+
+
+def test_session_view_poses_and_pixels_are_the_sessions(session_path, tmp_path):
+    """The logged transforms are the ground truth and the images are the session's pixels."""
+    rrd = tmp_path / "s.rrd"
+    V.view(session_path, V.Output(save=rrd), progress=False)
+    with open_session(session_path) as s:
+        frames = list(s.frames())
+    trans, images = [], []
+    for chunk in rc.RrdReader(rrd).store().stream():
+        rb = chunk.to_record_batch()
+        if chunk.entity_path == "/world/camera" and "Transform3D:translation" in rb.schema.names:
+            trans += rb.column("Transform3D:translation").to_pylist()
+        if chunk.entity_path == "/world/camera/color":
+            images += rb.column("Image:buffer").to_pylist()
+    np.testing.assert_allclose(np.array(trans).reshape(-1, 3), [f.gt_pose[:3, 3] for f in frames], atol=1e-6)
+    assert bytes(np.array(images[-1], np.uint8)) == frames[-1].color.tobytes()
+
+
+def test_world_up_follows_the_cameras():
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # camera y (down) along world -z: world z is up
+    assert V.world_coordinates(T[None]) == rr.ViewCoordinates.RIGHT_HAND_Z_UP
+    assert V.world_coordinates(np.eye(4)[None]) == rr.ViewCoordinates.RIGHT_HAND_Y_DOWN
+
+
+def test_view_bad_input(tmp_path, gslog_cli):
+    missing = gslog_cli("view", tmp_path / "nope.mcap", "--save", tmp_path / "x.rrd")
+    assert missing.returncode == 2 and "nope.mcap: no such file" in missing.stderr
+    text = tmp_path / "notes.mcap"
+    text.write_text("not an mcap\n")
+    bad = gslog_cli("view", text, "--save", tmp_path / "x.rrd")
+    assert bad.returncode == 2 and "notes.mcap" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_hosts_a_web_viewer_until_ctrl_c(session_path):
+    grpc_port, web_port = _free_port(), _free_port()
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    p = subprocess.Popen([sys.executable, "-m", "cli", "view", str(session_path), "--serve", "--no-progress",
+                          "--grpc-port", str(grpc_port), "--web-port", str(web_port)],
+                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stdout.readline()
+        assert f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy" in line
+        with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as r:
+            assert r.status == 200 and b"Rerun" in r.read()
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 0, err
+    assert f"session, {N_FRAMES} frames" in out
+
+
+# --- runs (events built here from the session's ground truth) -------------------------------
+def _splats_from_frame(f, k, first_id: int, keyframe_id: int, stride: int = 6) -> SplatArrays:
+    """Camera-facing splats on the frame's depth, one per ``stride`` pixels, coloured by the image."""
+    v, u = np.mgrid[stride // 2:k.height:stride, stride // 2:k.width:stride]
+    z = f.depth[v, u]
+    cam = np.stack([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z], -1).reshape(-1, 3)
+    T = f.gt_pose
+    n = len(cam)
+    q_xyzw = matrix_to_quat_xyzw(np.repeat(T[None, :3, :3], n, 0))
+    return SplatArrays(
+        ids=np.arange(first_id, first_id + n), means=cam @ T[:3, :3].T + T[:3, 3], quats=q_xyzw[:, [3, 0, 1, 2]],
+        scales=np.repeat((z.reshape(-1) * stride / k.fx * 0.4)[:, None], 2, 1),
+        colors=f.color[v, u].reshape(-1, 3) / 255.0, opacities=np.full(n, 0.99), active=np.ones(n, bool),
+        t_c=np.full(n, keyframe_id), d_c=z.reshape(-1), t_l=np.full(n, keyframe_id))
+
+
+def _run_events(frames, k) -> list:
+    """A plausible run: every frame tracked, keyframes at KEYFRAME_AT with a map sync each (plus one
+    unsynced debug delta), the first keyframe's splats deactivated later, a rejected and an accepted
+    loop candidate, one loop edge and a pose-graph correction."""
+    empty, none = SplatArrays.empty(), np.zeros(0, np.int64)
+    events, next_id, seq, kf_ids = [], 0, 0, {}
+    for f in frames:
+        t, i = f.stamp_ns, f.index
+        T = f.gt_pose.copy()
+        T[:3, 3] += [0.002 * i, 0.0, 0.0]
+        events.append(PoseEstimate(t, i, T, iterations=10 + i, loss=0.1 / (i + 1), converged=True,
+                                   exposure=np.zeros(2)))
+        events.append(Timing(t, i, "tracking", 20.0 + i))
+        is_kf = i in KEYFRAME_AT
+        kf = len(kf_ids) if is_kf else -1
+        events.append(KeyframeDecision(t, i, is_kf, kf, float("nan") if i == 0 else 0.5, 0.01 * i,
+                                       ("first" if i == 0 else "covisibility") if is_kf else ""))
+        if not is_kf:
+            continue
+        kf_ids[kf] = i
+        added = _splats_from_frame(f, k, next_id, kf)
+        if kf == 1:  # a debug per-iteration delta first: applied to the map, not a sync
+            events.append(MapDelta(t, i, kf, seq, False, "iteration", added.take(slice(0, 3)), none, empty, none,
+                                   none, next_id + 3, next_id + 3, 5, 0.2))
+            seq += 1
+            added = added.take(slice(3, None))
+        deact = np.arange(0, 5) if kf == 2 else none
+        events.append(MapDelta(t, i, kf, seq, True, "init" if kf == 0 else "keyframe", added, none, empty, none,
+                               deact, 0, 0, 30, 0.05))
+        next_id = int(added.ids.max()) + 1
+        seq += 1
+        events.append(Timing(t, i, "mapping", 150.0))
+    t_last, last = frames[-1].stamp_ns, frames[-1].index
+    rel = np.eye(4)
+    events.append(LoopCandidate(t_last, last, 2, 1, "revisit", float("nan"), -1, 0.1, float("nan"), False,
+                                "overlap 0.10 below 0.30", np.full((4, 4), np.nan)))
+    events.append(LoopCandidate(t_last, last, 2, 0, "retrieval", 0.8, 120, 0.7, 0.01, True, "verified", rel))
+    events.append(LoopEdge(t_last, 2, 0, rel, np.eye(6)))
+    before = np.stack([frames[kf_ids[j]].gt_pose for j in range(3)])
+    after = before.copy()
+    after[:, :3, 3] += 0.01
+    events.append(PoseGraphResult(t_last, 1.5, 0.1, 4, np.arange(3), before, after))
+    events.append(DroppedFrame(t_last, last))
+    return events
+
+
+@pytest.fixture(scope="module")
+def run_rrd(session_path, tmp_path_factory):
+    with open_session(session_path) as s:
+        frames, k = list(s.frames()), s.calibration.intrinsics
+        gt = Trajectory(*s.ground_truth())
+    events = _run_events(frames, k)
+    rrd = tmp_path_factory.mktemp("run") / "run.rrd"
+    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "run")
+    counts = V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
+    rec.flush()
+    rec.disconnect()
+    return rrd, counts, frames, events
+
+
+def test_run_view_entities_and_rows(run_rrd):
+    rrd, counts, frames, events = run_rrd
+    rows = rrd_rows(rrd)
+    n, n_kf = N_FRAMES, len(KEYFRAME_AT)
+    assert counts == {"kind": "run", "frames": n, "poses": n, "keyframes": n_kf, "map_syncs": n_kf, "renders": n_kf,
+                      "loop_candidates": 2, "loop_edges": 1, "pose_graph": 1, "dropped": 1, "images": n}
+    assert rows["/world/camera"]["Transform3D:translation"] == n  # a pose per frame
+    assert rows["/world/trajectory/estimated"]["LineStrips3D:strips"] == n
+    assert rows["/world/ground_truth/camera"]["Transform3D:translation"] == n
+    assert rows["/world/trajectory/ground_truth"]["static:LineStrips3D:strips"] == 1
+    assert rows["/world/camera/color"]["Image:buffer"] == n and rows["/world/camera/depth"]["DepthImage:buffer"] == n
+    # the map at every keyframe sync (not at the unsynced debug delta), active and inactive apart
+    assert rows["/world/map/active"]["GaussianSplats3D:centers"] == n_kf
+    assert rows["/world/map/inactive"]["GaussianSplats3D:centers"] == n_kf
+    assert rows["/keyframe/render/color"]["Image:buffer"] == n_kf
+    assert rows["/keyframe/render/depth"]["DepthImage:buffer"] == n_kf
+    # keyframes re-drawn at each keyframe, the loop edge and the pose-graph correction
+    assert rows["/world/keyframes"]["Points3D:positions"] == n_kf + 2
+    assert rows["/world/loops"]["LineStrips3D:strips"] == 2
+    # text: a decision per frame, two loop verdicts, the edge, the pose graph, the dropped frame
+    assert rows["/log/decisions"]["TextLog:text"] == n + 2 + 1 + 1 + 1
+    assert rows["/plots/tracking/loss"]["Scalars:scalars"] == n
+    assert rows["/plots/tracking/iterations"]["Scalars:scalars"] == n
+    assert rows["/plots/timing/fps"]["Scalars:scalars"] == n
+    assert rows["/plots/timing/mapping_ms"]["Scalars:scalars"] == n_kf
+    assert rows["/plots/map/active"]["Scalars:scalars"] == n_kf
+    assert rows["/plots/mapping/iterations"]["Scalars:scalars"] == n_kf + 1
+    assert n - 3 <= rows["/plots/ate/rmse"]["Scalars:scalars"] <= n  # once three poses can be aligned
+    assert {"frame", "sensor_time"} <= rrd_timelines(rrd)
+
+
+def _column(rrd, entity, component) -> list:
+    out = []
+    for chunk in rc.RrdReader(rrd).store().stream():
+        rb = chunk.to_record_batch()
+        if chunk.entity_path == entity and component in rb.schema.names:
+            frames = rb.column("frame").to_pylist() if "frame" in rb.schema.names else [None] * len(rb)
+            out += [(fr, v) for fr, v in zip(frames, rb.column(component).to_pylist()) if v is not None]
+    return sorted(out, key=lambda x: -1 if x[0] is None else x[0])
+
+
+def test_run_view_map_is_rebuilt_from_deltas(run_rrd):
+    rrd, _, _, events = run_rrd
+    deltas = [e for e in events if isinstance(e, MapDelta)]
+    totals = np.cumsum([len(e.added) for e in deltas])[[e.synced for e in deltas]]
+    active = [len(v) for _, v in _column(rrd, "/world/map/active", "GaussianSplats3D:centers")]
+    inactive = [len(v) for _, v in _column(rrd, "/world/map/inactive", "GaussianSplats3D:centers")]
+    assert len(totals) == 3 and not all(e.synced for e in deltas)
+    assert [a + b for a, b in zip(active, inactive)] == totals.tolist()
+    assert inactive == [0, 0, 5]
+    frames = [fr for fr, _ in _column(rrd, "/world/map/active", "GaussianSplats3D:centers")]
+    assert frames == list(KEYFRAME_AT)
+
+
+def test_run_view_render_matches_the_keyframe_input(run_rrd):
+    """The map rendered at the first keyframe's pose reproduces that frame at its splats' centres."""
+    rrd, _, frames, _ = run_rrd
+    _, depth0 = _column(rrd, "/keyframe/render/depth", "DepthImage:buffer")[0]
+    _, color0 = _column(rrd, "/keyframe/render/color", "Image:buffer")[0]
+    depth = np.frombuffer(bytes(np.array(depth0, np.uint8)), np.float32).reshape(H, W)
+    color = np.array(color0, np.uint8).reshape(H, W, 3)
+    f0 = frames[KEYFRAME_AT[0]]
+    assert (depth > 0).mean() > 0.5
+    v, u = np.mgrid[3:H:6, 3:W:6]  # where _splats_from_frame put the splat centres
+    assert np.median(np.abs(depth[v, u] - f0.depth[v, u]) / f0.depth[v, u]) < 0.01
+    assert np.median(np.abs(color[v, u].astype(int) - f0.color[v, u].astype(int))) < 10
+
+
+def test_splats_archetype_is_flat_and_tells_inactive_apart():
+    s = SplatArrays(ids=[0, 1], means=np.zeros((2, 3)), quats=[[1, 0, 0, 0], [0.5, 0.5, 0.5, 0.5]],
+                    scales=[[0.1, 0.2], [0.3, 0.05]], colors=[[1, 0, 0], [0, 1, 0]], opacities=[0.8, 0.4],
+                    active=[True, False], t_c=[0, 0], d_c=[1, 1], t_l=[0, 0])
+    a = V.splats_archetype(s, inactive=False)
+    scales = np.array(a.scales.as_arrow_array().to_pylist())
+    np.testing.assert_allclose(scales[:, :2], [[0.1, 0.2], [0.3, 0.05]], rtol=1e-6)
+    assert np.all(scales[:, 2] < 0.05 * scales[:, :2].min(axis=1))
+    np.testing.assert_allclose(a.quaternions.as_arrow_array().to_pylist()[1], [0.5, 0.5, 0.5, 0.5])
+    rgba_active = a.colors.as_arrow_array().to_pylist()
+    rgba_inactive = V.splats_archetype(s, inactive=True).colors.as_arrow_array().to_pylist()
+    assert rgba_active[0] == 0xFF0000CC  # red, alpha 0.8
+    assert (rgba_inactive[0] & 0xFF) < (rgba_active[0] & 0xFF)  # fainter
+    assert rgba_inactive[0] != rgba_active[0]
