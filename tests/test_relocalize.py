@@ -157,3 +157,9 @@ def test_overlap_test_catches_depth_errors_and_ncc_catches_sliding_along_a_wall(
     o, o_frame, ncc = overlap_scores(depth, color, intr, depth, color, intr, slide)
     assert o == 1.0 and o_frame < 1.0
     assert ncc < RelocalizationParams().min_photometric_ncc
+
+
+def test_intrinsics_of_another_size_are_an_error(kinect):
+    colors, depths, _ = kinect
+    with pytest.raises(ValueError, match="intrinsics are for 320x240"):
+        relocalize(colors[0], depths[0], KINECT.scaled(0.5), colors[1], depths[1], KINECT)

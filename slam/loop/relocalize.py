@@ -11,10 +11,11 @@ Pipeline (gslog's replacement for the paper's MASt3R step, PAPER.md "Loop detect
    with our own seeded sampler (no global RNG state, no thread dependence). A correspondence is an
    inlier when it reprojects within ``reprojection_px`` in *both* images and its depth agrees
    within ``depth_tolerance``·z: reprojection is what the sensor measures precisely, depth only
-   roughly (Kinect-class noise grows with z²).
+   roughly (Kinect-class noise grows with z²). Reprojection errors are in units of the keypoint's
+   pyramid scale (an ORB keypoint found at octave o is localised to about 1.2^o pixels).
 4. Gauss–Newton refinement of the symmetric reprojection error (Huber) over the inliers, inliers
-   re-selected with the refined pose, twice. Its Gauss–Newton covariance gives the pose
-   uncertainty, used as a check and usable as the loop edge's information.
+   re-selected with the refined pose, until they settle (``refine_rounds``). Its Gauss–Newton
+   covariance gives the pose uncertainty, used as a check and usable as the loop edge's information.
 5. Verification, in this order; the first failing check is the reason of a rejection:
    matches, inliers, inlier ratio, image coverage of the inliers (a pose from one small patch is
    ill-conditioned), inlier RMS reprojection error, pose uncertainty, the paper's overlap ratio
@@ -52,6 +53,7 @@ class RelocalizationParams:
     reprojection_px: float = 3.0  # inlier threshold, in both images
     depth_tolerance: float = 0.05  # inlier threshold on depth disagreement, share of depth
     seed: int = 0
+    refine_rounds: int = 3  # refine on the inliers, re-select them, until they no longer change
     min_matches: int = 30
     min_inliers: int = 30
     min_inlier_ratio: float = 0.3  # inliers / lifted matches
@@ -69,7 +71,8 @@ class RelocalizationParams:
 class RelocalizationResult:
     """Verdict and every score that decided it.
 
-    ``T_candidate_current`` is None when no pose could be estimated. ``reason`` is "" when accepted.
+    ``T_candidate_current`` is None when no pose could be estimated (else the last estimate, also
+    when rejected). ``reason`` is "" when accepted.
     ``overlap`` is the paper's O_lc: of the candidate's valid-depth pixels that land inside the
     current image on valid depth, the share whose depth agrees within τ_d. ``overlap_of_frame``
     divides the same count by all valid-depth pixels of the candidate (how much of it is shared).
@@ -90,6 +93,7 @@ class RelocalizationResult:
     overlap: float = float("nan")
     overlap_of_frame: float = float("nan")
     photometric_ncc: float = float("nan")
+    covariance: np.ndarray | None = None  # 6x6 of the pose, twist (rho, phi) order, from Gauss-Newton
 
     def scores(self) -> dict[str, float]:
         """The numeric scores, for recording."""
@@ -124,8 +128,8 @@ def relocalize(
 
     Precomputed ORB features (e.g. those the retrieval stored for the keyframe) may be passed in.
     """
-    _check_frame("current", current_color, current_depth)
-    _check_frame("candidate", candidate_color, candidate_depth)
+    _check_frame("current", current_color, current_depth, current_intrinsics)
+    _check_frame("candidate", candidate_color, candidate_depth, candidate_intrinsics)
     fc = current_features if current_features is not None else extract_orb(current_color, params.orb)
     fk = candidate_features if candidate_features is not None else extract_orb(candidate_color, params.orb)
     res = RelocalizationResult(False, "", None)
@@ -156,20 +160,25 @@ def relocalize(
     if T is None:
         res.reason = "RANSAC found no hypothesis"
         return res
-    for _ in range(2):
-        inl = _inliers(geo, T[None], params)[0]
-        if inl.sum() < 6:
-            break
-        T, cov, rms = _refine(geo, inl, T, params.reprojection_px)
     inl = _inliers(geo, T[None], params)[0]
+    for _ in range(params.refine_rounds):
+        if inl.sum() < params.min_inliers:
+            break
+        T, _, _ = _refine(geo, inl, T, params.reprojection_px)
+        updated = _inliers(geo, T[None], params)[0]
+        converged = np.array_equal(updated, inl)
+        inl = updated
+        if converged:
+            break
     res.T_candidate_current = T
     res.n_inliers = int(inl.sum())
     res.inlier_ratio = res.n_inliers / res.n_lifted
     if res.n_inliers < params.min_inliers:
         res.reason = f"too few inliers: {res.n_inliers} < {params.min_inliers}"
         return res
-    T, cov, rms = _refine(geo, inl, T, params.reprojection_px)
+    T, cov, rms = _refine(geo, inl, T, params.reprojection_px)  # statistics of exactly these inliers
     res.T_candidate_current = T
+    res.covariance = cov
     res.rms_reprojection_px = rms
     pred = X_c[inl] @ T[:3, :3].T + T[:3, 3]
     res.median_depth_residual = float(np.median(np.abs(pred[:, 2] - X_k[inl, 2])))
@@ -237,9 +246,12 @@ class _Correspondences:
     Kk: np.ndarray
 
 
-def _check_frame(name: str, color: np.ndarray, depth: np.ndarray) -> None:
+def _check_frame(name: str, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> None:
     if depth.ndim != 2 or color.shape[:2] != depth.shape:
         raise ValueError(f"{name} frame: color {color.shape} and depth {depth.shape} differ in size")
+    if (intrinsics.height, intrinsics.width) != depth.shape:
+        raise ValueError(f"{name} frame: intrinsics are for {intrinsics.width}x{intrinsics.height}, "
+                         f"the images are {depth.shape[1]}x{depth.shape[0]}")
 
 
 def _lift_depth(depth: np.ndarray, uv: np.ndarray, p: RelocalizationParams) -> np.ndarray:
