@@ -46,11 +46,16 @@ SESSION_METADATA = "gslog.session"
 SOURCE_METADATA = "gslog.source"
 SUMMARY_METADATA = "gslog.session_summary"
 SESSION_KEYS = (
-    "format_version", "source_format", "sequence", "converter_version", "depth_units",
+    "format_version", "source_format", "sequence", "converter_version", "depth_units", "depth_unit_m",
     "depth_encoding", "input_hash", "expected_frames",
 )
 SUMMARY_KEYS = ("frame_count", "ground_truth_poses", "color_encoding", "interrupted")
 MM = 0.001
+
+
+def is_millimetres(depth_scale: float) -> bool:
+    """A 1 mm depth unit, also when it went through float32 (RealSense reports 0.001f)."""
+    return abs(depth_scale / MM - 1.0) < 1e-6
 
 
 def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
@@ -95,7 +100,7 @@ class _FrameWriter:
 
     def __init__(self, w: McapWriter, info: SourceInfo, color_format: str | None, jpeg_quality: int):
         self.w, self.info, self.color_format, self.jpeg_quality = w, info, color_format, jpeg_quality
-        self.depth_mm = info.depth_scale == MM
+        self.depth_mm = is_millimetres(info.depth_scale)
         self.n = self.n_gt = 0
         self.color_enc = self.last_t = None
         self.meta = {
@@ -105,6 +110,7 @@ class _FrameWriter:
             "converter_version": _converter_version(info),
             "depth_units": "millimetres" if self.depth_mm else "metres",
             "depth_encoding": "16UC1" if self.depth_mm else "32FC1",
+            "depth_unit_m": repr(float(info.depth_scale)),
             "input_hash": info.input_hash,
         }
         if info.frame_count is not None:
@@ -203,10 +209,10 @@ def _decode_compressed(msg, where) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def _depth_metres(msg) -> np.ndarray:
+def _depth_metres(msg, unit: float) -> np.ndarray:
     a = M.image_array(msg)
     if msg.encoding in ("16UC1", "mono16"):
-        return depth_to_metres(a, MM)
+        return depth_to_metres(a, unit)
     return depth_to_metres(a.astype(np.float32), 1.0)
 
 
@@ -233,6 +239,9 @@ class SessionReader:
         # A truncated file may hold colour whose depth was cut off: count complete frames only.
         self.frame_count = min(counts[self.color_topic], counts[M.DEPTH_TOPIC])
         self.has_ground_truth = counts.get(M.GROUND_TRUTH_TOPIC, 0) > 0
+        # 16UC1 raw units -> metres with the source's exact unit (ROS convention: 1 mm)
+        unit = float(self.metadata.get("depth_unit_m", MM))
+        self.depth_unit = unit if is_millimetres(unit) else MM
         info = next(self._mcap.messages([M.COLOR_INFO_TOPIC]), None)
         if info is None:
             raise InputError(self.path, f"not a session: no {M.COLOR_INFO_TOPIC} messages")
@@ -272,7 +281,7 @@ class SessionReader:
         where = f"{self.path} frame {index}"
         color = _decode_compressed(cmsg, where) if self.color_topic == M.COLOR_COMPRESSED_TOPIC else M.image_array(cmsg)
         gt = parts.get(M.GROUND_TRUTH_TOPIC)
-        return SessionFrame(index, t, color, _depth_metres(dmsg), None if gt is None else M.pose_matrix(gt.pose))
+        return SessionFrame(index, t, color, _depth_metres(dmsg, self.depth_unit), None if gt is None else M.pose_matrix(gt.pose))
 
     def close(self) -> None:
         self._mcap.close()

@@ -35,11 +35,11 @@ def session(tmp_path_factory):
 class MillimetreSource:
     """A source with uint16 depth in 1 mm units (RealSense / ScanNet style) and partial ground truth."""
 
-    def __init__(self, n=4):
+    def __init__(self, n=4, unit=0.001):
         self.n = n
         self.info = SourceInfo("test_mm", "mm", Calibration(Intrinsics(30, 31, 9.5, 7.5, 20, 16),
                                                               "plumb_bob", (0.1, -0.2, 0.001, 0.002, 0.05)),
-                               0.001, "sha256:0", n)
+                               unit, "sha256:0", n)
 
     def frames(self):
         rng = np.random.default_rng(7)
@@ -72,6 +72,16 @@ def test_reader_api_and_millimetre_depth(tmp_path):
         np.testing.assert_array_equal(f.color, sf.color)
         assert (f.gt_pose is None) == (sf.gt_pose is None)
     assert [f.index for f in frames] == [0, 1, 2, 3]
+
+
+def test_float32_millimetre_unit_is_kept_exactly(tmp_path):
+    unit = float(np.float32(0.001))  # what librealsense reports
+    out = tmp_path / "rs.mcap"
+    write_session(MillimetreSource(2, unit), out)
+    with open_session(out) as s:
+        assert s.metadata["depth_encoding"] == "16UC1" and float(s.metadata["depth_unit_m"]) == unit
+        for f, sf in zip(s.frames(), MillimetreSource(2, unit).frames()):
+            np.testing.assert_array_equal(f.depth, (sf.depth.astype(np.float64) * unit).astype(np.float32))
 
 
 def test_not_a_session(tmp_path):
