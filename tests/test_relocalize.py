@@ -163,3 +163,23 @@ def test_intrinsics_of_another_size_are_an_error(kinect):
     colors, depths, _ = kinect
     with pytest.raises(ValueError, match="intrinsics are for 320x240"):
         relocalize(colors[0], depths[0], KINECT.scaled(0.5), colors[1], depths[1], KINECT)
+
+
+def test_without_verification_wrong_poses_would_be_accepted(kinect):
+    """The checks are what keeps the far pairs out: with them off, RANSAC poses 8-12 cm off pass."""
+    inf = float("inf")
+    lax = RelocalizationParams(min_matches=10, min_inliers=10, min_inlier_ratio=0.0, min_coverage=0.0,
+                               max_rms_px=inf, max_sigma_translation=inf, max_sigma_rotation_deg=inf,
+                               overlap_ratio=0.0, min_photometric_ncc=-1.0)
+    colors, depths, poses = kinect
+    wrong = []
+    for candidate, current in ((0, 2), (0, 3), (2, 0)):
+        strict = relocalize(colors[current], depths[current], KINECT, colors[candidate], depths[candidate], KINECT)
+        loose = relocalize(colors[current], depths[current], KINECT, colors[candidate], depths[candidate], KINECT,
+                           lax)
+        assert not strict.accepted
+        t, _ = _error(loose.T_candidate_current, np.linalg.inv(poses[candidate]) @ poses[current])
+        if loose.accepted and t > 0.05:
+            wrong.append((candidate + 1, current + 1, round(t, 3)))
+    print("accepted wrongly without verification:", wrong)
+    assert wrong

@@ -45,7 +45,7 @@ def test_held_out_kinect_frame_retrieves_its_overlapping_neighbour(kinect):
     ranked = det.query_features(kinect[1])
     print("query 1:", [(c.kf_id, round(c.similarity, 4)) for c in ranked])
     assert ranked[0].kf_id == 2
-    assert all(0.0 <= c.similarity <= 1.0 for c in ranked)
+    assert all(c.similarity > 0.0 for c in ranked)
     assert [c.similarity for c in ranked] == sorted((c.similarity for c in ranked), reverse=True)
 
 

@@ -16,7 +16,8 @@ sibling of the ASMK the paper uses), with a DBoW2-style vocabulary (Gálvez-Lóp
   and scores therefore depend only on the sequence of keyframes added: same input, same scores.
 - Two images are compared word by word: every pair of descriptors (a, b) that fall in the same
   word w contributes idf_w · σ(h(a, b)), σ(h) = (1 − h/h_t)^α for Hamming distance h < h_t, else 0.
-  The kernel is normalised by both images' self-similarity, so s ∈ [0, 1]. The Hamming test inside
+  The kernel is normalised by both images' self-similarity (s = 1 for identical images, 0 when
+  nothing is shared; similar-looking images of one room land near 0.01-0.1). The Hamming test inside
   each word is what makes it selective: a plain word histogram (tried first) scores unrelated
   images of one room almost as high as overlapping ones, because coarse words collide at random.
 - idf_w = ln(1 + N / n_w) over the N keyframes at training time (a word in every keyframe keeps a
@@ -93,6 +94,7 @@ class OrbBowDetector:
         return self._features[kf_id]
 
     def add_keyframe(self, kf_id: int, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics) -> None:
+        """Index a keyframe by its colour image (depth and intrinsics are not used by ORB words)."""
         self.add_features(kf_id, extract_orb(color, self.params.orb))
 
     def add_features(self, kf_id: int, feats: FrameFeatures) -> None:
@@ -110,6 +112,7 @@ class OrbBowDetector:
     def query(
         self, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, top_k: int | None = None
     ) -> list[LoopCandidate]:
+        """Rank the keyframes for this colour image (depth and intrinsics are not used)."""
         return self.query_features(extract_orb(color, self.params.orb), top_k)
 
     def query_features(self, feats: FrameFeatures, top_k: int | None = None) -> list[LoopCandidate]:
