@@ -49,13 +49,13 @@ class SourceOptions:
 
 
 def _converter(name: str, what: str):
-    """Import converters.<name>; missing RealSense libraries become a one-line InputError."""
-    try:
-        return importlib.import_module(f"converters.{name}")
-    except (ImportError, OSError) as e:
-        if name == "realsense":
+    """Import converters.<name>; for RealSense, a missing pyrealsense2 / libusb-1.0 is a one-line InputError."""
+    if name == "realsense":
+        try:
+            importlib.import_module("pyrealsense2")
+        except (ImportError, OSError) as e:  # OSError: the wheel is there, libusb-1.0.so.0 is not
             raise InputError(what, f"RealSense input {LIBUSB_HINT} ({e})") from None
-        raise
+    return importlib.import_module(f"converters.{name}")
 
 
 def detect_folder_format(folder: Path) -> str:

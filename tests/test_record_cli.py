@@ -131,7 +131,7 @@ def test_tum_folder_records_with_detected_camera(tmp_path, gslog_cli):
 
 
 def test_missing_realsense_library_is_one_clear_message(monkeypatch, tmp_path):
-    monkeypatch.setitem(sys.modules, "converters.realsense", None)  # import fails as without libusb
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails as it does without libusb
     with pytest.raises(InputError, match="libusb-1.0"):
         open_source("realsense")
     bag = tmp_path / "x.bag"
