@@ -153,7 +153,9 @@ def _diff_options(f):
               help="YAML file of tolerances (names as the flags, e.g. max_ate: 0.01); flags override it.")
 @_diff_options
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file, as_json, **limits):
+@click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
+              help="Also write a Rerun recording (.rrd) overlaying A and B.")
+def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file, as_json, rerun_path, **limits):
     """Compare B with A (runs, sessions' ground truth, or TUM trajectory files).
 
     Exit 0 within tolerance, 1 beyond it, 2 on bad input. With no tolerance given, B must
@@ -166,6 +168,10 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
     result = diff_files(a, b, tol, Settings(align=align, assoc=assoc, max_diff=max_diff, rpe_delta=rpe_delta),
                         ground_truth=ground_truth)
     click.echo(to_json(result) if as_json else format_report(result))
+    if rerun_path:
+        from gslog.view_diff import write_overlay
+
+        write_overlay(result, rerun_path)
     if not result.within_tolerance:
         sys.exit(1)  # click returns (does not raise) Exit codes under standalone_mode=False
 
