@@ -50,7 +50,7 @@ class PoseGraphParams:
 
 
 @dataclass(frozen=True)
-class LoopEdge:
+class LoopConstraint:
     """A loop constraint: ``T_ij`` is keyframe j's pose in keyframe i's camera frame."""
 
     i: int
@@ -79,7 +79,7 @@ class LoopVerdict:
 
 
 @dataclass
-class PoseGraphResult:
+class PoseGraphSolution:
     """Outcome of one optimisation: corrected poses, errors, iterations and every loop's verdict."""
 
     poses: dict[int, np.ndarray]  # kf id -> optimised T_wc
@@ -96,7 +96,7 @@ class PoseGraph:
         self.params = params
         self._poses: dict[int, np.ndarray] = {}
         self._odometry: list[tuple[int, int, np.ndarray]] = []
-        self._loops: list[LoopEdge] = []
+        self._loops: list[LoopConstraint] = []
         self._rejected: dict[int, LoopVerdict] = {}  # loop index -> verdict
 
     def add_keyframe(self, kf_id: int, T_wc: np.ndarray) -> None:
@@ -112,11 +112,15 @@ class PoseGraph:
             raise ValueError(f"pose graph: odometry edge {i}->{j} must go forward in keyframe order")
         self._odometry.append((i, j, _as_pose(T_ij, f"odometry {i}->{j}")))
 
-    def add_loop(self, edge: LoopEdge) -> None:
+    def add_loop(self, edge: LoopConstraint) -> None:
         """A loop edge; it is judged at the next ``optimize``."""
         self._require(edge.i, edge.j)
         _as_pose(edge.T_ij, f"loop {edge.i}->{edge.j}")
         self._loops.append(edge)
+
+    def information(self, edge: LoopConstraint) -> np.ndarray:
+        """The 6x6 information matrix a loop edge enters the graph with (GTSAM order: rotation, translation)."""
+        return np.diag(1.0 / self._loop_sigmas(edge) ** 2)
 
     def pose(self, kf_id: int) -> np.ndarray:
         return self._poses[kf_id].copy()
@@ -124,7 +128,7 @@ class PoseGraph:
     def poses(self) -> dict[int, np.ndarray]:
         return {k: v.copy() for k, v in self._poses.items()}
 
-    def optimize(self) -> PoseGraphResult:
+    def optimize(self) -> PoseGraphSolution:
         """Judge the loops, optimise with the kept ones, and adopt the optimised poses."""
         p = self.params
         initial = self.poses()
@@ -153,7 +157,7 @@ class PoseGraph:
         verdicts = []
         for idx in range(len(self._loops)):
             verdicts.append(self._rejected[idx] if idx in self._rejected else judged[idx][1])
-        return PoseGraphResult(
+        return PoseGraphSolution(
             poses=self.poses(),
             error_before=float(graph.error(values)),
             error_after=float(graph.error(result)),
@@ -172,7 +176,7 @@ class PoseGraph:
         p = self.params
         return _diagonal(p.odometry_sigma_rotation_deg, p.odometry_sigma_translation)
 
-    def _loop_sigmas(self, edge: LoopEdge) -> np.ndarray:
+    def _loop_sigmas(self, edge: LoopConstraint) -> np.ndarray:
         p = self.params
         rot = p.loop_sigma_rotation_deg if edge.sigma_rotation_deg is None else edge.sigma_rotation_deg
         tr = p.loop_sigma_translation if edge.sigma_translation is None else edge.sigma_translation
@@ -200,7 +204,7 @@ class PoseGraph:
         ids = sorted(k for k in poses if lo <= k <= hi)
         return float(sum(np.linalg.norm(poses[b][:3, 3] - poses[a][:3, 3]) for a, b in zip(ids, ids[1:])))
 
-    def _residual(self, edge: LoopEdge, poses: dict[int, np.ndarray]) -> tuple[float, float, float]:
+    def _residual(self, edge: LoopConstraint, poses: dict[int, np.ndarray]) -> tuple[float, float, float]:
         """Translation (m), rotation (deg) and χ² of a loop edge under ``poses``."""
         predicted = np.linalg.inv(poses[edge.i]) @ poses[edge.j]
         xi = gtsam.Pose3.Logmap(gtsam.Pose3(edge.T_ij).between(gtsam.Pose3(predicted)))
@@ -208,7 +212,7 @@ class PoseGraph:
         E = np.linalg.inv(edge.T_ij) @ predicted
         return float(np.linalg.norm(E[:3, 3])), _angle_deg(E[:3, :3]), chi2
 
-    def _plausibility(self, edge: LoopEdge, poses: dict[int, np.ndarray]) -> LoopVerdict | None:
+    def _plausibility(self, edge: LoopConstraint, poses: dict[int, np.ndarray]) -> LoopVerdict | None:
         p = self.params
         t, r, chi2 = self._residual(edge, poses)
         path = self._path_length(edge.i, edge.j, poses)
@@ -220,7 +224,7 @@ class PoseGraph:
                f"drifts over {path:.2f} m ({max_t:.3f} m / {max_r:.2f} deg)")
         return LoopVerdict(edge.i, edge.j, False, 0.0, why, t, r, chi2)
 
-    def _consistency(self, edge: LoopEdge, poses: dict[int, np.ndarray]) -> tuple[float, LoopVerdict]:
+    def _consistency(self, edge: LoopConstraint, poses: dict[int, np.ndarray]) -> tuple[float, LoopVerdict]:
         """(excess, verdict): excess > 1 means the loop is inconsistent with the optimised graph."""
         p = self.params
         t, r, chi2 = self._residual(edge, poses)

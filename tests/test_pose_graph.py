@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam.pose_graph import LoopEdge, PoseGraph, PoseGraphParams
+from slam.pose_graph import LoopConstraint, PoseGraph, PoseGraphParams
 
 
 def _rz(deg):
@@ -64,7 +64,7 @@ def _true_loops(truth):
     """The revisit: the last two keyframes see the first two again (measured exactly)."""
     n = len(truth) - 1
     rel = lambda i, j: np.linalg.inv(truth[i]) @ truth[j]  # noqa: E731
-    return [LoopEdge(0, n, rel(0, n)), LoopEdge(1, n, rel(1, n)), LoopEdge(0, n - 1, rel(0, n - 1))]
+    return [LoopConstraint(0, n, rel(0, n)), LoopConstraint(1, n, rel(1, n)), LoopConstraint(0, n - 1, rel(0, n - 1))]
 
 
 def test_square_loop_with_drift_is_corrected_to_the_truth():
@@ -83,12 +83,14 @@ def test_square_loop_with_drift_is_corrected_to_the_truth():
     assert np.allclose(r.poses[0], np.eye(4), atol=1e-6)  # the prior holds the first keyframe
     assert all(v.kept and v.weight == 1.0 and v.reason == "" for v in r.loops)
     assert g.pose(39) is not r.poses[39] and np.allclose(g.pose(39), r.poses[39])
+    info = g.information(_true_loops(truth)[0])
+    assert np.allclose(np.diag(info), [1 / np.radians(0.03) ** 2] * 3 + [1 / 0.01**2] * 3)
 
 
 def test_far_wrong_loop_is_rejected_as_implausible():
     truth, odometry, chained = _square()
     good = _graph(odometry, chained, _true_loops(truth)).optimize()
-    wrong = LoopEdge(0, 20, np.eye(4))  # "keyframe 20 is where keyframe 0 was": 5.7 m off
+    wrong = LoopConstraint(0, 20, np.eye(4))  # "keyframe 20 is where keyframe 0 was": 5.7 m off
     r = _graph(odometry, chained, _true_loops(truth) + [wrong]).optimize()
     verdict = r.loops[-1]
     assert not verdict.kept and verdict.weight == 0.0 and verdict.reason.startswith("implausible")
@@ -102,7 +104,7 @@ def test_plausible_but_inconsistent_loop_is_rejected_and_the_graph_is_not_wrecke
     good = _graph(odometry, chained, _true_loops(truth)).optimize()
     off = np.eye(4)
     off[:3, 3] = (0.4, 0.3, 0.0)
-    bad = LoopEdge(2, 39, np.linalg.inv(truth[2]) @ truth[39] @ off @ _rz(8))  # 0.5 m, 8 deg wrong
+    bad = LoopConstraint(2, 39, np.linalg.inv(truth[2]) @ truth[39] @ off @ _rz(8))  # 0.5 m, 8 deg wrong
     r = _graph(odometry, chained, _true_loops(truth) + [bad]).optimize()
     verdict = r.loops[-1]
     assert not verdict.kept and verdict.reason.startswith("inconsistent"), verdict
@@ -117,7 +119,7 @@ def test_plausible_but_inconsistent_loop_is_rejected_and_the_graph_is_not_wrecke
 
 def test_rejected_loop_stays_rejected_and_later_optimisations_keep_the_correction():
     truth, odometry, chained = _square()
-    g = _graph(odometry, chained, [LoopEdge(0, 20, np.eye(4))])
+    g = _graph(odometry, chained, [LoopConstraint(0, 20, np.eye(4))])
     first = g.optimize()
     assert not first.loops[0].kept
     for e in _true_loops(truth):
@@ -142,7 +144,7 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="already exists"):
         g.add_keyframe(0, np.eye(4))
     with pytest.raises(ValueError, match="no keyframe 5"):
-        g.add_loop(LoopEdge(0, 5, np.eye(4)))
+        g.add_loop(LoopConstraint(0, 5, np.eye(4)))
     with pytest.raises(ValueError, match="no rotation"):
         g.add_odometry(0, 1, np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="forward"):

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from slam.loop import LoopCandidate, LoopDetector, OrbBowDetector, RetrievalParams, extract_orb
+from slam.loop import RetrievalCandidate, LoopDetector, OrbBowDetector, RetrievalParams, extract_orb
 from slam.types import Intrinsics
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "slambook2_rgbd"
@@ -93,7 +93,7 @@ def test_scores_are_deterministic_across_runs_and_thread_counts():
     finally:
         cv2.setNumThreads(before)
     assert runs[0] == runs[1]
-    assert all(isinstance(c, LoopCandidate) for c in runs[0])
+    assert all(isinstance(c, RetrievalCandidate) for c in runs[0])
 
 
 def test_duplicate_keyframe_is_refused(kinect):

@@ -6,16 +6,16 @@
 """
 from slam.loop.features import FrameFeatures, OrbParams, extract_orb
 from slam.loop.relocalize import RelocalizationParams, RelocalizationResult, match_orb, overlap_scores, relocalize
-from slam.loop.retrieval import LoopCandidate, LoopDetector, OrbBowDetector, RetrievalParams
+from slam.loop.retrieval import LoopDetector, OrbBowDetector, RetrievalCandidate, RetrievalParams
 
 __all__ = [
     "FrameFeatures",
-    "LoopCandidate",
     "LoopDetector",
     "OrbBowDetector",
     "OrbParams",
     "RelocalizationParams",
     "RelocalizationResult",
+    "RetrievalCandidate",
     "RetrievalParams",
     "extract_orb",
     "match_orb",

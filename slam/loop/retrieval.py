@@ -38,7 +38,7 @@ from slam.types import Intrinsics
 
 
 @dataclass(frozen=True)
-class LoopCandidate:
+class RetrievalCandidate:
     """A keyframe proposed as a loop, with its appearance similarity to the query."""
 
     kf_id: int
@@ -53,7 +53,7 @@ class LoopDetector(Protocol):
 
     def query(
         self, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, top_k: int | None = None
-    ) -> list[LoopCandidate]:
+    ) -> list[RetrievalCandidate]:
         """Keyframes ranked by similarity to this frame, best first, without the most recent ones."""
 
 
@@ -111,17 +111,17 @@ class OrbBowDetector:
 
     def query(
         self, color: np.ndarray, depth: np.ndarray, intrinsics: Intrinsics, top_k: int | None = None
-    ) -> list[LoopCandidate]:
+    ) -> list[RetrievalCandidate]:
         """Rank the keyframes for this colour image (depth and intrinsics are not used)."""
         return self.query_features(extract_orb(color, self.params.orb), top_k)
 
-    def query_features(self, feats: FrameFeatures, top_k: int | None = None) -> list[LoopCandidate]:
+    def query_features(self, feats: FrameFeatures, top_k: int | None = None) -> list[RetrievalCandidate]:
         """``query`` from already extracted ORB features."""
         pool = self._ids[: max(len(self._ids) - self.params.exclude_recent, 0)]
         if not pool:
             return []
         q = self._vocab.encode(feats.descriptors)
-        out = [LoopCandidate(k, self._vocab.similarity(q, self._encoded[k])) for k in pool]
+        out = [RetrievalCandidate(k, self._vocab.similarity(q, self._encoded[k])) for k in pool]
         out = [c for c in out if c.similarity >= self.params.min_similarity]
         out.sort(key=lambda c: (-c.similarity, c.kf_id))
         return out if top_k is None else out[:top_k]
