@@ -99,7 +99,7 @@ def room_scene(n: int, seed: int = 0, dtype=torch.float32) -> Splats:
     N = torch.stack([f[3] for f in faces])[face]
     means = O + st[:, :1] * EA + st[:, 1:] * EB + 0.002 * torch.randn((n, 1), generator=g, dtype=torch.float64) * N
     spacing = math.sqrt(float(areas.sum()) / n)
-    scales = spacing * (0.5 + 0.5 * torch.rand((n, 2), generator=g, dtype=torch.float64))
+    scales = spacing * (0.3 + 0.3 * torch.rand((n, 2), generator=g, dtype=torch.float64))
     phase = torch.tensor([1.3, 2.1, 0.7], dtype=torch.float64)
     colors = 0.5 + 0.4 * torch.sin(3.0 * means @ torch.randn((3, 3), generator=g, dtype=torch.float64) + phase)
     opacities = 0.6 + 0.39 * torch.rand(n, generator=g, dtype=torch.float64)

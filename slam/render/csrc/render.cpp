@@ -9,6 +9,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -225,6 +226,13 @@ static void for_tiles(const std::vector<int32_t>& order, F&& f) {
   });
 }
 
+// Wall time of the phases of the last forward and backward call, for benchmarks/render.py.
+double g_phase_ms[5] = {0, 0, 0, 0, 0};  // projection, binning, raster forward, raster backward, splat backward
+using Clock = std::chrono::steady_clock;
+static inline double ms_since(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+
 struct alignas(64) TileState {
   float T[256], a0[256], a1[256], a2[256], a3[256], a4[256], a5[256], a6[256], a7[256], tfin[256];
   int32_t last[256];
@@ -245,6 +253,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
   const auto iopt = fopt.dtype(at::kInt);
 
   // 1. fused projection and culling, per splat
+  auto t0 = Clock::now();
   std::vector<float> rec_all(size_t(N) * REC);
   std::vector<int32_t> box_all(size_t(N) * 4);
   at::Tensor visible = at::empty({N}, fopt.dtype(at::kBool));
@@ -266,6 +275,8 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
     }
   });
 
+  g_phase_ms[0] = ms_since(t0);
+  t0 = Clock::now();
   // 2. compact the visible splats, give each its (splat, tile) entries, bin them in depth order
   std::vector<int32_t> vis_idx;
   for (int64_t k = 0; k < N; ++k) if (vis[k]) vis_idx.push_back(int32_t(k));
@@ -310,6 +321,8 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
     }
   }
 
+  g_phase_ms[1] = ms_since(t0);
+  t0 = Clock::now();
   // 3. raster, tile by tile
   at::Tensor color = at::empty({H, W, 3}, fopt), depth = at::empty({H, W}, fopt);
   at::Tensor normal = at::empty({H, W, 3}, fopt), opacity = at::empty({H, W}, fopt);
@@ -422,6 +435,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
       ctp[k] = float(sum);
     }
   });
+  g_phase_ms[2] = ms_since(t0);
   at::Tensor vis_t = at::from_blob(vis_idx.data(), {V}, iopt).clone();
   return {color, depth, normal, opacity, contribution, visible,
           rec, box, vis_t, entry_off, tile_off, tile_entries, entry_splat, t_final, last_out};
@@ -583,12 +597,15 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   const int32_t* eoff = entry_off.data_ptr<int32_t>();
   const int32_t* bp = box.data_ptr<int32_t>();
   const int32_t* vidx = vis_idx.data_ptr<int32_t>();
+  auto t0 = Clock::now();
   std::vector<float> part(static_cast<size_t>(E) * GREC);
   raster_backward(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
                   entry_splat.data_ptr<int32_t>(), t_final.data_ptr<float>(), last.data_ptr<int32_t>(),
                   opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color, g_depth, g_normal, g_opacity,
                   part.data());
 
+  g_phase_ms[3] = ms_since(t0);
+  t0 = Clock::now();
   at::Tensor g_means, g_quats, g_scales, g_colors, g_opac;
   float *gm = nullptr, *gq = nullptr, *gs = nullptr, *gc = nullptr, *go = nullptr;
   if (need_splats) {
@@ -686,10 +703,13 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
       gv[4 * i + 3] = float(tot[9 + i]);
     }
   }
+  g_phase_ms[4] = ms_since(t0);
   return {g_means, g_quats, g_scales, g_colors, g_opac, g_view};
 }
 
 std::string simd() { return kSimd; }
+
+std::vector<double> phase_ms() { return std::vector<double>(g_phase_ms, g_phase_ms + 5); }
 
 }  // namespace
 
@@ -697,4 +717,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
   m.def("simd", &simd, "the SIMD path compiled in");
+  m.def("phase_ms", &phase_ms, "ms of the last call's projection, binning, raster forward, raster backward, splat backward");
 }
