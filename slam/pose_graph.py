@@ -86,7 +86,7 @@ class PoseGraphSolution:
     error_before: float  # GTSAM graph error (½ Σ χ²) of the final graph at the initial poses
     error_after: float
     iterations: int  # LM iterations of the final optimisation
-    loops: list[LoopVerdict] = field(default_factory=list)
+    loops: list[LoopVerdict] = field(default_factory=list)  # every loop added, in order
 
 
 class PoseGraph:
@@ -187,7 +187,7 @@ class PoseGraph:
         values = gtsam.Values()
         for k, T in initial.items():
             values.insert(k, gtsam.Pose3(T))
-        first = min(initial)
+        first = next(iter(initial))  # the first keyframe added
         prior = gtsam.noiseModel.Diagonal.Sigmas(np.full(6, self.params.prior_sigma))
         graph.add(gtsam.PriorFactorPose3(first, gtsam.Pose3(initial[first]), prior))
         odo = self._odometry_noise()
