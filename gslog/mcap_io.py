@@ -23,13 +23,16 @@ Reader (``McapReader``)
 - ``messages()`` yields ``(topic, log_time_ns, msg)`` in log-time order (ties in file order);
   ``msg`` is mcap_ros2's decoded object (attribute access: ``msg.header.stamp.sec``, ``msg.data``).
 - A truncated file (a killed writer: no summary or footer, maybe a partial last record) is read
-  from the start, keeping every complete chunk; ``r.truncated`` is then True. Messages of such a
-  file are held (still encoded) in memory to sort them.
+  from the start, keeping every complete chunk before the first cut or damaged record;
+  ``r.truncated`` is then True. Chunks are re-read from disk as messages are iterated (in memory
+  all at once only when chunk time ranges overlap, which gslog's writers never produce).
 - ``recover(src, dst)`` rewrites a truncated (or any) file into a valid one (``gslog recover``).
 """
 from __future__ import annotations
 
+import io
 import os
+import struct
 import threading
 import time
 from collections import Counter
@@ -40,9 +43,10 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, Message, Metadata, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
+from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType
 from mcap.writer import Writer as _RawWriter
 from mcap_ros2 import __version__ as _mcap_ros2_version
@@ -288,7 +292,7 @@ class McapReader:
     def topic_counts(self) -> dict[str, int]:
         """Message count per topic."""
         if self.truncated:
-            return dict(Counter(m.topic for m in self._scanned().messages))
+            return dict(self._scanned().counts)
         s = self._summary
         counts = Counter()
         for cid, n in (s.statistics.channel_message_counts if s.statistics else {}).items():
@@ -300,15 +304,14 @@ class McapReader:
     def topic_schemas(self) -> dict[str, str]:
         """Schema name per topic."""
         if self.truncated:
-            return {m.topic: m.schema.name for m in self._scanned().messages}
+            return self._scanned().topic_schema()
         s = self._summary
         return {ch.topic: s.schemas[ch.schema_id].name for ch in s.channels.values()}
 
     def time_range(self) -> tuple[int, int] | None:
         """(first, last) log time in ns, or None for a file without messages."""
         if self.truncated:
-            msgs = self._scanned().messages
-            return (min(m.log_time_ns for m in msgs), max(m.log_time_ns for m in msgs)) if msgs else None
+            return self._scanned().time_range
         st = self._summary.statistics
         if st is None or st.message_count == 0:
             return None
@@ -318,9 +321,7 @@ class McapReader:
         """Encoded messages in log-time order (ties in file order)."""
         topics = None if topics is None else set(topics)
         if self.truncated:
-            for m in self._scanned().messages:
-                if topics is None or m.topic in topics:
-                    yield m
+            yield from self._scanned().messages(topics)
             return
         for schema, channel, message in self._reader.iter_messages(
             topics=None if topics is None else list(topics), log_time_order=True
@@ -345,42 +346,112 @@ class McapReader:
         self.close()
 
 
+def _records(path: Path) -> Iterator[tuple[int, Any]]:
+    """(offset, record) of every complete, parseable top-level record, stopping at the first bad one."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        if f.read(8) != MCAP_MAGIC:
+            return
+        pos = 8
+        while pos + 9 <= size:
+            f.seek(pos)
+            head = f.read(9)
+            opcode, length = struct.unpack("<BQ", head)
+            if pos + 9 + length > size:  # the record was cut off
+                return
+            try:
+                record = next(StreamReader(io.BytesIO(head + f.read(length)), skip_magic=True,
+                                           emit_chunks=True).records)
+            except Exception:  # damaged bytes: the readable file ends here
+                return
+            yield pos, record
+            if isinstance(record, (Footer, DataEnd)):
+                return
+            pos += 9 + length
+
+
+def _chunk_at(path: Path, offset: int) -> list:
+    with open(path, "rb") as f:
+        f.seek(offset)
+        head = f.read(9)
+        _, length = struct.unpack("<BQ", head)
+        chunk = next(StreamReader(io.BytesIO(head + f.read(length)), skip_magic=True, emit_chunks=True).records)
+    return breakup_chunk(chunk, validate_crc=True)
+
+
 @dataclass
 class _Scan:
-    """What a front-to-back read of a file found: every complete record before the first bad byte."""
+    """What a front-to-back read of a file without summary found: every complete chunk before the
+    first bad byte. Messages stay on disk; ``counts`` and ``topic_schema`` are per topic."""
 
+    path: Path
     schemas: dict[int, Schema]
     channels: dict[int, Channel]
     metadata: list[Metadata]
-    messages: list[RawMessage]
+    chunks: list[tuple[int, int, int]]  # (offset, first log time, last log time)
+    loose: list[Message]  # messages outside chunks (unchunked files)
+    counts: Counter
+    time_range: tuple[int, int] | None
 
     @classmethod
     def read(cls, path: Path) -> "_Scan":
-        schemas, channels, metadata, messages = {}, {}, [], []
-        with open(path, "rb") as f:
-            reader = StreamReader(f, skip_magic=False, emit_chunks=True)
-            records = reader.records
-            while True:
+        schemas, channels, metadata, chunks, loose, counts = {}, {}, [], [], [], Counter()
+        lo = hi = None
+
+        def visit(r):
+            nonlocal lo, hi
+            if isinstance(r, Schema):
+                schemas[r.id] = r
+            elif isinstance(r, Channel):
+                channels[r.id] = r
+            elif isinstance(r, Message) and r.channel_id in channels:
+                counts[channels[r.channel_id].topic] += 1
+                lo = r.log_time if lo is None else min(lo, r.log_time)
+                hi = r.log_time if hi is None else max(hi, r.log_time)
+                return True
+            return False
+
+        for offset, record in _records(path):
+            if isinstance(record, Chunk):
                 try:
-                    record = next(records)
-                    inner = breakup_chunk(record, validate_crc=True) if isinstance(record, Chunk) else [record]
-                except StopIteration:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except Exception:  # a damaged chunk ends the readable part
                     break
-                except Exception:  # a partial or damaged record: the file ends before it
-                    break
-                for r in inner:
-                    if isinstance(r, Schema):
-                        schemas[r.id] = r
-                    elif isinstance(r, Channel):
-                        channels[r.id] = r
-                    elif isinstance(r, Metadata):
-                        metadata.append(r)
-                    elif isinstance(r, Message) and r.channel_id in channels:
-                        ch = channels[r.channel_id]
-                        messages.append(RawMessage(ch.topic, schemas[ch.schema_id], r.log_time,
-                                                   r.publish_time, bytes(r.data)))
-        messages.sort(key=lambda m: m.log_time_ns)  # stable: ties keep file order
-        return cls(schemas, channels, metadata, messages)
+                if any([visit(r) for r in inner]):
+                    chunks.append((offset, record.message_start_time, record.message_end_time))
+            elif isinstance(record, Metadata):
+                metadata.append(record)
+            elif visit(record):
+                loose.append(record)
+        rng = None if lo is None else (lo, hi)
+        return cls(path, schemas, channels, metadata, chunks, loose, counts, rng)
+
+    def _raw(self, m: Message) -> RawMessage:
+        ch = self.channels[m.channel_id]
+        return RawMessage(ch.topic, self.schemas[ch.schema_id], m.log_time, m.publish_time, bytes(m.data))
+
+    def topic_schema(self) -> dict[str, str]:
+        return {ch.topic: self.schemas[ch.schema_id].name for ch in self.channels.values()
+                if ch.topic in self.counts}
+
+    def messages(self, topics: set[str] | None) -> Iterator[RawMessage]:
+        """Messages in log-time order: chunk by chunk when the chunks' times do not overlap (gslog's
+        writers), otherwise all loaded and sorted."""
+        def wanted(m):
+            return isinstance(m, Message) and m.channel_id in self.channels and (
+                topics is None or self.channels[m.channel_id].topic in topics)
+
+        ordered = not self.loose and all(a[2] <= b[1] for a, b in zip(self.chunks, self.chunks[1:]))
+        if ordered:
+            for offset, _, _ in self.chunks:
+                msgs = [m for m in _chunk_at(self.path, offset) if wanted(m)]
+                for m in sorted(msgs, key=lambda m: m.log_time):  # stable: ties keep file order
+                    yield self._raw(m)
+            return
+        msgs = [m for offset, _, _ in self.chunks for m in _chunk_at(self.path, offset) if wanted(m)]
+        msgs += [m for m in self.loose if wanted(m)]
+        for m in sorted(msgs, key=lambda m: m.log_time):
+            yield self._raw(m)
 
 
 def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict[str, int]:

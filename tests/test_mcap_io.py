@@ -138,3 +138,17 @@ def test_reads_rosbag2_file():
         counts = r.topic_counts()
         topic, _, msg = next(r.messages(["/tf"]))
     assert counts["/tf"] > 0 and hasattr(msg, "transforms")
+
+
+def test_truncated_file_with_out_of_order_chunks_is_sorted(tmp_path):
+    p = tmp_path / "ooo.mcap"
+    times = [50, 10, 40, 20, 30, 60, 70, 80]
+    with McapWriter(p, schemas={DELTA: DELTA_TEXT}, chunk_size=1, flush_interval_s=None) as w:
+        for i, t in enumerate(times):
+            w.write("/delta", DELTA, t, {"frame": i, "values": [], "items": []})
+    cut = tmp_path / "ooo_cut.mcap"
+    cut.write_bytes(p.read_bytes()[:-200])  # drop the summary and footer
+    with McapReader(cut) as r:
+        assert r.truncated
+        got = [t for _, t, _ in r.messages()]
+    assert got == sorted(got) and len(got) >= 6 and set(got) <= set(times)

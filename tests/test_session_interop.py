@@ -175,3 +175,15 @@ def test_mcap_core_under_node_counts_the_same(session, tmp_path):
             assert out["counts"] == reader.topic_counts()
             assert out["profile"] == "ros2"
     assert Counter(out["counts"])[M.COLOR_COMPRESSED_TOPIC] == 3
+
+
+def test_same_input_same_messages(tmp_path):
+    """Sessions are deterministic message for message (chunk boundaries may follow wall time)."""
+    paths = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
+    for p in paths:
+        write_session(open_synthetic(4, 16, 12, seed=2, depth_noise=0.01), p)
+    streams = []
+    for p in paths:
+        with McapReader(p) as r:
+            streams.append(([(m.topic, m.log_time_ns, m.data) for m in r.raw_messages()], r.metadata))
+    assert streams[0] == streams[1]
