@@ -5,7 +5,8 @@ Layout: ``results/frameNNNNNN.jpg`` (colour), ``results/depthNNNNNN.png`` (uint1
 per frame). Intrinsics come from ``cam_params.json`` (``{"camera": {w, h, fx, fy, cx, cy,
 scale}}``, in the sequence folder or its parent, as NICE-SLAM distributes it) when present, else
 NICE-SLAM's Replica defaults (1200x680, f 600, c 599.5/339.5). Replica has no time stamps: frame
-i is at i / fps seconds.
+i is at i / fps seconds. A pose with a non-finite entry gives its frame no ground truth (counted in
+the ``invalid_poses`` metadata).
 """
 from __future__ import annotations
 
@@ -104,7 +105,8 @@ class ReplicaSource:
             depth_scale=1.0 / cam["scale"],
             input_hash=f"sha256:{h.hexdigest()}",
             frame_count=len(self.color_paths),
-            extra={"fps": str(fps), "cam_params": str(cam_path) if cam_path else "defaults"},
+            extra={"fps": str(fps), "cam_params": str(cam_path) if cam_path else "defaults",
+                   "invalid_poses": str(int((~np.isfinite(self.poses).all(axis=(1, 2))).sum()))},
         )
 
     def frames(self) -> Iterator[SourceFrame]:

@@ -34,7 +34,6 @@ import io
 import os
 import struct
 import threading
-import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path

@@ -87,3 +87,17 @@ def test_bad_inputs(tmp_path):
     (seq.parent / "cam_params.json").write_text("{}")
     with pytest.raises(InputError, match="cam_params.json"):
         open_replica(seq)
+
+
+def test_non_finite_pose_is_left_out_of_ground_truth(tmp_path):
+    seq = _replica(tmp_path)
+    lines = (seq / "traj.txt").read_text().splitlines()
+    lines[1] = " ".join(["-inf"] * 16)
+    (seq / "traj.txt").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "inf.mcap"
+    assert record(str(seq), out, progress=False)["ground_truth"] == N - 1
+    with open_session(out) as s:
+        stamps, poses = s.ground_truth()
+        assert len(stamps) == N - 1 and np.all(np.isfinite(poses))
+        assert [f.gt_pose is None for f in s.frames()] == [False, True, False, False, False]
+        assert s.source_metadata["invalid_poses"] == "1"
