@@ -8,7 +8,7 @@ import torch
 from slam.render import Camera, Splats, render, se3_exp
 from slam.render.scenes import look_at, quats_from_normals, random_scene
 
-BACKENDS = ["reference"]
+BACKENDS = ["reference", "cpu"]
 
 
 def _dtype(backend):

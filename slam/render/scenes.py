@@ -124,3 +124,33 @@ def random_scene(n: int, seed: int, dtype=torch.float64, depth=(1.5, 3.0), sprea
     colors = torch.rand((n, 3), generator=g, dtype=torch.float64)
     opacities = 0.2 + 0.79 * torch.rand(n, generator=g, dtype=torch.float64)
     return Splats(means.to(dtype), quats.to(dtype), scales.to(dtype), colors.to(dtype), opacities.to(dtype))
+
+
+def decision_margins(splats: Splats, camera: Camera) -> dict[str, float]:
+    """Smallest relative distance of any pair to each discrete decision of the renderer: α vs 1/255,
+    transmittance vs 1e-4, the 3D-vs-low-pass switch, and the depths of two splats that meet on a pixel (their order).
+    Float32 and float64 may decide such a pair differently, so tests that compare precisions use
+    scenes with a margin."""
+    from . import reference as ref
+
+    s = Splats(*(t.detach().double() for t in (splats.means, splats.quats, splats.scales, splats.colors,
+                                                 splats.opacities)))
+    with torch.no_grad():
+        proj = ref.project(s, camera, camera.world_to_camera.double())
+        splat, pixel, px, py = ref._pairs(proj, int(camera.width))
+        x, y = px.double()[:, None], py.double()[:, None]
+        p = proj.A[splat] * x + proj.B[splat] * y + proj.C[splat]
+        rho3 = (p[:, 0] ** 2 + p[:, 1] ** 2) / p[:, 2] ** 2
+        rho2 = ref.FILTER_INV_SQUARE * ((torch.cat([x, y], 1) - proj.center[splat]) ** 2).sum(-1)
+        alpha = torch.clamp_max(s.opacities[splat] * torch.exp(-0.5 * torch.minimum(rho3, rho2)), ref.ALPHA_MAX)
+        margins = {"alpha": (alpha - ref.ALPHA_MIN).abs() / ref.ALPHA_MIN}
+        ok = alpha >= ref.ALPHA_MIN
+        margins["lowpass"] = ((rho3 - rho2).abs() / rho2.clamp_min(1e-12))[ok]
+        a, pix = alpha[ok], pixel[ok]
+        log1m = torch.log1p(-a)
+        t_incl = torch.exp(ref._exclusive_log_transmittance(log1m, pix) + log1m)
+        margins["transmittance"] = (t_incl - ref.T_MIN).abs() / ref.T_MIN
+        z = proj.depth[splat[ok]]  # pairs are in (pixel, depth) order
+        same = pix[1:] == pix[:-1]
+        margins["depth_order"] = ((z[1:] - z[:-1]) / z[1:])[same]
+        return {k: float(m.min()) if m.numel() else float("inf") for k, m in margins.items()}

@@ -1,0 +1,125 @@
+"""The compiled CPU kernel against the float64 PyTorch reference: outputs, gradients (the pose's
+included), the tracking path, partial output gradients, determinism, and the build fallback."""
+import logging
+
+import pytest
+import torch
+
+from slam.render import Camera, Splats, build, render
+from slam.render.scenes import decision_margins, random_scene, room_camera, room_scene
+
+OUTPUTS = ("color", "depth", "normal", "opacity")
+PARAMS = ("means", "quats", "scales", "colors", "opacities")
+
+
+def _scenes():
+    yield "random", random_scene(120, seed=11, dtype=torch.float32), Camera(40.0, 40.0, 34.5, 22.0, 70, 45, torch.eye(4))
+    yield "room", room_scene(3000, seed=0), room_camera(64, 48)
+
+
+SCENES = {name: (s, c) for name, s, c in _scenes()}
+
+
+def _as(s: Splats, cam: Camera, dtype, grad=True):
+    leaves = Splats(*(getattr(s, n).detach().to(dtype).clone().requires_grad_(grad) for n in PARAMS))
+    return leaves, Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, cam.world_to_camera.to(dtype))
+
+
+def _weighted(out, names=OUTPUTS, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    total = 0
+    for n in names:
+        t = getattr(out, n)
+        total = total + (t * torch.rand(t.shape, generator=g, dtype=torch.float64).to(t.dtype)).sum()
+    return total
+
+
+def _run(s, cam, backend, dtype, names=OUTPUTS, splat_grads=True):
+    leaves, c = _as(s, cam, dtype, grad=splat_grads)
+    tau = torch.zeros(6, dtype=dtype, requires_grad=True)
+    out = render(leaves, c, tau=tau, backend=backend)
+    _weighted(out, names).backward()
+    grads = {n: getattr(leaves, n).grad for n in PARAMS}
+    grads["tau"] = tau.grad
+    return out, grads
+
+
+def _rel(a, b):
+    return ((a.double() - b.double()).abs().max() / b.double().abs().max().clamp_min(1e-30)).item()
+
+
+@pytest.mark.parametrize("scene", sorted(SCENES))
+def test_kernel_matches_reference_outputs_and_gradients(scene):
+    s, cam = SCENES[scene]
+    assert min(decision_margins(s, cam).values()) > 2e-5  # no pair where float32 may decide otherwise
+    out, grads = _run(s, cam, "cpu", torch.float32)
+    ref, ref_grads = _run(s, cam, "reference", torch.float64)
+    assert ref.opacity.max() > 0.9
+    for n in OUTPUTS + ("contribution",):
+        assert getattr(out, n).dtype == torch.float32
+        assert _rel(getattr(out, n), getattr(ref, n)) < 1e-5, n
+    assert torch.equal(out.visible, ref.visible)
+    for n in PARAMS + ("tau",):
+        assert _rel(grads[n], ref_grads[n]) < 1e-4, n
+
+
+def test_tracking_path_gives_the_same_pose_gradient():
+    s, cam = SCENES["room"]
+    _, full = _run(s, cam, "cpu", torch.float32)
+    _, tracking = _run(s, cam, "cpu", torch.float32, splat_grads=False)
+    assert all(tracking[n] is None for n in PARAMS)
+    assert torch.equal(tracking["tau"], full["tau"])
+
+
+@pytest.mark.parametrize("names", [("depth",), ("opacity",), ("color", "depth"), ("normal",)])
+def test_gradients_of_some_outputs_only(names):
+    s, cam = SCENES["random"]
+    _, grads = _run(s, cam, "cpu", torch.float32, names=names)
+    _, ref = _run(s, cam, "reference", torch.float64, names=names)
+    for n in ("means", "quats", "scales", "opacities", "tau"):
+        assert _rel(grads[n], ref[n]) < 1e-4, (names, n)
+
+
+def test_identical_inputs_give_bit_identical_results_whatever_the_thread_count():
+    s, cam = SCENES["room"]
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for n in (threads, threads, 1):
+            torch.set_num_threads(n)
+            results.append(_run(s, cam, "cpu", torch.float32))
+    finally:
+        torch.set_num_threads(threads)
+    (o0, g0) = results[0]
+    for o, g in results[1:]:
+        for n in OUTPUTS + ("contribution", "visible"):
+            assert torch.equal(getattr(o, n), getattr(o0, n)), n
+        for n in PARAMS + ("tau",):
+            assert torch.equal(g[n], g0[n]), n
+
+
+def test_a_failed_build_is_said_once_and_auto_falls_back_to_the_reference(monkeypatch, caplog):
+    def broken(verbose=False):
+        raise RuntimeError("Error building extension: no compiler")
+
+    monkeypatch.setattr(build, "build", broken)
+    monkeypatch.setattr(build, "_module", None)
+    monkeypatch.setattr(build, "_failure", None)
+    s, cam = SCENES["random"]
+    with caplog.at_level(logging.WARNING, logger="slam.render"):
+        out = render(s, cam)
+        again = render(s, cam)
+    warnings = [r for r in caplog.records if r.name == "slam.render"]
+    assert len(warnings) == 1 and "\n" not in warnings[0].getMessage()
+    assert "no compiler" in warnings[0].getMessage()
+    ref = render(s, cam, backend="reference")
+    assert torch.equal(out.color, ref.color) and torch.equal(again.depth, ref.depth)
+    with pytest.raises(RuntimeError, match="could not be built"):
+        render(s, cam, backend="cpu")
+
+
+def test_cpu_backend_rejects_float64():
+    s, cam = SCENES["random"]
+    s64, c64 = _as(s, cam, torch.float64, grad=False)
+    with pytest.raises(ValueError, match="float32"):
+        render(s64, c64, backend="cpu")
