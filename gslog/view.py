@@ -130,7 +130,9 @@ def run_blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops"),
+                # the input depth as a point cloud would hide the map; it stays one click away
+                rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops",
+                                  overrides={DEPTH: rrb.EntityBehavior(visible=False)}),
                 rrb.TextLogView(origin=DECISIONS, name="decisions"),
                 row_shares=[3, 1],
             ),

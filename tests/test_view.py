@@ -287,3 +287,20 @@ def test_splats_archetype_is_flat_and_tells_inactive_apart():
     assert rgba_active[0] == 0xFF0000CC  # red, alpha 0.8
     assert (rgba_inactive[0] & 0xFF) < (rgba_active[0] & 0xFF)  # fainter
     assert rgba_inactive[0] != rgba_active[0]
+
+
+@pytest.mark.slow
+def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
+    """scripts/screenshot drives the viewer bundled in rerun-sdk headless and rejects blank images."""
+    rrd = run_rrd[0]
+    shot = tmp_path / "shot.png"
+    r = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert shot.stat().st_size > 10_000 and "colourful pixels" in r.stdout
+    empty = tmp_path / "empty.rrd"
+    rec, _ = V.open_recording(V.Output(save=empty), V.run_blueprint(), "empty")
+    rec.flush()
+    rec.disconnect()
+    blank = subprocess.run([REPO / "scripts" / "screenshot", empty, tmp_path / "blank.png"], capture_output=True,
+                           text=True, timeout=300)
+    assert blank.returncode != 0 and "blank" in blank.stderr
