@@ -10,8 +10,10 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
 - ``world/trajectory/estimated``: LineStrips3D, the tracked poses up to the frame (runs).
 - ``world/keyframes``: Points3D of the keyframe centres, after each keyframe and each pose-graph
   correction; ``world/loops``: LineStrips3D, the accepted loop edges between those centres.
-- ``world/map/active``, ``world/map/inactive``: GaussianSplats3D, the map rebuilt from the run's
-  deltas at every map sync (inactive splats greyed and fainter).
+- ``world/map/active/kf<K>``, ``world/map/inactive/kf<K>``: GaussianSplats3D, the map rebuilt
+  from the run's deltas, one entity per anchor keyframe K (t_c) and state, re-logged at a map sync
+  when the sync changed it, so the latest value of every group is the map at that sync (inactive
+  splats greyed and fainter).
 - ``keyframe/render/color``, ``keyframe/render/depth``: the rebuilt map rendered at the keyframe's
   pose with slam.render at every map sync.
 - ``plots/...``: Scalars (tracking loss and iterations, ATE so far, splat counts, mapping loss and
@@ -55,8 +57,7 @@ GT_TRAJECTORY = "world/trajectory/ground_truth"
 EST_TRAJECTORY = "world/trajectory/estimated"
 KEYFRAMES = "world/keyframes"
 LOOPS = "world/loops"
-MAP_ACTIVE = "world/map/active"
-MAP_INACTIVE = "world/map/inactive"
+MAP = "world/map"
 RENDER = "keyframe/render"
 RENDER_COLOR = "keyframe/render/color"
 RENDER_DEPTH = "keyframe/render/depth"
@@ -260,6 +261,30 @@ def render_map(splats: SplatArrays, k: Intrinsics, T_wc: np.ndarray) -> tuple[np
     return color, out.depth.numpy().astype(np.float32)
 
 
+def map_entity(active: bool, keyframe: int) -> str:
+    """The entity of one map group: the active or inactive splats anchored to one keyframe (t_c)."""
+    return f"{MAP}/{'active' if active else 'inactive'}/kf{keyframe}"
+
+
+def group_mask(splats: SplatArrays, active: bool, keyframe: int) -> np.ndarray:
+    return (splats.active == active) & (splats.t_c == keyframe)
+
+
+def touched_groups(old: SplatArrays, new: SplatArrays, delta: MapDelta) -> set[tuple[bool, int]]:
+    """(active, anchor keyframe) groups whose splats ``delta`` changed, before or after it.
+
+    Mapping touches the splats of a few recent keyframes, so re-logging only these groups at a
+    sync keeps a recording of a long run small while every sync still shows the whole map.
+    """
+    before = np.concatenate([delta.removed_ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
+    after = np.concatenate([delta.added.ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
+    groups = set()
+    for splats, ids in ((old, before), (new, after)):
+        rows = np.isin(splats.ids, ids)
+        groups |= set(zip(splats.active[rows].tolist(), splats.t_c[rows].tolist()))
+    return groups
+
+
 class RunLogger:
     """Logs SLAM events in recorded order, rebuilding the map from the deltas as it goes.
 
@@ -278,6 +303,7 @@ class RunLogger:
         self.est_positions: list[np.ndarray] = []
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.edges: list[tuple[int, int]] = []
+        self._dirty: set[tuple[bool, int]] = set()  # map groups changed since the last sync
         self.counts = {"poses": 0, "keyframes": 0, "map_syncs": 0, "renders": 0, "loop_candidates": 0,
                        "loop_edges": 0, "pose_graph": 0, "dropped": 0}
         self._handlers = {PoseEstimate: self._pose, KeyframeDecision: self._keyframe, MapDelta: self._map_delta,
@@ -345,19 +371,22 @@ class RunLogger:
         self.counts["keyframes"] += 1
 
     def _map_delta(self, e: MapDelta) -> None:
-        self.map = apply_map_delta(self.map, e)
+        old = self.map
+        self.map = apply_map_delta(old, e)
+        self._dirty |= touched_groups(old, self.map, e)
         self._at(e.stamp_ns, e.frame_index)
         self._scalar("mapping/iterations", e.iterations)
         self._scalar("mapping/loss", e.loss)
         if not e.synced:
             return
-        active = self.map.take(self.map.active)
-        inactive = self.map.take(~self.map.active)
-        self.rec.log(MAP_ACTIVE, splats_archetype(active, inactive=False))
-        self.rec.log(MAP_INACTIVE, splats_archetype(inactive, inactive=True))
+        for group in sorted(self._dirty):
+            self.rec.log(map_entity(*group), splats_archetype(self.map.take(group_mask(self.map, *group)),
+                                                              inactive=not group[0]))
+        self._dirty.clear()
+        n_active = int(self.map.active.sum())
         self._scalar("map/total", len(self.map))
-        self._scalar("map/active", len(active))
-        self._scalar("map/inactive", len(inactive))
+        self._scalar("map/active", n_active)
+        self._scalar("map/inactive", len(self.map) - n_active)
         self.counts["map_syncs"] += 1
         pose = self.keyframe_poses.get(int(e.keyframe_id), self.pose_of_frame.get(int(e.frame_index)))
         if self.render_keyframes and pose is not None and len(self.map):

@@ -21,7 +21,7 @@ from gslog.session import open_session, write_session
 from gslog.trajectory import Trajectory, matrix_to_quat_xyzw
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays,
-    Timing,
+    Timing, apply_map_delta,
 )
 from tests.conftest import REPO
 
@@ -216,9 +216,11 @@ def test_run_view_entities_and_rows(run_rrd):
     assert rows["/world/ground_truth/camera"]["Transform3D:translation"] == n
     assert rows["/world/trajectory/ground_truth"]["static:LineStrips3D:strips"] == 1
     assert rows["/world/camera/color"]["Image:buffer"] == n and rows["/world/camera/depth"]["DepthImage:buffer"] == n
-    # the map at every keyframe sync (not at the unsynced debug delta), active and inactive apart
-    assert rows["/world/map/active"]["GaussianSplats3D:centers"] == n_kf
-    assert rows["/world/map/inactive"]["GaussianSplats3D:centers"] == n_kf
+    # the map at every keyframe sync, per anchor keyframe and state: only the groups a sync changed
+    # are logged again (sync 3 deactivates five splats of keyframe 0), the debug delta logs nothing
+    map_rows = {e: c["GaussianSplats3D:centers"] for e, c in rows.items() if e.startswith("/world/map/")}
+    assert map_rows == {"/world/map/active/kf0": 2, "/world/map/active/kf1": 1, "/world/map/active/kf2": 1,
+                        "/world/map/inactive/kf0": 1}
     assert rows["/keyframe/render/color"]["Image:buffer"] == n_kf
     assert rows["/keyframe/render/depth"]["DepthImage:buffer"] == n_kf
     # keyframes re-drawn at each keyframe, the loop edge and the pose-graph correction
@@ -246,17 +248,39 @@ def _column(rrd, entity, component) -> list:
     return sorted(out, key=lambda x: -1 if x[0] is None else x[0])
 
 
+def _map_at(rrd, frame: int, state: str) -> np.ndarray:
+    """Centres of the splats of ``state`` ("active"/"inactive") a viewer shows at ``frame`` (latest at)."""
+    latest: dict[str, tuple[int, list]] = {}
+    for chunk in rc.RrdReader(rrd).store().stream():
+        if not chunk.entity_path.startswith(f"/world/map/{state}/"):
+            continue
+        rb = chunk.to_record_batch()
+        for fr, v in zip(rb.column("frame").to_pylist(), rb.column("GaussianSplats3D:centers").to_pylist()):
+            if fr <= frame and (chunk.entity_path not in latest or latest[chunk.entity_path][0] <= fr):
+                latest[chunk.entity_path] = (fr, v)
+    parts = [np.array(v, np.float32).reshape(-1, 3) for _, v in latest.values()]
+    return np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+
+
+def _sorted_rows(a: np.ndarray) -> np.ndarray:
+    return a[np.lexsort(a.T[::-1])]
+
+
 def test_run_view_map_is_rebuilt_from_deltas(run_rrd):
+    """At every sync the viewer's latest-at map (active and inactive) is the map rebuilt from the deltas."""
     rrd, _, _, events = run_rrd
-    deltas = [e for e in events if isinstance(e, MapDelta)]
-    totals = np.cumsum([len(e.added) for e in deltas])[[e.synced for e in deltas]]
-    active = [len(v) for _, v in _column(rrd, "/world/map/active", "GaussianSplats3D:centers")]
-    inactive = [len(v) for _, v in _column(rrd, "/world/map/inactive", "GaussianSplats3D:centers")]
-    assert len(totals) == 3 and not all(e.synced for e in deltas)
-    assert [a + b for a, b in zip(active, inactive)] == totals.tolist()
-    assert inactive == [0, 0, 5]
-    frames = [fr for fr, _ in _column(rrd, "/world/map/active", "GaussianSplats3D:centers")]
-    assert frames == list(KEYFRAME_AT)
+    state, checked = SplatArrays.empty(), 0
+    for e in events:
+        if not isinstance(e, MapDelta):
+            continue
+        state = apply_map_delta(state, e)
+        if not e.synced:
+            continue
+        for name, mask in (("active", state.active), ("inactive", ~state.active)):
+            shown = _map_at(rrd, e.frame_index, name)
+            np.testing.assert_array_equal(_sorted_rows(shown), _sorted_rows(state.means[mask]))
+        checked += 1
+    assert checked == len(KEYFRAME_AT) and (~state.active).sum() == 5
 
 
 def test_run_view_render_matches_the_keyframe_input(run_rrd):
