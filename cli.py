@@ -113,6 +113,66 @@ def recover(broken, output):
 
 
 # --- replay: run / export -----------------------------------------------------------------
+@gslog.command()
+@click.argument("session", type=click.Path())
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Run file to write (.mcap).")
+@click.option("--config", "config_path", type=click.Path(), default=None, help="YAML config (over the source's preset).")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Config override, e.g. --set tracking.max_iterations=60 (repeatable).")
+@click.option("--scale", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Resolution scale, intrinsics scaled to match (same as --set input.scale=S).")
+@click.option("--seed", type=int, default=None, help="Random seed (same as --set seed=N).")
+@click.option("--realtime", is_flag=True, help="Free-running mode: frames paced by their stamps, late ones dropped.")
+@click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after this many frames.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def run(session, output, config_path, overrides, scale, seed, realtime, frames, as_json, no_progress):
+    """Replay SESSION through 2DGS-SLAM and record every pose, keyframe and map delta into a run .mcap."""
+    from gslog.replay import format_summary, run as run_session, to_json
+
+    sets = list(overrides)
+    if scale is not None:
+        sets.append(f"input.scale={scale!r}")
+    if seed is not None:
+        sets.append(f"seed={seed}")
+    if realtime:
+        sets.append("mode=realtime")
+    try:
+        result = run_session(session, output, config_path=config_path, overrides=sets, frames=frames,
+                             progress=not no_progress)
+    except KeyboardInterrupt:
+        click.echo(f"gslog: interrupted; what was recorded so far is in {output}", err=True)
+        raise
+    click.echo(to_json(result) if as_json else format_summary(result))
+
+
+def _seconds_ns(text: str | None) -> int | None:
+    from decimal import Decimal, InvalidOperation
+
+    if text is None:
+        return None
+    try:
+        value = Decimal(text)
+        if not value.is_finite():
+            raise InvalidOperation
+    except InvalidOperation:
+        raise click.BadParameter("a time in seconds, e.g. 1305031102.175304", param_hint="--time") from None
+    return int((value * 1_000_000_000).to_integral_value())
+
+
+@gslog.command()
+@click.argument("run_file", metavar="RUN", type=click.Path())
+@click.option("--ply", type=click.Path(dir_okay=False), default=None, help="Map PLY to write (default RUN.ply).")
+@click.option("--tum", type=click.Path(dir_okay=False), default=None, help="Trajectory TUM file to write (default RUN.tum).")
+@click.option("--time", "at", default=None,
+              help="Sensor time in seconds (as in the TUM file) of the map to export (default: end of the run).")
+def export(run_file, ply, tum, at):
+    """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it)."""
+    from gslog.export import export_run
+
+    d = export_run(run_file, ply, tum, _seconds_ns(at))
+    click.echo(f"{d['ply']}: {d['splats']} splats\n{d['tum']}: {d['poses']} poses")
+
 
 
 # --- inspect: diff / view -----------------------------------------------------------------
@@ -198,6 +258,8 @@ def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port,
     result = view_file(file, output, session=session_path, render_keyframes=not no_render,
                        progress=not no_progress,
                        on_serve=lambda url: click.echo(f"serving the web viewer at {url} (Ctrl-C stops)"))
+    if result.get("note"):
+        click.echo(f"gslog: {file}: {result['note']}", err=True)
     click.echo(f"{file}: {result['kind']}, {result['frames']} frames" + (f" -> {save}" if save else ""))
 
 

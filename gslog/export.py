@@ -1,0 +1,97 @@
+"""`gslog export`: a run's map at a time as a Gaussian-splat PLY, and its trajectory as a TUM file.
+
+PLY: binary little-endian, one vertex per splat, float32 properties in the layout of the 3DGS /
+2DGS training code that splat viewers load: ``x y z`` (centre), ``nx ny nz`` (the splat normal,
+its third rotation axis), ``f_dc_0..2`` (degree-0 spherical harmonics: ``(rgb - 0.5) / C0``),
+``opacity`` (logit), ``scale_0 scale_1`` (log of the in-plane extents, metres) and ``scale_2 =
+log(FLAT_SCALE)`` so 3D-Gaussian viewers draw a flat disk, ``rot_0..3`` (unit quaternion w x y z).
+TUM: ``timestamp tx ty tz qx qy qz qw`` camera-to-world lines, as evo reads them.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from gslog.errors import InputError
+from gslog.run_reader import open_run
+from gslog.trajectory import write_tum
+from slam.events import SplatArrays
+
+SH_C0 = 0.28209479177387814  # Y_0^0: colour = 0.5 + SH_C0 * f_dc
+FLAT_SCALE = 1e-6  # metres: the third extent of a 2D splat seen as a 3D Gaussian
+OPACITY_EPS = 1e-6  # opacities are clipped to [eps, 1 - eps] so the logit stays finite
+PLY_PROPERTIES = ("x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity",
+                  "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3")
+
+
+def splat_normals(quats_wxyz: np.ndarray) -> np.ndarray:
+    """(N,3) third column of each splat's rotation matrix (its normal)."""
+    q = np.asarray(quats_wxyz, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
+
+
+def ply_vertices(splats: SplatArrays) -> np.ndarray:
+    """The splats as a structured array with :data:`PLY_PROPERTIES` (float32)."""
+    n = len(splats)
+    v = np.zeros(n, dtype=[(p, "<f4") for p in PLY_PROPERTIES])
+    q = splats.quats.astype(np.float64)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    normals = splat_normals(q)
+    rgb = (splats.colors.astype(np.float64) - 0.5) / SH_C0
+    a = np.clip(splats.opacities.astype(np.float64), OPACITY_EPS, 1 - OPACITY_EPS)
+    scales = np.log(splats.scales.astype(np.float64))
+    cols = {
+        "x": splats.means[:, 0], "y": splats.means[:, 1], "z": splats.means[:, 2],
+        "nx": normals[:, 0], "ny": normals[:, 1], "nz": normals[:, 2],
+        "f_dc_0": rgb[:, 0], "f_dc_1": rgb[:, 1], "f_dc_2": rgb[:, 2],
+        "opacity": np.log(a / (1 - a)),
+        "scale_0": scales[:, 0], "scale_1": scales[:, 1], "scale_2": np.full(n, np.log(FLAT_SCALE)),
+        "rot_0": q[:, 0], "rot_1": q[:, 1], "rot_2": q[:, 2], "rot_3": q[:, 3],
+    }
+    for name, values in cols.items():
+        v[name] = values
+    return v
+
+
+def write_ply(path: str | os.PathLike, splats: SplatArrays) -> int:
+    """Write ``splats`` as a 3DGS-layout binary PLY; returns the vertex count."""
+    v = ply_vertices(splats)
+    header = ["ply", "format binary_little_endian 1.0", "comment gslog 2D Gaussian splats (3DGS layout)",
+              f"element vertex {len(v)}"] + [f"property float {p}" for p in PLY_PROPERTIES] + ["end_header"]
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(v.tobytes())
+    return len(v)
+
+
+def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None,
+               tum: str | os.PathLike | None = None, time_ns: int | None = None) -> dict:
+    """Write the map at ``time_ns`` (None: the end) to ``ply`` and the trajectory up to it to ``tum``.
+
+    Defaults: ``RUN.ply`` and ``RUN.tum`` beside the run file. Returns what was written.
+    """
+    run_path = Path(run_path)
+    stem = run_path.with_suffix("") if run_path.suffix == ".mcap" else run_path
+    ply = Path(ply) if ply is not None else stem.with_name(stem.name + ".ply")
+    tum = Path(tum) if tum is not None else stem.with_name(stem.name + ".tum")
+    for out in (ply, tum):
+        if not out.parent.exists():
+            raise InputError(out, "output folder does not exist")
+        if out.exists() and out.resolve() == run_path.resolve():
+            raise InputError(out, "output would overwrite the run file")
+    with open_run(run_path) as run:
+        traj = run.trajectory()
+        if time_ns is not None:
+            if len(traj) and time_ns < traj.stamps_ns[0]:
+                raise InputError(run_path, f"time {time_ns} ns is before the run's first frame ({traj.stamps_ns[0]} ns)")
+            traj = traj.take(np.flatnonzero(traj.stamps_ns <= time_ns))
+        splats = run.map_at(time_ns)
+    if len(traj) == 0:
+        raise InputError(run_path, "the run has no tracked poses")
+    n = write_ply(ply, splats)
+    write_tum(tum, traj)
+    return {"ply": str(ply), "splats": n, "tum": str(tum), "poses": len(traj)}

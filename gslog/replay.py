@@ -1,0 +1,321 @@
+"""`gslog run`: replay a session through the SLAM and record everything it did into a run .mcap.
+
+The session is read in time order; each frame is undistorted (when its calibration has distortion,
+e.g. TUM fr1/fr2: colour bilinear, depth nearest-neighbour so no depth is invented), resized by
+``input.scale`` with the intrinsics scaled to match, and handed to ``slam.pipeline.SlamPipeline``.
+The config is the preset of the session's source format, then ``--config`` YAML, then ``--set``
+overrides; the fully resolved config, the input session's hash, versions, platform and seed go
+into the run's metadata. Deterministic mode (default) gives the same messages on every topic but
+/slam/timing for the same session and config; ``mode=realtime`` paces frames by their stamps.
+
+At the end: a summary (frames, keyframes, splats, fps, ATE RMSE against the session's ground truth
+with SE(3) Umeyama alignment and evo's association) as a table or JSON. Ctrl-C keeps a finished
+run file of the frames so far.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import cv2
+import numpy as np
+import yaml
+
+from gslog import metrics
+from gslog import run_format as R
+from gslog.errors import InputError
+from gslog.recorder import RunRecorder
+from gslog.session import SESSION_METADATA, SessionFrame, open_session
+from gslog.trajectory import Trajectory
+from slam.config import PRESETS, Config, load_config
+from slam.events import DroppedFrame, KeyframeDecision, MapDelta, PoseEstimate, SplatArrays, Timing
+from slam.types import Frame, Intrinsics
+
+UNDISTORT_MODELS = ("plumb_bob", "rational_polynomial", "brown_conrady")
+
+
+# --- config ---------------------------------------------------------------------------------
+def resolve_config(source_format: str | None, config_path: str | os.PathLike | None = None,
+                   overrides: Iterable[str] = ()) -> Config:
+    """Preset of the session's source format (default when it has none) → YAML → ``key=value``."""
+    preset = source_format if source_format in PRESETS else None
+    if config_path is not None:
+        path = Path(config_path)
+        if not path.is_file():
+            raise InputError(path, "no such config file")
+        try:
+            cfg = load_config(preset, path)
+        except yaml.YAMLError as e:
+            raise InputError(path, f"not a YAML file ({type(e).__name__})") from None
+        except ValueError as e:
+            raise InputError(path, str(e)) from None
+    else:
+        cfg = load_config(preset)
+    try:
+        cfg.override(overrides)
+    except ValueError as e:
+        raise InputError("--set", str(e)) from None
+    return cfg
+
+
+def flatten_config(values: dict, prefix: str = "") -> dict[str, str]:
+    """Dotted keys → JSON values: the ``gslog.config`` metadata record."""
+    out: dict[str, str] = {}
+    for k, v in values.items():
+        if isinstance(v, dict):
+            out.update(flatten_config(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = json.dumps(v)
+    return out
+
+
+# --- frames ---------------------------------------------------------------------------------
+class FramePreparer:
+    """Session frames → slam.types.Frame: undistorted, then scaled; ``intrinsics`` is what the SLAM sees."""
+
+    def __init__(self, calibration, scale: float = 1.0, undistort: bool = True, where: str = "session"):
+        k = calibration.intrinsics
+        self._maps = None
+        dist = np.asarray(calibration.distortion, dtype=np.float64)
+        if undistort and dist.size and np.any(dist != 0):
+            if calibration.distortion_model not in UNDISTORT_MODELS:
+                raise InputError(where, f"cannot undistort the {calibration.distortion_model!r} camera model "
+                                        f"(known: {', '.join(UNDISTORT_MODELS)}); set input.undistort=false")
+            K = k.matrix()
+            # the undistorted image keeps the same pinhole intrinsics
+            self._maps = cv2.initUndistortRectifyMap(K, dist, None, K, (k.width, k.height), cv2.CV_32FC1)
+        self.source_intrinsics = k
+        self.scale = scale
+        self.intrinsics: Intrinsics = k.scaled(scale) if scale != 1.0 else k
+
+    def __call__(self, f: SessionFrame) -> Frame:
+        color, depth = f.color, f.depth
+        if self._maps is not None:
+            mx, my = self._maps
+            color = cv2.remap(color, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        if self.scale != 1.0:
+            size = (self.intrinsics.width, self.intrinsics.height)
+            color = cv2.resize(color, size, interpolation=cv2.INTER_AREA if self.scale < 1 else cv2.INTER_LINEAR)
+            depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST_EXACT)
+        return Frame(f.index, f.stamp_ns, np.ascontiguousarray(color), np.ascontiguousarray(depth, dtype=np.float32),
+                     self.intrinsics)
+
+
+# --- provenance -----------------------------------------------------------------------------
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def _version(package: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(package)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, frames: int | None) -> dict[str, str]:
+    """The ``gslog.run`` record: what the run was made from and with."""
+    import torch
+
+    return {
+        "format_version": R.FORMAT_VERSION,
+        "session": session_path.name,
+        "session_hash": file_sha256(session_path),
+        "session_input_hash": session_meta.get("input_hash", ""),
+        "source_format": session_meta.get("source_format", ""),
+        "sequence": session_meta.get("sequence", ""),
+        "frame_limit": "" if frames is None else str(frames),
+        "gslog_version": _version("gslog"),
+        "torch_version": torch.__version__,
+        "numpy_version": np.__version__,
+        "python_version": platform.python_version(),
+        "platform": platform.platform(),
+        "seed": str(cfg.seed),
+        "mode": cfg.mode,
+        "device": cfg.torch_device(),
+    }
+
+
+# --- the run --------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    """What ``gslog run`` reports; ``final_map`` is the back-end's final map (None if interrupted)."""
+
+    path: str
+    frames: int = 0
+    keyframes: int = 0
+    splats: int = 0
+    active_splats: int = 0
+    dropped_frames: int = 0
+    wall_s: float = 0.0
+    stage_s: dict[str, float] = field(default_factory=lambda: {"tracking": 0.0, "mapping": 0.0, "recording": 0.0})
+    ate: metrics.AteResult | None = None
+    ate_unavailable: str | None = None
+    interrupted: bool = False
+    error: str | None = None  # why the run stopped early, other than Ctrl-C
+    final_map: SplatArrays | None = None
+
+    @property
+    def fps(self) -> float:
+        return self.frames / self.wall_s if self.wall_s > 0 else math.nan
+
+    def summary_metadata(self) -> dict[str, str]:
+        """The ``gslog.run_summary`` record: outcomes only, no wall-clock values (runs stay comparable)."""
+        d = {"frames": self.frames, "keyframes": self.keyframes, "splats": self.splats,
+             "active_splats": self.active_splats, "dropped_frames": self.dropped_frames,
+             "interrupted": str(self.interrupted).lower()}
+        if self.error is not None:
+            d["error"] = self.error
+        if self.ate is not None:
+            d["ate_rmse_m"] = repr(self.ate.rmse)
+        return {k: str(v) for k, v in d.items()}
+
+    def to_dict(self) -> dict:
+        return {
+            "path": self.path, "frames": self.frames, "keyframes": self.keyframes, "splats": self.splats,
+            "active_splats": self.active_splats, "dropped_frames": self.dropped_frames,
+            "wall_s": self.wall_s, "fps": self.fps, "stage_s": dict(self.stage_s),
+            "ate": self.ate.to_dict() if self.ate is not None else {"unavailable": self.ate_unavailable},
+            "interrupted": self.interrupted, "error": self.error,
+        }
+
+    def _tally(self, events: list) -> None:
+        for e in events:
+            if isinstance(e, PoseEstimate):
+                self.frames += 1
+            elif isinstance(e, KeyframeDecision) and e.is_keyframe:
+                self.keyframes += 1
+            elif isinstance(e, MapDelta):
+                self.splats, self.active_splats = e.n_splats, e.n_active
+            elif isinstance(e, Timing) and e.stage in self.stage_s:
+                self.stage_s[e.stage] += e.wall_ms / 1e3
+            elif isinstance(e, DroppedFrame):
+                self.dropped_frames += 1
+
+
+def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_path=None,
+        overrides: Iterable[str] = (), frames: int | None = None, progress: bool = True) -> RunResult:
+    """Replay ``session_path`` through the SLAM into the run file ``output`` (see the module docstring).
+
+    ``frames``: stop after this many session frames.
+    """
+    from tqdm import tqdm
+
+    from slam.pipeline import SlamPipeline
+
+    session_path, out = Path(session_path), Path(output)
+    if out.is_dir():
+        raise InputError(out, "output is a folder; give a file name such as run.mcap")
+    if not out.parent.exists():
+        raise InputError(out, "output folder does not exist")
+    if session_path.exists() and out.exists() and session_path.resolve() == out.resolve():
+        raise InputError(out, "output would overwrite the input session")
+    with open_session(session_path) as session:
+        if "format_version" not in session.metadata:
+            raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
+        cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides)
+        prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
+        meta = {R.RUN_METADATA: run_metadata(session_path, session.metadata, cfg, frames),
+                R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
+        total = session.frame_count if frames is None else min(frames, session.frame_count)
+        result = RunResult(str(out))
+        estimates: list[tuple[int, np.ndarray]] = []
+        gt: list[tuple[int, np.ndarray]] = []
+        t0 = time.perf_counter()
+        with RunRecorder(out, meta) as rec, \
+                tqdm(total=total, unit="frame", desc=f"run {out.name}", disable=not progress, file=sys.stderr) as bar:
+            try:
+                with SlamPipeline(cfg, prep.intrinsics) as slam:
+                    for sf in session.frames():
+                        if sf.index >= total:
+                            break
+                        if sf.gt_pose is not None:
+                            rec.ground_truth(sf.stamp_ns, sf.gt_pose)
+                            gt.append((sf.stamp_ns, sf.gt_pose))
+                        events = slam.process(prep(sf))
+                        rec.record_frame(sf.index, sf.stamp_ns, events)
+                        result._tally(events)
+                        estimates += [(e.stamp_ns, e.T_wc) for e in events if isinstance(e, PoseEstimate)]
+                        bar.update(1)
+                        bar.set_postfix(keyframes=result.keyframes, splats=result.splats, refresh=False)
+                    events = slam.finish()
+                    rec.record(events)
+                    result._tally(events)
+                    result.final_map = slam.backend_map
+            except KeyboardInterrupt:
+                result.interrupted = True
+                raise
+            except Exception as e:
+                result.error = f"{type(e).__name__}: {e}".splitlines()[0]
+                raise
+            finally:
+                result.wall_s = time.perf_counter() - t0
+                result.stage_s["recording"] = rec.seconds
+                result.ate, result.ate_unavailable = _ate(estimates, gt)
+                rec.add_metadata(R.SUMMARY_METADATA, result.summary_metadata())
+    return result
+
+
+def _ate(estimates: list, gt: list) -> tuple[metrics.AteResult | None, str | None]:
+    if not gt:
+        return None, "the session has no ground truth"
+    if not estimates:
+        return None, "no frames were tracked"
+    est = Trajectory(np.array([t for t, _ in estimates], dtype=np.int64), np.array([T for _, T in estimates]))
+    ref = Trajectory(np.array([t for t, _ in gt], dtype=np.int64), np.array([T for _, T in gt]))
+    try:
+        return metrics.ate(est, ref, align="se3", assoc="evo"), None
+    except ValueError as e:
+        return None, str(e)
+
+
+# --- reporting ------------------------------------------------------------------------------
+def format_summary(r: RunResult) -> str:
+    """The end-of-run table."""
+    if r.ate is not None:
+        ate = f"{r.ate.rmse:.6f} m  ({len(r.ate.association)} poses, SE(3) Umeyama, evo association)"
+    else:
+        ate = f"n/a ({r.ate_unavailable})"
+    busy = sum(r.stage_s.values())
+    split = ", ".join(f"{k} {v:.1f} s ({100 * v / busy:.0f}%)" if busy > 0 else f"{k} {v:.1f} s"
+                      for k, v in r.stage_s.items())
+    rows = [
+        ("run", r.path + ("  (interrupted)" if r.interrupted else "")),
+        ("frames", f"{r.frames}" + (f" ({r.dropped_frames} dropped)" if r.dropped_frames else "")),
+        ("keyframes", str(r.keyframes)),
+        ("splats", f"{r.splats} ({r.active_splats} active)"),
+        ("fps", f"{r.fps:.2f}  ({r.wall_s:.1f} s)"),
+        ("time split", split),
+        ("ATE RMSE", ate),
+    ]
+    return "\n".join(f"{k:<11} {v}" for k, v in rows)
+
+
+def to_json(r: RunResult) -> str:
+    def plain(o):
+        if isinstance(o, dict):
+            return {k: plain(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [plain(v) for v in o]
+        if isinstance(o, np.generic):
+            o = o.item()
+        if isinstance(o, float) and not math.isfinite(o):
+            return None
+        return o
+
+    return json.dumps(plain(r.to_dict()), indent=2)

@@ -1,0 +1,388 @@
+"""The run file format: topics, the gslog_msgs ROS 2 message definitions, and their CDR encoding.
+
+A run .mcap (written by ``gslog run``) holds what the SLAM did, one topic per kind of event
+(docs/format.md, "Run files"). Poses use the standard geometry_msgs/msg/PoseStamped; everything
+else uses gslog's own messages below. Splat arrays are typed arrays (``float32[] means`` with N·3
+values, row-major), so any ROS 2 tool can read them without gslog.
+
+Values that do not exist for an event (the tracking loss of the first frame, the covisibility of
+the first keyframe decision, loop scores of a stage not reached, the relative pose of a rejected
+candidate) are empty ``[<=1]`` sequences, never NaN: a NaN in a run file is always a bug.
+
+:func:`encode` / :func:`decode` are a numpy CDR codec for these definitions. It writes exactly the
+bytes mcap_ros2 writes (tests check this) but handles typed arrays as whole arrays, which keeps
+recording and map rebuilds fast for maps of many thousands of splats; decoded primitive arrays are
+numpy arrays.
+"""
+from __future__ import annotations
+
+import re
+from functools import lru_cache
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+from mcap_ros2._vendor.rosidl_adapter.parser import MessageSpecification, parse_message_string
+
+from gslog import messages as M
+
+# --- topics ---------------------------------------------------------------------------------
+POSE_TOPIC = "/slam/pose"  # geometry_msgs/msg/PoseStamped, camera-to-world, every tracked frame
+TRACKING_TOPIC = "/slam/tracking"
+KEYFRAME_TOPIC = "/slam/keyframe"
+MAP_DELTA_TOPIC = "/slam/map/delta"
+MAP_SNAPSHOT_TOPIC = "/slam/map/snapshot"
+LOOP_CANDIDATE_TOPIC = "/slam/loop/candidate"
+LOOP_EDGE_TOPIC = "/slam/loop/edge"
+POSE_GRAPH_TOPIC = "/slam/pose_graph"
+DROPPED_FRAME_TOPIC = "/slam/dropped_frame"
+TIMING_TOPIC = "/slam/timing"  # the only topic with wall-clock values
+GROUND_TRUTH_TOPIC = M.GROUND_TRUTH_TOPIC  # copied from the session, for diff and view
+
+# --- metadata records -----------------------------------------------------------------------
+FORMAT_VERSION = "1"
+RUN_METADATA = "gslog.run"  # provenance: session hash, versions, platform, seed
+CONFIG_METADATA = "gslog.config"  # the fully resolved config, dotted keys -> JSON values
+SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
+
+# --- message definitions (ros2msg, rosbag2 layout) -------------------------------------------
+TRACKING_STATS = "gslog_msgs/msg/TrackingStats"
+KEYFRAME_DECISION = "gslog_msgs/msg/KeyframeDecision"
+SPLAT_ARRAY = "gslog_msgs/msg/SplatArray"
+MAP_DELTA = "gslog_msgs/msg/MapDelta"
+MAP_SNAPSHOT = "gslog_msgs/msg/MapSnapshot"
+LOOP_CANDIDATE = "gslog_msgs/msg/LoopCandidate"
+LOOP_EDGE = "gslog_msgs/msg/LoopEdge"
+POSE_GRAPH_RESULT = "gslog_msgs/msg/PoseGraphResult"
+DROPPED_FRAME = "gslog_msgs/msg/DroppedFrame"
+TIMING = "gslog_msgs/msg/Timing"
+
+_TIME = "int32 sec\nuint32 nanosec\n"
+_HEADER = "builtin_interfaces/Time stamp\nstring frame_id\n"
+_POSE = "Point position\nQuaternion orientation\n"
+_POINT = "float64 x\nfloat64 y\nfloat64 z\n"
+_QUATERNION = "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"
+_HEADER_DEPS = (("std_msgs/Header", _HEADER), ("builtin_interfaces/Time", _TIME))
+_POSE_DEPS = (("geometry_msgs/Pose", _POSE), ("geometry_msgs/Point", _POINT),
+              ("geometry_msgs/Quaternion", _QUATERNION))
+
+_SPLAT_ARRAY = """\
+# N splats, one row each, sorted by id. Parameters are activated values.
+int64[] ids              # stable ids, assigned in creation order
+float32[] means          # N*3: centre x y z, world frame (m)
+float32[] quats          # N*4: rotation w x y z (unit); the third axis is the splat normal
+float32[] scales         # N*2: extent along the two in-plane axes (m)
+float32[] colors         # N*3: RGB in [0, 1]
+float32[] opacities      # N: in (0, 1)
+bool[] active            # N: in the active map M_A
+int64[] t_c              # N: closest observing keyframe id (the anchor in map correction)
+float32[] d_c            # N: distance to that keyframe's camera centre (m)
+int64[] t_l              # N: last observing keyframe id
+"""
+
+_DEFS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
+    TRACKING_STATS: ("""\
+# How tracking of one frame went (its pose is on /slam/pose at the same stamp).
+std_msgs/Header header   # stamp: the frame's sensor time
+uint32 frame_index
+uint32 iterations
+float64[<=1] loss        # final tracking loss; empty for the first frame (not tracked)
+bool converged           # |tau| fell below the threshold before the iteration limit
+float64 exposure_gain    # a: colour ~ exp(a) * render + b
+float64 exposure_offset  # b
+""", _HEADER_DEPS),
+    KEYFRAME_DECISION: ("""\
+# Whether a frame became a keyframe, with the numbers that decided it.
+std_msgs/Header header
+uint32 frame_index
+bool is_keyframe
+int32 keyframe_id          # -1 when not a keyframe
+float64[<=1] covisibility  # S(current, last keyframe); empty for the first frame
+float64[<=1] distance      # camera-centre distance to the last keyframe (m); empty for the first frame
+string reason              # first, covisibility, distance, covisibility+distance, or empty
+""", _HEADER_DEPS),
+    SPLAT_ARRAY: (_SPLAT_ARRAY, ()),
+    MAP_DELTA: ("""\
+# A change of the back-end map. Apply in sequence order: drop removed_ids, overwrite the rows of
+# updated (all fields), append added, then set active for activated_ids / deactivated_ids.
+std_msgs/Header header   # stamp: the sensor time of the keyframe that caused it
+uint32 frame_index
+int32 keyframe_id
+uint32 sequence          # 0, 1, 2, ... over the run
+bool synced              # the front-end tracks against this map from now on
+string reason            # init, keyframe, loop, refine, iteration
+SplatArray added
+int64[] removed_ids
+SplatArray updated
+int64[] activated_ids
+int64[] deactivated_ids
+uint32 n_splats          # after the delta
+uint32 n_active
+uint32 iterations        # mapping iterations since the previous delta
+float64[<=1] loss        # mean mapping loss over them; empty when there were none
+""", (("gslog_msgs/SplatArray", _SPLAT_ARRAY), *_HEADER_DEPS)),
+    MAP_SNAPSHOT: ("""\
+# The whole back-end map right after the delta with this sequence number.
+std_msgs/Header header
+uint32 sequence
+SplatArray splats
+""", (("gslog_msgs/SplatArray", _SPLAT_ARRAY), *_HEADER_DEPS)),
+    LOOP_CANDIDATE: ("""\
+# A loop closure the back-end examined, with its scores and verdict.
+std_msgs/Header header
+uint32 frame_index
+int32 keyframe_id             # the current keyframe
+int32 candidate_keyframe_id
+string trigger                # retrieval or revisit
+float64[<=1] similarity       # retrieval score; empty for revisit
+int32 inliers                 # RANSAC inliers; -1 if not reached
+float64[<=1] overlap          # O_lc; empty if not reached
+float64[<=1] tracking_error   # e_t after refinement (m); empty if not reached
+bool accepted
+string reason
+geometry_msgs/Pose[<=1] relative_pose  # pose of the current camera in the candidate's; empty if none
+""", (*_HEADER_DEPS, *_POSE_DEPS)),
+    LOOP_EDGE: ("""\
+# An accepted loop constraint added to the pose graph.
+std_msgs/Header header
+int32 from_keyframe
+int32 to_keyframe
+geometry_msgs/Pose relative_pose   # pose of to_keyframe in from_keyframe's camera frame
+float64[36] information            # row-major 6x6, GTSAM order (rotation, translation)
+""", (*_HEADER_DEPS, *_POSE_DEPS)),
+    POSE_GRAPH_RESULT: ("""\
+# One pose-graph optimisation and the keyframe poses (camera-to-world) it corrected.
+std_msgs/Header header
+float64 error_before
+float64 error_after
+uint32 iterations
+int32[] keyframe_ids
+geometry_msgs/Pose[] poses_before
+geometry_msgs/Pose[] poses_after
+""", (*_HEADER_DEPS, *_POSE_DEPS)),
+    DROPPED_FRAME: ("""\
+# Realtime mode: a frame skipped because tracking lagged behind the sensor clock.
+std_msgs/Header header
+uint32 frame_index
+""", _HEADER_DEPS),
+    TIMING: ("""\
+# Wall-clock cost of one stage for one frame (the only wall-clock values in a run).
+std_msgs/Header header
+uint32 frame_index
+string stage             # tracking, mapping, loop, recording
+float64 wall_ms
+""", _HEADER_DEPS),
+}
+
+SCHEMAS: dict[str, str] = {name: M.msgdef(main, *deps) for name, (main, deps) in _DEFS.items()}
+SCHEMAS[M.POSE_STAMPED] = M.SCHEMAS[M.POSE_STAMPED]
+
+TOPIC_SCHEMAS: dict[str, str] = {
+    POSE_TOPIC: M.POSE_STAMPED,
+    TRACKING_TOPIC: TRACKING_STATS,
+    KEYFRAME_TOPIC: KEYFRAME_DECISION,
+    MAP_DELTA_TOPIC: MAP_DELTA,
+    MAP_SNAPSHOT_TOPIC: MAP_SNAPSHOT,
+    LOOP_CANDIDATE_TOPIC: LOOP_CANDIDATE,
+    LOOP_EDGE_TOPIC: LOOP_EDGE,
+    POSE_GRAPH_TOPIC: POSE_GRAPH_RESULT,
+    DROPPED_FRAME_TOPIC: DROPPED_FRAME,
+    TIMING_TOPIC: TIMING,
+    GROUND_TRUTH_TOPIC: M.POSE_STAMPED,
+}
+
+
+# --- optional values ------------------------------------------------------------------------
+def optional(value: float) -> list[float]:
+    """A float that may not exist (NaN in slam.events) as a ``[<=1]`` sequence."""
+    return [] if value is None or np.isnan(value) else [float(value)]
+
+
+def optional_value(seq) -> float:
+    """The inverse of :func:`optional`: NaN for an empty sequence."""
+    return float(seq[0]) if len(seq) else float("nan")
+
+
+def pose(T: np.ndarray) -> dict:
+    """geometry_msgs/Pose of a 4x4 rigid transform."""
+    return M.pose_stamped(0, "", T)["pose"]
+
+
+# --- CDR codec ------------------------------------------------------------------------------
+_DTYPES = {
+    "bool": np.dtype("?"), "byte": np.dtype("u1"), "char": np.dtype("i1"), "uint8": np.dtype("u1"),
+    "int8": np.dtype("i1"), "int16": np.dtype("<i2"), "uint16": np.dtype("<u2"), "int32": np.dtype("<i4"),
+    "uint32": np.dtype("<u4"), "int64": np.dtype("<i8"), "uint64": np.dtype("<u8"),
+    "float32": np.dtype("<f4"), "float64": np.dtype("<f8"),
+}
+_U32 = np.dtype("<u4")
+_CDR_LE_HEADER = b"\x00\x01\x00\x00"
+
+
+@lru_cache(maxsize=None)
+def _specs(schema_name: str, text: str) -> dict[str, MessageSpecification]:
+    """Every definition in a concatenated ros2msg text, by "pkg/Type"."""
+    out = {}
+    current = schema_name
+    text = "\n".join(s for s in text.splitlines() if s.strip())
+    for part in re.split(r"^={3,}$", text, flags=re.MULTILINE):
+        part = part.strip()
+        m = re.match(r"^MSG:\s+(\S+)$", part, flags=re.MULTILINE)
+        if m:
+            current = m.group(1)
+            part = re.sub(r"^MSG:\s+(\S+)$", "", part, flags=re.MULTILINE)
+        pkg, name = current.split("/")[0], current.split("/")[-1]
+        out[f"{pkg}/{name}"] = parse_message_string(pkg, name, part)
+    return out
+
+
+def _short(schema_name: str) -> str:
+    parts = schema_name.split("/")
+    return f"{parts[0]}/{parts[-1]}"
+
+
+class _Writer:
+    def __init__(self):
+        self.buf = bytearray(_CDR_LE_HEADER)
+
+    def align(self, size: int) -> None:
+        pad = -(len(self.buf) - 4) % size
+        if pad:
+            self.buf += bytes(pad)
+
+    def scalar(self, dtype: np.dtype, value) -> None:
+        self.align(dtype.itemsize)
+        self.buf += np.array(value, dtype=dtype).tobytes()
+
+    def string(self, value: str) -> None:
+        data = value.encode("utf-8")
+        self.scalar(_U32, len(data) + 1)
+        self.buf += data + b"\0"
+
+    def array(self, dtype: np.dtype, values) -> None:
+        a = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
+        if a.size:
+            self.align(dtype.itemsize)
+            self.buf += a.tobytes()
+
+
+class _Reader:
+    def __init__(self, data: bytes):
+        self.data = memoryview(data)
+        self.off = 4
+
+    def align(self, size: int) -> None:
+        self.off += -(self.off - 4) % size
+
+    def scalar(self, dtype: np.dtype):
+        self.align(dtype.itemsize)
+        v = np.frombuffer(self.data, dtype, 1, self.off)[0]
+        self.off += dtype.itemsize
+        return v.item()
+
+    def string(self) -> str:
+        n = self.scalar(_U32)
+        s = bytes(self.data[self.off:self.off + max(n - 1, 0)]).decode("utf-8")
+        self.off += n
+        return s
+
+    def array(self, dtype: np.dtype, n: int) -> np.ndarray:
+        if n == 0:
+            return np.zeros(0, dtype)
+        self.align(dtype.itemsize)
+        a = np.frombuffer(self.data, dtype, n, self.off).copy()
+        self.off += n * dtype.itemsize
+        return a
+
+
+def _count(ftype, values_len: int, w: _Writer, name: str) -> None:
+    if ftype.is_fixed_size_array():
+        if values_len != ftype.array_size:
+            raise ValueError(f"field {name}: {values_len} values, the definition fixes {ftype.array_size}")
+        return
+    if ftype.is_upper_bound and values_len > ftype.array_size:
+        raise ValueError(f"field {name}: {values_len} values, at most {ftype.array_size} allowed")
+    w.scalar(_U32, values_len)
+
+
+def _encode(spec: MessageSpecification, specs, msg: dict, w: _Writer) -> None:
+    if not spec.fields:
+        w.scalar(_DTYPES["uint8"], 0)
+    for f in spec.fields:
+        t = f.type
+        if f.name not in msg:
+            raise ValueError(f"{spec.msg_name}: field {f.name} missing")
+        value = msg[f.name]
+        if t.is_primitive_type():
+            if t.is_array:
+                if t.type in ("string", "wstring"):
+                    _count(t, len(value), w, f.name)
+                    for s in value:
+                        w.string(s)
+                else:
+                    a = np.asarray(value, dtype=_DTYPES[t.type]).reshape(-1)
+                    _count(t, a.size, w, f.name)
+                    w.array(_DTYPES[t.type], a)
+            elif t.type == "string":
+                w.string(value)
+            else:
+                w.scalar(_DTYPES[t.type], value)
+        else:
+            nested = specs[f"{t.pkg_name}/{t.type}"]
+            if t.is_array:
+                _count(t, len(value), w, f.name)
+                for item in value:
+                    _encode(nested, specs, item, w)
+            else:
+                _encode(nested, specs, value, w)
+
+
+def _decode(spec: MessageSpecification, specs, r: _Reader) -> SimpleNamespace:
+    out = SimpleNamespace()
+    if not spec.fields:
+        r.scalar(_DTYPES["uint8"])
+    for f in spec.fields:
+        t = f.type
+        n = None
+        if t.is_array:
+            n = t.array_size if t.is_fixed_size_array() else r.scalar(_U32)
+        if t.is_primitive_type():
+            if t.type == "string":
+                value = [r.string() for _ in range(n)] if t.is_array else r.string()
+            elif t.is_array:
+                value = r.array(_DTYPES[t.type], n)
+            else:
+                value = r.scalar(_DTYPES[t.type])
+        else:
+            nested = specs[f"{t.pkg_name}/{t.type}"]
+            value = [_decode(nested, specs, r) for _ in range(n)] if t.is_array else _decode(nested, specs, r)
+        setattr(out, f.name, value)
+    return out
+
+
+def encode(schema_name: str, msg: dict, text: str | None = None) -> bytes:
+    """CDR (little-endian) bytes of ``msg``; every field must be given. ``text``: the definition
+    (default: the run format's own, :data:`SCHEMAS`)."""
+    specs = _specs(schema_name, SCHEMAS[schema_name] if text is None else text)
+    w = _Writer()
+    _encode(specs[_short(schema_name)], specs, msg, w)
+    return bytes(w.buf)
+
+
+def decode(schema_name: str, data: bytes, text: str | None = None) -> SimpleNamespace:
+    """The message in ``data``: attributes per field, primitive arrays as numpy arrays."""
+    specs = _specs(schema_name, SCHEMAS[schema_name] if text is None else text)
+    if bytes(data[:2]) != _CDR_LE_HEADER[:2]:
+        raise ValueError(f"{schema_name}: not little-endian CDR")
+    return _decode(specs[_short(schema_name)], specs, _Reader(data))
+
+
+def as_plain(value: Any) -> Any:
+    """A decoded message as plain dicts/lists (for comparisons and JSON)."""
+    if isinstance(value, SimpleNamespace):
+        return {k: as_plain(v) for k, v in vars(value).items()}
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, list):
+        return [as_plain(v) for v in value]
+    return value

@@ -1,0 +1,227 @@
+"""Reading a run .mcap back: slam.events dataclasses, the estimated trajectory, config, and the map at any time.
+
+    with open_run("run.mcap") as run:
+        run.trajectory()              # Trajectory of /slam/pose (camera-to-world)
+        run.events(TRACKING_TOPIC)    # [(log_time_ns, PoseEstimate), ...] in log-time order
+        run.map_at(t_ns)              # SplatArrays: latest snapshot at or before t_ns + the deltas after it
+        run.config, run.metadata
+
+This is the shared reader of ``gslog export``, ``gslog diff`` and ``gslog view``. A truncated run
+(a killed ``gslog run``) is read up to its last complete chunk.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+
+from gslog import messages as M
+from gslog import run_format as R
+from gslog.errors import InputError
+from gslog.mcap_io import McapReader, RawMessage
+from gslog.trajectory import Trajectory
+from slam.events import (
+    DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
+    PoseGraphResult, SplatArrays, Timing, apply_map_delta,
+)
+
+
+def splats_of(msg) -> SplatArrays:
+    """SplatArrays of a decoded gslog_msgs/SplatArray."""
+    return SplatArrays(ids=msg.ids, means=msg.means, quats=msg.quats, scales=msg.scales, colors=msg.colors,
+                       opacities=msg.opacities, active=msg.active, t_c=msg.t_c, d_c=msg.d_c, t_l=msg.t_l)
+
+
+def _tracking(m, pose: np.ndarray) -> PoseEstimate:
+    return PoseEstimate(M.stamp_ns(m.header.stamp), m.frame_index, pose, m.iterations, R.optional_value(m.loss),
+                        m.converged, np.array([m.exposure_gain, m.exposure_offset]))
+
+
+def _keyframe(m) -> KeyframeDecision:
+    return KeyframeDecision(M.stamp_ns(m.header.stamp), m.frame_index, m.is_keyframe, m.keyframe_id,
+                            R.optional_value(m.covisibility), R.optional_value(m.distance), m.reason)
+
+
+def _map_delta(m) -> MapDelta:
+    return MapDelta(
+        stamp_ns=M.stamp_ns(m.header.stamp), frame_index=m.frame_index, keyframe_id=m.keyframe_id,
+        sequence=m.sequence, synced=m.synced, reason=m.reason, added=splats_of(m.added),
+        removed_ids=m.removed_ids, updated=splats_of(m.updated), activated_ids=m.activated_ids,
+        deactivated_ids=m.deactivated_ids, n_splats=m.n_splats, n_active=m.n_active,
+        iterations=m.iterations, loss=R.optional_value(m.loss))
+
+
+def _snapshot(m) -> MapSnapshot:
+    return MapSnapshot(M.stamp_ns(m.header.stamp), m.sequence, splats_of(m.splats))
+
+
+def _loop_candidate(m) -> LoopCandidate:
+    rel = M.pose_matrix(m.relative_pose[0]) if m.relative_pose else np.full((4, 4), np.nan)
+    return LoopCandidate(M.stamp_ns(m.header.stamp), m.frame_index, m.keyframe_id, m.candidate_keyframe_id,
+                         m.trigger, R.optional_value(m.similarity), m.inliers, R.optional_value(m.overlap),
+                         R.optional_value(m.tracking_error), m.accepted, m.reason, rel)
+
+
+def _loop_edge(m) -> LoopEdge:
+    return LoopEdge(M.stamp_ns(m.header.stamp), m.from_keyframe, m.to_keyframe, M.pose_matrix(m.relative_pose),
+                    np.asarray(m.information, np.float64).reshape(6, 6))
+
+
+def _pose_graph(m) -> PoseGraphResult:
+    stack = lambda poses: np.array([M.pose_matrix(p) for p in poses]).reshape(-1, 4, 4)  # noqa: E731
+    return PoseGraphResult(M.stamp_ns(m.header.stamp), m.error_before, m.error_after, m.iterations,
+                           m.keyframe_ids.astype(np.int64), stack(m.poses_before), stack(m.poses_after))
+
+
+_EVENTS = {
+    R.KEYFRAME_TOPIC: _keyframe,
+    R.MAP_DELTA_TOPIC: _map_delta,
+    R.MAP_SNAPSHOT_TOPIC: _snapshot,
+    R.LOOP_CANDIDATE_TOPIC: _loop_candidate,
+    R.LOOP_EDGE_TOPIC: _loop_edge,
+    R.POSE_GRAPH_TOPIC: _pose_graph,
+    R.DROPPED_FRAME_TOPIC: lambda m: DroppedFrame(M.stamp_ns(m.header.stamp), m.frame_index),
+    R.TIMING_TOPIC: lambda m: Timing(M.stamp_ns(m.header.stamp), m.frame_index, m.stage, m.wall_ms),
+}
+EVENT_TOPICS = (R.TRACKING_TOPIC, *_EVENTS)  # the topics that decode to slam.events
+
+
+def unflatten(flat: dict[str, str]) -> dict[str, Any]:
+    """The nested config of a ``gslog.config`` record (dotted keys, JSON values)."""
+    out: dict[str, Any] = {}
+    for key, text in flat.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = json.loads(text)
+    return out
+
+
+class RunReader:
+    """A run .mcap opened for reading; see the module docstring."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self._mcap = McapReader(self.path)
+        self.metadata: dict[str, dict[str, str]] = self._mcap.metadata
+        if R.RUN_METADATA not in self.metadata:
+            self._mcap.close()
+            raise InputError(self.path, f"not a gslog run file (no {R.RUN_METADATA} metadata)")
+        self.config: dict[str, Any] = unflatten(self.metadata.get(R.CONFIG_METADATA, {}))
+        self.topic_counts = self._mcap.topic_counts()
+        self.truncated = self._mcap.truncated
+        self._deltas: list[tuple[int, MapDelta]] | None = None
+
+    # --- messages ------------------------------------------------------------------------------
+    def raw_messages(self, topics: Iterable[str] | None = None) -> Iterator[RawMessage]:
+        """Encoded messages in log-time order (ties in file order)."""
+        return self._mcap.raw_messages(topics)
+
+    def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+        """``(topic, log_time_ns, msg)`` with the run format's codec (primitive arrays as numpy)."""
+        for m in self.raw_messages(topics):
+            yield m.topic, m.log_time_ns, R.decode(m.schema.name, m.data, m.schema.data.decode())
+
+    def iter_events(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+        """``(topic, log_time_ns, event)`` as slam.events dataclasses, in log-time order (ties in
+        file order). ``topics``: a subset of :data:`EVENT_TOPICS` (default: all of them).
+
+        A frame's PoseEstimate comes from its TRACKING_TOPIC message with the pose from POSE_TOPIC.
+        """
+        wanted = set(EVENT_TOPICS if topics is None else topics)
+        unknown = wanted - set(EVENT_TOPICS)
+        if unknown:
+            raise ValueError(f"topics {sorted(unknown)} do not hold SLAM events")
+        read = wanted | ({R.POSE_TOPIC} if R.TRACKING_TOPIC in wanted else set())
+        poses: dict[int, np.ndarray] = {}
+        for topic, t, m in self.decoded(read):
+            if topic == R.POSE_TOPIC:
+                poses[M.stamp_ns(m.header.stamp)] = M.pose_matrix(m.pose)
+            elif topic == R.TRACKING_TOPIC:
+                stamp = M.stamp_ns(m.header.stamp)
+                if stamp not in poses:
+                    raise InputError(self.path, f"tracking stats at {stamp} ns without a pose on {R.POSE_TOPIC}")
+                yield topic, t, _tracking(m, poses.pop(stamp))
+            else:
+                yield topic, t, _EVENTS[topic](m)
+
+    def events(self, topic: str) -> list[tuple[int, Any]]:
+        """``(log_time_ns, event)`` of one event topic, in log-time order."""
+        return [(t, e) for _, t, e in self.iter_events([topic])]
+
+    def _poses(self, topic: str) -> Trajectory:
+        stamps, poses = [], []
+        for _, _, m in self.decoded([topic]):
+            stamps.append(M.stamp_ns(m.header.stamp))
+            poses.append(M.pose_matrix(m.pose))
+        return Trajectory(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4))
+
+    def trajectory(self) -> Trajectory:
+        """The estimated camera-to-world pose of every tracked frame."""
+        return self._poses(R.POSE_TOPIC)
+
+    def ground_truth(self) -> Trajectory | None:
+        """The session's ground truth copied into the run, or None."""
+        if not self.topic_counts.get(R.GROUND_TRUTH_TOPIC):
+            return None
+        return self._poses(R.GROUND_TRUTH_TOPIC)
+
+    # --- the map -------------------------------------------------------------------------------
+    def map_deltas(self) -> list[tuple[int, MapDelta]]:
+        """Every map delta, in sequence order (decoded once, then kept)."""
+        if self._deltas is None:
+            self._deltas = sorted(self.events(R.MAP_DELTA_TOPIC), key=lambda td: td[1].sequence)
+        return self._deltas
+
+    def map_states(self) -> Iterator[tuple[int, MapDelta, SplatArrays]]:
+        """``(log_time_ns, delta, map after it)`` for every delta, in order (e.g. for a viewer)."""
+        state = SplatArrays.empty()
+        for t, d in self.map_deltas():
+            state = apply_map_delta(state, d)
+            yield t, d, state
+
+    def map_at(self, time_ns: int | None = None) -> SplatArrays:
+        """The map after every delta logged at or before ``time_ns`` (None: the end of the run).
+
+        Starts from the latest snapshot at or before ``time_ns`` and applies the deltas after it.
+        """
+        end = np.iinfo(np.int64).max if time_ns is None else int(time_ns)
+        snapshot = None
+        for m in self.raw_messages([R.MAP_SNAPSHOT_TOPIC]):  # log-time order: keep the last one in time
+            if m.log_time_ns > end:
+                break
+            snapshot = m
+        start_seq, state = -1, SplatArrays.empty()
+        if snapshot is not None:
+            snap = _snapshot(R.decode(snapshot.schema.name, snapshot.data, snapshot.schema.data.decode()))
+            start_seq, state = snap.sequence, snap.splats
+        for t, d in self.map_deltas():
+            if t <= end and d.sequence > start_seq:
+                state = apply_map_delta(state, d)
+        return state
+
+    # --- summaries -----------------------------------------------------------------------------
+    def map_sizes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(stamps_ns, total, active) splat counts after each map sync."""
+        synced = [(t, d) for t, d in self.map_deltas() if d.synced]
+        return (np.array([t for t, _ in synced], dtype=np.int64),
+                np.array([d.n_splats for _, d in synced], dtype=np.int64),
+                np.array([d.n_active for _, d in synced], dtype=np.int64))
+
+    def close(self) -> None:
+        self._mcap.close()
+
+    def __enter__(self) -> "RunReader":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_run(path: str | os.PathLike) -> RunReader:
+    """Open a run .mcap (InputError when it is missing or not a run)."""
+    return RunReader(path)
