@@ -1,7 +1,7 @@
 """`gslog diff A B`: how B differs from A, and whether that is within tolerance.
 
 Every input becomes a :class:`RunRecord` first (:func:`load_record`): a TUM trajectory file is its
-poses; a session MCAP is its ground truth; a run MCAP (once ``gslog run`` writes them) adds its
+poses; a session MCAP is its ground truth; a run MCAP (read with gslog.run_reader) adds its
 ground truth, keyframe decisions, loop candidates and edges, map sizes, final map, config and
 per-topic message digests. :func:`compare` then works on records only, so every comparison applies
 to whichever inputs carry the data:
@@ -102,6 +102,25 @@ def _load_session(path: Path, with_streams: bool) -> RunRecord:
     return RunRecord(str(path), "session", gt, ground_truth=gt, metadata=meta, streams=streams)
 
 
+def _load_run(path: Path, with_streams: bool) -> RunRecord:
+    """A run file through gslog.run_reader; the timing topic (wall-clock) is left out of the streams."""
+    from gslog import run_format as R
+    from gslog.run_reader import open_run
+
+    with open_run(path) as run:
+        trajectory = run.trajectory()
+        if len(trajectory) == 0:
+            raise InputError(path, "run has no tracked poses")
+        stamps, total, active = run.map_sizes()
+        return RunRecord(
+            str(path), "run", trajectory, ground_truth=run.ground_truth(),
+            keyframes=[e for _, e in run.events(R.KEYFRAME_TOPIC)],
+            loop_candidates=[e for _, e in run.events(R.LOOP_CANDIDATE_TOPIC)],
+            loop_edges=[e for _, e in run.events(R.LOOP_EDGE_TOPIC)],
+            map_sizes=MapSizes(stamps, total, active), final_map=run.map_at(None), config=run.config,
+            metadata=run.metadata, streams=_stream_digests(run, {R.TIMING_TOPIC}) if with_streams else None)
+
+
 def load_record(path, with_streams: bool = False) -> RunRecord:
     """Any gslog diff input as a RunRecord; ``with_streams`` also digests every message (MCAP inputs)."""
     path = Path(path)
@@ -110,8 +129,12 @@ def load_record(path, with_streams: bool = False) -> RunRecord:
     from gslog.mcap_io import McapReader
     from gslog.session import SESSION_METADATA
 
+    from gslog.run_format import RUN_METADATA
+
     with McapReader(path) as r:
         names = set(r.metadata)
+    if RUN_METADATA in names:
+        return _load_run(path, with_streams)
     if SESSION_METADATA in names:
         return _load_session(path, with_streams)
     raise InputError(path, "MCAP file without gslog session metadata: gslog diff reads sessions, "
