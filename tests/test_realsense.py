@@ -146,3 +146,56 @@ def test_missing_libusb_is_named(monkeypatch):
     with pytest.raises(InputError) as e:
         open_recording(BAG)
     assert "libusb-1.0" in e.value.problem and "libusb-1.0-0" in e.value.problem
+
+
+# --- end to end: `gslog record` -> session .mcap -> gslog.session reader ------------------------
+
+
+def _recorded(out, src):
+    from gslog.session import depth_to_metres, open_session
+
+    expected = list(src.frames())
+    with open_session(out) as s:
+        assert s.metadata["source_format"] == src.info.source_format
+        assert s.metadata["input_hash"] == src.info.input_hash
+        assert s.calibration == src.info.calibration and not s.has_ground_truth
+        frames = list(s.frames())
+    assert len(frames) == len(expected)
+    for f, e in zip(frames, expected):
+        assert f.stamp_ns == e.stamp_ns
+        assert np.array_equal(f.color, e.color)
+        assert np.array_equal(f.depth, depth_to_metres(e.depth, src.info.depth_scale))  # exact, in metres
+    return frames, s
+
+
+def test_record_bag_end_to_end(tmp_path, gslog_cli, bag_messages):
+    out = tmp_path / "bag.mcap"
+    r = gslog_cli("record", BAG, "-o", out, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    frames, s = _recorded(out, open_recording(BAG))
+    assert len(frames) == 1 and frames[0].depth.shape == (480, 640) and s.metadata["depth_encoding"] == "16UC1"
+    (_, color_msg), = bag_messages[f"{COLOR}/image/data"]
+    assert np.array_equal(frames[0].color, np.frombuffer(color_msg.data, np.uint8).reshape(480, 640, 3))
+    raw169 = next(np.frombuffer(m.data, np.uint16) for _, m in bag_messages[f"{DEPTH}/image/data"] if m.header.seq == 169)
+    metres = np.unique(frames[0].depth[frames[0].depth > 0])
+    assert np.isin(metres, (np.unique(raw169[raw169 > 0]) * 0.001).astype(np.float32)).all()
+
+
+def test_record_db3_end_to_end(tmp_path, gslog_cli):
+    rec = tmp_path / "rec.db3"
+    write_db3(rec, n=3)
+    out = tmp_path / "db3.mcap"
+    r = gslog_cli("record", rec, "-o", out, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    frames, s = _recorded(out, open_recording(rec))
+    assert len(frames) == 3 and s.metadata["depth_encoding"] == "32FC1"  # 0.5 mm units are stored in metres
+
+
+def test_record_truncated_bag_fails_cleanly(tmp_path, gslog_cli):
+    cut = tmp_path / "cut.bag"
+    cut.write_bytes(BAG.read_bytes()[:500_000])
+    out = tmp_path / "t.mcap"
+    r = gslog_cli("record", cut, "-o", out, "--no-progress")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert r.stderr.startswith(f"gslog: error: {cut}: librealsense cannot read it (truncated or corrupt?)")
+    assert not out.exists()

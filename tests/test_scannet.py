@@ -164,3 +164,60 @@ def test_bad_exported_folders(tmp_path):
 
     with pytest.raises(InputError, match="not an exported ScanNet folder"):
         open_exported(tmp_path)
+
+
+# --- end to end: `gslog record` -> session .mcap -> gslog.session reader ------------------------
+
+
+def _check_session(out, src, scene, invalid):
+    from gslog.session import depth_to_metres, open_session
+
+    with open_session(out) as s:
+        assert s.frame_count == len(scene.depths)
+        assert s.calibration == src.info.calibration
+        assert s.metadata["source_format"] == src.info.source_format
+        assert s.metadata["input_hash"] == src.info.input_hash
+        assert s.metadata["depth_encoding"] == "16UC1"
+        assert s.source_metadata["invalid_poses"] == str(len(invalid))
+        stamps, poses = s.ground_truth()
+        assert len(stamps) == len(scene.depths) - len(invalid)  # invalid poses are never copied
+        frames = list(s.frames())
+    expected = list(src.frames())
+    for i, (f, e) in enumerate(zip(frames, expected)):
+        assert f.stamp_ns == e.stamp_ns
+        assert np.array_equal(f.depth, depth_to_metres(e.depth, 0.001))  # exact, in metres
+        np.testing.assert_allclose(f.depth, scene.depths[i] * 0.001, rtol=1e-7)
+        assert np.array_equal(f.color, e.color)
+        assert (f.gt_pose is None) == (i in invalid)
+        if f.gt_pose is not None:
+            # PoseStamped keeps a quaternion: the (6-decimal or float32) rotation comes back orthonormalised
+            np.testing.assert_allclose(f.gt_pose, e.gt_pose, atol=1e-6)
+
+
+def test_record_sens_end_to_end(tmp_path, gslog_cli):
+    scene = make_scene(n=4, invalid=(1,))
+    sens = write_sens(tmp_path / "scene0002_00.sens", scene)
+    out = tmp_path / "s.mcap"
+    r = gslog_cli("record", sens, "-o", out, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    _check_session(out, open_sens(sens), scene, invalid=[1])
+
+
+def test_record_exported_end_to_end(tmp_path, gslog_cli):
+    scene = make_scene(n=3, invalid=(0,))
+    folder = write_exported(tmp_path / "scene0003_00", scene)
+    out = tmp_path / "e.mcap"
+    r = gslog_cli("record", folder, "-o", out, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    _check_session(out, open_exported(folder), scene, invalid=[0])
+
+
+def test_record_truncated_sens_fails_cleanly(tmp_path, gslog_cli):
+    data = write_sens(tmp_path / "full.sens", make_scene(n=3)).read_bytes()
+    cut = tmp_path / "cut.sens"
+    cut.write_bytes(data[:-100])
+    out = tmp_path / "t.mcap"
+    r = gslog_cli("record", cut, "-o", out, "--no-progress")
+    assert r.returncode == 2
+    assert r.stderr.startswith(f"gslog: error: {cut}: truncated .sens file") and r.stderr.count("\n") == 1
+    assert not out.exists()
