@@ -9,17 +9,17 @@ from __future__ import annotations
 import builtins
 import hashlib
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from _realsense_ref import (DB3_COLOR, DB3_DEPTH, DB3_DEPTH_UNIT, DB3_ROTATION, DB3_TRANSLATION, Camera, agreement,
                             align_depth_to_color, quaternion_matrix, read_bag, write_db3)
+from conftest import SHARED_REAL
 from converters.realsense import open_live, open_recording
 from gslog.errors import InputError
 
-BAG = Path(__file__).resolve().parents[2] / "shared/data/real/librealsense_bag/single_depth_color_640x480.bag"
+BAG = SHARED_REAL / "librealsense_bag" / "single_depth_color_640x480.bag"
 DEPTH = "/device_0/sensor_0/Depth_0"
 COLOR = "/device_0/sensor_1/Color_0"
 
