@@ -1,0 +1,184 @@
+"""The run format: the numpy CDR codec writes mcap_ros2's bytes, and every event survives recording."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
+
+from gslog import messages as M
+from gslog import run_format as R
+from gslog.mcap_io import McapReader, _plain
+from gslog.recorder import RunRecorder, event_messages, splat_array
+from gslog.run_reader import EVENT_TOPICS, open_run
+from slam.events import (
+    DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
+    PoseGraphResult, SplatArrays, Timing,
+)
+
+RNG = np.random.default_rng(7)
+
+
+def rigid(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    T = np.eye(4)
+    T[:3, :3] = M.quaternion_to_rotation(q)
+    T[:3, 3] = rng.normal(size=3)
+    return T
+
+
+def splats(n: int, first_id: int = 0) -> SplatArrays:
+    q = RNG.normal(size=(n, 4))
+    return SplatArrays(ids=np.arange(first_id, first_id + n), means=RNG.normal(size=(n, 3)),
+                       quats=q / np.linalg.norm(q, axis=1, keepdims=True), scales=RNG.uniform(0.001, 0.05, (n, 2)),
+                       colors=RNG.uniform(size=(n, 3)), opacities=RNG.uniform(0.01, 0.99, n),
+                       active=RNG.uniform(size=n) > 0.3, t_c=RNG.integers(0, 9, n), d_c=RNG.uniform(0, 3, n),
+                       t_l=RNG.integers(0, 9, n))
+
+
+def all_events() -> list:
+    """One event of every kind, with the values that are absent (NaN) somewhere."""
+    t = 1_305_031_102_175_304_000
+    return [
+        PoseEstimate(t, 0, np.eye(4), 0, math.nan, False, np.zeros(2)),
+        KeyframeDecision(t, 0, True, 0, math.nan, math.nan, "first"),
+        MapDelta(t, 0, 0, 0, True, "init", splats(5), np.zeros(0, np.int64), SplatArrays.empty(),
+                 np.zeros(0, np.int64), np.zeros(0, np.int64), 5, 4, 300, 0.25),
+        MapSnapshot(t, 0, splats(5)),
+        Timing(t, 0, "tracking", 12.5),
+        PoseEstimate(t + 33_000_000, 1, rigid(RNG), 17, 0.0125, True, np.array([0.01, -0.02])),
+        KeyframeDecision(t + 33_000_000, 1, False, -1, 0.95, 0.01, ""),
+        MapDelta(t + 33_000_000, 1, 1, 1, False, "iteration", splats(3, 5), np.array([1, 2]), splats(2, 3),
+                 np.array([0]), np.array([4]), 6, 3, 0, math.nan),
+        LoopCandidate(t + 66_000_000, 2, 7, 1, "retrieval", 0.031, 57, 0.62, 0.004, True, "accepted", rigid(RNG)),
+        LoopCandidate(t + 66_000_000, 2, 7, 3, "revisit", math.nan, -1, math.nan, math.nan, False,
+                      "too few inliers", np.full((4, 4), np.nan)),
+        LoopEdge(t + 66_000_000, 1, 7, rigid(RNG), np.diag(np.arange(1.0, 7.0))),
+        PoseGraphResult(t + 66_000_000, 3.5, 0.25, 12, np.array([0, 1, 7]), np.stack([rigid(RNG) for _ in range(3)]),
+                        np.stack([rigid(RNG) for _ in range(3)])),
+        DroppedFrame(t + 99_000_000, 3),
+    ]
+
+
+def test_every_run_topic_has_a_schema_that_mcap_ros2_parses():
+    for topic, schema in R.TOPIC_SCHEMAS.items():
+        assert schema in R.SCHEMAS, topic
+        assert schema in serialize_dynamic(schema, R.SCHEMAS[schema])
+        assert schema in generate_dynamic(schema, R.SCHEMAS[schema])
+
+
+@pytest.mark.parametrize("event", all_events(), ids=lambda e: type(e).__name__)
+def test_codec_writes_the_bytes_mcap_ros2_writes_and_reads_them_back(event):
+    for topic, msg in event_messages(event):
+        schema = R.TOPIC_SCHEMAS[topic]
+        data = R.encode(schema, msg)
+        assert data == serialize_dynamic(schema, R.SCHEMAS[schema])[schema](_flat(msg))
+        ref = generate_dynamic(schema, R.SCHEMAS[schema])[schema](data)  # mcap_ros2 reads it too
+        mine = R.decode(schema, data)
+        assert R.encode(schema, vars_deep(mine)) == data
+        assert vars_deep(mine)["header"]["stamp"]["sec"] == ref.header.stamp.sec
+
+
+def _flat(value):
+    """mcap_ros2's input form: nested dicts, flat lists."""
+    if isinstance(value, dict):
+        return {k: _flat(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return _plain(value.reshape(-1))
+    if isinstance(value, list):
+        return [_flat(v) for v in value]
+    return _plain(value)
+
+
+def vars_deep(ns):
+    if isinstance(ns, list):
+        return [vars_deep(v) for v in ns]
+    if hasattr(ns, "__dict__"):
+        return {k: vars_deep(v) for k, v in vars(ns).items()}
+    return ns
+
+
+def test_absent_values_are_empty_sequences_not_nan():
+    first = PoseEstimate(0, 0, np.eye(4), 0, math.nan, False, np.zeros(2))
+    (_, pose), (_, stats) = event_messages(first)
+    assert stats["loss"] == []
+    rejected = all_events()[9]
+    (_, cand), = event_messages(rejected)
+    assert cand["similarity"] == [] and cand["overlap"] == [] and cand["relative_pose"] == []
+    assert R.optional_value(np.zeros(0)) != R.optional_value(np.zeros(0))  # NaN back in the event
+
+
+def test_codec_rejects_missing_fields_and_overlong_optionals():
+    msg = event_messages(Timing(0, 0, "tracking", 1.0))[0][1]
+    del msg["stage"]
+    with pytest.raises(ValueError, match="stage"):
+        R.encode(R.TIMING, msg)
+    stats = event_messages(PoseEstimate(0, 0, np.eye(4), 1, 0.5, True, np.zeros(2)))[1][1]
+    stats["loss"] = [1.0, 2.0]
+    with pytest.raises(ValueError, match="at most 1"):
+        R.encode(R.TRACKING_STATS, stats)
+
+
+def test_splat_arrays_are_flat_typed_arrays():
+    s = splats(4)
+    d = splat_array(s)
+    assert d["means"].shape == (12,) and d["quats"].shape == (16,) and d["active"].dtype == np.bool_
+    back = R.decode(R.MAP_SNAPSHOT, R.encode(R.MAP_SNAPSHOT, {"header": M.header(0, "world"), "sequence": 0,
+                                                               "splats": d}))
+    assert back.splats.means.dtype == np.float32 and back.splats.ids.dtype == np.int64
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray):
+        return a.shape == np.shape(b) and np.allclose(a, b, rtol=0, atol=1e-12, equal_nan=True)
+    if isinstance(a, SplatArrays):
+        return a.equals(b)
+    if isinstance(a, float) and math.isnan(a):
+        return math.isnan(b)
+    return a == b
+
+
+def test_recorded_events_read_back_as_the_same_events(tmp_path):
+    events = all_events()
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION},
+                            R.CONFIG_METADATA: {"seed": "0", "tracking.max_iterations": "120"}}) as rec:
+        rec.record(events)
+    with open_run(path) as run:
+        assert run.config == {"seed": 0, "tracking": {"max_iterations": 120}}
+        back = [e for _, _, e in run.iter_events()]
+        assert set(run.topic_counts) - {R.POSE_TOPIC} <= set(EVENT_TOPICS)
+    # log-time order keeps the recording order of events that share a stamp
+    assert [type(e) for e in back] == [type(e) for e in events]
+    for a, b in zip(events, back):
+        for name in vars(a):
+            assert _same(getattr(a, name), getattr(b, name)), (type(a).__name__, name)
+
+
+def test_no_nan_reaches_the_file(tmp_path):
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path, {R.RUN_METADATA: {}}) as rec:
+        rec.record(all_events())
+    with McapReader(path) as r:
+        for m in r.raw_messages():
+            assert not has_nan(R.decode(m.schema.name, m.data, m.schema.data.decode())), m.topic
+
+
+def has_nan(value) -> bool:
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind == "f" and bool(np.isnan(value).any())
+    if isinstance(value, float):
+        return math.isnan(value)
+    if isinstance(value, list):
+        return any(has_nan(v) for v in value)
+    if hasattr(value, "__dict__"):
+        return any(has_nan(v) for v in vars(value).values())
+    return False
+
+
+def test_a_file_without_run_metadata_is_not_a_run(tmp_path, real_data):
+    from gslog.errors import InputError
+
+    with pytest.raises(InputError, match="not a gslog run"):
+        open_run(real_data / "evo_mcap_example" / "nav2_turtlebot.mcap")
