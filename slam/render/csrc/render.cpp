@@ -10,11 +10,18 @@
 #include <algorithm>
 #include <atomic>
 #include <chrono>
+#include <condition_variable>
+#include <functional>
+#include <memory>
+#include <mutex>
+#include <thread>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <numeric>
 #include <vector>
+
+#include <pthread.h>
 
 #if defined(__AVX512F__)
 #include <immintrin.h>
@@ -206,24 +213,102 @@ static Params make_params(const at::Tensor& viewmat, double fx, double fy, doubl
   return P;
 }
 
-// Work over [0, n) in fixed blocks of BLOCK on all threads; the blocks, not the threads, fix the order.
+// A small pool of sleeping workers. The caller runs tasks too and returns as soon as every task is
+// done, without waiting for workers to check in: on a machine shared with other busy processes a
+// descheduled worker then costs nothing, where a fork-join barrier (OpenMP) would wait for it.
+// Tasks are claimed dynamically; each writes its own outputs, so results never depend on who ran what.
+class Pool {
+ public:
+  void run(int64_t ntasks, int nthreads, const std::function<void(int64_t)>& task) {
+    if (ntasks <= 0) return;
+    const int helpers = int(std::min<int64_t>(std::max(nthreads, 1) - 1, ntasks - 1));
+    if (helpers <= 0) {
+      for (int64_t i = 0; i < ntasks; ++i) task(i);
+      return;
+    }
+    auto job = std::make_shared<Job>();
+    job->task = &task;
+    job->total = ntasks;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      for (; started_ < helpers; ++started_) std::thread([this] { work(); }).detach();
+      job_ = job;
+      job_helpers_ = helpers;
+      ++generation_;
+    }
+    wake_.notify_all();
+    execute(*job);
+    std::unique_lock<std::mutex> lock(job->mu);
+    job->finished.wait(lock, [&] { return job->done.load() == job->total; });
+  }
+
+ private:
+  struct Job {
+    const std::function<void(int64_t)>* task = nullptr;
+    int64_t total = 0;
+    std::atomic<int64_t> next{0}, done{0};
+    std::mutex mu;
+    std::condition_variable finished;
+  };
+
+  static void execute(Job& job) {
+    for (int64_t i = job.next.fetch_add(1); i < job.total; i = job.next.fetch_add(1)) {
+      (*job.task)(i);
+      if (job.done.fetch_add(1) + 1 == job.total) {
+        std::lock_guard<std::mutex> lock(job.mu);
+        job.finished.notify_all();
+      }
+    }
+  }
+
+  void work() {
+    int64_t seen = 0;
+    int id;
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      id = ids_++;
+    }
+    for (;;) {
+      std::shared_ptr<Job> job;
+      {
+        std::unique_lock<std::mutex> lock(mu_);
+        wake_.wait(lock, [&] { return generation_ != seen; });
+        seen = generation_;
+        if (id < job_helpers_) job = job_;
+      }
+      if (job) execute(*job);  // tasks of a job already finished are all claimed: no-op
+    }
+  }
+
+  std::mutex mu_;
+  std::condition_variable wake_;
+  std::shared_ptr<Job> job_;
+  int started_ = 0, job_helpers_ = 0, ids_ = 0;  // workers are detached threads, never joined
+  int64_t generation_ = 0;
+};
+
+// After fork() the child has none of the parent's workers (and maybe a held mutex): start afresh.
+Pool* g_pool = nullptr;
+static Pool& pool() {
+  static bool registered = (pthread_atfork(nullptr, nullptr, [] { g_pool = nullptr; }), true);
+  (void)registered;
+  if (g_pool == nullptr) g_pool = new Pool();  // never destroyed: detached workers may still sleep on it
+  return *g_pool;
+}
+
+// Work over [0, n) in fixed blocks of BLOCK; the blocks, not the threads, fix the order of reductions.
 template <class F>
 static void for_blocks(int64_t n, F&& f) {
   const int64_t nb = (n + BLOCK - 1) / BLOCK;
-  at::parallel_for(0, nb, 1, [&](int64_t b0, int64_t b1) {
-    for (int64_t b = b0; b < b1; ++b) f(b, b * BLOCK, std::min(n, (b + 1) * BLOCK));
-  });
+  const std::function<void(int64_t)> task = [&](int64_t b) { f(b, b * BLOCK, std::min(n, (b + 1) * BLOCK)); };
+  pool().run(nb, at::get_num_threads(), task);
 }
 
-// Run f(tile) over tiles, biggest lists first, handing tiles to threads dynamically.
+// Run f(tile) over tiles, biggest lists first.
 template <class F>
 static void for_tiles(const std::vector<int32_t>& order, F&& f) {
-  std::atomic<int64_t> next{0};
-  const int64_t nt = int64_t(order.size());
-  const int64_t nthreads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), nt));
-  at::parallel_for(0, nthreads, 1, [&](int64_t, int64_t) {
-    for (int64_t i = next.fetch_add(1); i < nt; i = next.fetch_add(1)) f(order[i]);
-  });
+  const std::function<void(int64_t)> task = [&](int64_t i) { f(order[i]); };
+  pool().run(int64_t(order.size()), at::get_num_threads(), task);
 }
 
 // Wall time of the phases of the last forward and backward call, for benchmarks/render.py.
@@ -383,7 +468,6 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
         const VF G = vexp(vset(-0.5f) * vmin(rho3, rho2));
         const VF al = vmin(vset(famax), o * G);
         m &= ge(al, vset(famin));
-        if (!m) continue;
         const VF w = al * Tv;
         const VF Tn = Tv - w;
         const MK term = m & lt(Tn, vset(ftmin));
@@ -393,7 +477,6 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
           vstore_m(s.T + q, term, zero);
           alive -= popc(term);
         }
-        if (!cont) continue;
         const VF z = sel(le(rho3, rho2), det * inv, zc);
         vstore_m(s.T + q, cont, Tn);
         vstore_m(s.a0 + q, cont, fma(w, col0, vload(s.a0 + q)));
@@ -527,7 +610,6 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         const VF oG = o * G;
         const VF al = vmin(vset(famax), oG);
         m &= ge(al, vset(famin));
-        if (!m) continue;
         const MK s3 = le(rho3, rho2);
         const VF z = sel(s3, det * inv, zc);
         const VF Tafter = vload(s.T + q);

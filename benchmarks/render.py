@@ -1,0 +1,105 @@
+"""Renderer speed: forward and forward+backward median ms of the PyTorch reference and the compiled
+CPU kernel on a furnished room seen from inside, with the kernel's per-phase split.
+
+    .venv/bin/python benchmarks/render.py                # the full table
+    .venv/bin/python benchmarks/render.py --res 320x240 --n 20000
+
+The backward is the mapping case (gradients of every splat parameter and of τ). Glue is the wall
+time not spent inside the kernel's phases (autograd, tensor allocation, the τ exponential).
+Timings are wall-clock: on a shared machine, read them together with the load average printed.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import torch
+
+from slam.render import Camera, Splats, build, render
+from slam.render.reference import project
+from slam.render.scenes import room_camera, room_scene
+
+PHASES = ("projection", "binning", "raster fwd", "raster bwd", "splat bwd")
+
+
+def _leaves(s: Splats) -> Splats:
+    return Splats(*(t.detach().clone().requires_grad_(True) for t in (s.means, s.quats, s.scales, s.colors, s.opacities)))
+
+
+def _time(fn, repeats: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def _forward(s, cam, backend):
+    def run():
+        with torch.no_grad():
+            render(s, cam, backend=backend)
+    return run
+
+
+def _forward_backward(s, cam, backend, phases=None):
+    leaves = _leaves(s)
+    tau = torch.zeros(6, requires_grad=True)
+
+    def run():
+        out = render(leaves, cam, tau=tau, backend=backend)
+        fwd = build.get().phase_ms()[:3] if phases is not None else None
+        (out.color.sum() + out.depth.sum() + out.normal.sum() + out.opacity.sum()).backward()
+        if phases is not None:
+            phases.append(fwd + build.get().phase_ms()[3:])
+    return run
+
+
+def box_pairs(s: Splats, cam: Camera) -> int:
+    with torch.no_grad():
+        p = project(s, cam, cam.world_to_camera)
+        b = p.box[p.visible]
+        return int(((b[:, 1] - b[:, 0] + 1) * (b[:, 3] - b[:, 2] + 1)).sum())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--res", nargs="*", default=["160x120", "320x240", "640x480"])
+    ap.add_argument("--n", nargs="*", type=int, default=[5000, 20000, 50000])
+    ap.add_argument("--repeats", type=int, default=9, help="timed runs of the kernel (reference: a third)")
+    ap.add_argument("--max-reference-pairs", type=float, default=2.5e6,
+                    help="skip the reference above this many box pairs (it needs ~3 KB of memory per pair)")
+    args = ap.parse_args()
+    if build.get() is None:
+        raise SystemExit("the compiled renderer could not be built; nothing to compare")
+    print(f"threads {torch.get_num_threads()}, kernel {build.get().simd()}, load average {os.getloadavg()[0]:.2f}")
+    head = ["res", "N", "pairs", "ref fwd", "ref f+b", "cpu fwd", "cpu f+b", "speed-up"] + list(PHASES) + ["glue"]
+    print("| " + " | ".join(head) + " |")
+    print("|" + "---|" * len(head))
+    for res in args.res:
+        w, h = (int(v) for v in res.split("x"))
+        for n in args.n:
+            s, cam = room_scene(n), room_camera(w, h)
+            pairs = box_pairs(s, cam)
+            phases: list[list[float]] = []
+            cpu_f = _time(_forward(s, cam, "cpu"), args.repeats)
+            cpu_fb = _time(_forward_backward(s, cam, "cpu", phases), args.repeats)
+            split = [statistics.median(p[i] for p in phases[1:]) for i in range(len(PHASES))]
+            if pairs <= args.max_reference_pairs:
+                r = max(1, args.repeats // 3)
+                ref_f = _time(_forward(s, cam, "reference"), r)
+                ref_fb = _time(_forward_backward(s, cam, "reference"), r)
+                ref_cells = [f"{ref_f:.1f}", f"{ref_fb:.1f}", f"{ref_fb / cpu_fb:.0f}×"]
+            else:
+                ref_cells = ["—", "—", "—"]
+            row = [res, str(n), f"{pairs / 1e6:.2f}M", *ref_cells[:2], f"{cpu_f:.2f}", f"{cpu_fb:.2f}", ref_cells[2]]
+            row += [f"{v:.2f}" for v in split] + [f"{cpu_fb - sum(split):.2f}"]
+            print("| " + " | ".join(row) + " |", flush=True)
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
