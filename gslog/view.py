@@ -251,14 +251,16 @@ def render_map(splats: SplatArrays, k: Intrinsics, T_wc: np.ndarray) -> tuple[np
 
     from slam.render import Camera, Splats, render
 
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+
     def t(a):
-        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
+        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)
 
     with torch.no_grad():
         out = render(Splats(t(splats.means), t(splats.quats), t(splats.scales), t(splats.colors), t(splats.opacities)),
                      Camera.from_intrinsics(k, t(np.linalg.inv(T_wc))))
-    color = (out.color.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).numpy()
-    return color, out.depth.numpy().astype(np.float32)
+    color = (out.color.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).cpu().numpy()
+    return color, out.depth.cpu().numpy().astype(np.float32)
 
 
 def map_entity(active: bool, keyframe: int) -> str:
@@ -285,6 +287,11 @@ def touched_groups(old: SplatArrays, new: SplatArrays, delta: MapDelta) -> set[t
     return groups
 
 
+def _num(x: float, digits: int = 3) -> str:
+    """A score for the text log; "n/a" for a stage that was not reached (NaN)."""
+    return "n/a" if not np.isfinite(x) else f"{x:.{digits}f}"
+
+
 class RunLogger:
     """Logs SLAM events in recorded order, rebuilding the map from the deltas as it goes.
 
@@ -304,6 +311,7 @@ class RunLogger:
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.edges: list[tuple[int, int]] = []
         self._dirty: set[tuple[bool, int]] = set()  # map groups changed since the last sync
+        self._keyframe_waiting: dict[int, int] = {}  # frame index -> keyframe id decided before its pose
         self.counts = {"poses": 0, "keyframes": 0, "map_syncs": 0, "renders": 0, "loop_candidates": 0,
                        "loop_edges": 0, "pose_graph": 0, "dropped": 0}
         self._handlers = {PoseEstimate: self._pose, KeyframeDecision: self._keyframe, MapDelta: self._map_delta,
@@ -332,6 +340,9 @@ class RunLogger:
         self.est_positions.append(np.asarray(e.T_wc, np.float64))
         self._at(e.stamp_ns, e.frame_index)
         self.rec.log(CAMERA, transform(e.T_wc))
+        if int(e.frame_index) in self._keyframe_waiting:
+            self.keyframe_poses[self._keyframe_waiting.pop(int(e.frame_index))] = self.pose_of_frame[int(e.frame_index)]
+            self._log_keyframes()
         poses = np.stack(self.est_positions)
         self.rec.log(EST_TRAJECTORY, rr.LineStrips3D([poses[:, :3, 3]], colors=[EST_COLOR], radii=[0.004]))
         self._scalar("tracking/loss", e.loss)
@@ -359,13 +370,15 @@ class RunLogger:
     def _keyframe(self, e: KeyframeDecision) -> None:
         self.frame_of_stamp.setdefault(int(e.stamp_ns), int(e.frame_index))
         self._at(e.stamp_ns, e.frame_index)
-        scores = f"covisibility {e.covisibility:.3f}, distance {e.distance:.3f} m"
+        scores = f"covisibility {_num(e.covisibility)}, distance {_num(e.distance)} m"
         if not e.is_keyframe:
             self._text(f"frame {e.frame_index}: not a keyframe ({scores})", "DEBUG")
             return
         self._text(f"frame {e.frame_index}: keyframe {e.keyframe_id} ({e.reason}; {scores})", "INFO")
         pose = self.pose_of_frame.get(int(e.frame_index))
-        if pose is not None:
+        if pose is None:
+            self._keyframe_waiting[int(e.frame_index)] = int(e.keyframe_id)
+        else:
             self.keyframe_poses[int(e.keyframe_id)] = pose
             self._log_keyframes()
         self.counts["keyframes"] += 1
@@ -399,8 +412,9 @@ class RunLogger:
         self._at(e.stamp_ns, e.frame_index)
         verdict = "accepted" if e.accepted else "rejected"
         self._text(f"loop KF{e.keyframe_id} -> KF{e.candidate_keyframe_id} ({e.trigger}) {verdict}: {e.reason}; "
-                   f"similarity {e.similarity:.3f}, inliers {e.inliers}, overlap {e.overlap:.3f}, "
-                   f"tracking error {e.tracking_error:.4f}", "INFO" if e.accepted else "WARN")
+                   f"similarity {_num(e.similarity)}, inliers {e.inliers if e.inliers >= 0 else 'n/a'}, "
+                   f"overlap {_num(e.overlap)}, tracking error {_num(e.tracking_error, 4)}",
+                   "INFO" if e.accepted else "WARN")
         self.counts["loop_candidates"] += 1
 
     def _loop_edge(self, e: LoopEdge) -> None:
@@ -449,12 +463,16 @@ class RunLogger:
 
 def log_run(rec: rr.RecordingStream, events: Iterable, *, frames: Iterable | None = None,
             intrinsics: Intrinsics | None = None, ground_truth: Trajectory | None = None,
-            render_keyframes: bool = True) -> dict:
-    """A run's events (in recorded order) and, when given, the session frames it tracked; returns counts."""
+            render_intrinsics: Intrinsics | None = None, render_keyframes: bool = True) -> dict:
+    """A run's events (in recorded order) and, when given, the session frames it tracked; returns counts.
+
+    ``intrinsics``: the session camera (images); ``render_intrinsics``: the camera the SLAM saw
+    (the session's, scaled by input.scale), default ``intrinsics``.
+    """
     log_ground_truth(rec, ground_truth)
     if intrinsics is not None:
         rec.log(CAMERA, pinhole(intrinsics), static=True)
-    logger = RunLogger(rec, ground_truth, intrinsics, render_keyframes)
+    logger = RunLogger(rec, ground_truth, render_intrinsics or intrinsics, render_keyframes)
     for e in events:
         logger.log(e)
     log_world(rec, ground_truth.poses if ground_truth is not None else np.array(list(logger.pose_of_frame.values())))
@@ -481,6 +499,81 @@ def serve_until_interrupted(url: str, on_serve: Callable[[str], None] | None) ->
         pass
 
 
+# The run metadata (gslog.run, written by gslog.replay) names its session by file name and hash.
+RUN_SESSION_NAME_KEY = "session"
+RUN_SESSION_HASH_KEY = "session_hash"
+
+
+def _file_kind(path: Path) -> str:
+    from gslog.mcap_io import McapReader
+    from gslog.run_format import RUN_METADATA
+    from gslog.session import SESSION_METADATA
+
+    with McapReader(path) as r:
+        names = set(r.metadata)
+    if SESSION_METADATA in names:
+        return "session"
+    if RUN_METADATA in names:
+        return "run"
+    raise InputError(path, "MCAP file without gslog session or run metadata: gslog view shows gslog sessions and runs")
+
+
+def run_session_path(run_path: Path, run_meta: dict[str, str], override) -> tuple[Path | None, str | None]:
+    """The session to take a run's images from, or None and why.
+
+    The session must be the file the run was made from (same SHA-256, when the run records it): an
+    override that is not is bad input; the session the run names is looked up beside the run file,
+    then in the working directory.
+    """
+    from gslog.replay import file_sha256
+
+    expected = run_meta.get(RUN_SESSION_HASH_KEY) or None
+    if override is not None:
+        path = Path(override)
+        if not path.is_file():
+            raise InputError(path, "no such file")
+        if expected is not None and file_sha256(path) != expected:
+            raise InputError(path, f"not the session run {run_path.name} was made from (its SHA-256 differs)")
+        return path, None
+    name = run_meta.get(RUN_SESSION_NAME_KEY)
+    if not name:
+        return None, "the run names no session; give --session for images and renders"
+    for candidate in (run_path.parent / name, Path(name)):
+        if candidate.is_file():
+            if expected is not None and file_sha256(candidate) != expected:
+                return None, f"{candidate} is not the session this run was made from; give --session"
+            return candidate, None
+    return None, f"session {name} not found beside the run; give --session for images and renders"
+
+
+def _view_run(path: Path, output: Output, session, render_keyframes: bool, progress: bool):
+    from tqdm import tqdm
+
+    from gslog.run_format import RUN_METADATA
+    from gslog.run_reader import EVENT_TOPICS, open_run
+    from gslog.session import open_session
+
+    with open_run(path) as run:
+        session_path, note = run_session_path(path, run.metadata[RUN_METADATA], session)
+        gt = run.ground_truth()
+        total = sum(run.topic_counts.get(t, 0) for t in EVENT_TOPICS)
+        events = tqdm((e for _, _, e in run.iter_events()), total=total, disable=not progress, desc="view",
+                      unit="event")
+        rec, grpc_url = open_recording(output, run_blueprint(), path.name)
+        if session_path is None:
+            summary = log_run(rec, events, ground_truth=gt, render_keyframes=render_keyframes)
+        else:
+            with open_session(session_path) as s:
+                if gt is None and s.has_ground_truth:
+                    gt = Trajectory(*s.ground_truth())
+                k = s.calibration.intrinsics
+                scale = float(run.config.get("input", {}).get("scale", 1.0))
+                summary = log_run(rec, events, frames=s.frames(), intrinsics=k, ground_truth=gt,
+                                  render_intrinsics=k.scaled(scale) if scale != 1.0 else k,
+                                  render_keyframes=render_keyframes)
+    return rec, grpc_url, {**summary, "session": None if session_path is None else str(session_path), "note": note}
+
+
 def view(path, output: Output, *, session=None, render_keyframes: bool = True, progress: bool = True,
          on_serve: Callable[[str], None] | None = None) -> dict:
     """Log a session or run MCAP to the sinks of ``output``; returns counts of what was logged.
@@ -491,13 +584,16 @@ def view(path, output: Output, *, session=None, render_keyframes: bool = True, p
     from gslog.session import open_session
 
     path = Path(path)
-    if session is not None:
-        raise InputError(session, "--session applies to run files; this is a session")
-    with open_session(path) as s:
-        rec, grpc_url = open_recording(output, session_blueprint(), path.name)
-        summary = log_session(rec, s, progress=progress)
+    if _file_kind(path) == "run":
+        rec, grpc_url, summary = _view_run(path, output, session, render_keyframes, progress)
+    else:
+        if session is not None:
+            raise InputError(session, "--session applies to run files; this is a session")
+        with open_session(path) as s:
+            rec, grpc_url = open_recording(output, session_blueprint(), path.name)
+            summary = log_session(rec, s, progress=progress)
     rec.flush()
-    result = {"path": str(path), **summary}
     if output.serve:
         serve_until_interrupted(web_viewer_url(output, grpc_url), on_serve)
-    return result
+    rec.disconnect()  # finishes the .rrd (footer) and stops a served recording
+    return {"path": str(path), **summary}

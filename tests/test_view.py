@@ -238,6 +238,58 @@ def test_run_view_entities_and_rows(run_rrd):
     assert {"frame", "sensor_time"} <= rrd_timelines(rrd)
 
 
+# --- run files (written by gslog's recorder from the same events) ---------------------------
+@pytest.fixture(scope="module")
+def run_file(session_path, run_rrd) -> Path:
+    """The events of ``run_rrd`` recorded into a run .mcap beside the session, with its ground truth."""
+    from gslog.recorder import RunRecorder
+    from gslog.replay import file_sha256
+    from gslog.run_format import RUN_METADATA
+
+    _, _, frames, events = run_rrd
+    path = session_path.parent / "run.mcap"
+    meta = {RUN_METADATA: {"format_version": "1", "session": session_path.name,
+                           "session_hash": file_sha256(session_path)}}
+    with RunRecorder(path, meta) as rec:
+        for f in frames:
+            rec.ground_truth(f.stamp_ns, f.gt_pose)
+        rec.record(events)
+    return path
+
+
+def test_run_file_view_equals_the_events_view(run_file, run_rrd, tmp_path, gslog_cli):
+    """`gslog view RUN` finds the session beside the run and logs what the events themselves give."""
+    rrd = tmp_path / "run.rrd"
+    r = gslog_cli("view", run_file, "--save", rrd, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert f"run, {N_FRAMES} frames" in r.stdout and "give --session" not in r.stderr
+    assert rrd_rows(rrd) == rrd_rows(run_rrd[0])
+
+
+def test_run_file_without_its_session(run_file, session_path, tmp_path, gslog_cli):
+    moved = tmp_path / "run.mcap"
+    moved.write_bytes(run_file.read_bytes())
+    rrd = tmp_path / "alone.rrd"
+    r = gslog_cli("view", moved, "--save", rrd, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert f"session {session_path.name} not found beside the run; give --session" in r.stderr
+    rows = rrd_rows(rrd)
+    assert rows["/world/camera"]["Transform3D:translation"] == N_FRAMES
+    assert rows["/world/trajectory/ground_truth"]["static:LineStrips3D:strips"] == 1  # the run's own copy
+    assert "/world/camera/color" not in rows and "/keyframe/render/color" not in rows
+    # --session brings the images back; a session the run was not made from is bad input
+    with_session = tmp_path / "with.rrd"
+    r = gslog_cli("view", moved, "--session", session_path, "--save", with_session, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert rrd_rows(with_session)["/world/camera/color"]["Image:buffer"] == N_FRAMES
+    other = tmp_path / "other.mcap"
+    write_session(open_synthetic(frames=2, width=W, height=H, seed=1), other)
+    r = gslog_cli("view", moved, "--session", other, "--save", tmp_path / "x.rrd")
+    assert r.returncode == 2 and "other.mcap: not the session run run.mcap was made from" in r.stderr
+    r = gslog_cli("view", session_path, "--session", other, "--save", tmp_path / "x.rrd")
+    assert r.returncode == 2 and "--session applies to run files" in r.stderr
+
+
 def _column(rrd, entity, component) -> list:
     out = []
     for chunk in rc.RrdReader(rrd).store().stream():
