@@ -6,7 +6,8 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
   static Pinhole; ``world/camera/color`` (Image) and ``world/camera/depth`` (DepthImage, metres)
   are the session's input frames.
 - ``world/trajectory/ground_truth``: LineStrips3D (static); ``world/ground_truth/camera``:
-  Transform3D per frame (runs).
+  Transform3D per frame (runs). In a run view the world is the SLAM's own; ground truth is moved
+  into it so that both trajectories start at the first tracked frame.
 - ``world/trajectory/estimated``: LineStrips3D, the tracked poses up to the frame (runs).
 - ``world/keyframes``: Points3D of the keyframe centres, after each keyframe and each pose-graph
   correction; ``world/loops``: LineStrips3D, the accepted loop edges between those centres.
@@ -312,6 +313,10 @@ class RunLogger:
         self.edges: list[tuple[int, int]] = []
         self._dirty: set[tuple[bool, int]] = set()  # map groups changed since the last sync
         self._keyframe_waiting: dict[int, int] = {}  # frame index -> keyframe id decided before its pose
+        # The SLAM's world is its own (often the first camera's); ground truth is drawn in it, anchored
+        # so that both trajectories start at the first tracked frame.
+        self.world_from_gt = np.eye(4)
+        self._gt_of_stamp = {} if ground_truth is None else dict(zip(ground_truth.stamps_ns.tolist(), ground_truth.poses))
         self.counts = {"poses": 0, "keyframes": 0, "map_syncs": 0, "renders": 0, "loop_candidates": 0,
                        "loop_edges": 0, "pose_graph": 0, "dropped": 0}
         self._handlers = {PoseEstimate: self._pose, KeyframeDecision: self._keyframe, MapDelta: self._map_delta,
@@ -334,6 +339,8 @@ class RunLogger:
             self.rec.log(f"{PLOTS}/{name}", rr.Scalars(float(value)))
 
     def _pose(self, e: PoseEstimate) -> None:
+        if not self.est_stamps and int(e.stamp_ns) in self._gt_of_stamp:
+            self.world_from_gt = np.asarray(e.T_wc, np.float64) @ np.linalg.inv(self._gt_of_stamp[int(e.stamp_ns)])
         self.frame_of_stamp[int(e.stamp_ns)] = int(e.frame_index)
         self.pose_of_frame[int(e.frame_index)] = np.asarray(e.T_wc, np.float64)
         self.est_stamps.append(int(e.stamp_ns))
@@ -456,7 +463,7 @@ class RunLogger:
             set_frame_time(self.rec, f.stamp_ns, frame)
             log_frame_images(self.rec, f.color, f.depth)
             if f.gt_pose is not None:
-                self.rec.log(GT_CAMERA, transform(f.gt_pose))
+                self.rec.log(GT_CAMERA, transform(self.world_from_gt @ f.gt_pose))
             n += 1
         return n
 
@@ -469,13 +476,14 @@ def log_run(rec: rr.RecordingStream, events: Iterable, *, frames: Iterable | Non
     ``intrinsics``: the session camera (images); ``render_intrinsics``: the camera the SLAM saw
     (the session's, scaled by input.scale), default ``intrinsics``.
     """
-    log_ground_truth(rec, ground_truth)
     if intrinsics is not None:
         rec.log(CAMERA, pinhole(intrinsics), static=True)
     logger = RunLogger(rec, ground_truth, render_intrinsics or intrinsics, render_keyframes)
     for e in events:
         logger.log(e)
-    log_world(rec, ground_truth.poses if ground_truth is not None else np.array(list(logger.pose_of_frame.values())))
+    if ground_truth is not None:
+        log_ground_truth(rec, Trajectory(ground_truth.stamps_ns, logger.world_from_gt @ ground_truth.poses))
+    log_world(rec, np.array(list(logger.pose_of_frame.values())))
     images = logger.log_session_frames(frames) if frames is not None else 0
     return {"kind": "run", "frames": logger.counts["poses"], **logger.counts, "images": images}
 

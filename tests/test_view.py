@@ -349,6 +349,26 @@ def test_run_view_render_matches_the_keyframe_input(run_rrd):
     assert np.median(np.abs(color[v, u].astype(int) - f0.color[v, u].astype(int))) < 10
 
 
+def test_run_view_draws_ground_truth_in_the_slam_world(session_path, tmp_path):
+    """A SLAM that starts at the identity: ground truth is moved so both trajectories start together."""
+    with open_session(session_path) as s:
+        frames, k = list(s.frames()), s.calibration.intrinsics
+        gt = Trajectory(*s.ground_truth())
+    first_inv = np.linalg.inv(gt.poses[0])
+    est = [first_inv @ f.gt_pose for f in frames]  # exact tracking, in the first camera's frame
+    events = [PoseEstimate(f.stamp_ns, f.index, T, 5, 0.1, True, np.zeros(2)) for f, T in zip(frames, est)]
+    rrd = tmp_path / "anchored.rrd"
+    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "anchored")
+    V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
+    rec.disconnect()
+    strip = np.array(_column(rrd, "/world/trajectory/ground_truth", "LineStrips3D:strips")[0][1][0])
+    np.testing.assert_allclose(strip, np.array(est)[:, :3, 3], atol=1e-5)
+    gt_cam = np.array([v for _, v in _column(rrd, "/world/ground_truth/camera", "Transform3D:translation")])
+    np.testing.assert_allclose(gt_cam.reshape(-1, 3), np.array(est)[:, :3, 3], atol=1e-5)
+    ate = [v for _, v in _column(rrd, "/plots/ate/rmse", "Scalars:scalars")]
+    assert len(ate) >= N_FRAMES - 2 and np.max(ate) < 1e-6  # SE(3)-aligned ATE of exact tracking is zero
+
+
 def test_splats_archetype_is_flat_and_tells_inactive_apart():
     s = SplatArrays(ids=[0, 1], means=np.zeros((2, 3)), quats=[[1, 0, 0, 0], [0.5, 0.5, 0.5, 0.5]],
                     scales=[[0.1, 0.2], [0.3, 0.05]], colors=[[1, 0, 0], [0, 1, 0]], opacities=[0.8, 0.4],
@@ -380,3 +400,39 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     blank = subprocess.run([REPO / "scripts" / "screenshot", empty, tmp_path / "blank.png"], capture_output=True,
                            text=True, timeout=300)
     assert blank.returncode != 0 and "blank" in blank.stderr
+
+
+@pytest.mark.slow
+def test_view_of_a_real_gslog_run(tmp_path, gslog_cli):
+    """`gslog run` on a tiny synthetic session, then `gslog view`: a pose per frame, the map of every
+    sync (latest-at equal to run_reader's map), and a screenshot that is not blank."""
+    from gslog.run_reader import open_run
+
+    session = tmp_path / "tiny.mcap"
+    write_session(open_synthetic(frames=6, width=64, height=48), session)
+    run = tmp_path / "tiny_run.mcap"
+    r = gslog_cli("run", session, "-o", run, "--no-progress", "--set", "mapping.first_iterations=30",
+                  "--set", "mapping.iterations=5", "--set", "tracking.max_iterations=20")
+    assert r.returncode == 0, r.stderr
+    rrd = tmp_path / "run.rrd"
+    r = gslog_cli("view", run, "--save", rrd, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    rows = rrd_rows(rrd)
+    with open_run(run) as rr_:
+        n_poses = len(rr_.trajectory())
+        syncs = [(t, d) for t, d in rr_.map_deltas() if d.synced]
+        final = rr_.map_at(None)
+        texts = sum(len(rr_.events(t)) for t in ("/slam/keyframe", "/slam/loop/candidate", "/slam/loop/edge",
+                                                   "/slam/pose_graph", "/slam/dropped_frame"))
+    assert rows["/world/camera"]["Transform3D:translation"] == n_poses == 6
+    assert rows["/world/camera/color"]["Image:buffer"] == 6
+    assert rows["/plots/map/total"]["Scalars:scalars"] == len(syncs) >= 1
+    assert rows["/keyframe/render/color"]["Image:buffer"] == len(syncs)
+    assert rows["/log/decisions"]["TextLog:text"] == texts >= 6  # every decision, one per frame at least
+    last_frame = max(d.frame_index for _, d in syncs)
+    for state, mask in (("active", final.active), ("inactive", ~final.active)):
+        np.testing.assert_array_equal(_sorted_rows(_map_at(rrd, last_frame, state)),
+                                      _sorted_rows(final.means[mask]))
+    shot = tmp_path / "shot.png"
+    s = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300)
+    assert s.returncode == 0, s.stdout + s.stderr
