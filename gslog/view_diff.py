@@ -4,7 +4,7 @@ Entities: ``world/a`` and ``world/b`` each hold ``trajectory`` (LineStrips3D, st
 (Transform3D at every matched frame, at A's stamp), ``keyframes`` (Points3D) and ``loops``
 (LineStrips3D between keyframe centres) where the input records them; ``world/b_aligned/trajectory``
 is B after the ATE alignment onto A (when alignment moved it); ``world/ground_truth/trajectory``
-the ground truth, when it is neither input. ``plots/diff/translation_m`` and
+the ground truth, when it is neither input, moved into A's world (anchored at A's first pose). ``plots/diff/translation_m`` and
 ``plots/diff/rotation_deg`` are B's per-frame departure from A; ``log/diff`` has the first
 divergence and every tolerance violation. Timelines ``frame`` (index of A's pose) and
 ``sensor_time``.
@@ -69,6 +69,15 @@ def _log_record(rec: rr.RecordingStream, name: str, r: RunRecord, color) -> None
                 static=True)
 
 
+def gt_in_world_of(gt, traj) -> np.ndarray:
+    """Ground-truth poses moved into ``traj``'s world, anchored at ``traj``'s first pose (a SLAM run's
+    world is its own, e.g. its first camera's); unmoved when ``traj``'s first stamp has no ground truth."""
+    first = np.nonzero(gt.stamps_ns == traj.stamps_ns[0])[0]
+    if not len(first):
+        return gt.poses
+    return traj.poses[0] @ np.linalg.inv(gt.poses[first[0]]) @ gt.poses
+
+
 def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
     """Log both records of ``result``; returns the counts of what was drawn."""
     a, b = result.a, result.b
@@ -84,7 +93,8 @@ def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
                                 radii=[0.003], labels=[f"B aligned ({ate.alignment.method})"]), static=True)
     gt = result.ground_truth
     if gt is not None and gt is not a.trajectory and gt is not b.trajectory:
-        rec.log("world/ground_truth/trajectory", rr.LineStrips3D([gt.positions], colors=[GT_COLOR], radii=[0.003],
+        rec.log("world/ground_truth/trajectory", rr.LineStrips3D([gt_in_world_of(gt, a.trajectory)[:, :3, 3]],
+                                                                 colors=[GT_COLOR], radii=[0.003],
                                                                  labels=["ground truth"]), static=True)
     pd = metrics.pose_differences(a.trajectory, b.trajectory, s["assoc"], s["max_diff_s"])
     for k, (ia, ib) in enumerate(zip(pd.association.ref_idx.tolist(), pd.association.est_idx.tolist())):

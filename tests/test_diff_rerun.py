@@ -102,3 +102,50 @@ def test_diff_rerun_beyond_tolerance_logs_divergence_keyframes_and_loops(tmp_pat
     assert any("max_trans" in t for t in texts)
     trans = np.array(values["/plots/diff/translation_m"]["Scalars:scalars"]).ravel()
     np.testing.assert_allclose(trans, np.where(np.arange(n) >= 6, 0.05, 0.0), atol=1e-12)
+
+
+def _write_run(path, poses, stamps, gt, keyframe_at, loop):
+    """A run file (gslog's recorder) of tracked poses, keyframe decisions, a loop edge and ground truth."""
+    from gslog.recorder import RunRecorder
+    from gslog.run_format import RUN_METADATA
+    from slam.events import PoseEstimate
+
+    events, kf = [], 0
+    for i, (t, T) in enumerate(zip(stamps.tolist(), poses)):
+        events.append(PoseEstimate(t, i, T, 5, 0.1, True, np.zeros(2)))
+        is_kf = i in keyframe_at
+        events.append(KeyframeDecision(t, i, is_kf, kf if is_kf else -1, 0.5, 0.1, "distance" if is_kf else ""))
+        kf += is_kf
+    if loop:
+        events.append(LoopEdge(int(stamps[-1]), kf - 1, 0, np.eye(4), np.eye(6)))
+    with RunRecorder(path, {RUN_METADATA: {"format_version": "1", "session": "s.mcap"}}) as rec:
+        for t, T in zip(stamps.tolist(), gt):
+            rec.ground_truth(t, T)
+        rec.record(events)
+
+
+def test_diff_rerun_of_two_run_files_draws_ground_truth_in_their_world(tmp_path, gslog_cli):
+    n = 9
+    stamps = 1_000_000_000 + np.arange(n, dtype=np.int64) * 33_333_333
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    gt[:, :3, 3] = np.stack([np.cos(np.arange(n) / 3), np.sin(np.arange(n) / 3), np.full(n, 1.5)], 1)
+    est = np.linalg.inv(gt[0]) @ gt  # runs start at the identity
+    est_b = est.copy()
+    est_b[5:, 0, 3] += 0.02
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    _write_run(a, est, stamps, gt, (0, 4, 8), loop=True)
+    _write_run(b, est_b, stamps, gt, (0, 4, 8), loop=False)
+    rrd = tmp_path / "runs.rrd"
+    r = gslog_cli("diff", a, b, "--max-trans", "0.01", "--rerun", rrd)
+    assert r.returncode == 1, r.stderr
+    rows, values = _rows_and_values(rrd)
+    ground_truth = np.array(values["/world/ground_truth/trajectory"]["static:LineStrips3D:strips"][0][0])
+    np.testing.assert_allclose(ground_truth, est[:, :3, 3], atol=1e-6)  # in the runs' world, not the session's
+    assert len(values["/world/a/keyframes"]["static:Points3D:positions"][0]) == 3
+    np.testing.assert_allclose(np.array(values["/world/a/loops"]["static:LineStrips3D:strips"][0][0]),
+                               [est[8, :3, 3], est[0, :3, 3]], atol=1e-6)
+    assert "/world/b/loops" not in rows
+    texts = [t for row in values["/log/diff"]["TextLog:text"] for t in row]
+    assert any("first divergence" in t and "pose" in t for t in texts) and any("max_trans" in t for t in texts)
+    trans = np.array(values["/plots/diff/translation_m"]["Scalars:scalars"]).ravel()
+    np.testing.assert_allclose(trans, np.where(np.arange(n) >= 5, 0.02, 0.0), atol=1e-9)
