@@ -8,7 +8,8 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
 - ``world/trajectory/ground_truth``: LineStrips3D (static); ``world/ground_truth/camera``:
   Transform3D per frame (runs). In a run view the world is the SLAM's own; ground truth is moved
   into it so that both trajectories start at the first tracked frame.
-- ``world/trajectory/estimated``: LineStrips3D, the tracked poses up to the frame (runs).
+- ``world/trajectory/estimated``: LineStrips3D, one segment per tracked frame (runs); the blueprint
+  shows every segment up to the time cursor, so the line is the trajectory tracked so far.
 - ``world/keyframes``: Points3D of the keyframe centres, after each keyframe and each pose-graph
   correction; ``world/loops``: LineStrips3D, the accepted loop edges between those centres.
 - ``world/map/active/kf<K>``, ``world/map/inactive/kf<K>``: GaussianSplats3D, the map rebuilt
@@ -114,6 +115,13 @@ def _panels() -> list:
             rrb.TimePanel(state="collapsed", timeline=FRAME_TIMELINE)]
 
 
+def _up_to_cursor() -> rrb.VisibleTimeRanges:
+    """Everything logged up to the time cursor, on either timeline (the trajectory drawn so far)."""
+    return rrb.VisibleTimeRanges([
+        rrb.VisibleTimeRange(t, start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.cursor_relative())
+        for t in (FRAME_TIMELINE, TIME_TIMELINE)])
+
+
 def session_blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -134,7 +142,8 @@ def run_blueprint() -> rrb.Blueprint:
             rrb.Vertical(
                 # the input depth as a point cloud would hide the map; it stays one click away
                 rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops",
-                                  overrides={DEPTH: rrb.EntityBehavior(visible=False)}),
+                                  overrides={DEPTH: rrb.EntityBehavior(visible=False),
+                                             EST_TRAJECTORY: [_up_to_cursor()]}),
                 rrb.TextLogView(origin=DECISIONS, name="decisions"),
                 row_shares=[3, 1],
             ),
@@ -308,7 +317,7 @@ class RunLogger:
         self.frame_of_stamp: dict[int, int] = {}
         self.pose_of_frame: dict[int, np.ndarray] = {}
         self.est_stamps: list[int] = []
-        self.est_positions: list[np.ndarray] = []
+        self.est_poses: list[np.ndarray] = []
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.edges: list[tuple[int, int]] = []
         self._dirty: set[tuple[bool, int]] = set()  # map groups changed since the last sync
@@ -344,14 +353,16 @@ class RunLogger:
         self.frame_of_stamp[int(e.stamp_ns)] = int(e.frame_index)
         self.pose_of_frame[int(e.frame_index)] = np.asarray(e.T_wc, np.float64)
         self.est_stamps.append(int(e.stamp_ns))
-        self.est_positions.append(np.asarray(e.T_wc, np.float64))
+        self.est_poses.append(np.asarray(e.T_wc, np.float64))
         self._at(e.stamp_ns, e.frame_index)
         self.rec.log(CAMERA, transform(e.T_wc))
+        if len(self.est_poses) > 1:  # one segment per frame; the blueprint shows all up to the cursor
+            segment = [self.est_poses[-2][:3, 3], self.est_poses[-1][:3, 3]]
+            self.rec.log(EST_TRAJECTORY, rr.LineStrips3D([segment], colors=[EST_COLOR], radii=[0.004]))
         if int(e.frame_index) in self._keyframe_waiting:
             self.keyframe_poses[self._keyframe_waiting.pop(int(e.frame_index))] = self.pose_of_frame[int(e.frame_index)]
             self._log_keyframes()
-        poses = np.stack(self.est_positions)
-        self.rec.log(EST_TRAJECTORY, rr.LineStrips3D([poses[:, :3, 3]], colors=[EST_COLOR], radii=[0.004]))
+        poses = np.stack(self.est_poses)
         self._scalar("tracking/loss", e.loss)
         self._scalar("tracking/iterations", e.iterations)
         if self.gt is not None:

@@ -212,7 +212,11 @@ def test_run_view_entities_and_rows(run_rrd):
     assert counts == {"kind": "run", "frames": n, "poses": n, "keyframes": n_kf, "map_syncs": n_kf, "renders": n_kf,
                       "loop_candidates": 2, "loop_edges": 1, "pose_graph": 1, "dropped": 1, "images": n}
     assert rows["/world/camera"]["Transform3D:translation"] == n  # a pose per frame
-    assert rows["/world/trajectory/estimated"]["LineStrips3D:strips"] == n
+    assert rows["/world/trajectory/estimated"]["LineStrips3D:strips"] == n - 1  # a segment per step
+    segments = np.array([v[0] for _, v in _column(rrd, "/world/trajectory/estimated", "LineStrips3D:strips")])
+    tracked = np.array([e.T_wc[:3, 3] for e in events if isinstance(e, PoseEstimate)])
+    np.testing.assert_allclose(segments[:, 0], tracked[:-1], atol=1e-6)
+    np.testing.assert_allclose(segments[:, 1], tracked[1:], atol=1e-6)
     assert rows["/world/ground_truth/camera"]["Transform3D:translation"] == n
     assert rows["/world/trajectory/ground_truth"]["static:LineStrips3D:strips"] == 1
     assert rows["/world/camera/color"]["Image:buffer"] == n and rows["/world/camera/depth"]["DepthImage:buffer"] == n
