@@ -28,6 +28,7 @@ sensor time). Wall-clock log time is turned off.
 from __future__ import annotations
 
 import os
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,7 +97,13 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple
     if output.save is not None:
         sinks.append(rr.FileSink(str(output.save)))
     if output.spawn:
-        rr.spawn(port=output.grpc_port, connect=False)
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise InputError("--spawn", "no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY "
+                                        "are unset); use --save FILE.rrd or --serve")
+        # the viewer that ships with rerun-sdk sits beside this Python, on PATH or not
+        bundled = Path(sys.executable).parent / "rerun"
+        rr.spawn(port=output.grpc_port, connect=False, executable_path=str(bundled) if bundled.is_file() else None,
+                 recording=rec)
         sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{output.grpc_port}/proxy"))
     if output.serve:
         server = rr.GrpcServerSink(port=output.grpc_port + 1 if output.spawn else output.grpc_port)
@@ -611,7 +618,11 @@ def view(path, output: Output, *, session=None, render_keyframes: bool = True, p
         with open_session(path) as s:
             rec, grpc_url = open_recording(output, session_blueprint(), path.name)
             summary = log_session(rec, s, progress=progress)
-    rec.flush()
+    try:
+        rec.flush()
+    except RuntimeError as e:  # the spawned viewer never came up (e.g. no display)
+        raise InputError(f"rerun viewer on port {output.grpc_port}",
+                         f"not reachable ({str(e).splitlines()[0]}); use --save or --serve") from None
     if output.serve:
         serve_until_interrupted(web_viewer_url(output, grpc_url), on_serve)
     rec.disconnect()  # finishes the .rrd (footer) and stops a served recording

@@ -103,6 +103,15 @@ def test_view_bad_input(tmp_path, gslog_cli):
     assert bad.returncode == 2 and "notes.mcap" in bad.stderr and "Traceback" not in bad.stderr
 
 
+def test_spawn_without_a_display_is_a_clear_error(session_path, tmp_path, gslog_cli, monkeypatch):
+    """`gslog view FILE` opens the viewer by default; with no display that is a one-line error."""
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    r = gslog_cli("view", session_path, "--no-progress")
+    assert r.returncode == 2
+    assert "no display to open the Rerun viewer on" in r.stderr and "--save" in r.stderr
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
