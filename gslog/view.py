@@ -318,13 +318,14 @@ class RunLogger:
 
     def __init__(self, rec: rr.RecordingStream, ground_truth: Trajectory | None = None,
                  intrinsics: Intrinsics | None = None, render_keyframes: bool = True):
-        self.rec, self.gt, self.k = rec, ground_truth, intrinsics
+        self.rec, self.k = rec, intrinsics
         self.render_keyframes = render_keyframes and intrinsics is not None
         self.map = SplatArrays.empty()
         self.frame_of_stamp: dict[int, int] = {}
         self.pose_of_frame: dict[int, np.ndarray] = {}
-        self.est_stamps: list[int] = []
-        self.est_poses: list[np.ndarray] = []
+        self._last_frame: int | None = None
+        self._ate_est: list[np.ndarray] = []  # positions with ground truth at the same stamp, and that truth
+        self._ate_gt: list[np.ndarray] = []
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.edges: list[tuple[int, int]] = []
         self._dirty: set[tuple[bool, int]] = set()  # map groups changed since the last sync
@@ -355,31 +356,38 @@ class RunLogger:
             self.rec.log(f"{PLOTS}/{name}", rr.Scalars(float(value)))
 
     def _pose(self, e: PoseEstimate) -> None:
-        if not self.est_stamps and int(e.stamp_ns) in self._gt_of_stamp:
-            self.world_from_gt = np.asarray(e.T_wc, np.float64) @ np.linalg.inv(self._gt_of_stamp[int(e.stamp_ns)])
-        self.frame_of_stamp[int(e.stamp_ns)] = int(e.frame_index)
-        self.pose_of_frame[int(e.frame_index)] = np.asarray(e.T_wc, np.float64)
-        self.est_stamps.append(int(e.stamp_ns))
-        self.est_poses.append(np.asarray(e.T_wc, np.float64))
-        self._at(e.stamp_ns, e.frame_index)
-        self.rec.log(CAMERA, transform(e.T_wc))
-        if len(self.est_poses) > 1:  # one segment per frame; the blueprint shows all up to the cursor
-            segment = [self.est_poses[-2][:3, 3], self.est_poses[-1][:3, 3]]
-            self.rec.log(EST_TRAJECTORY, rr.LineStrips3D([segment], colors=[EST_COLOR], radii=[0.004]))
-        if int(e.frame_index) in self._keyframe_waiting:
-            self.keyframe_poses[self._keyframe_waiting.pop(int(e.frame_index))] = self.pose_of_frame[int(e.frame_index)]
+        stamp, frame, T = int(e.stamp_ns), int(e.frame_index), np.asarray(e.T_wc, np.float64)
+        gt_pose = self._gt_of_stamp.get(stamp)
+        if self.counts["poses"] == 0 and gt_pose is not None:
+            self.world_from_gt = T @ np.linalg.inv(gt_pose)
+        self.frame_of_stamp[stamp] = frame
+        previous = self.pose_of_frame.get(self._last_frame) if self._last_frame is not None else None
+        self.pose_of_frame[frame], self._last_frame = T, frame
+        self._at(stamp, frame)
+        self.rec.log(CAMERA, transform(T))
+        if previous is not None:  # one segment per frame; the blueprint shows all up to the cursor
+            self.rec.log(EST_TRAJECTORY, rr.LineStrips3D([[previous[:3, 3], T[:3, 3]]], colors=[EST_COLOR],
+                                                         radii=[0.004]))
+        if frame in self._keyframe_waiting:
+            self.keyframe_poses[self._keyframe_waiting.pop(frame)] = T
             self._log_keyframes()
-        poses = np.stack(self.est_poses)
         self._scalar("tracking/loss", e.loss)
         self._scalar("tracking/iterations", e.iterations)
-        if self.gt is not None:
-            try:
-                res = metrics.ate(Trajectory(np.array(self.est_stamps, np.int64), poses), self.gt, "se3")
-            except ValueError:  # too few or collinear poses to align yet
-                res = None
-            if res is not None:
-                self._scalar("ate/rmse", res.rmse)
+        if gt_pose is not None:
+            self._ate_est.append(T[:3, 3])
+            self._ate_gt.append(gt_pose[:3, 3])
+            self._scalar("ate/rmse", self._ate_so_far())
         self.counts["poses"] += 1
+
+    def _ate_so_far(self) -> float:
+        """ATE RMSE (SE(3) Umeyama, as gslog diff and evo) of the poses so far against ground truth at
+        the same stamps; NaN while too few or collinear poses make the alignment undefined."""
+        est, gt = np.array(self._ate_est), np.array(self._ate_gt)
+        try:
+            al = metrics.fit_alignment(est, gt, "se3")
+        except ValueError:
+            return float("nan")
+        return float(np.sqrt(np.mean(np.sum((al.scale * est @ al.rotation.T + al.translation - gt) ** 2, axis=1))))
 
     def _log_keyframes(self) -> None:
         ids = sorted(self.keyframe_poses)

@@ -248,6 +248,13 @@ def test_run_view_entities_and_rows(run_rrd):
     assert rows["/plots/map/active"]["Scalars:scalars"] == n_kf
     assert rows["/plots/mapping/iterations"]["Scalars:scalars"] == n_kf + 1
     assert n - 3 <= rows["/plots/ate/rmse"]["Scalars:scalars"] <= n  # once three poses can be aligned
+    from gslog.metrics import ate
+    est = Trajectory(np.array([e.stamp_ns for e in events if isinstance(e, PoseEstimate)]),
+                     np.array([e.T_wc for e in events if isinstance(e, PoseEstimate)]))
+    gt = Trajectory(np.array([f.stamp_ns for f in frames]), np.array([f.gt_pose for f in frames]))
+    ate_plot = [v[0] for _, v in _column(rrd, "/plots/ate/rmse", "Scalars:scalars")]
+    assert np.isclose(ate_plot[-1], ate(est, gt, "se3").rmse, rtol=1e-9, atol=1e-12)  # = gslog diff's ATE
+    assert np.isclose(ate_plot[-2], ate(est.take(np.arange(n - 1)), gt, "se3").rmse, rtol=1e-9, atol=1e-12)
     assert {"frame", "sensor_time"} <= rrd_timelines(rrd)
 
 
