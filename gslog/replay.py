@@ -148,7 +148,17 @@ def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, 
         "seed": str(cfg.seed),
         "mode": cfg.mode,
         "device": cfg.torch_device(),
+        "render_backend": _render_backend(cfg),
     }
+
+
+def _render_backend(cfg: Config) -> str:
+    """The renderer "auto" stands for here: the compiled CPU kernel when it is built, else the reference."""
+    if cfg.render_backend != "auto":
+        return cfg.render_backend
+    from slam.render import cpu
+
+    return "cpu" if cfg.torch_device() == "cpu" and cpu.available() else "reference"
 
 
 # --- the run --------------------------------------------------------------------------------

@@ -1,0 +1,124 @@
+"""`gslog run` on small sessions: bad input, provenance, seeds, process layout, realtime mode."""
+from __future__ import annotations
+
+import hashlib
+import json
+
+import pytest
+
+from gslog import run_format as R
+from gslog.diff import load_record, compare_streams
+from gslog.run_reader import open_run
+
+TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
+        "backend_process=false", "keyframes.distance=0.02"]
+
+
+def sets(*extra: str) -> list[str]:
+    return [a for kv in [*TINY, *extra] for a in ("--set", kv)]
+
+
+@pytest.fixture(scope="module")
+def tiny_session(tmp_path_factory):
+    from gslog.record import SourceOptions, record
+
+    path = tmp_path_factory.mktemp("run_cli") / "s.mcap"
+    record("synthetic", path, opts=SourceOptions(frames=6, width=40, height=30), progress=False)
+    return path
+
+
+@pytest.fixture(scope="module")
+def seed0(tiny_session):
+    from gslog.replay import run
+
+    out = tiny_session.with_name("seed0.mcap")
+    return out, run(tiny_session, out, overrides=TINY, progress=False)
+
+
+def test_bad_input_is_one_line_and_exit_2(tiny_session, tmp_path, gslog_cli, real_data):
+    out = tmp_path / "r.mcap"
+    cases = [
+        (("run", tmp_path / "missing.mcap", "-o", out), "no such file"),
+        (("run", real_data / "evo_mcap_example" / "nav2_turtlebot.mcap", "-o", out), "not a session"),
+        (("run", tiny_session, "-o", out, "--set", "tracking.bogus=3"), "unknown config key 'tracking.bogus'"),
+        (("run", tiny_session, "-o", out, "--set", "tracking.max_iterations=many"), "expected int"),
+        (("run", tiny_session, "-o", out, "--set", "seed"), "is not key=value"),
+        (("run", tiny_session, "-o", out, "--config", tmp_path / "none.yaml"), "no such config file"),
+        (("run", tiny_session, "-o", tmp_path / "nope" / "r.mcap"), "output folder does not exist"),
+        (("run", tiny_session, "-o", tiny_session), "overwrite the input"),
+    ]
+    for args, words in cases:
+        r = gslog_cli(*args)
+        assert r.returncode == 2, (args, r.stdout, r.stderr)
+        assert words in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+        assert "Traceback" not in r.stderr
+    assert not out.exists()
+
+
+def test_a_run_file_is_not_a_session(seed0, tmp_path, gslog_cli):
+    r = gslog_cli("run", seed0[0], "-o", tmp_path / "r.mcap")
+    assert r.returncode == 2 and "not a session" in r.stderr
+
+
+def test_run_records_provenance_config_and_summary(tiny_session, seed0):
+    path, result = seed0
+    with open_run(path) as run:
+        meta = run.metadata[R.RUN_METADATA]
+        assert meta["session_hash"] == "sha256:" + hashlib.sha256(tiny_session.read_bytes()).hexdigest()
+        assert meta["source_format"] == "synthetic" and meta["seed"] == "0" and meta["mode"] == "deterministic"
+        for key in ("gslog_version", "torch_version", "numpy_version", "platform", "python_version"):
+            assert meta[key]
+        assert run.config["preset"] == "synthetic" and run.config["tracking"]["max_iterations"] == 10
+        assert run.config["tracking"]["depth_weight"] == 10.0  # the synthetic preset
+        summary = run.metadata[R.SUMMARY_METADATA]
+        assert summary["frames"] == "6" and summary["interrupted"] == "false"
+        assert int(summary["splats"]) == len(result.final_map) == len(run.map_at())
+        assert run.topic_counts[R.POSE_TOPIC] == run.topic_counts[R.GROUND_TRUTH_TOPIC] == 6
+        # a recording-cost timing message per frame, besides tracking and mapping
+        stages = [e.stage for _, e in run.events(R.TIMING_TOPIC)]
+        assert stages.count("recording") == 6 and stages.count("tracking") == 6 and "mapping" in stages
+    assert result.ate is not None and result.ate.rmse == float(summary["ate_rmse_m"])
+
+
+def test_cli_summary_table_and_json(tiny_session, tmp_path, gslog_cli):
+    r = gslog_cli("run", tiny_session, "-o", tmp_path / "a.mcap", "--no-progress", "--frames", "3", *sets())
+    assert r.returncode == 0, r.stderr
+    for row in ("frames      3", "keyframes", "splats", "fps", "time split", "ATE RMSE"):
+        assert row in r.stdout
+    r = gslog_cli("run", tiny_session, "-o", tmp_path / "b.mcap", "--no-progress", "--frames", "3", "--json", *sets())
+    d = json.loads(r.stdout)
+    assert d["frames"] == 3 and d["ate"]["translation_m"]["count"] == 3 and set(d["stage_s"]) == {
+        "tracking", "mapping", "recording"}
+
+
+def _streams(path):
+    return load_record(path, with_streams=True).streams
+
+
+def test_another_seed_gives_another_run(tiny_session, seed0, tmp_path, gslog_cli):
+    r = gslog_cli("run", tiny_session, "-o", tmp_path / "s1.mcap", "--no-progress", "--seed", "1", *sets())
+    assert r.returncode == 0, r.stderr
+    diff = compare_streams(_streams(seed0[0]), _streams(tmp_path / "s1.mcap"))
+    assert diff[R.MAP_DELTA_TOPIC]["first_difference"] == {"index": 0, "stamp_ns": 0}  # splat sampling differs
+    assert diff[R.GROUND_TRUTH_TOPIC]["first_difference"] is None
+
+
+def test_back_end_in_its_own_process_gives_the_same_messages(tiny_session, seed0, tmp_path):
+    from gslog.replay import run
+
+    out = tmp_path / "proc.mcap"
+    result = run(tiny_session, out, overrides=[*TINY, "backend_process=true"], progress=False)
+    diff = compare_streams(_streams(seed0[0]), _streams(out))
+    assert all(d["first_difference"] is None for d in diff.values()), diff
+    assert result.final_map.equals(seed0[1].final_map)
+
+
+def test_realtime_mode_records_every_frame_as_tracked_or_dropped(tiny_session, tmp_path, gslog_cli):
+    r = gslog_cli("run", tiny_session, "-o", tmp_path / "rt.mcap", "--no-progress", "--realtime", "--json", *sets())
+    assert r.returncode == 0, r.stderr
+    with open_run(tmp_path / "rt.mcap") as run:
+        assert run.config["mode"] == "realtime"
+        tracked = run.topic_counts.get(R.POSE_TOPIC, 0)
+        dropped = run.topic_counts.get(R.DROPPED_FRAME_TOPIC, 0)
+        assert tracked + dropped == 6 and tracked >= 1
+        assert json.loads(r.stdout)["dropped_frames"] == dropped
