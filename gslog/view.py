@@ -425,9 +425,9 @@ class RunLogger:
         self._scalar("mapping/loss", e.loss)
         if not e.synced:
             return
-        for group in sorted(self._dirty):
-            self.rec.log(map_entity(*group), splats_archetype(self.map.take(group_mask(self.map, *group)),
-                                                              inactive=not group[0]))
+        for active, keyframe in sorted(self._dirty):
+            rows = np.flatnonzero(group_mask(self.map, active, keyframe))  # indices: a small take of a big map
+            self.rec.log(map_entity(active, keyframe), splats_archetype(self.map.take(rows), inactive=not active))
         self._dirty.clear()
         n_active = int(self.map.active.sum())
         self._scalar("map/total", len(self.map))
