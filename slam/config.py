@@ -55,7 +55,9 @@ class SplatInitConfig:
     depth_min: float = 0.1
     depth_max: float = 5.0
     opacity: float = 0.99
-    min_scale: float = 1e-3  # floor of the nearest-neighbour scale (metres)
+    max_depth_jump: float = 0.05  # no splat where a neighbour's depth differs by more (relative): an edge
+    scale_factor: float = 0.6  # s_u = s_v = this · nearest-neighbour distance (σ = d overlaps past silhouettes)
+    min_scale: float = 1e-3  # floor of that scale (metres)
 
 
 @dataclass
@@ -260,6 +262,11 @@ def _coerce(key: str, value: Any, expected: type) -> Any:
     elif expected is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
+        if isinstance(value, str):  # YAML 1.1 reads "1e-3" as a string
+            try:
+                return float(value)
+            except ValueError:
+                pass
     elif expected is str:
         if isinstance(value, str):
             return value

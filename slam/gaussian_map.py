@@ -103,7 +103,7 @@ class GaussianMap:
         )
 
     def world_means(self) -> np.ndarray:
-        return self.params["means"].detach().cpu().numpy()
+        return self.params["means"].detach().cpu().numpy().copy()
 
     def export(self) -> SplatArrays:
         """The map as plain arrays (what map syncs carry and the front-end renders)."""
@@ -112,10 +112,10 @@ class GaussianMap:
             q = p["quats"] / p["quats"].norm(dim=-1, keepdim=True)
             return SplatArrays(
                 ids=self.ids.copy(),
-                means=p["means"].cpu().numpy(),
+                means=p["means"].cpu().numpy().copy(),
                 quats=q.cpu().numpy(),
                 scales=torch.exp(p["log_scales"]).cpu().numpy(),
-                colors=p["colors"].cpu().numpy(),
+                colors=p["colors"].cpu().numpy().copy(),
                 opacities=torch.sigmoid(p["opacity_logits"]).cpu().numpy(),
                 active=self.active.copy(),
                 t_c=self.t_c.copy(),

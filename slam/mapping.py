@@ -146,15 +146,19 @@ class Mapper:
                 break
             active_frames = sorted(set(np.unique(m.t_c[m.active]).tolist()) & set(self.keyframes))
             other_frames = sorted(set(self.keyframes) - set(active_frames))
-            views = [(k, m.active) for k in self._sample(active_frames, mc.n_active)]
+            active_sample = self._sample(active_frames, mc.n_active)
+            views = [(k, "active") for k in active_sample]
             if (~m.active).any():
-                views += [(k, ~m.active) for k in self._sample(other_frames, mc.n_inactive)]
+                views += [(k, "inactive") for k in self._sample(other_frames, mc.n_inactive)]
             if not views:
                 break
+            groups = {"active": m.splats(m.active)}
+            if len(views) > len(active_sample):
+                groups["inactive"] = m.splats(~m.active)
             loss = 0.0
-            for k, rows in views:
+            for k, group in views:
                 kf = self.keyframes[k]
-                out = render(m.splats(rows), self._camera(kf), backend=self.cfg.render_backend)
+                out = render(groups[group], self._camera(kf), backend=self.cfg.render_backend)
                 loss = loss + mapping_loss(
                     out.color, out.depth, out.normal, out.opacity, kf.color, kf.depth, self.K,
                     mc.ssim_weight, mc.depth_weight, mc.normal_weight,

@@ -43,15 +43,24 @@ def backproject(depth: np.ndarray, K: Intrinsics) -> np.ndarray:
     return np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z], axis=-1)
 
 
-def depth_normals(points: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """N_D = ∇x P × ∇y P (central differences), oriented toward the camera; (normals, defined mask)."""
+def depth_normals(points: np.ndarray, valid: np.ndarray, max_jump: float) -> tuple[np.ndarray, np.ndarray]:
+    """N_D = ∇x P × ∇y P (central differences), oriented toward the camera; (normals, defined mask).
+
+    Undefined across depth discontinuities (a neighbour's depth differs by more than ``max_jump``
+    relative): there the difference spans two surfaces, not one.
+    """
     n = np.zeros_like(points)
     ok = np.zeros(valid.shape, dtype=bool)
     dx = points[1:-1, 2:] - points[1:-1, :-2]
     dy = points[2:, 1:-1] - points[:-2, 1:-1]
     c = np.cross(dx, dy)
     norm = np.linalg.norm(c, axis=-1)
-    inner = valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1] & (norm > 0)
+    z = points[..., 2]
+    zc = z[1:-1, 1:-1]
+    smooth = np.ones(zc.shape, dtype=bool)
+    for zn in (z[1:-1, 2:], z[1:-1, :-2], z[2:, 1:-1], z[:-2, 1:-1]):
+        smooth &= np.abs(zn - zc) <= max_jump * zc
+    inner = valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1] & (norm > 0) & smooth
     c = c / np.maximum(norm, 1e-30)[..., None]
     flip = (c * points[1:-1, 1:-1]).sum(-1) > 0
     c[flip] *= -1
@@ -86,7 +95,7 @@ def init_splats(
     """Splats for a random ``sample_fraction`` of the keyframe's valid pixels (world coordinates)."""
     valid = valid_depth(depth, cfg)
     P = backproject(depth, K)
-    normals, ok = depth_normals(P, valid)
+    normals, ok = depth_normals(P, valid, cfg.max_depth_jump)
     pix = np.flatnonzero(ok.reshape(-1))
     k = int(round(sample_fraction * len(pix)))
     if k == 0:
@@ -110,7 +119,7 @@ def init_splats(
     tv = np.cross(nw, tu)
     R = np.stack([tu, tv, nw], axis=-1)  # columns t_u, t_v, t_n
     quats = rotmat_to_quat(torch.as_tensor(R)).numpy()
-    s = np.maximum(nearest_neighbour_distance(pw), cfg.min_scale)
+    s = np.maximum(cfg.scale_factor * nearest_neighbour_distance(pw), cfg.min_scale)
     s = np.minimum(s, 10 * np.median(s))  # isolated samples must not become huge disks
     cols = color.reshape(-1, 3)[pix].astype(np.float32) / 255.0
     return SplatCandidates(

@@ -3,6 +3,8 @@
 The build is JIT through torch.utils.cpp_extension, cached under $GSLOG_CACHE or ~/.cache/gslog,
 keyed by the source, flags, torch/Python versions and the CPU (it is compiled for this CPU with
 -march=native, so a shared home directory on another machine gets its own build).
+GSLOG_RENDER_MARCH overrides "native" (e.g. x86-64 for the portable path, x86-64-v3 for AVX2), for
+a build shared by different machines.
 ``python -m slam.render.build`` pre-builds it (scripts/setup runs it) and exits non-zero on failure.
 """
 from __future__ import annotations
@@ -28,11 +30,12 @@ def cache_dir() -> Path:
 
 
 def _arch_flags() -> list[str]:
+    target = os.environ.get("GSLOG_RENDER_MARCH") or "native"
     machine = platform.machine().lower()
     if machine in ("x86_64", "amd64"):
-        return ["-march=native"]
+        return [f"-march={target}"]
     if machine in ("aarch64", "arm64"):
-        return ["-mcpu=native"]
+        return [f"-mcpu={target}"]
     return []
 
 

@@ -3,7 +3,7 @@
 // and a hand-written backward that walks each tile back to front. Every reduction runs in a fixed
 // order (per (splat, tile) partials, then per splat in tile order, then per fixed block of splats),
 // with no atomics, so identical inputs give bit-identical outputs and gradients whatever the
-// thread count. An AVX-512 path is chosen at compile time; a portable 16-float path builds anywhere.
+// thread count. An AVX-512 or AVX2 path is chosen at compile time; a portable 16-float path builds anywhere.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -23,7 +23,7 @@
 
 #include <pthread.h>
 
-#if defined(__AVX512F__)
+#if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
 #include <immintrin.h>
 #endif
 
@@ -83,6 +83,93 @@ static inline VI viload(const int32_t* p) { return {_mm512_load_si512(p)}; }
 static inline MK ile(int32_t a, VI b) { return _mm512_cmple_epi32_mask(_mm512_set1_epi32(a), b.v); }
 static inline void istore_m(int32_t* p, MK m, int32_t a) { _mm512_mask_store_epi32(p, m, _mm512_set1_epi32(a)); }
 static inline int popc(MK m) { return __builtin_popcount(static_cast<unsigned>(m)); }
+static inline MK lane_range(int x0, int x1) { return MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u)); }
+#elif defined(__AVX2__) && defined(__FMA__)
+constexpr const char* kSimd = "avx2";
+struct VF { __m256 lo, hi; };
+struct VI { __m256i lo, hi; };
+struct MK {  // lane masks as all-ones / all-zeros floats
+  __m256 lo, hi;
+  MK operator&(MK o) const { return {_mm256_and_ps(lo, o.lo), _mm256_and_ps(hi, o.hi)}; }
+  MK& operator&=(MK o) { lo = _mm256_and_ps(lo, o.lo); hi = _mm256_and_ps(hi, o.hi); return *this; }
+  MK operator~() const {
+    const __m256 ones = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+    return {_mm256_xor_ps(lo, ones), _mm256_xor_ps(hi, ones)};
+  }
+  bool operator!() const { return _mm256_testz_ps(lo, lo) && _mm256_testz_ps(hi, hi); }
+  explicit operator bool() const { return !(!*this); }
+};
+#define GSLOG_2(expr_lo, expr_hi) VF{expr_lo, expr_hi}
+static inline VF vset(float a) { const __m256 v = _mm256_set1_ps(a); return {v, v}; }
+static inline VF vload(const float* p) { return {_mm256_load_ps(p), _mm256_load_ps(p + 8)}; }
+static inline void vstore(float* p, VF a) { _mm256_store_ps(p, a.lo); _mm256_store_ps(p + 8, a.hi); }
+static inline void vstore_m(float* p, MK m, VF a) {
+  _mm256_store_ps(p, _mm256_blendv_ps(_mm256_load_ps(p), a.lo, m.lo));
+  _mm256_store_ps(p + 8, _mm256_blendv_ps(_mm256_load_ps(p + 8), a.hi, m.hi));
+}
+static inline VF operator+(VF a, VF b) { return GSLOG_2(_mm256_add_ps(a.lo, b.lo), _mm256_add_ps(a.hi, b.hi)); }
+static inline VF operator-(VF a, VF b) { return GSLOG_2(_mm256_sub_ps(a.lo, b.lo), _mm256_sub_ps(a.hi, b.hi)); }
+static inline VF operator*(VF a, VF b) { return GSLOG_2(_mm256_mul_ps(a.lo, b.lo), _mm256_mul_ps(a.hi, b.hi)); }
+static inline VF fma(VF a, VF b, VF c) { return GSLOG_2(_mm256_fmadd_ps(a.lo, b.lo, c.lo), _mm256_fmadd_ps(a.hi, b.hi, c.hi)); }
+static inline VF vmin(VF a, VF b) { return GSLOG_2(_mm256_min_ps(a.lo, b.lo), _mm256_min_ps(a.hi, b.hi)); }
+static inline MK cmp_lt(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_LT_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_LT_OQ)}; }
+static inline MK lt(VF a, VF b) { return cmp_lt(a, b); }
+static inline MK le(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_LE_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_LE_OQ)}; }
+static inline MK ge(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_GE_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_GE_OQ)}; }
+static inline MK ne(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_NEQ_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_NEQ_OQ)}; }
+static inline VF zm(MK m, VF a) { return GSLOG_2(_mm256_and_ps(m.lo, a.lo), _mm256_and_ps(m.hi, a.hi)); }
+static inline VF sel(MK m, VF a, VF b) { return GSLOG_2(_mm256_blendv_ps(b.lo, a.lo, m.lo), _mm256_blendv_ps(b.hi, a.hi, m.hi)); }
+static inline float hsum(VF a) {
+  __m256 s = _mm256_add_ps(a.lo, a.hi);
+  __m128 h = _mm_add_ps(_mm256_castps256_ps128(s), _mm256_extractf128_ps(s, 1));
+  h = _mm_add_ps(h, _mm_movehl_ps(h, h));
+  h = _mm_add_ss(h, _mm_shuffle_ps(h, h, 1));
+  return _mm_cvtss_f32(h);
+}
+static inline __m256 rcp8(__m256 a) {
+  const __m256 r = _mm256_rcp_ps(a);
+  return _mm256_mul_ps(r, _mm256_fnmadd_ps(a, r, _mm256_set1_ps(2.0f)));
+}
+static inline VF rcp(VF a) { return {rcp8(a.lo), rcp8(a.hi)}; }
+static inline __m256 exp8(__m256 x) {  // the AVX-512 path's polynomial; 2^n through the exponent bits
+  const __m256 a = _mm256_max_ps(x, _mm256_set1_ps(-87.0f));
+  const __m256 n = _mm256_round_ps(_mm256_mul_ps(a, _mm256_set1_ps(1.44269504088896341f)),
+                                   _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), a);
+  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
+  __m256 p = _mm256_set1_ps(1.9875691500e-4f);
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.3981999507e-3f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(8.3334519073e-3f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(4.1665795894e-2f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.6666665459e-1f));
+  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(5.0000001201e-1f));
+  p = _mm256_fmadd_ps(p, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.0f)));
+  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+  return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
+}
+static inline VF vexp(VF x) { return {exp8(x.lo), exp8(x.hi)}; }
+static inline VF iota() {
+  return {_mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7), _mm256_setr_ps(8, 9, 10, 11, 12, 13, 14, 15)};
+}
+static inline VI viload(const int32_t* p) {
+  return {_mm256_load_si256(reinterpret_cast<const __m256i*>(p)), _mm256_load_si256(reinterpret_cast<const __m256i*>(p + 8))};
+}
+static inline MK ile(int32_t a, VI b) {  // a <= b  ⇔  !(a > b)
+  const __m256i va = _mm256_set1_epi32(a);
+  return ~MK{_mm256_castsi256_ps(_mm256_cmpgt_epi32(va, b.lo)), _mm256_castsi256_ps(_mm256_cmpgt_epi32(va, b.hi))};
+}
+static inline void istore_m(int32_t* p, MK m, int32_t a) {
+  const __m256 va = _mm256_castsi256_ps(_mm256_set1_epi32(a));
+  float* f = reinterpret_cast<float*>(p);
+  _mm256_store_ps(f, _mm256_blendv_ps(_mm256_load_ps(f), va, m.lo));
+  _mm256_store_ps(f + 8, _mm256_blendv_ps(_mm256_load_ps(f + 8), va, m.hi));
+}
+static inline int popc(MK m) { return __builtin_popcount(unsigned(_mm256_movemask_ps(m.lo) | (_mm256_movemask_ps(m.hi) << 8))); }
+static inline MK lane_range(int x0, int x1) {
+  const VF i = iota(), lo = vset(float(x0) - 0.5f), hi = vset(float(x1) + 0.5f);
+  return lt(lo, i) & lt(i, hi);
+}
+#undef GSLOG_2
 #else
 constexpr const char* kSimd = "portable";
 struct VF { float v[16]; };
@@ -92,11 +179,13 @@ using MK = uint32_t;
 static inline VF vset(float a) { VF r; GSLOG_LANES r.v[l] = a; return r; }
 static inline VF vload(const float* p) { VF r; GSLOG_LANES r.v[l] = p[l]; return r; }
 static inline void vstore(float* p, VF a) { GSLOG_LANES p[l] = a.v[l]; }
-static inline void vstore_m(float* p, MK m, VF a) { GSLOG_LANES if (m >> l & 1u) p[l] = a.v[l]; }
+// masked stores without branches (a mispredicted branch per lane costs more than the store)
+static inline void vstore_m(float* p, MK m, VF a) { GSLOG_LANES { const float o = p[l]; p[l] = (m >> l & 1u) ? a.v[l] : o; } }
 static inline VF operator+(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] + b.v[l]; return r; }
 static inline VF operator-(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] - b.v[l]; return r; }
 static inline VF operator*(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] * b.v[l]; return r; }
-static inline VF fma(VF a, VF b, VF c) { VF r; GSLOG_LANES r.v[l] = std::fma(a.v[l], b.v[l], c.v[l]); return r; }
+// a·b + c with two roundings: std::fma is a slow library call where the CPU has no FMA
+static inline VF fma(VF a, VF b, VF c) { VF r; GSLOG_LANES r.v[l] = a.v[l] * b.v[l] + c.v[l]; return r; }
 static inline VF vmin(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] < b.v[l] ? a.v[l] : b.v[l]; return r; }
 static inline MK lt(VF a, VF b) { MK m = 0; GSLOG_LANES m |= MK(a.v[l] < b.v[l]) << l; return m; }
 static inline MK le(VF a, VF b) { MK m = 0; GSLOG_LANES m |= MK(a.v[l] <= b.v[l]) << l; return m; }
@@ -112,12 +201,34 @@ static inline float hsum(VF a) {  // pairwise, a fixed order
   return t[0];
 }
 static inline VF rcp(VF a) { VF r; GSLOG_LANES r.v[l] = 1.0f / a.v[l]; return r; }
-static inline VF vexp(VF x) { VF r; GSLOG_LANES r.v[l] = std::exp(std::max(x.v[l], -87.0f)); return r; }
+// exp for x <= 0, the same polynomial as the AVX-512 path, 2^n built in the exponent bits
+static inline VF vexp(VF x) {
+  VF r;
+  GSLOG_LANES {
+    const float a = x.v[l] < -87.0f ? -87.0f : x.v[l];
+    const float n = -float(int32_t(0.5f - a * 1.44269504088896341f));  // round(a·log2 e), a <= 0, inline
+    float f = a - n * 0.693359375f;
+    f = f - n * -2.12194440e-4f;
+    float p = 1.9875691500e-4f;
+    p = p * f + 1.3981999507e-3f;
+    p = p * f + 8.3334519073e-3f;
+    p = p * f + 4.1665795894e-2f;
+    p = p * f + 1.6666665459e-1f;
+    p = p * f + 5.0000001201e-1f;
+    p = p * (f * f) + (f + 1.0f);
+    const int32_t bits = (int32_t(n) + 127) << 23;
+    float scale;
+    std::memcpy(&scale, &bits, sizeof(scale));
+    r.v[l] = p * scale;
+  }
+  return r;
+}
 static inline VF iota() { VF r; GSLOG_LANES r.v[l] = float(l); return r; }
 static inline VI viload(const int32_t* p) { VI r; GSLOG_LANES r.v[l] = p[l]; return r; }
 static inline MK ile(int32_t a, VI b) { MK m = 0; GSLOG_LANES m |= MK(a <= b.v[l]) << l; return m; }
-static inline void istore_m(int32_t* p, MK m, int32_t a) { GSLOG_LANES if (m >> l & 1u) p[l] = a; }
+static inline void istore_m(int32_t* p, MK m, int32_t a) { GSLOG_LANES { const int32_t o = p[l]; p[l] = (m >> l & 1u) ? a : o; } }
 static inline int popc(MK m) { return __builtin_popcount(m); }
+static inline MK lane_range(int x0, int x1) { return MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u)); }
 #undef GSLOG_LANES
 #endif
 
@@ -438,7 +549,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
       const int32_t* b = bp + 4 * esplat[e];
       const int x0 = std::max(b[0], X0) - X0, x1 = std::min(b[1], X0 + TS - 1) - X0;
       const int y0 = std::max(b[2], Y0) - Y0, y1 = std::min(b[3], Y0 + TS - 1) - Y0;
-      const MK colm = MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u));
+      const MK colm = lane_range(x0, x1);
       const float c0 = float(double(r[0]) * X0 + double(r[3]) * Y0 + r[6]);
       const float c1 = float(double(r[1]) * X0 + double(r[4]) * Y0 + r[7]);
       const float c2 = float(double(r[2]) * X0 + double(r[5]) * Y0 + r[8]);
@@ -578,7 +689,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
       const int32_t* b = bp + 4 * esplat[e];
       const int x0 = std::max(b[0], X0) - X0, x1 = std::min(b[1], X0 + TS - 1) - X0;
       const int y0 = std::max(b[2], Y0) - Y0, y1 = std::min(b[3], Y0 + TS - 1) - Y0;
-      const MK colm = MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u));
+      const MK colm = lane_range(x0, x1);
       const float c0 = float(double(r[0]) * X0 + double(r[3]) * Y0 + r[6]);
       const float c1 = float(double(r[1]) * X0 + double(r[4]) * Y0 + r[7]);
       const float c2 = float(double(r[2]) * X0 + double(r[5]) * Y0 + r[8]);

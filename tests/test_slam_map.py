@@ -1,0 +1,118 @@
+"""Splat initialisation, the voxel hash, the map's bookkeeping and the map-delta contract."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from converters.synthetic import open_synthetic
+from slam.config import Config
+from slam.events import MapDelta, SplatArrays, apply_map_delta, diff_maps
+from slam.gaussian_map import GaussianMap
+from slam.geometry import quat_to_rotmat
+from slam.mapping import Keyframe, Mapper, frame_tensors
+from slam.splat_init import init_splats
+from slam.voxel_hash import VoxelHash
+
+
+@pytest.fixture(scope="module")
+def frame():
+    src = open_synthetic(frames=60, width=64, height=48)
+    sf = next(iter(src.frames()))
+    return src.intrinsics, sf.color, sf.depth, sf.gt_pose
+
+
+def test_splats_only_where_depth_is_valid(frame):
+    K, color, depth, T_wc = frame
+    depth = depth.copy()
+    depth[:, :20] = 0.0  # a hole
+    depth[30:, 40:] = np.nan  # garbage
+    depth[5:10, 30:50] = 9.0  # beyond depth_max
+    cfg = Config().splat_init
+    c = init_splats(color, depth, K, T_wc, cfg, np.random.default_rng(0), 1.0)
+    assert len(c.means) > 500
+    for a in (c.means, c.quats, c.scales, c.colors, c.opacities, c.distances):
+        assert np.isfinite(a).all()
+    # every splat lies on the surface seen through a valid pixel
+    cam = (c.means - T_wc[:3, 3]) @ T_wc[:3, :3]
+    u = np.round(cam[:, 0] / cam[:, 2] * K.fx + K.cx).astype(int)
+    v = np.round(cam[:, 1] / cam[:, 2] * K.fy + K.cy).astype(int)
+    assert (u >= 20).all() and not ((v >= 30) & (u >= 40)).any() and not ((v >= 5) & (v < 10) & (u >= 30) & (u < 50)).any()
+    np.testing.assert_allclose(cam[:, 2], depth[v, u], rtol=1e-5)
+    # normals (third rotation column) face the camera; scales positive; alpha 0.99
+    n = quat_to_rotmat(torch.as_tensor(c.quats, dtype=torch.float64))[:, :, 2].numpy()
+    assert ((n * (c.means - T_wc[:3, 3])).sum(1) < 0).all()
+    assert (c.scales > 0).all() and np.allclose(c.opacities, 0.99)
+
+
+def test_sampling_is_seeded(frame):
+    K, color, depth, T_wc = frame
+    cfg = Config().splat_init
+    a = init_splats(color, depth, K, T_wc, cfg, np.random.default_rng(1), 0.1)
+    b = init_splats(color, depth, K, T_wc, cfg, np.random.default_rng(1), 0.1)
+    c = init_splats(color, depth, K, T_wc, cfg, np.random.default_rng(2), 0.1)
+    assert np.array_equal(a.means, b.means) and np.array_equal(a.quats, b.quats)
+    assert not np.array_equal(a.means, c.means)
+
+
+def test_voxel_hash():
+    h = VoxelHash(0.05)
+    h.insert(np.array([[0.01, 0.01, 0.01], [-0.01, 0.0, 0.0]]))
+    q = np.array([[0.04, 0.0, 0.0], [0.06, 0.0, 0.0], [-0.04, 0.01, 0.01], [0.0, -0.001, 0.0]])
+    assert h.occupied(q).tolist() == [True, False, True, False]
+    assert len(h) == 2
+    h.rebuild(np.zeros((0, 3)))
+    assert not h.occupied(q).any()
+
+
+def test_voxel_hash_blocks_duplicates_of_a_keyframe(frame):
+    K, color, depth, T_wc = frame
+    cfg = Config()
+    mapper = Mapper(cfg, K, torch.device("cpu"))
+    c, d = frame_tensors(color, depth, "cpu")
+    kf = lambda i: Keyframe(i, i, i, c, d, color, depth, T_wc)  # noqa: E731
+    n0 = mapper.add_splats(kf(0), 1.0)
+    n1 = mapper.add_splats(kf(1), 1.0)  # the same view again: its voxels are all taken
+    assert n0 > 50 and n1 == 0
+    mapper.map.active[:] = False  # inactive splats do not occupy the active map's voxels
+    assert mapper.add_splats(kf(2), 0.2) > 50
+
+
+def _arrays(m: GaussianMap) -> SplatArrays:
+    return m.export()
+
+
+def test_map_ids_removal_and_deltas():
+    m = GaussianMap()
+    rng = np.random.default_rng(0)
+    def add(n, kf):
+        q = rng.normal(size=(n, 4))
+        return m.add(rng.normal(size=(n, 3)), q, np.full((n, 2), 0.02), rng.random((n, 3)), np.full(n, 0.99), kf,
+                     np.ones(n))
+    assert add(5, 0).tolist() == [0, 1, 2, 3, 4]
+    s0 = m.export()
+    assert np.allclose(np.linalg.norm(s0.quats, axis=1), 1) and np.allclose(s0.opacities, 0.99, atol=1e-6)
+    m.remove(np.array([False, True, False, False, True]))
+    assert add(2, 1).tolist() == [5, 6]  # ids are never reused
+    with torch.no_grad():
+        m.params["means"][0] += 1.0
+    m.active[1] = False
+    s1 = m.export()
+    added, removed, updated, act, deact = diff_maps(s0, s1)
+    assert added.ids.tolist() == [5, 6] and removed.tolist() == [1, 4]
+    assert updated.ids.tolist() == [0] and deact.tolist() == [2] and act.tolist() == []
+    delta = MapDelta(0, 0, 1, 0, True, "keyframe", added, removed, updated, act, deact, len(s1), int(s1.active.sum()), 0, 0.0)
+    assert apply_map_delta(s0, delta).equals(s1)
+
+
+def test_adam_moves_only_rows_with_gradient():
+    m = GaussianMap()
+    m.add(np.zeros((3, 3)), np.tile([1.0, 0, 0, 0], (3, 1)), np.full((3, 2), 0.1), np.full((3, 3), 0.5),
+          np.full(3, 0.9), 0, np.ones(3))
+    before = m.export()
+    loss = m.splats(np.array([0, 2]))
+    (loss.means.sum() + loss.colors.sum()).backward()
+    assert m.adam_step({"means": 0.1, "quats": 0.1, "log_scales": 0.1, "colors": 0.1, "opacity_logits": 0.1}) == 2
+    after = m.export()
+    assert np.array_equal(after.means[1], before.means[1])
+    assert np.allclose(after.means[[0, 2]], before.means[[0, 2]] - 0.1, atol=1e-5)

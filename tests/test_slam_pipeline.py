@@ -1,0 +1,141 @@
+"""The SLAM pipeline end to end: determinism, the two-process path, map syncs, accuracy."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from converters.synthetic import open_synthetic
+from slam.config import load_config
+from slam.events import KeyframeDecision, MapDelta, MapSnapshot, PoseEstimate, SplatArrays, Timing, apply_map_delta
+from slam.pipeline import SlamPipeline
+from slam.types import Frame
+
+
+def _frames(n, total=60, width=48, height=36, **kw):
+    src = open_synthetic(frames=total, width=width, height=height, **kw)
+    out = []
+    for i, sf in zip(range(n), src.frames()):
+        out.append((Frame(i, sf.stamp_ns, sf.color, sf.depth, src.intrinsics), sf.gt_pose))
+    return src.intrinsics, out
+
+
+# small, fast settings: few splats, few iterations
+FAST = ["threads=1", "tracking.max_iterations=30", "mapping.first_iterations=30", "mapping.iterations=5",
+        "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3", "record.snapshot_every=2"]
+
+
+def _run(K, frames, overrides):
+    cfg = load_config("synthetic", overrides=FAST + overrides)
+    events = []
+    with SlamPipeline(cfg, K) as slam:
+        for f, _ in frames:
+            events += slam.process(f)
+        events += slam.finish()
+    return events, slam
+
+
+def _same(a, b) -> bool:
+    """Field-by-field equality of two events (arrays exactly, NaN equal to NaN)."""
+    if type(a) is not type(b):
+        return False
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, SplatArrays):
+            if not x.equals(y):
+                return False
+        elif isinstance(x, np.ndarray):
+            if not np.array_equal(x, y, equal_nan=x.dtype.kind == "f"):
+                return False
+        elif isinstance(x, float):
+            if not (x == y or (np.isnan(x) and np.isnan(y))):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def _payload(events):
+    return [e for e in events if not isinstance(e, Timing)]
+
+
+@pytest.fixture(scope="module")
+def short():
+    return _frames(6)
+
+
+@pytest.fixture(scope="module")
+def two_process_run(short):
+    K, frames = short
+    return _run(K, frames, ["backend_process=true"])
+
+
+def test_two_process_equals_in_process_and_is_deterministic(short, two_process_run):
+    K, frames = short
+    a = _payload(two_process_run[0])
+    b = _payload(_run(K, frames, ["backend_process=false"])[0])
+    c = _payload(_run(K, frames, ["backend_process=false"])[0])
+    assert len(a) == len(b) == len(c)
+    assert all(_same(x, y) for x, y in zip(a, b))
+    assert all(_same(x, y) for x, y in zip(b, c))
+    d = _payload(_run(K, frames, ["backend_process=false", "seed=1"])[0])
+    assert not (len(d) == len(b) and all(_same(x, y) for x, y in zip(d, b)))
+
+
+def test_events_and_map_syncs(short, two_process_run):
+    K, frames = short
+    events, slam = two_process_run
+    poses = [e for e in events if isinstance(e, PoseEstimate)]
+    decisions = [e for e in events if isinstance(e, KeyframeDecision)]
+    deltas = [e for e in events if isinstance(e, MapDelta)]
+    assert [p.frame_index for p in poses] == list(range(len(frames)))
+    assert [p.stamp_ns for p in poses] == [f.stamp_ns for f, _ in frames]
+    assert decisions[0].is_keyframe and decisions[0].reason == "first"
+    kfs = [d for d in decisions if d.is_keyframe]
+    assert [d.keyframe_id for d in kfs] == list(range(len(kfs)))
+    assert all(p.iterations >= 1 for p in poses[1:])
+    # one synced delta per keyframe, caused by (and stamped with) that keyframe
+    assert [d.keyframe_id for d in deltas if d.synced] == [d.keyframe_id for d in kfs]
+    assert [d.stamp_ns for d in deltas] == [frames[d.frame_index][0].stamp_ns for d in deltas]
+    assert [d.sequence for d in deltas] == list(range(len(deltas)))
+    # rebuilding from the deltas gives exactly the back-end's final map, and each snapshot matches
+    state = SplatArrays.empty()
+    snaps = {s.sequence: s for s in events if isinstance(s, MapSnapshot)}
+    for d in deltas:
+        state = apply_map_delta(state, d)
+        assert (len(state), int(state.active.sum())) == (d.n_splats, d.n_active)
+        if d.sequence in snaps:
+            assert snaps[d.sequence].splats.equals(state)
+    assert snaps and state.equals(slam.backend_map)
+    assert len(state) > 100 and np.isfinite(state.means).all()
+    assert (np.diff(state.ids) > 0).all()
+
+
+def test_debug_map_every_iteration(short):
+    K, frames = short
+    events, slam = _run(K, frames[:2], ["backend_process=false", "record.map_every_iteration=true"])
+    deltas = [e for e in events if isinstance(e, MapDelta)]
+    assert sum(not d.synced for d in deltas) == 30  # the first keyframe's iterations
+    state = SplatArrays.empty()
+    for d in deltas:
+        state = apply_map_delta(state, d)
+    assert state.equals(slam.backend_map)
+
+
+def _ate(est, gt):
+    P, Q = np.array([e[:3, 3] for e in est]), np.array([g[:3, 3] for g in gt])
+    mp, mq = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((Q - mq).T @ (P - mp))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    return float(np.sqrt(((P @ R.T + mq - R @ mp - Q) ** 2).sum(1).mean()))
+
+
+def test_short_sequence_is_tracked_accurately():
+    K, frames = _frames(12, width=96, height=72)
+    events, _ = _run(K, frames, ["backend_process=false", "tracking.max_iterations=60"])
+    est = [e.T_wc for e in events if isinstance(e, PoseEstimate)]
+    ate = _ate(est, [g for _, g in frames])
+    assert ate < 0.01, ate

@@ -1,0 +1,82 @@
+"""Frame-to-map tracking recovers a perturbed pose; keyframe covisibility."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from converters.synthetic import open_synthetic
+from slam.config import Config
+from slam.gaussian_map import GaussianMap
+from slam.keyframes import KeyframeSelector, covisibility
+from slam.losses import pixel_rays
+from slam.render import Camera, render
+from slam.render.se3 import se3_exp
+from slam.splat_init import init_splats
+from slam.tracking import track
+
+
+BACKEND = "auto"  # the compiled kernel where it is built, else the reference
+
+
+def _scene(width=48, height=36):
+    """Splats lifted from every valid pixel of a synthetic frame, and that frame's rendering of them."""
+    src = open_synthetic(frames=60, width=width, height=height)
+    sf = next(iter(src.frames()))
+    K = src.intrinsics
+    cfg = Config()
+    c = init_splats(sf.color, sf.depth, K, sf.gt_pose, cfg.splat_init, np.random.default_rng(0), 1.0)
+    m = GaussianMap()
+    m.add(c.means, c.quats, c.scales * 1.5, c.colors, c.opacities, 0, c.distances)
+    with torch.no_grad():
+        splats = m.splats()
+        splats = type(splats)(*(t.detach() for t in (splats.means, splats.quats, splats.scales, splats.colors, splats.opacities)))
+        T_cw = torch.linalg.inv(torch.as_tensor(sf.gt_pose, dtype=torch.float64))
+        out = render(splats, Camera.from_intrinsics(K, T_cw.float()), backend=BACKEND)
+    return K, splats, T_cw, out.color.detach(), torch.where(out.opacity > 0.5, out.depth, 0).detach()
+
+
+def _pose_error(A, B):
+    D = torch.linalg.inv(A) @ B
+    ang = torch.rad2deg(torch.arccos(((torch.trace(D[:3, :3]) - 1) / 2).clamp(-1, 1)))
+    return float(D[:3, 3].norm()), float(ang)
+
+
+def test_tracking_recovers_a_perturbed_pose():
+    K, splats, T_true, color, depth = _scene()
+    cfg = Config().tracking
+    cfg.depth_weight = 10.0
+    start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
+    t0, r0 = _pose_error(start, T_true)
+    assert t0 > 0.02 and r0 > 0.8
+    res = track(splats, K, start, color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=80)
+    t1, r1 = _pose_error(res.T_cw, T_true)
+    assert t1 < 0.002 and r1 < 0.1, (t1, r1, res.iterations)
+    assert 1 <= res.iterations <= 80
+    assert np.abs(res.exposure).max() < 0.05  # the same exposure: the gain/offset stay near identity
+
+
+def test_exposure_gain_is_estimated():
+    K, splats, T_true, color, depth = _scene()
+    cfg = Config().tracking
+    cfg.depth_weight = 10.0
+    darker = (color * 0.8).clamp(0, 1)
+    res = track(splats, K, T_true, darker, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=40)
+    t1, r1 = _pose_error(res.T_cw, T_true)
+    assert res.exposure[0] < -0.1  # log-gain toward log(0.8) = -0.22
+    assert t1 < 0.003 and r1 < 0.15
+
+
+def test_covisibility_and_keyframe_rule():
+    assert covisibility(np.array([1, 2, 3]), np.array([2, 3, 4])) == pytest.approx(0.5)
+    assert covisibility(np.array([], dtype=np.int64), np.array([], dtype=np.int64)) == 0.0
+    sel = KeyframeSelector(Config().keyframes)
+    assert sel.decide(np.eye(4), np.arange(10)).reason == "first"
+    sel.set_reference(np.eye(4), np.arange(10))
+    assert not sel.decide(np.eye(4), np.arange(10)).is_keyframe
+    T = np.eye(4)
+    T[0, 3] = 0.2
+    d = sel.decide(T, np.arange(9))  # covisibility 0.9 is not below c_k; 20 cm is beyond d_k
+    assert d.is_keyframe and d.reason == "distance" and d.distance == pytest.approx(0.2)
+    d = sel.decide(np.eye(4), np.arange(5, 15))
+    assert d.reason == "covisibility" and d.covisibility == pytest.approx(5 / 15)
