@@ -87,6 +87,31 @@ def test_session_view_poses_and_pixels_are_the_sessions(session_path, tmp_path):
     assert bytes(np.array(images[-1], np.uint8)) == frames[-1].color.tobytes()
 
 
+def test_view_of_a_real_realsense_recording(real_data, tmp_path, gslog_cli):
+    """A real D435 .bag recorded into a session (16UC1 mm depth) and viewed: colour and metric depth."""
+    session = tmp_path / "d435.mcap"
+    r = gslog_cli("record", real_data / "librealsense_bag" / "single_depth_color_640x480.bag", "-o", session,
+                  "--no-progress")
+    assert r.returncode == 0, r.stderr
+    rrd = tmp_path / "d435.rrd"
+    r = gslog_cli("view", session, "--save", rrd, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    with open_session(session) as s:
+        (frame,) = list(s.frames())
+        k = s.calibration.intrinsics
+    rows = rrd_rows(rrd)
+    assert rows["/world/camera/color"]["Image:buffer"] == 1 and "/world/trajectory/ground_truth" not in rows
+    for chunk in rc.RrdReader(rrd).store().stream():
+        rb = chunk.to_record_batch()
+        if chunk.entity_path == "/world/camera/depth":
+            depth = np.frombuffer(bytes(np.array(rb.column("DepthImage:buffer").to_pylist()[0], np.uint8)), np.float32)
+            np.testing.assert_array_equal(depth.reshape(480, 640), frame.depth)
+            assert rb.column("DepthImage:meter").to_pylist()[0] == [1.0]
+        if chunk.entity_path == "/world/camera" and "Pinhole:image_from_camera" in rb.schema.names:
+            m = np.array(rb.column("Pinhole:image_from_camera").to_pylist()[0]).reshape(3, 3).T  # column-major
+            np.testing.assert_allclose(m, [[k.fx, 0, k.cx + 0.5], [0, k.fy, k.cy + 0.5], [0, 0, 1]], rtol=1e-6)
+
+
 def test_world_up_follows_the_cameras():
     T = np.eye(4)
     T[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]  # camera y (down) along world -z: world z is up
