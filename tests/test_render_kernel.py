@@ -123,3 +123,28 @@ def test_cpu_backend_rejects_float64():
     s64, c64 = _as(s, cam, torch.float64, grad=False)
     with pytest.raises(ValueError, match="float32"):
         render(s64, c64, backend="cpu")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86-64 targets")
+@pytest.mark.parametrize("march,simd", [("x86-64", "portable"), ("x86-64-v3", "avx2")])
+def test_other_simd_paths_match_the_reference(tmp_path, march, simd):
+    """The AVX2 and the portable paths build and agree; slow: each is another compile."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "from slam.render import build, render\n"
+        "from slam.render.scenes import room_scene, room_camera\n"
+        f"assert build.get().simd() == '{simd}'\n"
+        "s, c = room_scene(3000, seed=0), room_camera(64, 48)\n"
+        "o = render(s, c, backend='cpu')\n"
+        "torch.save({'color': o.color, 'depth': o.depth}, r'%s')\n" % (tmp_path / "out.pt")
+    )
+    env = dict(__import__("os").environ, GSLOG_RENDER_MARCH=march)
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
+    out = torch.load(tmp_path / "out.pt")
+    s, cam = SCENES["room"]
+    ref, _ = _run(s, cam, "reference", torch.float64)
+    assert _rel(out["color"], ref.color) < 1e-5 and _rel(out["depth"], ref.depth) < 1e-5
