@@ -45,8 +45,13 @@ UNDISTORT_MODELS = ("plumb_bob", "rational_polynomial", "brown_conrady")
 # --- config ---------------------------------------------------------------------------------
 def resolve_config(source_format: str | None, config_path: str | os.PathLike | None = None,
                    overrides: Iterable[str] = ()) -> Config:
-    """Preset of the session's source format (default when it has none) → YAML → ``key=value``."""
-    preset = source_format if source_format in PRESETS else None
+    """Preset of the session's source format → YAML → ``key=value``.
+
+    The preset is the source format's own ("tum"), else its family's ("scannet-sens" → "scannet",
+    "realsense-bag" → "realsense"), else the default.
+    """
+    family = (source_format or "").split("-")[0]
+    preset = source_format if source_format in PRESETS else family if family in PRESETS else None
     if config_path is not None:
         path = Path(config_path)
         if not path.is_file():

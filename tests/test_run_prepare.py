@@ -74,6 +74,7 @@ def test_config_preset_then_yaml_then_set(tmp_path):
     assert resolve_config("synthetic").tracking.depth_weight == 10.0
     assert resolve_config("tum").tracking.depth_weight == 1.0
     assert resolve_config("some_new_format").preset == "default"
+    assert resolve_config("scannet-sens").preset == "scannet" and resolve_config("realsense-bag").preset == "realsense"
     y = tmp_path / "c.yaml"
     y.write_text(textwrap.dedent("""\
         tracking:
