@@ -309,6 +309,10 @@ def test_run_file_view_equals_the_events_view(run_file, run_rrd, tmp_path, gslog
     assert r.returncode == 0, r.stderr
     assert f"run, {N_FRAMES} frames" in r.stdout and "give --session" not in r.stderr
     assert rrd_rows(rrd) == rrd_rows(run_rrd[0])
+    quick = tmp_path / "quick.rrd"
+    assert gslog_cli("view", run_file, "--save", quick, "--no-progress", "--no-render").returncode == 0
+    rows = rrd_rows(quick)
+    assert "/keyframe/render/color" not in rows and rows["/world/camera/color"]["Image:buffer"] == N_FRAMES
 
 
 def test_run_file_without_its_session(run_file, session_path, tmp_path, gslog_cli):
