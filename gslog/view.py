@@ -95,6 +95,8 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple
     rec.set_log_time_enabled(False)
     sinks, url = [], None
     if output.save is not None:
+        if not Path(output.save).parent.is_dir():
+            raise InputError(output.save, "output folder does not exist")
         sinks.append(rr.FileSink(str(output.save)))
     if output.spawn:
         if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -109,7 +111,10 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple
         server = rr.GrpcServerSink(port=output.grpc_port + 1 if output.spawn else output.grpc_port)
         sinks.append(server)
         url = server.uri
-    rec.set_sinks(*sinks, default_blueprint=blueprint)
+    try:
+        rec.set_sinks(*sinks, default_blueprint=blueprint)
+    except RuntimeError as e:  # e.g. the .rrd cannot be created, a port is taken
+        raise InputError(output.save or f"port {output.grpc_port}", str(e).splitlines()[0]) from None
     rec.send_recording_name(name)
     if output.serve:
         rr.serve_web_viewer(web_port=output.web_port, open_browser=False, connect_to=url)

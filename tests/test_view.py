@@ -119,13 +119,20 @@ def test_world_up_follows_the_cameras():
     assert V.world_coordinates(np.eye(4)[None]) == rr.ViewCoordinates.RIGHT_HAND_Y_DOWN
 
 
-def test_view_bad_input(tmp_path, gslog_cli):
+def test_view_bad_input(session_path, tmp_path, gslog_cli):
     missing = gslog_cli("view", tmp_path / "nope.mcap", "--save", tmp_path / "x.rrd")
     assert missing.returncode == 2 and "nope.mcap: no such file" in missing.stderr
     text = tmp_path / "notes.mcap"
     text.write_text("not an mcap\n")
     bad = gslog_cli("view", text, "--save", tmp_path / "x.rrd")
     assert bad.returncode == 2 and "notes.mcap" in bad.stderr and "Traceback" not in bad.stderr
+    nowhere = tmp_path / "missing" / "x.rrd"
+    r = gslog_cli("view", session_path, "--save", nowhere)
+    assert r.returncode == 2 and f"{nowhere}: output folder does not exist" in r.stderr
+    unwritable = tmp_path / "a_folder.rrd"
+    unwritable.mkdir()
+    r = gslog_cli("view", session_path, "--save", unwritable)
+    assert r.returncode == 2 and str(unwritable) in r.stderr and "Traceback" not in r.stderr
 
 
 def test_spawn_without_a_display_is_a_clear_error(session_path, tmp_path, gslog_cli, monkeypatch):
