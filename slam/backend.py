@@ -15,6 +15,7 @@ import torch
 
 from slam.config import Config
 from slam.events import MapDelta, MapSnapshot, SplatArrays, Timing, diff_maps
+from slam.loop_closing import LoopCloser
 from slam.mapping import Keyframe, Mapper, frame_tensors
 from slam.types import Intrinsics
 
@@ -53,6 +54,7 @@ class BackEnd:
         self.cfg = cfg
         self.device = torch.device(cfg.torch_device())
         self.mapper = Mapper(cfg, K, self.device)
+        self.loop = LoopCloser(cfg, self.mapper) if cfg.loop.enabled else None
         self._last = SplatArrays.empty()
         self._sequence = 0
         self._syncs = 0
@@ -80,7 +82,15 @@ class BackEnd:
         n_iter, loss = self.mapper.integrate(kf, on_iteration)
         if self.cfg.record.map_every_iteration:
             n_iter, loss = 0, float("nan")  # already reported per iteration
-        events += self._sync(msg, "init" if first else "keyframe", n_iter, loss)
+        loop_events, corrected = self.loop.process(kf) if self.loop is not None else ([], False)
+        if corrected:
+            # the keyframe's own work, then the loop correction, which is what the front-end takes
+            events.append(self._delta(msg, "keyframe", False, n_iter, loss))
+            events += loop_events
+            events += self._sync(msg, "loop", 0, float("nan"))
+        else:
+            events += loop_events
+            events += self._sync(msg, "init" if first else "keyframe", n_iter, loss)
         events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", (time.perf_counter() - t0) * 1e3))
         return events
 

@@ -199,6 +199,7 @@ class PoseGraphResult:
     keyframe_ids: np.ndarray  # (K,) int64
     poses_before: np.ndarray  # (K,4,4) float64
     poses_after: np.ndarray  # (K,4,4) float64
+    applied: bool  # the loop was kept: keyframes, map and front-end took poses_after
 
 
 Event = (
@@ -249,3 +250,26 @@ def diff_maps(old: SplatArrays, new: SplatArrays) -> tuple[SplatArrays, np.ndarr
     activated = common_new.ids[flip & common_new.active & ~changed]
     deactivated = common_new.ids[flip & ~common_new.active & ~changed]
     return added, removed, updated, activated, deactivated
+
+
+def corrected_trajectory(events) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(frame indices, stamps_ns, (N,4,4) camera-to-world) of every tracked frame, with each applied
+    pose-graph correction that came after it: a frame moves with the last keyframe at or before it."""
+    index, stamps, poses, anchor = [], [], [], []
+    last_kf = -1
+    for e in events:
+        if isinstance(e, PoseEstimate):
+            index.append(e.frame_index)
+            stamps.append(e.stamp_ns)
+            poses.append(np.array(e.T_wc, dtype=np.float64))
+            anchor.append(last_kf)
+        elif isinstance(e, KeyframeDecision) and e.is_keyframe:
+            last_kf = e.keyframe_id
+            if index and index[-1] == e.frame_index:
+                anchor[-1] = last_kf
+        elif isinstance(e, PoseGraphResult) and e.applied:
+            dT = {int(k): a @ np.linalg.inv(b) for k, b, a in zip(e.keyframe_ids, e.poses_before, e.poses_after)}
+            for i, a in enumerate(anchor):
+                if a in dT:
+                    poses[i] = dT[a] @ poses[i]
+    return np.array(index, dtype=np.int64), np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)

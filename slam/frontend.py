@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from slam.config import Config
-from slam.events import KeyframeDecision, MapDelta, PoseEstimate, SplatArrays, Timing, apply_map_delta
+from slam.events import KeyframeDecision, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays, Timing, apply_map_delta
 from slam.keyframes import KeyframeSelector, visible_ids
 from slam.losses import pixel_rays
 from slam.mapping import frame_tensors
@@ -50,6 +50,21 @@ class FrontEnd:
         with torch.no_grad():
             out = render(self._active_splats, cam, backend=self.cfg.render_backend)
         return visible_ids(out.contribution.cpu().numpy(), self.map.ids[self._active_rows], self.cfg.keyframes.visibility)
+
+    def correct(self, result: PoseGraphResult) -> None:
+        """Adopt a pose-graph correction: the current pose and the last keyframe's move with that keyframe."""
+        last = self.next_keyframe_id - 1
+        where = np.flatnonzero(result.keyframe_ids == last)
+        if not result.applied or len(where) == 0 or self.T_cw is None:
+            return
+        i = int(where[0])
+        dT = result.poses_after[i] @ np.linalg.inv(result.poses_before[i])
+        T_wc = dT @ torch.linalg.inv(self.T_cw).numpy()
+        self.T_cw = torch.as_tensor(np.linalg.inv(T_wc), dtype=torch.float64)
+        if self._pending_reference is not None:
+            self._pending_reference = dT @ self._pending_reference
+        else:
+            self.selector.move_reference(dT)
 
     @property
     def has_map(self) -> bool:

@@ -41,6 +41,11 @@ class KeyframeSelector:
         self._T_wc = np.asarray(T_wc, dtype=np.float64)
         self._visible = visible
 
+    def move_reference(self, dT: np.ndarray) -> None:
+        """A loop correction moved the last keyframe by ``dT`` (world frame)."""
+        if self._T_wc is not None:
+            self._T_wc = dT @ self._T_wc
+
     def decide(self, T_wc: np.ndarray, visible: np.ndarray) -> Decision:
         if self._T_wc is None:
             return Decision(True, math.nan, math.nan, "first")

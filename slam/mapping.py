@@ -99,15 +99,23 @@ class Mapper:
             seen = np.zeros(len(m), dtype=bool)
             seen[act] = self.contribution(kf, act) > self.cfg.keyframes.visibility
             self._observe(seen, n, centre)
-        if n <= self.reactivate_until and (~m.active).any():
-            inact = ~m.active
-            seen = np.zeros(len(m), dtype=bool)
-            seen[inact] = self.contribution(kf, inact) > self.cfg.keyframes.visibility
-            seen &= m.t_c > self.reactivate_after
-            m.active[seen] = True
-            self._observe(seen, n, centre)
+        self.reactivate(kf)
         stale = m.active & (n - m.t_l > self.cfg.mapping.inactive_after)
         m.active[stale] = False
+
+    def reactivate(self, kf: Keyframe) -> int:
+        """Within T keyframes after a loop with keyframe h: inactive splats seen from ``kf`` with t_c > h
+        become active again (t_l = current keyframe)."""
+        m = self.map
+        if kf.keyframe_id > self.reactivate_until or m.active.all():
+            return 0
+        inact = ~m.active
+        seen = np.zeros(len(m), dtype=bool)
+        seen[inact] = self.contribution(kf, inact) > self.cfg.keyframes.visibility
+        seen &= m.t_c > self.reactivate_after
+        m.active[seen] = True
+        self._observe(seen, kf.keyframe_id, kf.T_wc[:3, 3])
+        return int(seen.sum())
 
     def _observe(self, seen: np.ndarray, n: int, centre: np.ndarray) -> None:
         m = self.map

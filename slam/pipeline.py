@@ -19,7 +19,7 @@ import torch.multiprocessing as mp
 
 from slam.backend import BackEnd, KeyframeMessage, Reply, StopMessage, backend_main, configure_process
 from slam.config import Config
-from slam.events import DroppedFrame, MapDelta, SplatArrays
+from slam.events import DroppedFrame, MapDelta, PoseGraphResult, SplatArrays
 from slam.frontend import FrontEnd
 from slam.types import Frame, Intrinsics
 
@@ -159,6 +159,8 @@ class SlamPipeline:
             for e in reply.events:
                 if isinstance(e, MapDelta):
                     self.frontend.apply(e)
+                elif isinstance(e, PoseGraphResult):
+                    self.frontend.correct(e)
             if reply.answers_keyframe:
                 self._outstanding -= 1
             events += reply.events

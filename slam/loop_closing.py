@@ -1,0 +1,190 @@
+"""Loop closure in the back-end: detection, verification, pose-graph optimisation, map correction.
+
+Run once per keyframe message, after the keyframe was integrated (so it is deterministic):
+1. Candidates: (a) the best appearance match (slam.loop retrieval) — rejected when its similarity
+   is below s_r; (b) the revisit trigger — the inactive map M_I rendered at the keyframe's pose
+   covers more than a_v of the image (opacity > 0.95), and the candidate is the keyframe that most
+   visible inactive splats name as t_c.
+2. Verification (paper Sec. Loop detection): metric RGB-D relocalization of the keyframe against
+   the candidate (slam.loop.relocalize: RANSAC + overlap test); the candidate's image is then placed
+   by tracking it in the active map from that pose, and accepted when the masked depth error e_t of
+   that tracking is below ε_t.
+3. The loop edge goes into the GTSAM pose graph (slam.pose_graph, whose consistency guard may still
+   reject it); every splat then moves with its anchor keyframe t_c, ΔT = T_new·T_old⁻¹, and
+   inactive splats seen in the next T keyframes with t_c newer than the candidate are reactivated.
+Every candidate becomes a LoopCandidate event with its scores and the reason of its verdict.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+import torch
+
+from slam.config import Config
+from slam.events import LoopCandidate, LoopEdge, PoseGraphResult
+from slam.loop import OrbBowDetector, RelocalizationParams, RetrievalParams, extract_orb, relocalize
+from slam.losses import masked_depth_error, pixel_rays
+from slam.mapping import Keyframe, Mapper
+from slam.pose_graph import LoopConstraint, PoseGraph, PoseGraphParams
+from slam.render import Camera, Splats, render
+from slam.tracking import track
+
+_NO_POSE = np.full((4, 4), np.nan)
+
+
+class LoopCloser:
+    def __init__(self, cfg: Config, mapper: Mapper):
+        lc = cfg.loop
+        self.cfg, self.mapper = cfg, mapper
+        self.detector = OrbBowDetector(RetrievalParams(exclude_recent=lc.min_keyframe_gap, seed=cfg.seed))
+        self.graph = PoseGraph(PoseGraphParams(
+            odometry_sigma_rotation_deg=lc.odometry_sigma_rotation_deg,
+            odometry_sigma_translation=lc.odometry_sigma_translation,
+            loop_sigma_rotation_deg=lc.loop_sigma_rotation_deg,
+            loop_sigma_translation=lc.loop_sigma_translation,
+            max_iterations=lc.pgo_max_iterations,
+        ))
+        self.reloc = RelocalizationParams(overlap_depth=lc.overlap_depth, overlap_ratio=lc.overlap_ratio,
+                                          min_inliers=lc.min_inliers, seed=cfg.seed)
+        self._features: dict[int, object] = {}
+        self._previous: Keyframe | None = None
+        self._rays = pixel_rays(mapper.K, mapper.device)
+
+    # --- per keyframe ----------------------------------------------------------------------
+
+    def process(self, kf: Keyframe) -> tuple[list, bool]:
+        """Loop closure for the just integrated keyframe ``kf``; returns (events, map corrected)."""
+        feats = extract_orb(kf.color_u8, self.reloc.orb)
+        self._add_to_graph(kf)
+        candidates = self._candidates(kf, feats)
+        self.detector.add_features(kf.keyframe_id, feats)
+        self._features[kf.keyframe_id] = feats
+        events: list = []
+        corrected = False
+        for cand_id, trigger, similarity in candidates:
+            if similarity < self.cfg.loop.similarity_threshold and trigger == "retrieval":
+                events.append(self._verdict(kf, cand_id, trigger, similarity, reason=(
+                    f"similarity {similarity:.4f} below s_r {self.cfg.loop.similarity_threshold}")))
+                continue
+            ev, correction = self._verify(kf, cand_id, trigger, similarity, feats)
+            events += ev
+            if correction:
+                corrected = True
+                break  # one loop closure per keyframe
+        return events, corrected
+
+    def _add_to_graph(self, kf: Keyframe) -> None:
+        self.graph.add_keyframe(kf.keyframe_id, kf.T_wc)
+        if self._previous is not None:
+            prev = self.graph.pose(self._previous.keyframe_id)
+            self.graph.add_odometry(self._previous.keyframe_id, kf.keyframe_id, np.linalg.inv(prev) @ kf.T_wc)
+        self._previous = kf
+
+    def _candidates(self, kf: Keyframe, feats) -> list[tuple[int, str, float]]:
+        """[(keyframe id, trigger, similarity)], retrieval first, duplicates merged."""
+        out: list[list] = []
+        if len(self.detector):
+            best = self.detector.query_features(feats, top_k=1)
+            if best:
+                out.append([best[0].kf_id, "retrieval", float(best[0].similarity)])
+        revisit = self._revisit_candidate(kf)
+        if revisit is not None:
+            for c in out:
+                if c[0] == revisit and c[2] >= self.cfg.loop.similarity_threshold:
+                    c[1] = "retrieval+revisit"
+                    break
+            else:
+                out.append([revisit, "revisit", math.nan])
+        return [tuple(c) for c in out]
+
+    def _revisit_candidate(self, kf: Keyframe) -> int | None:
+        m = self.mapper.map
+        inactive = ~m.active
+        if not inactive.any():
+            return None
+        with torch.no_grad():
+            out = render(m.splats(inactive), self.mapper._camera(kf), backend=self.cfg.render_backend)
+        area = float((out.opacity > self.cfg.tracking.opacity_mask).float().mean())
+        if area <= self.cfg.loop.revisit_area:
+            return None
+        seen = out.contribution.cpu().numpy() > self.cfg.keyframes.visibility
+        owners = m.t_c[inactive][seen]
+        owners = owners[owners <= kf.keyframe_id - self.cfg.loop.min_keyframe_gap]
+        if len(owners) == 0:
+            return None
+        counts = Counter(owners.tolist())
+        return int(min(counts, key=lambda k: (-counts[k], k)))
+
+    # --- verification ----------------------------------------------------------------------
+
+    def _verdict(self, kf, cand_id, trigger, similarity, reason="", inliers=-1, overlap=math.nan,
+                 e_t=math.nan, pose=_NO_POSE, accepted=False) -> LoopCandidate:
+        return LoopCandidate(kf.stamp_ns, kf.frame_index, kf.keyframe_id, int(cand_id), trigger, float(similarity),
+                             int(inliers), float(overlap), float(e_t), accepted, reason or "accepted", pose)
+
+    def _verify(self, kf: Keyframe, cand_id: int, trigger: str, similarity: float, feats) -> tuple[list, bool]:
+        cand = self.mapper.keyframes[cand_id]
+        K = self.mapper.K
+        r = relocalize(kf.color_u8, kf.depth_np, K, cand.color_u8, cand.depth_np, K, self.reloc,
+                       current_features=feats, candidate_features=self._features[cand_id])
+        if not r.accepted:
+            pose = _NO_POSE if r.T_candidate_current is None else r.T_candidate_current
+            return [self._verdict(kf, cand_id, trigger, similarity, "relocalization: " + r.reason,
+                                  r.n_inliers, r.overlap, pose=pose)], False
+        # place the candidate's image in the active map, starting from the relocalized pose
+        T_wc_cand = kf.T_wc @ np.linalg.inv(r.T_candidate_current)
+        m = self.mapper.map
+        if not m.active.any():
+            return [self._verdict(kf, cand_id, trigger, similarity, "no active map to refine in", r.n_inliers,
+                                  r.overlap, pose=r.T_candidate_current)], False
+        with torch.no_grad():
+            s = m.splats(m.active)
+            splats = Splats(s.means.detach(), s.quats.detach(), s.scales.detach(), s.colors.detach(),
+                            s.opacities.detach())
+        T_cw0 = torch.as_tensor(np.linalg.inv(T_wc_cand), dtype=torch.float64, device=self.mapper.device)
+        res = track(splats, K, T_cw0, cand.color, cand.depth, self._rays, self.cfg.tracking,
+                    backend=self.cfg.render_backend)
+        with torch.no_grad():
+            out = render(splats, Camera.from_intrinsics(K, res.T_cw.to(torch.float32)), backend=self.cfg.render_backend)
+        e_t = masked_depth_error(out.depth, cand.depth, out.opacity, out.normal, self._rays, self.cfg.tracking.opacity_mask)
+        T_wc_cand_refined = torch.linalg.inv(res.T_cw).cpu().numpy()
+        T_cand_cur = np.linalg.inv(T_wc_cand_refined) @ kf.T_wc
+        eps = self.cfg.loop.tracking_error
+        if not e_t < eps:
+            return [self._verdict(kf, cand_id, trigger, similarity, f"tracking error e_t {e_t:.4f} m not below "
+                                  f"epsilon_t {eps} m", r.n_inliers, r.overlap, e_t, T_cand_cur)], False
+        edge = LoopConstraint(cand_id, kf.keyframe_id, T_cand_cur)
+        before = {k: self.graph.pose(k) for k in sorted(self.mapper.keyframes)}
+        self.graph.add_loop(edge)
+        sol = self.graph.optimize()
+        verdict = sol.loops[-1]
+        ids = np.array(sorted(before), dtype=np.int64)
+        pgo = PoseGraphResult(kf.stamp_ns, sol.error_before, sol.error_after, sol.iterations, ids,
+                              np.stack([before[k] for k in ids]), np.stack([sol.poses[k] for k in ids]),
+                              verdict.kept)
+        if not verdict.kept:
+            cand_ev = self._verdict(kf, cand_id, trigger, similarity, "pose graph: " + verdict.reason, r.n_inliers,
+                                    r.overlap, e_t, T_cand_cur)
+            return [cand_ev, pgo], False
+        cand_ev = self._verdict(kf, cand_id, trigger, similarity, "", r.n_inliers, r.overlap, e_t, T_cand_cur, True)
+        loop_edge = LoopEdge(kf.stamp_ns, cand_id, kf.keyframe_id, T_cand_cur, self.graph.information(edge))
+        self._correct_map(sol.poses)
+        self.mapper.reactivate_after = cand_id
+        self.mapper.reactivate_until = kf.keyframe_id + self.cfg.loop.reactivation_keyframes
+        self.mapper.reactivate(kf)
+        return [cand_ev, loop_edge, pgo], True
+
+    def _correct_map(self, poses: dict[int, np.ndarray]) -> None:
+        """Every splat follows its anchor keyframe t_c; keyframe poses take the optimised values."""
+        keyframes = self.mapper.keyframes
+        ids = sorted(keyframes)
+        delta = {k: poses[k] @ np.linalg.inv(keyframes[k].T_wc) for k in ids}
+        m = self.mapper.map
+        if len(m):
+            table = np.stack([delta[k] for k in ids])
+            rows = np.searchsorted(np.array(ids), m.t_c)
+            m.transform_rows(np.arange(len(m)), torch.as_tensor(table[rows]))
+        for k in ids:
+            keyframes[k].T_wc = poses[k].copy()
