@@ -1,4 +1,4 @@
-"""SIGKILL during `gslog run` leaves a run file whose messages up to one second before the kill are readable."""
+"""Interrupting `gslog run`: SIGKILL leaves every message older than one second readable; Ctrl-C a finished file."""
 from __future__ import annotations
 
 import re
@@ -18,39 +18,49 @@ TINY = ["mapping.first_iterations=10", "mapping.iterations=2", "tracking.max_ite
 PROGRESS = re.compile(r"(\d+)/(\d+) \[")
 
 
-def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
+def _start_run(tmp_path, frames: int = 400):
+    """A `gslog run` subprocess and the (monotonic time, frames done) pairs its progress bar shows."""
     from gslog.record import SourceOptions, record
 
     session = tmp_path / "s.mcap"
-    record("synthetic", session, opts=SourceOptions(frames=400, width=32, height=24), progress=False)
+    record("synthetic", session, opts=SourceOptions(frames=frames, width=32, height=24), progress=False)
     out = tmp_path / "run.mcap"
     args = [sys.executable, "-m", "cli", "run", str(session), "-o", str(out)]
     for kv in TINY:
         args += ["--set", kv]
     proc = subprocess.Popen(args, cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
-    seen: list[tuple[float, int]] = []  # (monotonic time, frames done) from the progress bar
+    seen: list[tuple[float, int]] = []
+    tail: list[bytes] = [b""]
 
     def watch():
-        buf = b""
         while True:
             chunk = proc.stderr.read1(256)
             if not chunk:
                 return
-            buf = (buf + chunk)[-512:]
-            for m in PROGRESS.finditer(buf.decode(errors="replace")):
+            tail[0] = (tail[0] + chunk)[-2048:]
+            for m in PROGRESS.finditer(tail[0][-512:].decode(errors="replace")):
                 n = int(m.group(1))
                 if not seen or n > seen[-1][1]:
                     seen.append((time.monotonic(), n))
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
+    return proc, out, seen, watcher, tail
+
+
+def _wait_mid_run(proc, seen, min_frames=20, min_s=3.0):
+    """Until a few frames are done and well over a second of recording lies behind."""
     deadline = time.monotonic() + 240
+    while not (seen and seen[-1][1] >= min_frames and time.monotonic() - seen[0][0] > min_s):
+        assert proc.poll() is None, "run ended before it could be interrupted"
+        assert time.monotonic() < deadline, f"run made too little progress: {seen[-1:]}"
+        time.sleep(0.05)
+
+
+def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
+    proc, out, seen, watcher, _ = _start_run(tmp_path)
     try:
-        # kill mid-run: a few frames done, and well over a second of recording behind us
-        while not (seen and seen[-1][1] >= 20 and time.monotonic() - seen[0][0] > 3.0):
-            assert proc.poll() is None, "run ended before it could be killed"
-            assert time.monotonic() < deadline, f"run made too little progress: {seen[-1:]}"
-            time.sleep(0.05)
+        _wait_mid_run(proc, seen)
         killed_at = time.monotonic()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
@@ -71,3 +81,23 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
         # every frame up to then is there, in order, and the map can be rebuilt from what survived
         assert list(traj.stamps_ns[:done_before]) == sorted(traj.stamps_ns[:done_before])
         assert len(run.map_at()) > 0
+
+
+def test_ctrl_c_finishes_the_file_with_what_was_recorded(tmp_path):
+    proc, out, seen, watcher, tail = _start_run(tmp_path)
+    try:
+        _wait_mid_run(proc, seen, min_frames=10, min_s=1.0)
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    watcher.join(timeout=5)
+    assert code == 130
+    assert b"interrupted; what was recorded so far is in" in tail[0]
+    with open_run(out) as run:
+        assert not run.truncated  # a finished file: summary and footer written
+        summary = run.metadata[R.SUMMARY_METADATA]
+        assert summary["interrupted"] == "true"
+        assert int(summary["frames"]) == run.topic_counts[R.POSE_TOPIC] >= seen[-1][1]
+        assert run.topic_counts[R.POSE_TOPIC] < 400
