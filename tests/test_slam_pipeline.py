@@ -8,7 +8,8 @@ import pytest
 
 from converters.synthetic import open_synthetic
 from slam.config import load_config
-from slam.events import KeyframeDecision, MapDelta, MapSnapshot, PoseEstimate, SplatArrays, Timing, apply_map_delta
+from slam.events import (DroppedFrame, KeyframeDecision, MapDelta, MapSnapshot, PoseEstimate, SplatArrays, Timing,
+                         apply_map_delta)
 from slam.pipeline import SlamPipeline
 from slam.types import Frame
 
@@ -139,3 +140,19 @@ def test_short_sequence_is_tracked_accurately():
     est = [e.T_wc for e in events if isinstance(e, PoseEstimate)]
     ate = _ate(est, [g for _, g in frames])
     assert ate < 0.01, ate
+
+
+def test_realtime_drops_frames_when_tracking_lags(short):
+    K, frames = short
+    # frames 1 ms apart: tracking cannot keep up, so late frames are dropped and recorded
+    fast = [(dataclasses.replace(f, stamp_ns=1_000_000 * i), g) for i, (f, g) in enumerate(frames)]
+    events, slam = _run(K, fast, ["mode=realtime", "backend_process=true", "realtime.max_lag_s=0.0"])
+    dropped = [e for e in events if isinstance(e, DroppedFrame)]
+    tracked = [e for e in events if isinstance(e, PoseEstimate)]
+    assert dropped and tracked[0].frame_index == 0
+    assert sorted([e.frame_index for e in dropped + tracked]) == list(range(len(frames)))
+    assert all(e.stamp_ns == 1_000_000 * e.frame_index for e in dropped)
+    state = SplatArrays.empty()
+    for d in (e for e in events if isinstance(e, MapDelta)):
+        state = apply_map_delta(state, d)
+    assert state.equals(slam.backend_map)
