@@ -4,27 +4,6 @@ from __future__ import annotations
 import torch
 
 
-def skew(v: torch.Tensor) -> torch.Tensor:
-    """(…,3) → (…,3,3) cross-product matrices."""
-    x, y, z = v.unbind(-1)
-    o = torch.zeros_like(x)
-    return torch.stack([o, -z, y, z, o, -x, -y, x, o], dim=-1).reshape(v.shape[:-1] + (3, 3))
-
-
-def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
-    """(N,4) wxyz (normalised here) → (N,3,3)."""
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
-
-
 def rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:
     """(N,3,3) rotation matrices → (N,4) unit wxyz with w ≥ 0 (Shepperd's method)."""
     m = R
@@ -59,12 +38,3 @@ def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         ],
         dim=-1,
     )
-
-
-def invert_pose(T: torch.Tensor) -> torch.Tensor:
-    """Inverse of a rigid 4×4 transform."""
-    R, t = T[:3, :3], T[:3, 3]
-    out = torch.eye(4, dtype=T.dtype, device=T.device)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out

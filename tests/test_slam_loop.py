@@ -6,7 +6,7 @@ import torch
 
 from slam.config import Config
 from slam.events import KeyframeDecision, PoseEstimate, PoseGraphResult, corrected_trajectory
-from slam.geometry import quat_to_rotmat
+from slam.render.reference import quat_to_rotmat
 from slam.loop_closing import LoopCloser
 from slam.mapping import Keyframe, Mapper
 from slam.render.se3 import se3_exp

@@ -9,7 +9,7 @@ from converters.synthetic import open_synthetic
 from slam.config import Config
 from slam.events import MapDelta, SplatArrays, apply_map_delta, diff_maps
 from slam.gaussian_map import GaussianMap
-from slam.geometry import quat_to_rotmat
+from slam.render.reference import quat_to_rotmat
 from slam.mapping import Keyframe, Mapper, frame_tensors
 from slam.splat_init import init_splats
 from slam.voxel_hash import VoxelHash
