@@ -611,7 +611,7 @@ def format_report(result: DiffResult) -> str:
     if dv:
         out.append(f"first divergence: t={dv['time']} s on {dv['topic']}")
     if result.violations:
-        out.append("BEYOND TOLERANCE: " + "; ".join(_violation_text(v) for v in result.violations))
+        out.append("BEYOND TOLERANCE: " + "; ".join(violation_text(v) for v in result.violations))
     else:
         out.append("within tolerance (" + ", ".join(f"{k}={v}" for k, v in r["tolerances"].items()) + ")")
     return "\n".join(out)
@@ -633,7 +633,7 @@ def to_json(result: DiffResult) -> str:
     return json.dumps(plain(result.report), indent=2)
 
 
-def _violation_text(v: dict) -> str:
+def violation_text(v: dict) -> str:
     if "value" in v:
         return f"{v['check']} {v['value']:.6g} > {v['limit']:.6g}"
     return v["check"] + " (" + ", ".join(f"{k}={val}" for k, val in v.items() if k != "check") + ")"

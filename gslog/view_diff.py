@@ -18,7 +18,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from gslog import metrics
-from gslog.diff import DiffResult, RunRecord, _violation_text
+from gslog.diff import DiffResult, RunRecord, violation_text
 from gslog.view import (
     FRAME_TIMELINE, GT_COLOR, LOOP_COLOR, Output, log_world, open_recording, set_frame_time, transform,
 )
@@ -112,7 +112,7 @@ def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
         t_end = int(a.trajectory.stamps_ns[-1])
         set_frame_time(rec, t_end, len(a.trajectory) - 1)
         for v in result.violations:
-            rec.log(DIFF_LOG, rr.TextLog(f"beyond tolerance: {_violation_text(v)}", level="ERROR"))
+            rec.log(DIFF_LOG, rr.TextLog(f"beyond tolerance: {violation_text(v)}", level="ERROR"))
     return {"matched": len(pd.association), "aligned": aligned, "violations": len(result.violations)}
 
 
