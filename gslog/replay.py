@@ -116,11 +116,19 @@ class FramePreparer:
 
 
 # --- provenance -----------------------------------------------------------------------------
-def file_sha256(path: Path) -> str:
+def session_hash(path: Path) -> str:
+    """sha256 of a session's messages (topic, log time, payload) in log-time order.
+
+    Unlike a hash of the file's bytes it does not depend on chunk boundaries, which depend on
+    timing: two recordings of the same frames have the same hash.
+    """
+    from gslog.mcap_io import McapReader
+
     h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
+    with McapReader(path) as r:
+        for m in r.raw_messages():
+            h.update(m.topic.encode() + b"\0" + m.log_time_ns.to_bytes(8, "little", signed=True)
+                     + len(m.data).to_bytes(8, "little") + m.data)
     return "sha256:" + h.hexdigest()
 
 
@@ -140,7 +148,7 @@ def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, 
     return {
         "format_version": R.FORMAT_VERSION,
         "session": session_path.name,
-        "session_hash": file_sha256(session_path),
+        "session_hash": session_hash(session_path),
         "session_input_hash": session_meta.get("input_hash", ""),
         "source_format": session_meta.get("source_format", ""),
         "sequence": session_meta.get("sequence", ""),
