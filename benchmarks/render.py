@@ -13,13 +13,18 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import time
+from pathlib import Path
 
-import torch
+# run as a script, this folder comes first on sys.path, where benchmarks/slam.py would shadow the slam package
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-from slam.render import Camera, Splats, build, render
-from slam.render.reference import project
-from slam.render.scenes import room_camera, room_scene
+import torch  # noqa: E402
+
+from slam.render import Camera, Splats, build, render  # noqa: E402
+from slam.render.reference import project  # noqa: E402
+from slam.render.scenes import room_camera, room_scene  # noqa: E402
 
 PHASES = ("projection", "binning", "raster fwd", "raster bwd", "splat bwd")
 
@@ -70,7 +75,7 @@ def main() -> None:
     ap.add_argument("--res", nargs="*", default=["160x120", "320x240", "640x480"])
     ap.add_argument("--n", nargs="*", type=int, default=[5000, 20000, 50000])
     ap.add_argument("--repeats", type=int, default=9, help="timed runs of the kernel (reference: a third)")
-    ap.add_argument("--max-reference-pairs", type=float, default=2.5e6,
+    ap.add_argument("--max-reference-pairs", type=float, default=1.5e6,
                     help="skip the reference above this many box pairs (it needs ~3 KB of memory per pair)")
     args = ap.parse_args()
     if build.get() is None:

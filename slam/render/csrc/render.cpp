@@ -26,6 +26,9 @@
 #if defined(__AVX512F__) || (defined(__AVX2__) && defined(__FMA__))
 #include <immintrin.h>
 #endif
+#if defined(__SSE__)
+#include <xmmintrin.h>
+#endif
 
 namespace {
 
@@ -328,12 +331,23 @@ static Params make_params(const at::Tensor& viewmat, double fx, double fy, doubl
 // done, without waiting for workers to check in: on a machine shared with other busy processes a
 // descheduled worker then costs nothing, where a fork-join barrier (OpenMP) would wait for it.
 // Tasks are claimed dynamically; each writes its own outputs, so results never depend on who ran what.
+// Denormals (the Gaussian's far tail, masked-out lanes) cost microcode assists of ~100 cycles per
+// instruction; the kernel's tasks run with flush-to-zero / denormals-are-zero, restored afterwards.
+struct FlushDenormals {
+#if defined(__SSE__)
+  unsigned saved = _mm_getcsr();
+  FlushDenormals() { _mm_setcsr(saved | 0x8040u); }  // FTZ | DAZ
+  ~FlushDenormals() { _mm_setcsr(saved); }
+#endif
+};
+
 class Pool {
  public:
   void run(int64_t ntasks, int nthreads, const std::function<void(int64_t)>& task) {
     if (ntasks <= 0) return;
     const int helpers = int(std::min<int64_t>(std::max(nthreads, 1) - 1, ntasks - 1));
     if (helpers <= 0) {
+      FlushDenormals ftz;
       for (int64_t i = 0; i < ntasks; ++i) task(i);
       return;
     }
@@ -363,6 +377,7 @@ class Pool {
   };
 
   static void execute(Job& job) {
+    FlushDenormals ftz;
     for (int64_t i = job.next.fetch_add(1); i < job.total; i = job.next.fetch_add(1)) {
       (*job.task)(i);
       if (job.done.fetch_add(1) + 1 == job.total) {
