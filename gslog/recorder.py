@@ -80,7 +80,8 @@ def _pose_graph(e: PoseGraphResult) -> list[tuple[str, dict]]:
     return [(R.POSE_GRAPH_TOPIC, {
         "header": _header(e.stamp_ns), "error_before": float(e.error_before), "error_after": float(e.error_after),
         "iterations": e.iterations, "keyframe_ids": e.keyframe_ids,
-        "poses_before": [R.pose(T) for T in e.poses_before], "poses_after": [R.pose(T) for T in e.poses_after]})]
+        "poses_before": [R.pose(T) for T in e.poses_before], "poses_after": [R.pose(T) for T in e.poses_after],
+        "applied": bool(e.applied)})]
 
 
 def _dropped(e: DroppedFrame) -> list[tuple[str, dict]]:

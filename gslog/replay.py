@@ -36,10 +36,13 @@ from gslog.recorder import RunRecorder
 from gslog.session import SESSION_METADATA, SessionFrame, open_session
 from gslog.trajectory import Trajectory
 from slam.config import PRESETS, Config, load_config
-from slam.events import DroppedFrame, KeyframeDecision, MapDelta, PoseEstimate, SplatArrays, Timing
+from slam.events import (
+    DroppedFrame, KeyframeDecision, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays, Timing, corrected_trajectory,
+)
 from slam.types import Frame, Intrinsics
 
 UNDISTORT_MODELS = ("plumb_bob", "rational_polynomial", "brown_conrady")
+TRAJECTORY_EVENTS = (PoseEstimate, KeyframeDecision, PoseGraphResult)
 
 
 # --- config ---------------------------------------------------------------------------------
@@ -257,7 +260,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
         total = session.frame_count if frames is None else min(frames, session.frame_count)
         result = RunResult(str(out))
-        estimates: list[tuple[int, np.ndarray]] = []
+        estimates: list = []  # what the final trajectory is made of
         gt: list[tuple[int, np.ndarray]] = []
         t0 = time.perf_counter()
         with RunRecorder(out, meta) as rec, \
@@ -273,12 +276,13 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                         events = slam.process(prep(sf))
                         rec.record_frame(sf.index, sf.stamp_ns, events)
                         result._tally(events)
-                        estimates += [(e.stamp_ns, e.T_wc) for e in events if isinstance(e, PoseEstimate)]
+                        estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
                         bar.update(1)
                         bar.set_postfix(keyframes=result.keyframes, splats=result.splats, refresh=False)
                     events = slam.finish()
                     rec.record(events)
                     result._tally(events)
+                    estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
                     result.final_map = slam.backend_map
             except KeyboardInterrupt:
                 result.interrupted = True
@@ -294,12 +298,14 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
     return result
 
 
-def _ate(estimates: list, gt: list) -> tuple[metrics.AteResult | None, str | None]:
+def _ate(events: list, gt: list) -> tuple[metrics.AteResult | None, str | None]:
+    """ATE of the final estimate (pose-graph corrections applied) against the ground truth."""
     if not gt:
         return None, "the session has no ground truth"
-    if not estimates:
+    _, stamps, poses = corrected_trajectory(events)
+    if not len(stamps):
         return None, "no frames were tracked"
-    est = Trajectory(np.array([t for t, _ in estimates], dtype=np.int64), np.array([T for _, T in estimates]))
+    est = Trajectory(stamps, poses)
     ref = Trajectory(np.array([t for t, _ in gt], dtype=np.int64), np.array([T for _, T in gt]))
     try:
         return metrics.ate(est, ref, align="se3", assoc="evo"), None

@@ -19,8 +19,6 @@ from __future__ import annotations
 import re
 from functools import lru_cache
 from types import SimpleNamespace
-from typing import Any
-
 import numpy as np
 from mcap_ros2._vendor.rosidl_adapter.parser import MessageSpecification, parse_message_string
 
@@ -159,6 +157,7 @@ uint32 iterations
 int32[] keyframe_ids
 geometry_msgs/Pose[] poses_before
 geometry_msgs/Pose[] poses_after
+bool applied             # the loop was kept: keyframes, map and front-end took poses_after
 """, (*_HEADER_DEPS, *_POSE_DEPS)),
     DROPPED_FRAME: ("""\
 # Realtime mode: a frame skipped because tracking lagged behind the sensor clock.
@@ -376,13 +375,3 @@ def decode(schema_name: str, data: bytes, text: str | None = None) -> SimpleName
         raise ValueError(f"{schema_name}: not little-endian CDR")
     return _decode(specs[_short(schema_name)], specs, _Reader(data))
 
-
-def as_plain(value: Any) -> Any:
-    """A decoded message as plain dicts/lists (for comparisons and JSON)."""
-    if isinstance(value, SimpleNamespace):
-        return {k: as_plain(v) for k, v in vars(value).items()}
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, list):
-        return [as_plain(v) for v in value]
-    return value

@@ -1,7 +1,7 @@
 """Reading a run .mcap back: slam.events dataclasses, the estimated trajectory, config, and the map at any time.
 
     with open_run("run.mcap") as run:
-        run.trajectory()              # Trajectory of /slam/pose (camera-to-world)
+        run.trajectory()              # Trajectory (camera-to-world), pose-graph corrections applied
         run.events(TRACKING_TOPIC)    # [(log_time_ns, PoseEstimate), ...] in log-time order
         run.map_at(t_ns)              # SplatArrays: latest snapshot at or before t_ns + the deltas after it
         run.config, run.metadata
@@ -25,7 +25,7 @@ from gslog.mcap_io import McapReader, RawMessage
 from gslog.trajectory import Trajectory
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
-    PoseGraphResult, SplatArrays, Timing, apply_map_delta,
+    PoseGraphResult, SplatArrays, Timing, apply_map_delta, corrected_trajectory,
 )
 
 
@@ -73,7 +73,7 @@ def _loop_edge(m) -> LoopEdge:
 def _pose_graph(m) -> PoseGraphResult:
     stack = lambda poses: np.array([M.pose_matrix(p) for p in poses]).reshape(-1, 4, 4)  # noqa: E731
     return PoseGraphResult(M.stamp_ns(m.header.stamp), m.error_before, m.error_after, m.iterations,
-                           m.keyframe_ids.astype(np.int64), stack(m.poses_before), stack(m.poses_after))
+                           m.keyframe_ids.astype(np.int64), stack(m.poses_before), stack(m.poses_after), m.applied)
 
 
 _EVENTS = {
@@ -160,9 +160,17 @@ class RunReader:
             poses.append(M.pose_matrix(m.pose))
         return Trajectory(np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4))
 
-    def trajectory(self) -> Trajectory:
-        """The estimated camera-to-world pose of every tracked frame."""
-        return self._poses(R.POSE_TOPIC)
+    def trajectory(self, corrected: bool = True) -> Trajectory:
+        """The estimated camera-to-world pose of every tracked frame.
+
+        ``corrected``: with every applied pose-graph correction that came after a frame (the run's
+        final estimate, what evaluations use); False: each pose as tracked at its time (/slam/pose).
+        """
+        if not corrected or not self.topic_counts.get(R.POSE_GRAPH_TOPIC):
+            return self._poses(R.POSE_TOPIC)
+        events = (e for _, _, e in self.iter_events([R.TRACKING_TOPIC, R.KEYFRAME_TOPIC, R.POSE_GRAPH_TOPIC]))
+        _, stamps, poses = corrected_trajectory(events)
+        return Trajectory(stamps, poses)
 
     def ground_truth(self) -> Trajectory | None:
         """The session's ground truth copied into the run, or None."""

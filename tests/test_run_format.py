@@ -56,7 +56,7 @@ def all_events() -> list:
                       "too few inliers", np.full((4, 4), np.nan)),
         LoopEdge(t + 66_000_000, 1, 7, rigid(RNG), np.diag(np.arange(1.0, 7.0))),
         PoseGraphResult(t + 66_000_000, 3.5, 0.25, 12, np.array([0, 1, 7]), np.stack([rigid(RNG) for _ in range(3)]),
-                        np.stack([rigid(RNG) for _ in range(3)])),
+                        np.stack([rigid(RNG) for _ in range(3)]), True),
         DroppedFrame(t + 99_000_000, 3),
     ]
 
@@ -182,3 +182,23 @@ def test_a_file_without_run_metadata_is_not_a_run(tmp_path, real_data):
 
     with pytest.raises(InputError, match="not a gslog run"):
         open_run(real_data / "evo_mcap_example" / "nav2_turtlebot.mcap")
+
+
+def test_trajectory_follows_applied_pose_graph_corrections(tmp_path):
+    T = [rigid(RNG) for _ in range(3)]
+    dT = rigid(RNG)
+    z = np.zeros(2)
+    events = [PoseEstimate(0, 0, T[0], 0, math.nan, False, z), KeyframeDecision(0, 0, True, 0, math.nan, math.nan, "first"),
+              PoseEstimate(10, 1, T[1], 5, 0.1, True, z), KeyframeDecision(10, 1, False, -1, 0.95, 0.01, ""),
+              PoseEstimate(20, 2, T[2], 5, 0.1, True, z), KeyframeDecision(20, 2, True, 1, 0.5, 0.2, "covisibility"),
+              PoseGraphResult(20, 1.0, 0.1, 3, np.array([0]), T[0][None], (dT @ T[0])[None], False),
+              PoseEstimate(30, 3, T[2], 5, 0.1, True, z), KeyframeDecision(30, 3, False, -1, 0.95, 0.01, ""),
+              PoseGraphResult(30, 1.0, 0.1, 3, np.array([0]), T[0][None], (dT @ T[0])[None], True)]
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path, {R.RUN_METADATA: {}}) as rec:
+        rec.record(events)
+    with open_run(path) as run:
+        raw, final = run.trajectory(corrected=False), run.trajectory()
+    np.testing.assert_allclose(raw.poses, [T[0], T[1], T[2], T[2]], atol=1e-12)
+    # frames anchored to keyframe 0 moved with it, once (the first result was not applied)
+    np.testing.assert_allclose(final.poses, [dT @ T[0], dT @ T[1], T[2], T[2]], atol=1e-12)
