@@ -119,11 +119,20 @@ class FramePreparer:
 
 
 # --- provenance -----------------------------------------------------------------------------
-def session_hash(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """sha256 of a file's bytes: which session file a run was made from."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return "sha256:" + h.hexdigest()
+
+
+def session_content_hash(path: Path) -> str:
     """sha256 of a session's messages (topic, log time, payload) in log-time order.
 
-    Unlike a hash of the file's bytes it does not depend on chunk boundaries, which depend on
-    timing: two recordings of the same frames have the same hash.
+    Unlike the file hash it does not depend on chunk boundaries, which depend on timing: two
+    recordings of the same frames have the same content hash.
     """
     from gslog.mcap_io import McapReader
 
@@ -151,7 +160,8 @@ def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, 
     return {
         "format_version": R.FORMAT_VERSION,
         "session": session_path.name,
-        "session_hash": session_hash(session_path),
+        "session_hash": file_sha256(session_path),
+        "session_content_hash": session_content_hash(session_path),
         "session_input_hash": session_meta.get("input_hash", ""),
         "source_format": session_meta.get("source_format", ""),
         "sequence": session_meta.get("sequence", ""),

@@ -7,7 +7,7 @@ import pytest
 
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
-from gslog.replay import session_hash
+from gslog.replay import file_sha256, session_content_hash
 from gslog.run_reader import open_run
 
 TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
@@ -60,7 +60,7 @@ def test_a_run_file_is_not_a_session(seed0, tmp_path, gslog_cli):
     assert r.returncode == 2 and "not a session" in r.stderr
 
 
-def test_session_hash_is_of_the_messages_not_the_file_bytes(tiny_session, tmp_path):
+def test_session_content_hash_is_of_the_messages_not_the_file_bytes(tiny_session, tmp_path):
     from gslog.mcap_io import McapReader, McapWriter
 
     rewritten = tmp_path / "same.mcap"  # the same messages in other chunks, other compression
@@ -70,19 +70,21 @@ def test_session_hash_is_of_the_messages_not_the_file_bytes(tiny_session, tmp_pa
             w.register_schema(m.schema.name, m.schema.data.decode())
             w.write_encoded(m.topic, m.schema.name, m.log_time_ns, m.data)
     assert rewritten.read_bytes() != tiny_session.read_bytes()
-    assert session_hash(rewritten) == session_hash(tiny_session)
+    assert session_content_hash(rewritten) == session_content_hash(tiny_session)
+    assert file_sha256(rewritten) != file_sha256(tiny_session)
     other = tmp_path / "other.mcap"
     from gslog.record import SourceOptions, record
 
     record("synthetic", other, opts=SourceOptions(frames=6, width=40, height=30, seed=1), progress=False)
-    assert session_hash(other) != session_hash(tiny_session)
+    assert session_content_hash(other) != session_content_hash(tiny_session)
 
 
 def test_run_records_provenance_config_and_summary(tiny_session, seed0):
     path, result = seed0
     with open_run(path) as run:
         meta = run.metadata[R.RUN_METADATA]
-        assert meta["session_hash"] == session_hash(tiny_session)
+        assert meta["session_hash"] == file_sha256(tiny_session)
+        assert meta["session_content_hash"] == session_content_hash(tiny_session)
         assert meta["source_format"] == "synthetic" and meta["seed"] == "0" and meta["mode"] == "deterministic"
         for key in ("gslog_version", "torch_version", "numpy_version", "platform", "python_version"):
             assert meta[key]
