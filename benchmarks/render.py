@@ -5,8 +5,10 @@ CPU kernel on a furnished room seen from inside, with the kernel's per-phase spl
     .venv/bin/python benchmarks/render.py --res 320x240 --n 20000
 
 The backward is the mapping case (gradients of every splat parameter and of τ). Glue is the wall
-time not spent inside the kernel's phases (autograd, tensor allocation, the τ exponential).
-Timings are wall-clock: on a shared machine, read them together with the load average printed.
+time of a forward+backward not spent inside the kernel's phases (autograd, tensor allocation, the
+τ exponential, the loss). The speed-up compares medians.
+Timings are wall-clock medians with the minimum in brackets (the phase split is per-phase minima):
+on a shared machine, read them together with the load average printed.
 """
 from __future__ import annotations
 
@@ -33,14 +35,15 @@ def _leaves(s: Splats) -> Splats:
     return Splats(*(t.detach().clone().requires_grad_(True) for t in (s.means, s.quats, s.scales, s.colors, s.opacities)))
 
 
-def _time(fn, repeats: int) -> float:
+def _time(fn, repeats: int) -> tuple[float, float]:
+    """Median and minimum ms; on a shared machine the minimum is the closer to an idle machine."""
     fn()  # warm-up
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+    return statistics.median(times), min(times)
 
 
 def _forward(s, cam, backend):
@@ -55,11 +58,13 @@ def _forward_backward(s, cam, backend, phases=None):
     tau = torch.zeros(6, requires_grad=True)
 
     def run():
+        t0 = time.perf_counter()
         out = render(leaves, cam, tau=tau, backend=backend)
         fwd = build.get().phase_ms()[:3] if phases is not None else None
         (out.color.sum() + out.depth.sum() + out.normal.sum() + out.opacity.sum()).backward()
-        if phases is not None:
-            phases.append(fwd + build.get().phase_ms()[3:])
+        if phases is not None:  # the kernel's phases of this run, then its glue
+            split = fwd + build.get().phase_ms()[3:]
+            phases.append(split + [(time.perf_counter() - t0) * 1e3 - sum(split)])
     return run
 
 
@@ -92,16 +97,17 @@ def main() -> None:
             phases: list[list[float]] = []
             cpu_f = _time(_forward(s, cam, "cpu"), args.repeats)
             cpu_fb = _time(_forward_backward(s, cam, "cpu", phases), args.repeats)
-            split = [statistics.median(p[i] for p in phases[1:]) for i in range(len(PHASES))]
+            split = [min(p[i] for p in phases[1:]) for i in range(len(PHASES) + 1)]
             if pairs <= args.max_reference_pairs:
                 r = max(1, args.repeats // 3)
-                ref_f = _time(_forward(s, cam, "reference"), r)
-                ref_fb = _time(_forward_backward(s, cam, "reference"), r)
-                ref_cells = [f"{ref_f:.1f}", f"{ref_fb:.1f}", f"{ref_fb / cpu_fb:.0f}×"]
+                ref_f = _time(_forward(s, cam, "reference"), r)[0]
+                ref_fb = _time(_forward_backward(s, cam, "reference"), r)[0]
+                ref_cells = [f"{ref_f:.1f}", f"{ref_fb:.1f}", f"{ref_fb / cpu_fb[0]:.0f}×"]
             else:
                 ref_cells = ["—", "—", "—"]
-            row = [res, str(n), f"{pairs / 1e6:.2f}M", *ref_cells[:2], f"{cpu_f:.2f}", f"{cpu_fb:.2f}", ref_cells[2]]
-            row += [f"{v:.2f}" for v in split] + [f"{cpu_fb - sum(split):.2f}"]
+            row = [res, str(n), f"{pairs / 1e6:.2f}M", *ref_cells[:2], f"{cpu_f[0]:.2f} ({cpu_f[1]:.2f})",
+                   f"{cpu_fb[0]:.2f} ({cpu_fb[1]:.2f})", ref_cells[2]]
+            row += [f"{v:.2f}" for v in split]
             print("| " + " | ".join(row) + " |", flush=True)
     print(f"load average at the end {os.getloadavg()[0]:.2f}")
 

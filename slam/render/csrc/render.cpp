@@ -45,7 +45,6 @@ struct VI { __m512i v; };
 using MK = __mmask16;
 static inline VF vset(float a) { return {_mm512_set1_ps(a)}; }
 static inline VF vload(const float* p) { return {_mm512_load_ps(p)}; }
-static inline void vstore(float* p, VF a) { _mm512_store_ps(p, a.v); }
 static inline void vstore_m(float* p, MK m, VF a) { _mm512_mask_store_ps(p, m, a.v); }
 static inline VF operator+(VF a, VF b) { return {_mm512_add_ps(a.v, b.v)}; }
 static inline VF operator-(VF a, VF b) { return {_mm512_sub_ps(a.v, b.v)}; }
@@ -105,7 +104,6 @@ struct MK {  // lane masks as all-ones / all-zeros floats
 #define GSLOG_2(expr_lo, expr_hi) VF{expr_lo, expr_hi}
 static inline VF vset(float a) { const __m256 v = _mm256_set1_ps(a); return {v, v}; }
 static inline VF vload(const float* p) { return {_mm256_load_ps(p), _mm256_load_ps(p + 8)}; }
-static inline void vstore(float* p, VF a) { _mm256_store_ps(p, a.lo); _mm256_store_ps(p + 8, a.hi); }
 static inline void vstore_m(float* p, MK m, VF a) {
   _mm256_store_ps(p, _mm256_blendv_ps(_mm256_load_ps(p), a.lo, m.lo));
   _mm256_store_ps(p + 8, _mm256_blendv_ps(_mm256_load_ps(p + 8), a.hi, m.hi));
@@ -115,8 +113,7 @@ static inline VF operator-(VF a, VF b) { return GSLOG_2(_mm256_sub_ps(a.lo, b.lo
 static inline VF operator*(VF a, VF b) { return GSLOG_2(_mm256_mul_ps(a.lo, b.lo), _mm256_mul_ps(a.hi, b.hi)); }
 static inline VF fma(VF a, VF b, VF c) { return GSLOG_2(_mm256_fmadd_ps(a.lo, b.lo, c.lo), _mm256_fmadd_ps(a.hi, b.hi, c.hi)); }
 static inline VF vmin(VF a, VF b) { return GSLOG_2(_mm256_min_ps(a.lo, b.lo), _mm256_min_ps(a.hi, b.hi)); }
-static inline MK cmp_lt(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_LT_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_LT_OQ)}; }
-static inline MK lt(VF a, VF b) { return cmp_lt(a, b); }
+static inline MK lt(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_LT_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_LT_OQ)}; }
 static inline MK le(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_LE_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_LE_OQ)}; }
 static inline MK ge(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_GE_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_GE_OQ)}; }
 static inline MK ne(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_NEQ_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_NEQ_OQ)}; }
@@ -181,7 +178,6 @@ using MK = uint32_t;
 #define GSLOG_LANES for (int l = 0; l < 16; ++l)
 static inline VF vset(float a) { VF r; GSLOG_LANES r.v[l] = a; return r; }
 static inline VF vload(const float* p) { VF r; GSLOG_LANES r.v[l] = p[l]; return r; }
-static inline void vstore(float* p, VF a) { GSLOG_LANES p[l] = a.v[l]; }
 // masked stores without branches (a mispredicted branch per lane costs more than the store)
 static inline void vstore_m(float* p, MK m, VF a) { GSLOG_LANES { const float o = p[l]; p[l] = (m >> l & 1u) ? a.v[l] : o; } }
 static inline VF operator+(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] + b.v[l]; return r; }
