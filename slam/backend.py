@@ -80,9 +80,14 @@ class BackEnd:
             def on_iteration(i: int, loss: float) -> None:
                 events.append(self._delta(msg, "iteration", False, 1, loss))
         n_iter, loss = self.mapper.integrate(kf, on_iteration)
+        mapping_ms = (time.perf_counter() - t0) * 1e3
         if self.cfg.record.map_every_iteration:
             n_iter, loss = 0, float("nan")  # already reported per iteration
-        loop_events, corrected = self.loop.process(kf) if self.loop is not None else ([], False)
+        loop_events, corrected = [], False
+        if self.loop is not None:
+            t1 = time.perf_counter()
+            loop_events, corrected = self.loop.process(kf)
+            loop_events.append(Timing(msg.stamp_ns, msg.frame_index, "loop", (time.perf_counter() - t1) * 1e3))
         if corrected:
             # the keyframe's own work, then the loop correction, which is what the front-end takes
             events.append(self._delta(msg, "keyframe", False, n_iter, loss))
@@ -91,7 +96,7 @@ class BackEnd:
         else:
             events += loop_events
             events += self._sync(msg, "init" if first else "keyframe", n_iter, loss)
-        events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", (time.perf_counter() - t0) * 1e3))
+        events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", mapping_ms))
         return events
 
     def refine(self) -> list:

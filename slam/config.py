@@ -95,6 +95,7 @@ class LoopConfig:
     overlap_ratio: float = 0.5  # delta_o
     tracking_error: float = 0.045  # epsilon_t metres, per dataset
     min_inliers: int = 30  # RANSAC inliers needed for a relocalization
+    orb_fast_threshold: int = 20  # ORB corner threshold (lower finds more corners in small images)
     min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older
     reactivation_keyframes: int = 5  # T
     pgo_max_iterations: int = 50

@@ -6,7 +6,8 @@ frame that caused it; wall-clock values appear only in :class:`Timing`.
 The map travels as :class:`MapDelta` events. Applying every delta in order with
 :func:`apply_map_delta`, starting from :meth:`SplatArrays.empty`, gives the map at that point; a
 delta with ``synced=True`` is a point where the back-end handed its map to the front-end, and the
-result is exactly the map the tracker uses from then on.
+result is exactly the map the tracker uses from then on. :func:`corrected_trajectory` gives every
+frame's pose with the loop corrections that came after it.
 """
 from __future__ import annotations
 

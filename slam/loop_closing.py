@@ -24,7 +24,7 @@ import torch
 
 from slam.config import Config
 from slam.events import LoopCandidate, LoopEdge, PoseGraphResult
-from slam.loop import OrbBowDetector, RelocalizationParams, RetrievalParams, extract_orb, relocalize
+from slam.loop import OrbBowDetector, OrbParams, RelocalizationParams, RetrievalParams, extract_orb, relocalize
 from slam.losses import masked_depth_error, pixel_rays
 from slam.mapping import Keyframe, Mapper
 from slam.pose_graph import LoopConstraint, PoseGraph, PoseGraphParams
@@ -38,7 +38,8 @@ class LoopCloser:
     def __init__(self, cfg: Config, mapper: Mapper):
         lc = cfg.loop
         self.cfg, self.mapper = cfg, mapper
-        self.detector = OrbBowDetector(RetrievalParams(exclude_recent=lc.min_keyframe_gap, seed=cfg.seed))
+        orb = OrbParams(fast_threshold=lc.orb_fast_threshold)
+        self.detector = OrbBowDetector(RetrievalParams(orb=orb, exclude_recent=lc.min_keyframe_gap, seed=cfg.seed))
         self.graph = PoseGraph(PoseGraphParams(
             odometry_sigma_rotation_deg=lc.odometry_sigma_rotation_deg,
             odometry_sigma_translation=lc.odometry_sigma_translation,
@@ -46,7 +47,7 @@ class LoopCloser:
             loop_sigma_translation=lc.loop_sigma_translation,
             max_iterations=lc.pgo_max_iterations,
         ))
-        self.reloc = RelocalizationParams(overlap_depth=lc.overlap_depth, overlap_ratio=lc.overlap_ratio,
+        self.reloc = RelocalizationParams(orb=orb, overlap_depth=lc.overlap_depth, overlap_ratio=lc.overlap_ratio,
                                           min_inliers=lc.min_inliers, seed=cfg.seed)
         self._features: dict[int, object] = {}
         self._previous: Keyframe | None = None

@@ -9,6 +9,8 @@ Deterministic mode (default): after each keyframe the front-end waits for the ba
 which ends in a map sync, so every frame is tracked against a map fixed by the input and config
 alone. Realtime mode: frames are paced by their stamps, the back-end answers (and keeps refining)
 when it can, and frames that arrive while tracking lags behind the clock are dropped.
+``config.backend_process = False`` runs the same back-end code in the caller's process (it then
+works only when a message arrives, so realtime mode has no idle refinement there).
 """
 from __future__ import annotations
 

@@ -92,3 +92,28 @@ def test_reactivation_after_a_loop_needs_a_newer_anchor():
     mapper.reactivate_until = 0  # outside the window: nothing happens
     m.active[:] = False
     assert mapper.reactivate(kf) == 0
+
+
+def test_no_loop_is_accepted_on_a_sequence_that_never_revisits():
+    from converters.synthetic import open_synthetic
+    from slam.config import load_config
+    from slam.events import LoopCandidate, MapDelta
+    from slam.pipeline import SlamPipeline
+    from slam.types import Frame
+
+    src = open_synthetic(frames=30, width=96, height=72, trajectory="open")
+    cfg = load_config("synthetic", overrides=[
+        "threads=1", "backend_process=false", "tracking.max_iterations=20", "mapping.first_iterations=20",
+        "mapping.iterations=3", "splat_init.sample_fraction=0.2", "keyframes.covisibility=0.95"])
+    events = []
+    with SlamPipeline(cfg, src.intrinsics) as slam:
+        for i, sf in zip(range(16), src.frames()):
+            events += slam.process(Frame(i, sf.stamp_ns, sf.color, sf.depth, src.intrinsics))
+        events += slam.finish()
+    cands = [e for e in events if isinstance(e, LoopCandidate)]
+    assert cands, "retrieval proposes the best older keyframe for every keyframe past the recent window"
+    assert not any(c.accepted for c in cands)
+    assert all(c.reason and c.reason != "accepted" for c in cands)
+    assert all(c.keyframe_id - c.candidate_keyframe_id >= cfg.loop.min_keyframe_gap for c in cands)
+    assert not any(isinstance(e, PoseGraphResult) and e.applied for e in events)
+    assert not any(isinstance(e, MapDelta) and e.reason == "loop" for e in events)
