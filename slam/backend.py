@@ -83,19 +83,21 @@ class BackEnd:
         mapping_ms = (time.perf_counter() - t0) * 1e3
         if self.cfg.record.map_every_iteration:
             n_iter, loss = 0, float("nan")  # already reported per iteration
+        # the keyframe's own work; it is the sync unless a loop correction follows
+        work = self._delta(msg, "init" if first else "keyframe", False, n_iter, loss)
+        events.append(work)
         loop_events, corrected = [], False
         if self.loop is not None:
             t1 = time.perf_counter()
             loop_events, corrected = self.loop.process(kf)
             loop_events.append(Timing(msg.stamp_ns, msg.frame_index, "loop", (time.perf_counter() - t1) * 1e3))
         if corrected:
-            # the keyframe's own work, then the loop correction, which is what the front-end takes
-            events.append(self._delta(msg, "keyframe", False, n_iter, loss))
             events += loop_events
             events += self._sync(msg, "loop", 0, float("nan"))
         else:
+            work.synced = True
+            events += self._snapshot(msg, work)
             events += loop_events
-            events += self._sync(msg, "init" if first else "keyframe", n_iter, loss)
         events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", mapping_ms))
         return events
 
@@ -109,12 +111,16 @@ class BackEnd:
         return events
 
     def _sync(self, msg: KeyframeMessage, reason: str, n_iter: int, loss: float) -> list:
-        events = [self._delta(msg, reason, True, n_iter, loss)]
+        delta = self._delta(msg, reason, True, n_iter, loss)
+        return [delta] + self._snapshot(msg, delta)
+
+    def _snapshot(self, msg: KeyframeMessage, synced: MapDelta) -> list:
+        """Every ``snapshot_every``-th sync is followed by the whole map (the state right after it)."""
         self._syncs += 1
         every = self.cfg.record.snapshot_every
         if every > 0 and self._syncs % every == 0:
-            events.append(MapSnapshot(msg.stamp_ns, events[0].sequence, self._last))
-        return events
+            return [MapSnapshot(msg.stamp_ns, synced.sequence, self._last)]
+        return []
 
     def _delta(self, msg: KeyframeMessage, reason: str, synced: bool, n_iter: int, loss: float) -> MapDelta:
         new = self.mapper.map.export()
