@@ -1,5 +1,5 @@
 // The compiled CPU twin of slam/render/reference.py: fused projection, 16×16 tiles with
-// depth-ordered splat lists, splat-outer / pixel-inner raster with one tile row per 16-lane vector,
+// depth-ordered splat lists, splat-outer / pixel-inner raster with one 8×2 pixel block per 16-lane vector,
 // and a hand-written backward that walks each tile back to front. Every reduction runs in a fixed
 // order (per (splat, tile) partials, then per splat in tile order, then per fixed block of splats),
 // with no atomics, so identical inputs give bit-identical outputs and gradients whatever the
@@ -32,7 +32,7 @@
 
 namespace {
 
-constexpr int TS = 16;        // tile side; a tile row is one 16-lane vector
+constexpr int TS = 16;        // tile side
 constexpr int REC = 20;       // floats per projected splat
 constexpr int GREC = 20;      // floats per (splat, tile) gradient partial
 constexpr int BLOCK = 256;    // splats per fixed reduction block
@@ -78,14 +78,16 @@ static inline VF vexp(VF x) {
   p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
   return {_mm512_scalef_ps(p, n)};
 }
-static inline VF iota() {
-  return {_mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)};
-}
+static inline VF lane_x() { return {_mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3, 4, 5, 6, 7)}; }
+static inline VF lane_y() { return {_mm512_setr_ps(0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1)}; }
 static inline VI viload(const int32_t* p) { return {_mm512_load_si512(p)}; }
 static inline MK ile(int32_t a, VI b) { return _mm512_cmple_epi32_mask(_mm512_set1_epi32(a), b.v); }
 static inline void istore_m(int32_t* p, MK m, int32_t a) { _mm512_mask_store_epi32(p, m, _mm512_set1_epi32(a)); }
 static inline int popc(MK m) { return __builtin_popcount(static_cast<unsigned>(m)); }
-static inline MK lane_range(int x0, int x1) { return MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u)); }
+static inline MK block_mask(int xs, int xe, int ys, int ye) {
+  const unsigned m8 = ((1u << (xe + 1)) - 1u) & ~((1u << xs) - 1u);
+  return MK((ys == 0 ? m8 : 0u) | (ye == 1 ? m8 << 8 : 0u));
+}
 #elif defined(__AVX2__) && defined(__FMA__)
 constexpr const char* kSimd = "avx2";
 struct VF { __m256 lo, hi; };
@@ -148,9 +150,8 @@ static inline __m256 exp8(__m256 x) {  // the AVX-512 path's polynomial; 2^n thr
   return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
 }
 static inline VF vexp(VF x) { return {exp8(x.lo), exp8(x.hi)}; }
-static inline VF iota() {
-  return {_mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7), _mm256_setr_ps(8, 9, 10, 11, 12, 13, 14, 15)};
-}
+static inline VF lane_x() { const __m256 x = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7); return {x, x}; }
+static inline VF lane_y() { return {_mm256_setzero_ps(), _mm256_set1_ps(1.0f)}; }
 static inline VI viload(const int32_t* p) {
   return {_mm256_load_si256(reinterpret_cast<const __m256i*>(p)), _mm256_load_si256(reinterpret_cast<const __m256i*>(p + 8))};
 }
@@ -165,9 +166,9 @@ static inline void istore_m(int32_t* p, MK m, int32_t a) {
   _mm256_store_ps(f + 8, _mm256_blendv_ps(_mm256_load_ps(f + 8), va, m.hi));
 }
 static inline int popc(MK m) { return __builtin_popcount(unsigned(_mm256_movemask_ps(m.lo) | (_mm256_movemask_ps(m.hi) << 8))); }
-static inline MK lane_range(int x0, int x1) {
-  const VF i = iota(), lo = vset(float(x0) - 0.5f), hi = vset(float(x1) + 0.5f);
-  return lt(lo, i) & lt(i, hi);
+static inline MK block_mask(int xs, int xe, int ys, int ye) {
+  const VF x = lane_x(), y = lane_y();
+  return lt(vset(xs - 0.5f), x) & lt(x, vset(xe + 0.5f)) & lt(vset(ys - 0.5f), y) & lt(y, vset(ye + 0.5f));
 }
 #undef GSLOG_2
 #else
@@ -222,12 +223,16 @@ static inline VF vexp(VF x) {
   }
   return r;
 }
-static inline VF iota() { VF r; GSLOG_LANES r.v[l] = float(l); return r; }
+static inline VF lane_x() { VF r; GSLOG_LANES r.v[l] = float(l & 7); return r; }
+static inline VF lane_y() { VF r; GSLOG_LANES r.v[l] = float(l >> 3); return r; }
 static inline VI viload(const int32_t* p) { VI r; GSLOG_LANES r.v[l] = p[l]; return r; }
 static inline MK ile(int32_t a, VI b) { MK m = 0; GSLOG_LANES m |= MK(a <= b.v[l]) << l; return m; }
 static inline void istore_m(int32_t* p, MK m, int32_t a) { GSLOG_LANES { const int32_t o = p[l]; p[l] = (m >> l & 1u) ? a : o; } }
 static inline int popc(MK m) { return __builtin_popcount(m); }
-static inline MK lane_range(int x0, int x1) { return MK(((1u << (x1 + 1)) - 1u) & ~((1u << x0) - 1u)); }
+static inline MK block_mask(int xs, int xe, int ys, int ye) {
+  const MK m8 = ((1u << (xe + 1)) - 1u) & ~((1u << xs) - 1u);
+  return (ys == 0 ? m8 : 0u) | (ye == 1 ? m8 << 8 : 0u);
+}
 #undef GSLOG_LANES
 #endif
 
@@ -440,6 +445,10 @@ static inline double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 }
 
+// A tile is 16 blocks of 8×2 pixels, one 16-lane vector each: lane l of block (h, k) is the pixel
+// (8h + l % 8, 2k + l / 8). Small splats fill 8×2 blocks better than 16-pixel rows.
+static inline int tile_slot(int i, int j) { return ((i >> 3) * 8 + (j >> 1)) * 16 + (j & 1) * 8 + (i & 7); }
+
 struct alignas(64) TileState {
   float T[256], a0[256], a1[256], a2[256], a3[256], a4[256], a5[256], a6[256], a7[256], tfin[256];
   int32_t last[256];
@@ -551,7 +560,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
       s.tfin[q] = -1.0f; s.last[q] = -1;
     }
     int alive = tw * th;
-    const VF lane = iota(), zero = vset(0.0f);
+    const VF LX = lane_x(), LY = lane_y(), zero = vset(0.0f);
     const int begin = toff[t], end = toff[t + 1];
     int li = begin;
     for (; li < end && alive > 0; ++li) {
@@ -560,33 +569,33 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
       const int32_t* b = bp + 4 * esplat[e];
       const int x0 = std::max(b[0], X0) - X0, x1 = std::min(b[1], X0 + TS - 1) - X0;
       const int y0 = std::max(b[2], Y0) - Y0, y1 = std::min(b[3], Y0 + TS - 1) - Y0;
-      const MK colm = lane_range(x0, x1);
       const float c0 = float(double(r[0]) * X0 + double(r[3]) * Y0 + r[6]);
       const float c1 = float(double(r[1]) * X0 + double(r[4]) * Y0 + r[7]);
       const float c2 = float(double(r[2]) * X0 + double(r[5]) * Y0 + r[8]);
-      const VF A0 = vset(r[0]), A1 = vset(r[1]), A2 = vset(r[2]);
-      const VF cxl = vset(r[10] - X0), det = vset(r[9]), zc = vset(r[12]), o = vset(r[13]);
+      const VF A0 = vset(r[0]), A1 = vset(r[1]), A2 = vset(r[2]), B0 = vset(r[3]), B1 = vset(r[4]), B2 = vset(r[5]);
+      const VF det = vset(r[9]), zc = vset(r[12]), o = vset(r[13]);
       const VF col0 = vset(r[14]), col1 = vset(r[15]), col2 = vset(r[16]);
       const VF n0 = vset(r[17]), n1 = vset(r[18]), n2 = vset(r[19]);
-      const float cyl = r[11] - Y0;
+      const float cxl = r[10] - X0, cyl = r[11] - Y0;
       const int32_t idx = li - begin;
       VF acc = zero;
-      for (int j = y0; j <= y1; ++j) {
-        const int q = j * TS;
+      for (int h = x0 >> 3; h <= x1 >> 3; ++h)
+      for (int k = y0 >> 1; k <= y1 >> 1; ++k) {
+        const int q = (h * 8 + k) * 16;
         const VF Tv = vload(s.T + q);
-        MK m = colm & lt(zero, Tv);
+        MK m = block_mask(std::max(x0 - 8 * h, 0), std::min(x1 - 8 * h, 7), std::max(y0 - 2 * k, 0),
+                          std::min(y1 - 2 * k, 1)) & lt(zero, Tv);
         if (!m) continue;
-        const float jf = float(j);
-        const VF p0 = fma(A0, lane, vset(r[3] * jf + c0));
-        const VF p1 = fma(A1, lane, vset(r[4] * jf + c1));
-        const VF p2 = fma(A2, lane, vset(r[5] * jf + c2));
+        const float xb = float(8 * h), yb = float(2 * k);
+        const VF p0 = fma(A0, LX, fma(B0, LY, vset(r[0] * xb + r[3] * yb + c0)));
+        const VF p1 = fma(A1, LX, fma(B1, LY, vset(r[1] * xb + r[4] * yb + c1)));
+        const VF p2 = fma(A2, LX, fma(B2, LY, vset(r[2] * xb + r[5] * yb + c2)));
         m &= ne(p2, zero);
         const VF inv = rcp(p2);
         const VF u = p0 * inv, v = p1 * inv;
         const VF rho3 = fma(u, u, v * v);
-        const VF dx = lane - cxl;
-        const float dy = jf - cyl;
-        const VF rho2 = vset(ffilt) * fma(dx, dx, vset(dy * dy));
+        const VF dx = LX - vset(cxl - xb), dy = LY - vset(cyl - yb);
+        const VF rho2 = vset(ffilt) * fma(dx, dx, dy * dy);
         const VF G = vexp(vset(-0.5f) * vmin(rho3, rho2));
         const VF al = vmin(vset(famax), o * G);
         m &= ge(al, vset(famin));
@@ -616,7 +625,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
     for (; li < end; ++li) contrib_part[tent[li]] = 0.0f;
     for (int j = 0; j < th; ++j)
       for (int i = 0; i < tw; ++i) {
-        const int q = j * TS + i;
+        const int q = tile_slot(i, j);
         const int64_t p = int64_t(Y0 + j) * W + X0 + i;
         const float tf = s.tfin[q] >= 0.0f ? s.tfin[q] : s.T[q];
         const float O = 1.0f - tf;
@@ -677,7 +686,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
     }
     for (int j = 0; j < th; ++j)
       for (int i = 0; i < tw; ++i) {
-        const int q = j * TS + i;
+        const int q = tile_slot(i, j);
         const int64_t p = int64_t(Y0 + j) * W + X0 + i;
         s.T[q] = tfp[p]; s.last[q] = lop[p];
         maxlast = std::max(maxlast, lop[p]);
@@ -693,41 +702,41 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
       }
     const int begin = toff[t], end = toff[t + 1];
     for (int li = begin + maxlast + 1; li < end; ++li) std::memset(part + size_t(GREC) * tent[li], 0, sizeof(float) * GREC);
-    const VF lane = iota(), zero = vset(0.0f), one = vset(1.0f);
+    const VF LX = lane_x(), LY = lane_y(), zero = vset(0.0f), one = vset(1.0f);
     for (int li = begin + maxlast; li >= begin; --li) {
       const int32_t e = tent[li];
       const float* r = rp + REC * esplat[e];
       const int32_t* b = bp + 4 * esplat[e];
       const int x0 = std::max(b[0], X0) - X0, x1 = std::min(b[1], X0 + TS - 1) - X0;
       const int y0 = std::max(b[2], Y0) - Y0, y1 = std::min(b[3], Y0 + TS - 1) - Y0;
-      const MK colm = lane_range(x0, x1);
       const float c0 = float(double(r[0]) * X0 + double(r[3]) * Y0 + r[6]);
       const float c1 = float(double(r[1]) * X0 + double(r[4]) * Y0 + r[7]);
       const float c2 = float(double(r[2]) * X0 + double(r[5]) * Y0 + r[8]);
-      const VF A0 = vset(r[0]), A1 = vset(r[1]), A2 = vset(r[2]);
-      const VF cxl = vset(r[10] - X0), det = vset(r[9]), zc = vset(r[12]), o = vset(r[13]);
+      const VF A0 = vset(r[0]), A1 = vset(r[1]), A2 = vset(r[2]), B0 = vset(r[3]), B1 = vset(r[4]), B2 = vset(r[5]);
+      const VF det = vset(r[9]), zc = vset(r[12]), o = vset(r[13]);
       const VF col0 = vset(r[14]), col1 = vset(r[15]), col2 = vset(r[16]);
       const VF n0 = vset(r[17]), n1 = vset(r[18]), n2 = vset(r[19]);
-      const float cyl = r[11] - Y0;
+      const float cxl = r[10] - X0, cyl = r[11] - Y0;
       const int32_t idx = li - begin;
       VF s10 = zero, s11 = zero, s12 = zero, sx0 = zero, sx1 = zero, sx2 = zero, sy0 = zero, sy1 = zero, sy2 = zero;
       VF gdet = zero, gzc = zero, gcx = zero, gcy = zero, gop_ = zero;
       VF gc0 = zero, gc1 = zero, gc2 = zero, gn0 = zero, gn1 = zero, gn2 = zero;
-      for (int j = y0; j <= y1; ++j) {
-        const int q = j * TS;
-        MK m = colm & ile(idx, viload(s.last + q));
+      for (int h = x0 >> 3; h <= x1 >> 3; ++h)
+      for (int k = y0 >> 1; k <= y1 >> 1; ++k) {
+        const int q = (h * 8 + k) * 16;
+        MK m = block_mask(std::max(x0 - 8 * h, 0), std::min(x1 - 8 * h, 7), std::max(y0 - 2 * k, 0),
+                          std::min(y1 - 2 * k, 1)) & ile(idx, viload(s.last + q));
         if (!m) continue;
-        const float jf = float(j);
-        const VF p0 = fma(A0, lane, vset(r[3] * jf + c0));
-        const VF p1 = fma(A1, lane, vset(r[4] * jf + c1));
-        const VF p2 = fma(A2, lane, vset(r[5] * jf + c2));
+        const float xb = float(8 * h), yb = float(2 * k);
+        const VF p0 = fma(A0, LX, fma(B0, LY, vset(r[0] * xb + r[3] * yb + c0)));
+        const VF p1 = fma(A1, LX, fma(B1, LY, vset(r[1] * xb + r[4] * yb + c1)));
+        const VF p2 = fma(A2, LX, fma(B2, LY, vset(r[2] * xb + r[5] * yb + c2)));
         m &= ne(p2, zero);
         const VF inv = rcp(p2);
         const VF u = p0 * inv, v = p1 * inv;
         const VF rho3 = fma(u, u, v * v);
-        const VF dx = lane - cxl;
-        const float dy = jf - cyl;
-        const VF rho2 = vset(ffilt) * fma(dx, dx, vset(dy * dy));
+        const VF dx = LX - vset(cxl - xb), dy = LY - vset(cyl - yb);
+        const VF rho2 = vset(ffilt) * fma(dx, dx, dy * dy);
         const VF G = vexp(vset(-0.5f) * vmin(rho3, rho2));
         const VF oG = o * G;
         const VF al = vmin(vset(famax), oG);
@@ -758,11 +767,11 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         const VF two_g3_inv = vset(2.0f) * grho3 * inv;
         const VF gp0 = two_g3_inv * u, gp1 = two_g3_inv * v;
         const VF gp2 = vset(-1.0f) * fma(two_g3_inv, rho3, gz3 * z * inv);
-        const VF jv = vset(jf);
+        const VF xl = LX + vset(xb), yl = LY + vset(yb);  // tile-local pixel coordinates
         s10 = s10 + gp0; s11 = s11 + gp1; s12 = s12 + gp2;
-        sx0 = fma(gp0, lane, sx0); sx1 = fma(gp1, lane, sx1); sx2 = fma(gp2, lane, sx2);
-        sy0 = fma(gp0, jv, sy0); sy1 = fma(gp1, jv, sy1); sy2 = fma(gp2, jv, sy2);
-        gcx = fma(grho2, dx, gcx); gcy = fma(grho2, vset(dy), gcy);
+        sx0 = fma(gp0, xl, sx0); sx1 = fma(gp1, xl, sx1); sx2 = fma(gp2, xl, sx2);
+        sy0 = fma(gp0, yl, sy0); sy1 = fma(gp1, yl, sy1); sy2 = fma(gp2, yl, sy2);
+        gcx = fma(grho2, dx, gcx); gcy = fma(grho2, dy, gcy);
       }
       float* g = part + size_t(GREC) * e;
       g[0] = hsum(s10); g[1] = hsum(s11); g[2] = hsum(s12);
