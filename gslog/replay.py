@@ -100,7 +100,6 @@ class FramePreparer:
             K = k.matrix()
             # the undistorted image keeps the same pinhole intrinsics
             self._maps = cv2.initUndistortRectifyMap(K, dist, None, K, (k.width, k.height), cv2.CV_32FC1)
-        self.source_intrinsics = k
         self.scale = scale
         self.intrinsics: Intrinsics = k.scaled(scale) if scale != 1.0 else k
 
