@@ -90,7 +90,8 @@ class LoopConfig:
 
     enabled: bool = True
     similarity_threshold: float = 0.025  # s_r
-    revisit_area: float = 0.5  # a_v: share of pixels with inactive opacity > 0.95
+    revisit_area: float = 0.5  # a_v: share of the image the inactive map covers ...
+    revisit_opacity: float = 0.5  # ... counting pixels whose inactive-map opacity exceeds this
     overlap_depth: float = 0.05  # tau_d metres
     overlap_ratio: float = 0.5  # delta_o
     tracking_error: float = 0.045  # epsilon_t metres, per dataset

@@ -3,7 +3,7 @@
 Run once per keyframe message, after the keyframe was integrated (so it is deterministic):
 1. Candidates: (a) the best appearance match (slam.loop retrieval) — rejected when its similarity
    is below s_r; (b) the revisit trigger — the inactive map M_I rendered at the keyframe's pose
-   covers more than a_v of the image (opacity > 0.95), and the candidate is the keyframe that most
+   covers more than a_v of the image (opacity > revisit_opacity), and the candidate is the keyframe that most
    visible inactive splats name as t_c.
 2. Verification (paper Sec. Loop detection): metric RGB-D relocalization of the keyframe against
    the candidate (slam.loop.relocalize: RANSAC + overlap test); the candidate's image is then placed
@@ -107,7 +107,7 @@ class LoopCloser:
             return None
         with torch.no_grad():
             out = render(m.splats(inactive), self.mapper._camera(kf), backend=self.cfg.render_backend)
-        area = float((out.opacity > self.cfg.tracking.opacity_mask).float().mean())
+        area = float((out.opacity > self.cfg.loop.revisit_opacity).float().mean())
         if area <= self.cfg.loop.revisit_area:
             return None
         seen = out.contribution.cpu().numpy() > self.cfg.keyframes.visibility

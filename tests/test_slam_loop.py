@@ -117,3 +117,25 @@ def test_no_loop_is_accepted_on_a_sequence_that_never_revisits():
     assert all(c.keyframe_id - c.candidate_keyframe_id >= cfg.loop.min_keyframe_gap for c in cands)
     assert not any(isinstance(e, PoseGraphResult) and e.applied for e in events)
     assert not any(isinstance(e, MapDelta) and e.reason == "loop" for e in events)
+
+
+def test_revisit_trigger_names_the_keyframe_most_inactive_splats_point_to():
+    cfg = Config()
+    mapper = Mapper(cfg, K, torch.device("cpu"))
+    img, dep = np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32)
+    for k in range(8):
+        mapper.keyframes[k] = Keyframe(k, k, k, torch.zeros(48, 64, 3), torch.ones(48, 64), img, dep, np.eye(4))
+    # a wall 1.5 m in front of the camera: 3/4 of it anchored at keyframe 1, the rest at keyframe 2
+    u, v = np.meshgrid(np.linspace(-1.2, 1.2, 40), np.linspace(-0.9, 0.9, 30))
+    means = np.c_[u.ravel(), v.ravel(), np.full(u.size, 1.5)]
+    n = len(means)
+    owner = np.where(np.arange(n) % 4 == 0, 2, 1)
+    for k in (1, 2):
+        sel = owner == k
+        mapper.map.add(means[sel], np.tile([1.0, 0, 0, 0], (sel.sum(), 1)), np.full((sel.sum(), 2), 0.05),
+                       np.full((sel.sum(), 3), 0.5), np.full(sel.sum(), 0.99), k, np.ones(sel.sum()))
+    closer = LoopCloser(cfg, mapper)
+    assert closer._revisit_candidate(mapper.keyframes[7]) is None  # all active: nothing to revisit
+    mapper.map.active[:] = False
+    assert closer._revisit_candidate(mapper.keyframes[7]) == 1
+    assert closer._revisit_candidate(mapper.keyframes[5]) is None  # keyframes 1 and 2 are too recent for 5
