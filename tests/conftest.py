@@ -10,7 +10,18 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_REAL = REPO.parent / "shared" / "data" / "real"
+
+
+def _shared_real() -> Path:
+    """The real third-party test data: $GSLOG_SHARED_DATA, else ../shared beside the checkout, else /work/shared."""
+    for root in (os.environ.get("GSLOG_SHARED_DATA"), REPO.parent / "shared" / "data" / "real",
+                 "/work/shared/data/real"):
+        if root and Path(root).is_dir():
+            return Path(root)
+    return REPO.parent / "shared" / "data" / "real"
+
+
+SHARED_REAL = _shared_real()
 
 
 @pytest.fixture

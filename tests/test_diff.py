@@ -17,10 +17,9 @@ from gslog.session import write_session
 from gslog.trajectory import Trajectory, read_tum, write_tum
 from slam.events import KeyframeDecision, LoopCandidate, LoopEdge, SplatArrays
 from slam.types import Intrinsics
+from conftest import SHARED_REAL
 
-EVO = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "evo_tum_trajectories"
-if not EVO.is_dir():
-    EVO = Path("/work/shared/data/real/evo_tum_trajectories")
+EVO = SHARED_REAL / "evo_tum_trajectories"
 GT, ORB = EVO / "fr2_desk_groundtruth.txt", EVO / "fr2_desk_ORB.txt"
 GT1, EST1 = EVO / "freiburg1_xyz-groundtruth.txt", EVO / "freiburg1_xyz-rgbdslam.txt"
 

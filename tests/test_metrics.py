@@ -12,10 +12,9 @@ from scipy.spatial.transform import Rotation
 from gslog.errors import InputError
 from gslog.metrics import associate, ate, fit_alignment, pose_differences, rpe, umeyama
 from gslog.trajectory import Trajectory, matrix_to_quat_xyzw, seconds, quat_xyzw_to_matrix, read_tum, write_tum
+from conftest import SHARED_REAL
 
-EVO = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "evo_tum_trajectories"
-if not EVO.is_dir():
-    EVO = Path("/work/shared/data/real/evo_tum_trajectories")
+EVO = SHARED_REAL / "evo_tum_trajectories"
 
 
 def _expected_blocks():

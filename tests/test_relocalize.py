@@ -10,9 +10,10 @@ import pytest
 
 from slam.loop import RelocalizationParams, extract_orb, overlap_scores, relocalize
 from slam.types import Intrinsics
+from conftest import SHARED_REAL
 
 KINECT = Intrinsics(518.0, 519.0, 325.5, 253.5, 640, 480)
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+REAL = SHARED_REAL
 
 
 def _quat_to_R(qx, qy, qz, qw):

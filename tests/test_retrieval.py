@@ -9,8 +9,9 @@ import pytest
 
 from slam.loop import RetrievalCandidate, LoopDetector, OrbBowDetector, RetrievalParams, extract_orb
 from slam.types import Intrinsics
+from conftest import SHARED_REAL
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real" / "slambook2_rgbd"
+REAL = SHARED_REAL / "slambook2_rgbd"
 KINECT = Intrinsics(518.0, 519.0, 325.5, 253.5, 640, 480)
 ALL = RetrievalParams(exclude_recent=0)
 
