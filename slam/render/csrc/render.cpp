@@ -424,11 +424,14 @@ static Pool& pool() {
 }
 
 // Work over [0, n) in fixed blocks of BLOCK; the blocks, not the threads, fix the order of reductions.
+// Below PARALLEL_MIN items the work (< ~1 ms) runs on the caller alone: a helper preempted by another
+// process in the middle of a block would make the caller wait for it far longer than that.
+constexpr int64_t PARALLEL_MIN = 16384;
 template <class F>
 static void for_blocks(int64_t n, F&& f) {
   const int64_t nb = (n + BLOCK - 1) / BLOCK;
   const std::function<void(int64_t)> task = [&](int64_t b) { f(b, b * BLOCK, std::min(n, (b + 1) * BLOCK)); };
-  pool().run(nb, at::get_num_threads(), task);
+  pool().run(nb, n < PARALLEL_MIN ? 1 : at::get_num_threads(), task);
 }
 
 // Run f(tile) over tiles, biggest lists first.
