@@ -1,11 +1,15 @@
 """The `gslog` command: parses arguments, calls one library function per command, maps errors to exit codes."""
 from __future__ import annotations
 
+import os
 import sys
 
-import click
+# torch's OpenMP threads spin while idle and starve the renderer's own worker pool; set before torch loads.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from gslog.errors import InputError
+import click  # noqa: E402
+
+from gslog.errors import InputError  # noqa: E402
 
 
 @click.group()

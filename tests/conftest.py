@@ -7,7 +7,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import pytest
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as cli.py: idle OpenMP threads must not spin
+
+import pytest  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
