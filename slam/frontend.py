@@ -23,7 +23,7 @@ class FrontEnd:
         self.device = torch.device(cfg.torch_device())
         self.rays = pixel_rays(K, self.device)
         self.map = SplatArrays.empty()  # exactly the map the back-end last synced
-        self._active_rows = np.zeros(0, dtype=np.int64)
+        self._active_ids = np.zeros(0, dtype=np.int64)  # ids of the splats the tracker renders
         self._active_splats: Splats | None = None
         self.selector = KeyframeSelector(cfg.keyframes)
         self.T_cw: torch.Tensor | None = None  # last tracked pose (float64 world-to-camera)
@@ -35,8 +35,8 @@ class FrontEnd:
     def apply(self, delta: MapDelta) -> None:
         self.map = apply_map_delta(self.map, delta)
         if delta.synced:
-            self._active_rows = np.flatnonzero(self.map.active)
-            a = self.map.take(self._active_rows)
+            a = self.map.take(self.map.active)
+            self._active_ids = a.ids
             t = lambda x: torch.as_tensor(x, device=self.device)  # noqa: E731
             self._active_splats = Splats(t(a.means), t(a.quats), t(a.scales), t(a.colors), t(a.opacities))
             if self._pending_reference is not None:
@@ -49,7 +49,7 @@ class FrontEnd:
         cam = Camera.from_intrinsics(self.K, torch.as_tensor(np.linalg.inv(T_wc), dtype=torch.float32, device=self.device))
         with torch.no_grad():
             out = render(self._active_splats, cam, backend=self.cfg.render_backend)
-        return visible_ids(out.contribution.cpu().numpy(), self.map.ids[self._active_rows], self.cfg.keyframes.visibility)
+        return visible_ids(out.contribution.cpu().numpy(), self._active_ids, self.cfg.keyframes.visibility)
 
     def correct(self, result: PoseGraphResult) -> None:
         """Adopt a pose-graph correction: the current pose and the last keyframe's move with that keyframe."""
@@ -86,7 +86,7 @@ class FrontEnd:
             T_cw = res.T_cw.cpu()
             T_wc = torch.linalg.inv(T_cw).numpy()
             pose = PoseEstimate(frame.stamp_ns, frame.index, T_wc, res.iterations, res.loss, res.converged, res.exposure)
-            visible = visible_ids(res.contribution.detach().cpu().numpy(), self.map.ids[self._active_rows],
+            visible = visible_ids(res.contribution.detach().cpu().numpy(), self._active_ids,
                                   self.cfg.keyframes.visibility)
         self.T_cw = T_cw
         d = self.selector.decide(pose.T_wc, visible)

@@ -53,24 +53,27 @@ def masked_depth_error(depth_r, depth, opacity, normal, rays, opacity_threshold:
     return float(torch.where(m, (depth_r - depth).abs(), torch.zeros_like(depth)).mean())
 
 
-def _gaussian_window(size: int = 11, sigma: float = 1.5, device=None) -> torch.Tensor:
-    x = torch.arange(size, dtype=torch.float32, device=device) - (size - 1) / 2
+def _gaussian_1d(size: int = 11, sigma: float = 1.5, device=None, dtype=torch.float32) -> torch.Tensor:
+    x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-(x * x) / (2 * sigma * sigma))
-    g = g / g.sum()
-    return (g[:, None] * g[None, :]).expand(3, 1, size, size).contiguous()
+    return g / g.sum()
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Mean SSIM of two (H,W,3) images in [0,1] (11×11 Gaussian window, σ = 1.5)."""
+    """Mean SSIM of two (H,W,3) images in [0,1] (11×11 Gaussian window, σ = 1.5, zero padding).
+
+    The window is separable: one batched pair of 1-D convolutions filters all five moments.
+    """
     x = a.permute(2, 0, 1).unsqueeze(0)
     y = b.permute(2, 0, 1).unsqueeze(0)
-    w = _gaussian_window(device=a.device).to(a.dtype)
-    pad = w.shape[-1] // 2
-    mu_x = F.conv2d(x, w, padding=pad, groups=3)
-    mu_y = F.conv2d(y, w, padding=pad, groups=3)
-    sxx = F.conv2d(x * x, w, padding=pad, groups=3) - mu_x * mu_x
-    syy = F.conv2d(y * y, w, padding=pad, groups=3) - mu_y * mu_y
-    sxy = F.conv2d(x * y, w, padding=pad, groups=3) - mu_x * mu_y
+    g = _gaussian_1d(device=a.device, dtype=a.dtype)
+    pad = len(g) // 2
+    stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)  # (1,15,H,W)
+    c = stack.shape[1]
+    f = F.conv2d(stack, g.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(pad, 0), groups=c)
+    f = F.conv2d(f, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, pad), groups=c)
+    mu_x, mu_y, exx, eyy, exy = f.split(3, dim=1)
+    sxx, syy, sxy = exx - mu_x * mu_x, eyy - mu_y * mu_y, exy - mu_x * mu_y
     c1, c2 = 0.01**2, 0.03**2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x * mu_x + mu_y * mu_y + c1) * (sxx + syy + c2))
     return s.mean()
