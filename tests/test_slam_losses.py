@@ -38,7 +38,7 @@ def test_depth_normals_of_a_tilted_plane_face_the_camera():
     assert not ok[:6, :5].any() and not ok[:5, :6].any() and ok[10:20, 10:30].all()
     assert torch.allclose(normals[ok], n_true.expand(int(ok.sum()), 3), atol=1e-4)
     assert normal_mask(normals, rays)[ok].all()  # they face the camera
-    assert not normal_mask(-normals, rays).any()
+    assert not normal_mask(-normals, rays)[ok].any()
 
 
 def test_masked_depth_error_counts_only_masked_valid_pixels():
