@@ -94,22 +94,29 @@ def test_reactivation_after_a_loop_needs_a_newer_anchor():
     assert mapper.reactivate(kf) == 0
 
 
-def test_no_loop_is_accepted_on_a_sequence_that_never_revisits():
+def _open_run(backend_process: bool):
     from converters.synthetic import open_synthetic
     from slam.config import load_config
-    from slam.events import LoopCandidate, MapDelta
     from slam.pipeline import SlamPipeline
     from slam.types import Frame
 
     src = open_synthetic(frames=30, width=96, height=72, trajectory="open")
     cfg = load_config("synthetic", overrides=[
-        "threads=1", "backend_process=false", "tracking.max_iterations=20", "mapping.first_iterations=20",
-        "mapping.iterations=3", "splat_init.sample_fraction=0.2", "keyframes.covisibility=0.95"])
+        "threads=1", f"backend_process={str(backend_process).lower()}", "tracking.max_iterations=20",
+        "mapping.first_iterations=20", "mapping.iterations=3", "splat_init.sample_fraction=0.2",
+        "keyframes.covisibility=0.95"])
     events = []
     with SlamPipeline(cfg, src.intrinsics) as slam:
         for i, sf in zip(range(16), src.frames()):
             events += slam.process(Frame(i, sf.stamp_ns, sf.color, sf.depth, src.intrinsics))
         events += slam.finish()
+    return cfg, events
+
+
+def test_no_loop_is_accepted_on_a_sequence_that_never_revisits_and_candidates_are_deterministic():
+    from slam.events import LoopCandidate, MapDelta
+
+    cfg, events = _open_run(backend_process=True)
     cands = [e for e in events if isinstance(e, LoopCandidate)]
     assert cands, "retrieval proposes the best older keyframe for every keyframe past the recent window"
     assert not any(c.accepted for c in cands)
@@ -117,6 +124,14 @@ def test_no_loop_is_accepted_on_a_sequence_that_never_revisits():
     assert all(c.keyframe_id - c.candidate_keyframe_id >= cfg.loop.min_keyframe_gap for c in cands)
     assert not any(isinstance(e, PoseGraphResult) and e.applied for e in events)
     assert not any(isinstance(e, MapDelta) and e.reason == "loop" for e in events)
+    # the same candidates, verdicts and poses again, in the caller's process
+    _, again = _open_run(backend_process=False)
+    cands2 = [e for e in again if isinstance(e, LoopCandidate)]
+    key = lambda c: (c.keyframe_id, c.candidate_keyframe_id, c.trigger, c.similarity, c.inliers, c.reason)  # noqa: E731
+    assert [key(c) for c in cands] == [key(c) for c in cands2]
+    poses = [e.T_wc for e in events if isinstance(e, PoseEstimate)]
+    poses2 = [e.T_wc for e in again if isinstance(e, PoseEstimate)]
+    assert len(poses) == len(poses2) and all(np.array_equal(a, b) for a, b in zip(poses, poses2))
 
 
 def test_revisit_trigger_names_the_keyframe_most_inactive_splats_point_to():
