@@ -227,7 +227,7 @@ def _run_events(frames, k) -> list:
     before = np.stack([frames[kf_ids[j]].gt_pose for j in range(3)])
     after = before.copy()
     after[:, :3, 3] += 0.01
-    events.append(PoseGraphResult(t_last, 1.5, 0.1, 4, np.arange(3), before, after))
+    events.append(PoseGraphResult(t_last, 1.5, 0.1, 4, np.arange(3), before, after, applied=True))
     events.append(DroppedFrame(t_last, last))
     return events
 
