@@ -297,7 +297,8 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 result.interrupted = True
                 raise
             except Exception as e:
-                result.error = f"{type(e).__name__}: {e}".splitlines()[0]
+                lines = [ln.strip() for ln in f"{type(e).__name__}: {e}".splitlines() if ln.strip()]
+                result.error = lines[0] if len(lines) == 1 else f"{lines[0]} {lines[-1]}"  # with a traceback's cause
                 raise
             finally:
                 result.wall_s = time.perf_counter() - t0

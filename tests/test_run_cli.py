@@ -142,3 +142,26 @@ def test_realtime_mode_records_every_frame_as_tracked_or_dropped(tiny_session, t
         dropped = run.topic_counts.get(R.DROPPED_FRAME_TOPIC, 0)
         assert tracked + dropped == 6 and tracked >= 1
         assert json.loads(r.stdout)["dropped_frames"] == dropped
+
+
+def test_a_failing_slam_leaves_the_frames_so_far_and_why(tiny_session, tmp_path, monkeypatch):
+    from slam.pipeline import SlamPipeline
+
+    from gslog.replay import run
+
+    process = SlamPipeline.process
+
+    def failing(self, frame):
+        if frame.index == 3:
+            raise RuntimeError("SLAM back-end failed:\nTraceback (most recent call last):\nValueError: the cause")
+        return process(self, frame)
+
+    monkeypatch.setattr(SlamPipeline, "process", failing)
+    out = tmp_path / "failed.mcap"
+    with pytest.raises(RuntimeError):
+        run(tiny_session, out, overrides=TINY, progress=False)
+    with open_run(out) as r:
+        assert not r.truncated
+        summary = r.metadata[R.SUMMARY_METADATA]
+        assert summary["error"] == "RuntimeError: SLAM back-end failed: ValueError: the cause"
+        assert summary["frames"] == "3" and r.topic_counts[R.POSE_TOPIC] == 3
