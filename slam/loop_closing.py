@@ -153,6 +153,9 @@ class LoopCloser:
         T_wc_cand_refined = torch.linalg.inv(res.T_cw).cpu().numpy()
         T_cand_cur = np.linalg.inv(T_wc_cand_refined) @ kf.T_wc
         eps = self.cfg.loop.tracking_error
+        if not np.all(np.isfinite(T_cand_cur)):
+            return [self._verdict(kf, cand_id, trigger, similarity, "refined loop pose is not finite", r.n_inliers,
+                                  r.overlap, e_t, _NO_POSE)], False
         if not e_t < eps:
             return [self._verdict(kf, cand_id, trigger, similarity, f"tracking error e_t {e_t:.4f} m not below "
                                   f"epsilon_t {eps} m", r.n_inliers, r.overlap, e_t, T_cand_cur)], False

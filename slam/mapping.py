@@ -126,8 +126,10 @@ class Mapper:
         m.d_c[closer] = dist[closer]
 
     def add_splats(self, kf: Keyframe, fraction: float) -> int:
-        """Splats from ``kf`` in the voxels the active map leaves empty."""
+        """Splats from ``kf`` in the voxels the active map leaves empty (candidates with a non-finite
+        parameter or a mean outside the voxel hash range are dropped)."""
         cand = init_splats(kf.color_u8, kf.depth_np, self.K, kf.T_wc, self.cfg.splat_init, self._init_rng, fraction)
+        cand = cand.take(self.voxels.in_range(cand.means) & cand.finite())  # a NaN/inf splat never enters the map
         self.voxels.rebuild(self.map.world_means()[self.map.active])
         cand = cand.take(~self.voxels.occupied(cand.means))
         if len(cand.means):

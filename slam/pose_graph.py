@@ -21,6 +21,8 @@ after large drift from a wrong one, and would keep the drift. What can tell them
    contradicts keeps a large share: its χ² exceeds ``consistency_ratio`` × the mean odometry χ² of
    its cycle (and the floor ``consistency_floor_chi2``). The worst such loop is rejected and the
    graph re-optimised, until every kept loop is consistent.
+3. Sanity (after each optimisation): a non-finite or non-rigid optimised pose, or a keyframe moved farther
+   than ``drift_translation`` + the whole keyframe path, rejects the newest kept loop and re-optimises.
 A rejected loop stays rejected; the result reports every loop's verdict and residuals.
 """
 from __future__ import annotations
@@ -146,6 +148,13 @@ class PoseGraph:
             optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, lm)
             result = optimizer.optimize()
             poses = {k: result.atPose3(k).matrix() for k in initial}
+            broken = self._implausible_poses(initial, poses)
+            if broken is not None and active:
+                newest = active.pop()  # the loop most recently added is the one that broke the graph
+                e = self._loops[newest]
+                t, r, chi2 = self._residual(e, initial)
+                self._rejected[newest] = LoopVerdict(e.i, e.j, False, 0.0, broken, t, r, chi2)
+                continue
             judged = {idx: self._consistency(self._loops[idx], poses) for idx in active}
             bad = [(excess, idx) for idx, (excess, _) in judged.items() if excess > 1.0]
             if not bad:
@@ -203,6 +212,22 @@ class PoseGraph:
         lo, hi = min(i, j), max(i, j)
         ids = sorted(k for k in poses if lo <= k <= hi)
         return float(sum(np.linalg.norm(poses[b][:3, 3] - poses[a][:3, 3]) for a, b in zip(ids, ids[1:])))
+
+    def _implausible_poses(self, initial: dict[int, np.ndarray], poses: dict[int, np.ndarray]) -> str | None:
+        """Why the optimised poses cannot be adopted (None: they can): a non-finite or non-rigid pose, or a
+        keyframe moved farther than drift could have taken it (``drift_translation`` + the whole keyframe path)."""
+        limit = self.params.drift_translation + self._path_length(min(initial), max(initial), initial)
+        for k, T in poses.items():
+            if not np.all(np.isfinite(T)):
+                return f"implausible: the optimised pose of keyframe {k} is not finite"
+            R = T[:3, :3]
+            if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0:
+                return f"implausible: the optimised pose of keyframe {k} is not a rigid transform"
+            moved = float(np.linalg.norm(T[:3, 3] - initial[k][:3, 3]))
+            if moved > limit:
+                return (f"implausible: the optimisation moves keyframe {k} by {moved:.3f} m, more than "
+                        f"{limit:.3f} m (the keyframe path plus drift_translation)")
+        return None
 
     def _residual(self, edge: LoopConstraint, poses: dict[int, np.ndarray]) -> tuple[float, float, float]:
         """Translation (m), rotation (deg) and χ² of a loop edge under ``poses``."""

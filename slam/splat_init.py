@@ -26,6 +26,14 @@ class SplatCandidates:
     opacities: np.ndarray  # (N,)
     distances: np.ndarray  # (N,) distance to the keyframe's camera centre
 
+    def finite(self) -> np.ndarray:
+        """(N,) bool: every parameter of the row is finite."""
+        ok = np.ones(len(self.means), dtype=bool)
+        for f in self.__dataclass_fields__:
+            a = getattr(self, f)
+            ok &= np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        return ok
+
     def take(self, mask: np.ndarray) -> "SplatCandidates":
         return SplatCandidates(*(getattr(self, f)[mask] for f in self.__dataclass_fields__))
 

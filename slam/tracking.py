@@ -3,9 +3,12 @@
 Each step renders the active map at Exp(τ)·T_cw, takes the masked loss
 mean_p M_n·M_o·(|a·I_r + b − I| + λ_d |D_r − D|), steps AdamW, folds τ into the pose
 (T_cw ← Exp(τ)·T_cw) and resets τ to zero; it stops when ‖τ‖ < threshold or after n_iter steps.
+A step that makes the loss, the pose or the exposure non-finite ends tracking unconverged at the
+pose with the lowest loss seen (the start pose at worst): no NaN/inf ever leaves this function.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +59,7 @@ def track(
     n_max = cfg.max_iterations if max_iterations is None else max_iterations
     loss_value, converged, it = float("nan"), False, 0
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
+    best_T, best_loss, best_expo = T.clone(), math.inf, np.zeros(2)
     for it in range(1, n_max + 1):
         tau = torch.cat([rho, phi])
         cam = Camera.from_intrinsics(K, T.to(dtype))
@@ -64,16 +68,24 @@ def track(
         mask = tracking_mask(out.opacity, out.normal, rays, cfg.opacity_mask)
         residual = tracking_residual(col, out.depth, color, depth, cfg.depth_weight)
         loss = torch.where(mask, residual, torch.zeros_like(residual)).sum() / n_pix
+        value = float(loss.detach())
+        if not math.isfinite(value):  # the pose T (or the exposure) this loss was rendered with diverged
+            return _diverged(best_T, it, best_loss, best_expo, contribution)
+        loss_value = value
+        contribution = out.contribution
+        if value < best_loss:
+            best_T, best_loss, best_expo = T.clone(), value, expo.detach().cpu().numpy().astype(np.float64)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        loss_value = float(loss.detach())
-        contribution = out.contribution
         with torch.no_grad():
             step = torch.cat([rho, phi]).to(torch.float64)
             T = se3_exp(step) @ T
             rho.zero_()
             phi.zero_()
+        exposure = expo.detach().cpu().numpy().astype(np.float64)
+        if not (bool(torch.isfinite(T).all()) and np.isfinite(exposure).all()):
+            return _diverged(best_T, it, best_loss, best_expo, contribution)
         if float(step.norm()) < cfg.converge_threshold:
             converged = True
             break
@@ -85,3 +97,10 @@ def track(
         exposure=expo.detach().cpu().numpy().astype(np.float64),
         contribution=contribution,
     )
+
+
+def _diverged(T_cw: torch.Tensor, iterations: int, loss: float, exposure: np.ndarray,
+              contribution: torch.Tensor) -> TrackingResult:
+    """Tracking stopped by a non-finite loss, pose or exposure: the best finite state, unconverged."""
+    return TrackingResult(T_cw=T_cw, iterations=iterations, loss=loss if math.isfinite(loss) else math.nan,
+                          converged=False, exposure=exposure, contribution=torch.nan_to_num(contribution))

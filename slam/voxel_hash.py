@@ -20,11 +20,19 @@ class VoxelHash:
         self.voxel_size = float(voxel_size)
         self._keys = np.zeros(0, dtype=np.int64)  # sorted, unique
 
+    def in_range(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: the point is finite and inside the range the keys cover."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        ok = np.isfinite(p).all(axis=1)
+        cells = np.floor(np.where(ok[:, None], p, 0.0) / self.voxel_size) + _OFFSET
+        return ok & (cells >= 0).all(axis=1) & (cells <= _MASK).all(axis=1)
+
     def keys(self, points: np.ndarray) -> np.ndarray:
         """Packed cell keys of (N,3) world points."""
-        cells = np.floor(np.asarray(points, dtype=np.float64) / self.voxel_size).astype(np.int64) + _OFFSET
-        if cells.size and (cells.min() < 0 or cells.max() > _MASK):
-            raise ValueError("points outside the voxel hash range")
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if not self.in_range(p).all():
+            raise ValueError("points outside the voxel hash range (non-finite or too far from the origin)")
+        cells = np.floor(p / self.voxel_size).astype(np.int64) + _OFFSET
         return (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
 
     def rebuild(self, points: np.ndarray) -> None:

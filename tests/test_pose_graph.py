@@ -149,3 +149,37 @@ def test_bad_input_is_refused():
         g.add_odometry(0, 1, np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="forward"):
         g.add_odometry(1, 0, np.eye(4))
+
+
+def test_optimised_poses_that_are_absurd_reject_the_newest_loop(monkeypatch):
+    """A solver result with a keyframe thrown 1000 km away (as a diverged solve would give) is not adopted:
+    the loop that caused it is rejected with the reason, and the graph keeps the loop-free solution."""
+    import gtsam
+
+    import slam.pose_graph as pg
+
+    truth, odometry, chained = _square()
+    loop = _true_loops(truth)[0]
+    plain = _graph(odometry, chained, []).optimize()
+    real = gtsam.LevenbergMarquardtOptimizer
+
+    class Diverging:
+        def __init__(self, graph, values, params):
+            self._opt, self._loop = real(graph, values, params), graph.size() > len(odometry) + 1
+
+        def optimize(self):
+            result = self._opt.optimize()
+            if self._loop:
+                T = result.atPose3(39).matrix()
+                T[:3, 3] += 1e6
+                result.update(39, gtsam.Pose3(T))
+            return result
+
+        def iterations(self):
+            return self._opt.iterations()
+
+    monkeypatch.setattr(pg.gtsam, "LevenbergMarquardtOptimizer", Diverging)
+    r = _graph(odometry, chained, [loop]).optimize()
+    assert not r.loops[0].kept and r.loops[0].reason.startswith("implausible: the optimisation moves keyframe 39")
+    for k in plain.poses:
+        assert np.isfinite(r.poses[k]).all() and np.allclose(r.poses[k], plain.poses[k], atol=1e-9)

@@ -116,3 +116,19 @@ def test_adam_moves_only_rows_with_gradient():
     after = m.export()
     assert np.array_equal(after.means[1], before.means[1])
     assert np.allclose(after.means[[0, 2]], before.means[[0, 2]] - 0.1, atol=1e-5)
+
+
+def test_non_finite_or_far_candidates_never_reach_the_voxel_hash(frame):
+    K, color, depth, T_wc = frame
+    h = VoxelHash(0.05)
+    pts = np.array([[0.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [1e6, 0.0, 0.0], [-5e4, 0.0, 0.0]])
+    assert h.in_range(pts).tolist() == [True, False, False, False, True]
+    with pytest.raises(ValueError, match="outside the voxel hash range"):
+        h.occupied(pts)
+    mapper = Mapper(Config(), K, torch.device("cpu"))
+    c, d = frame_tensors(color, depth, "cpu")
+    n_good = mapper.add_splats(Keyframe(0, 0, 0, c, d, color, depth, T_wc), 0.2)
+    assert n_good > 50
+    for i, bad in enumerate([np.full((4, 4), np.nan), np.diag([1.0, 1.0, 1.0, 1.0]) + np.eye(4, k=3) * 1e6], 1):
+        assert mapper.add_splats(Keyframe(i, i, i, c, d, color, depth, bad), 0.2) == 0
+    assert len(mapper.map) == n_good and np.isfinite(mapper.map.world_means()).all()

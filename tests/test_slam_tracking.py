@@ -80,3 +80,38 @@ def test_covisibility_and_keyframe_rule():
     assert d.is_keyframe and d.reason == "distance" and d.distance == pytest.approx(0.2)
     d = sel.decide(np.eye(4), np.arange(5, 15))
     assert d.reason == "covisibility" and d.covisibility == pytest.approx(5 / 15)
+
+
+@pytest.mark.parametrize("where", ["loss", "pose"])
+def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where):
+    """From the 4th step on the rendering (hence the loss) or the pose update turns NaN: tracking stops
+    unconverged with the lowest-loss pose it saw, finite, instead of handing NaN on."""
+    import dataclasses
+
+    import slam.tracking as tracking_module
+
+    K, splats, T_true, color, depth = _scene()
+    cfg = Config().tracking
+    start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
+    calls = []
+    real_render, real_exp = tracking_module.render, tracking_module.se3_exp
+
+    def nan_render(*a, **k):
+        calls.append(1)
+        out = real_render(*a, **k)
+        return dataclasses.replace(out, color=out.color * float("nan")) if len(calls) > 3 else out
+
+    def nan_exp(step):
+        calls.append(1)
+        return real_exp(step) * (float("nan") if len(calls) > 3 else 1.0)
+
+    if where == "loss":
+        monkeypatch.setattr(tracking_module, "render", nan_render)
+    else:
+        monkeypatch.setattr(tracking_module, "se3_exp", nan_exp)
+    res = track(splats, K, start, color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=80)
+    assert not res.converged and res.iterations == 4
+    assert torch.isfinite(res.T_cw).all() and np.isfinite(res.exposure).all() and np.isfinite(res.loss)
+    assert torch.isfinite(res.contribution).all()
+    # the best of the three finite steps: closer to the truth than the start
+    assert _pose_error(res.T_cw, T_true)[0] < _pose_error(start, T_true)[0]
