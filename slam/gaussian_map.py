@@ -131,12 +131,18 @@ class GaussianMap:
 
     @torch.no_grad()
     def adam_step(self, lrs: dict[str, float], betas=(0.9, 0.999), eps: float = 1e-15) -> int:
-        """One Adam step on the rows that received a gradient (unseen splats keep still); returns their count."""
+        """One Adam step on the rows that received a gradient (unseen splats keep still); returns their count.
+
+        A row with a non-finite gradient in any parameter is left out of the step (its moments too), so a
+        NaN/inf from one rendering never enters the map."""
         touched = torch.zeros(len(self), dtype=torch.bool, device=self.device)
+        finite = torch.ones(len(self), dtype=torch.bool, device=self.device)
         for p in self.params.values():
             if p.grad is not None:
                 g = p.grad.reshape(len(self), -1)
                 touched |= (g != 0).any(dim=1)
+                finite &= torch.isfinite(g).all(dim=1)
+        touched &= finite
         if not bool(touched.any()):
             return 0
         self._steps[touched] += 1

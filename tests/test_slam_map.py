@@ -118,6 +118,21 @@ def test_adam_moves_only_rows_with_gradient():
     assert np.allclose(after.means[[0, 2]], before.means[[0, 2]] - 0.1, atol=1e-5)
 
 
+def test_adam_skips_rows_with_a_non_finite_gradient():
+    m = GaussianMap()
+    m.add(np.zeros((3, 3)), np.tile([1.0, 0, 0, 0], (3, 1)), np.full((3, 2), 0.1), np.full((3, 3), 0.5),
+          np.full(3, 0.9), 0, np.ones(3))
+    before = m.export()
+    s = m.splats()
+    poison = torch.tensor([1.0, float("nan"), 1.0])  # row 1's colour gradient is NaN
+    (s.means.sum() + (s.colors.sum(1) * poison).sum()).backward()
+    assert m.adam_step({"means": 0.1, "quats": 0.1, "log_scales": 0.1, "colors": 0.1, "opacity_logits": 0.1}) == 2
+    after = m.export()
+    assert np.array_equal(after.means[1], before.means[1]) and np.array_equal(after.colors[1], before.colors[1])
+    assert all(np.isfinite(getattr(after, f)).all() for f in ("means", "quats", "scales", "colors", "opacities"))
+    assert np.allclose(after.means[[0, 2]], before.means[[0, 2]] - 0.1, atol=1e-5)
+
+
 def test_non_finite_or_far_candidates_never_reach_the_voxel_hash(frame):
     K, color, depth, T_wc = frame
     h = VoxelHash(0.05)
