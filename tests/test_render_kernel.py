@@ -148,3 +148,27 @@ def test_other_simd_paths_match_the_reference(tmp_path, march, simd):
     s, cam = SCENES["room"]
     ref, _ = _run(s, cam, "reference", torch.float64)
     assert _rel(out["color"], ref.color) < 1e-5 and _rel(out["depth"], ref.depth) < 1e-5
+
+
+def test_an_edge_on_splat_gives_finite_gradients_like_the_reference():
+    """A splat seen almost exactly edge-on (found in a real run: view cos 7e-4) once gave NaN pose
+    gradients: its homography denominator is ~0 where the low-pass filter wins, and 0·inf leaked."""
+    T_cw = torch.tensor([[0.9830084443092346, 0.009651931934058666, -0.18330635130405426, 0.22845600545406342],
+                         [-0.02919062413275242, 0.9941285252571106, -0.10419370979070663, -0.028992895036935806],
+                         [0.18122440576553345, 0.10777412354946136, 0.9775184988975525, -0.037382129579782486],
+                         [0.0, 0.0, 0.0, 1.0]])
+    cam = Camera(138.5640646055102, 138.5640646055102, 79.5, 59.5, 160, 120, T_cw)
+    grads = {}
+    for backend in ("cpu", "reference"):
+        s = Splats(torch.tensor([[1.0892494916915894, 0.2424740493297577, 2.1544477939605713]], requires_grad=True),
+                   torch.tensor([[0.2078293412923813, 0.09762116521596909, 0.6997838020324707, -0.6764463782310486]], requires_grad=True),
+                   torch.tensor([[0.008470248430967331, 0.008457833901047707]], requires_grad=True),
+                   torch.tensor([[0.36290043592453003, 0.27303242683410645, 0.31422102451324463]], requires_grad=True),
+                   torch.tensor([0.9937483072280884], requires_grad=True))
+        tau = torch.zeros(6, requires_grad=True)
+        out = render(s, cam, tau=tau, backend=backend)
+        (out.color.sum() + out.depth.sum() + out.opacity.sum()).backward()
+        grads[backend] = [tau.grad] + [t.grad for t in (s.means, s.quats, s.scales, s.colors, s.opacities)]
+        assert all(torch.isfinite(g).all() for g in grads[backend]), backend
+    for a, b in zip(grads["cpu"], grads["reference"]):
+        assert torch.allclose(a, b, rtol=1e-3, atol=1e-3 * float(b.abs().max()) + 1e-6)

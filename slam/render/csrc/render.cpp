@@ -765,11 +765,14 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         const VF grho = vset(-0.5f) * G * zm(unclamped, ga * o);
         const VF grho3 = zm(s3, grho), grho2 = grho - grho3;
         const VF gz3 = zm(s3, gz);
-        gdet = fma(gz3, inv, gdet);
+        // Lanes where the low-pass filter won (or that are masked) carry no gradient through the
+        // homography; there 1/p2, u, v or rho3 may be inf (edge-on splats) and 0·inf would be NaN.
+        const MK s3m = s3 & m;
+        gdet = gdet + zm(s3m, gz3 * inv);
         gzc = gzc + (gz - gz3);
         const VF two_g3_inv = vset(2.0f) * grho3 * inv;
-        const VF gp0 = two_g3_inv * u, gp1 = two_g3_inv * v;
-        const VF gp2 = vset(-1.0f) * fma(two_g3_inv, rho3, gz3 * z * inv);
+        const VF gp0 = zm(s3m, two_g3_inv * u), gp1 = zm(s3m, two_g3_inv * v);
+        const VF gp2 = zm(s3m, vset(-1.0f) * fma(two_g3_inv, rho3, gz3 * z * inv));
         const VF xl = LX + vset(xb), yl = LY + vset(yb);  // tile-local pixel coordinates
         s10 = s10 + gp0; s11 = s11 + gp1; s12 = s12 + gp2;
         sx0 = fma(gp0, xl, sx0); sx1 = fma(gp1, xl, sx1); sx2 = fma(gp2, xl, sx2);
