@@ -1,7 +1,8 @@
 """`gslog run` on synthetic sessions: accuracy, determinism, and the map rebuilt from the run file.
 
-The issue's full check is a noise-free 60-frame 160x120 session with the default config (marked slow:
-minutes of CPU). The same properties are checked on a tiny session with fast settings by default.
+The issue's check is a noise-free 60-frame 160x120 session with the default config: its accuracy and
+rebuilt map run by default (one run, ~1.5 min); two-run determinism on it is marked slow and is checked
+on a tiny session with fast settings by default.
 """
 from __future__ import annotations
 
@@ -41,6 +42,16 @@ def _two_runs(d, session, overrides, timeout):
 def tiny_runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiny_runs")
     return _two_runs(d, _record(d / "s.mcap", 8, 40, 30), TINY, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    """One run of the issue's session through the CLI's code path (about 1.5 min on 2 cores)."""
+    from gslog.replay import run
+
+    d = tmp_path_factory.mktemp("full_run")
+    session = _record(d / "s.mcap", 60, 160, 120)
+    return run(session, d / "a.mcap", progress=False), d / "a.mcap"
 
 
 @pytest.fixture(scope="module")
@@ -98,12 +109,10 @@ def test_tiny_summary_from_the_cli_matches_the_library(tiny_runs):
 
 
 # --- the issue's session: 60 frames at 160x120, noise-free, default config ---------------------
-@pytest.mark.slow
-def test_synthetic_run_is_accurate_to_a_centimetre(full_runs):
-    result, a, _, cli, _ = full_runs
+def test_synthetic_run_is_accurate_to_a_centimetre(full_run):
+    result, a = full_run
     assert result.frames == 60
     assert result.ate is not None and result.ate.rmse <= 0.01, f"ATE RMSE {result.ate.rmse:.4f} m"
-    check_summary(result, cli)
     from gslog import metrics
 
     with open_run(a) as run:  # the same number from the run file alone
@@ -116,10 +125,15 @@ def test_synthetic_two_runs_identical_but_timing(full_runs):
     check_identical_but_timing(a, b)
 
 
-@pytest.mark.slow
-def test_synthetic_rebuilt_map_equals_the_back_ends(full_runs):
-    result, a, _, _, _ = full_runs
+def test_synthetic_rebuilt_map_equals_the_back_ends(full_run):
+    result, a = full_run
     check_rebuilt_map(result, a)
+
+
+@pytest.mark.slow
+def test_synthetic_summary_from_the_cli_matches_the_library(full_runs):
+    result, _, _, cli, _ = full_runs
+    check_summary(result, cli)
 
 
 @pytest.mark.slow
