@@ -18,7 +18,6 @@ what a Rerun overlay of the two runs draws from.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from gslog.jsonout import dumps
 from gslog import metrics
 from gslog.errors import InputError
 from gslog.trajectory import Trajectory, format_stamp, read_tum
@@ -619,18 +619,7 @@ def format_report(result: DiffResult) -> str:
 
 def to_json(result: DiffResult) -> str:
     """The report as JSON (numpy scalars become plain numbers; inf/nan become null)."""
-    def plain(o):
-        if isinstance(o, dict):
-            return {str(k): plain(v) for k, v in o.items()}
-        if isinstance(o, (list, tuple)):
-            return [plain(v) for v in o]
-        if isinstance(o, np.generic):
-            o = o.item()
-        if isinstance(o, float) and not math.isfinite(o):
-            return None
-        return o
-
-    return json.dumps(plain(result.report), indent=2)
+    return dumps(result.report)
 
 
 def violation_text(v: dict) -> str:

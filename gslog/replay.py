@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 import yaml
 
+from gslog.jsonout import dumps
 from gslog import metrics
 from gslog import run_format as R
 from gslog.errors import InputError
@@ -346,15 +347,4 @@ def format_summary(r: RunResult) -> str:
 
 
 def to_json(r: RunResult) -> str:
-    def plain(o):
-        if isinstance(o, dict):
-            return {k: plain(v) for k, v in o.items()}
-        if isinstance(o, (list, tuple)):
-            return [plain(v) for v in o]
-        if isinstance(o, np.generic):
-            o = o.item()
-        if isinstance(o, float) and not math.isfinite(o):
-            return None
-        return o
-
-    return json.dumps(plain(r.to_dict()), indent=2)
+    return dumps(r.to_dict())

@@ -3,7 +3,6 @@ checked against a plain re-statement of its definition."""
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -1,7 +1,6 @@
 """Appearance retrieval: on real frames the most similar keyframe is the overlapping one."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import cv2
 import numpy as np
