@@ -5,6 +5,7 @@ same. Every answer's last map delta has ``synced=True``: that is the map the fro
 """
 from __future__ import annotations
 
+import multiprocessing
 import queue
 import time
 import traceback
@@ -136,22 +137,37 @@ class BackEnd:
         return d
 
 
+def _next_request(requests, parent):
+    """The next message, or None once the front-end's process is gone (a killed run leaves no back-end behind)."""
+    while True:
+        try:
+            return requests.get(timeout=1.0)
+        except queue.Empty:
+            if parent is not None and not parent.is_alive():
+                return None
+
+
 def backend_main(cfg_dict: dict, K: Intrinsics, requests, replies) -> None:
     """Entry point of the spawned back-end process."""
     cfg = Config.from_dict(cfg_dict)
     configure_process(cfg)
     backend = BackEnd(cfg, K)
     realtime = cfg.mode == "realtime"
+    parent = multiprocessing.parent_process()
     while True:
         try:
             if realtime and backend.mapper.keyframes:
                 try:
                     msg = requests.get_nowait()
                 except queue.Empty:
+                    if parent is not None and not parent.is_alive():
+                        return
                     replies.put(Reply(backend.refine()))
                     continue
             else:
-                msg = requests.get()
+                msg = _next_request(requests, parent)
+                if msg is None:
+                    return
             reply = backend.handle(msg)
         except Exception:  # reported to the front-end, which raises it
             replies.put(Reply([], error=traceback.format_exc()))

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 from conftest import REPO
 
@@ -57,10 +58,31 @@ def _wait_mid_run(proc, seen, min_frames=20, min_s=3.0):
         time.sleep(0.05)
 
 
+def _state(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "X"
+
+
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(d.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
 def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
     proc, out, seen, watcher, _ = _start_run(tmp_path)
     try:
         _wait_mid_run(proc, seen)
+        children = _children(proc.pid)
         killed_at = time.monotonic()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
@@ -68,6 +90,10 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
         if proc.poll() is None:
             proc.kill()
     watcher.join(timeout=5)
+    deadline = time.monotonic() + 15  # the back-end notices its front-end is gone and exits
+    while any(Path(f"/proc/{c}").exists() and _state(c) != "Z" for c in children) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [c for c in children if Path(f"/proc/{c}").exists() and _state(c) != "Z"], "back-end outlived the run"
     done_before = max(n for t, n in seen if t <= killed_at - 1.0)
     assert done_before >= 1 and seen[-1][1] < 400
 
