@@ -389,14 +389,18 @@ def _refine(
         rc = (_project((X_k - t) @ R, geo.Kc) - uv_c) / s_c
         return np.concatenate([rk.ravel(), rc.ravel()])
 
-    eps = 1e-6
-    for _ in range(iterations):
-        r = residuals(T)
-        J = np.empty((r.size, 6))
+    def jacobian(T, n, eps=1e-6):
+        """Central-difference Jacobian of the residuals w.r.t. a left se(3) perturbation of T."""
+        J = np.empty((n, 6))
         for j in range(6):
             d = np.zeros(6)
             d[j] = eps
             J[:, j] = (residuals(_se3_exp(d) @ T) - residuals(_se3_exp(-d) @ T)) / (2 * eps)
+        return J
+
+    for _ in range(iterations):
+        r = residuals(T)
+        J = jacobian(T, r.size)
         a = np.abs(r)
         w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
         H = J.T @ (J * w[:, None])
@@ -405,11 +409,7 @@ def _refine(
         if np.linalg.norm(step) < 1e-10:
             break
     r = residuals(T)
-    J = np.empty((r.size, 6))
-    for j in range(6):
-        d = np.zeros(6)
-        d[j] = eps
-        J[:, j] = (residuals(_se3_exp(d) @ T) - residuals(_se3_exp(-d) @ T)) / (2 * eps)
+    J = jacobian(T, r.size)
     dof = max(r.size - 6, 1)
     sigma2 = float(r @ r) / dof
     cov = sigma2 * np.linalg.inv(J.T @ J + 1e-12 * np.eye(6))
