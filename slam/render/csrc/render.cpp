@@ -768,7 +768,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         // Lanes where the low-pass filter won (or that are masked) carry no gradient through the
         // homography; there 1/p2, u, v or rho3 may be inf (edge-on splats) and 0·inf would be NaN.
         const MK s3m = s3 & m;
-        gdet = gdet + zm(s3m, gz3 * inv);
+        gdet = fma(gz3, zm(s3m, inv), gdet);
         gzc = gzc + (gz - gz3);
         const VF two_g3_inv = vset(2.0f) * grho3 * inv;
         const VF gp0 = zm(s3m, two_g3_inv * u), gp1 = zm(s3m, two_g3_inv * v);
