@@ -19,7 +19,7 @@ from typing import Iterator
 import numpy as np
 
 from converters.base import Calibration, SourceFrame, SourceInfo
-from converters.tum import read_color, read_depth_png
+from converters.images import read_color, read_depth_png
 from gslog.errors import InputError
 from slam.types import Intrinsics
 

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from converters.base import Calibration, SourceFrame, SourceInfo
+from converters.images import read_depth_png
 from gslog.errors import InputError
 from slam.types import Intrinsics
 
@@ -278,7 +279,7 @@ class ExportedSource:
         self._fps = fps
         self._poses = [_valid_pose(_load_matrix(pose)) for _, _, pose in self._files]
 
-        first_depth = self._read_depth(self._files[0][1])
+        first_depth = read_depth_png(self._files[0][1])
         first_color = self._read_color(self._files[0][0])
         self.depth_size = (first_depth.shape[1], first_depth.shape[0])
         self.color_size = (first_color.shape[1], first_color.shape[0])
@@ -317,19 +318,9 @@ class ExportedSource:
     def _read_color(path: Path) -> np.ndarray:
         return _decode_image(path.read_bytes(), path, "colour image")
 
-    @staticmethod
-    def _read_depth(path: Path) -> np.ndarray:
-        depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if depth is None:
-            raise InputError(path, "depth image cannot be decoded (corrupt or not a PNG)")
-        if depth.dtype != np.uint16 or depth.ndim != 2:
-            raise InputError(path, f"depth must be a single-channel 16-bit PNG (millimetres), found {depth.dtype} "
-                                   f"with {1 if depth.ndim == 2 else depth.shape[2]} channels")
-        return depth
-
     def frames(self) -> Iterator[SourceFrame]:
         for n, (color_path, depth_path, _), pose in zip(self._numbers, self._files, self._poses):
-            depth = self._read_depth(depth_path)
+            depth = read_depth_png(depth_path)
             if (depth.shape[1], depth.shape[0]) != self.depth_size:
                 raise InputError(depth_path, f"depth is {depth.shape[1]}x{depth.shape[0]}, the first frame's is "
                                              f"{self.depth_size[0]}x{self.depth_size[1]}")

@@ -19,10 +19,10 @@ from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
 from converters.base import Calibration, SourceFrame, SourceInfo
+from converters.images import read_color, read_depth_png
 from gslog.errors import InputError
 from slam.types import Intrinsics
 
@@ -163,28 +163,6 @@ def _camera(folder: Path, camera, size: tuple[int, int]) -> tuple[Calibration, s
     if camera not in CAMERAS:
         raise InputError(folder, f"unknown TUM camera {camera!r} (one of {', '.join(CAMERAS)})")
     return CAMERAS[camera], camera
-
-
-def read_color(path: Path) -> np.ndarray:
-    """HxWx3 uint8 RGB of an image file (InputError when missing or unreadable)."""
-    if not path.is_file():
-        raise InputError(path, "missing image")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise InputError(path, "not a readable image")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def read_depth_png(path: Path) -> np.ndarray:
-    """HxW uint16 raw depth of a 16-bit PNG (InputError when missing, unreadable or not 16-bit)."""
-    if not path.is_file():
-        raise InputError(path, "missing depth image")
-    d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if d is None:
-        raise InputError(path, "not a readable image")
-    if d.dtype != np.uint16 or d.ndim != 2:
-        raise InputError(path, f"depth must be a 16-bit single-channel PNG, not {d.dtype} x{1 if d.ndim == 2 else d.shape[2]}")
-    return d
 
 
 class TumSource:
