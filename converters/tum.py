@@ -24,6 +24,7 @@ import numpy as np
 from converters.base import Calibration, SourceFrame, SourceInfo
 from converters.images import read_color, read_depth_png
 from gslog.errors import InputError
+from gslog.trajectory import quat_xyzw_to_matrix
 from slam.types import Intrinsics
 
 DEPTH_FACTOR = 5000.0
@@ -111,10 +112,8 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
 
 
 def _pose(t: np.ndarray, q: np.ndarray) -> np.ndarray:
-    from gslog.messages import quaternion_to_rotation
-
     T = np.eye(4)
-    T[:3, :3] = quaternion_to_rotation(q)
+    T[:3, :3] = quat_xyzw_to_matrix(q)
     T[:3, 3] = t
     return T
 

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gslog.trajectory import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+
 # --- topics ---------------------------------------------------------------------------------
 COLOR_TOPIC = "/camera/color/image_raw"
 COLOR_COMPRESSED_TOPIC = "/camera/color/image_raw/compressed"
@@ -179,40 +181,9 @@ def calibration_from_camera_info(msg):
     return Calibration(intr, msg.distortion_model, tuple(float(x) for x in msg.d))
 
 
-def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (x, y, z, w), w >= 0, of a 3x3 rotation matrix (Shepperd's method)."""
-    r = np.asarray(r, dtype=np.float64)
-    tr = np.trace(r)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = [0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = [(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
-
-
-def quaternion_to_rotation(q) -> np.ndarray:
-    """3x3 rotation matrix of a quaternion (x, y, z, w); normalised first."""
-    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def pose_stamped(stamp_ns_: int, frame_id: str, T: np.ndarray) -> dict:
     """geometry_msgs/PoseStamped of a 4x4 rigid transform (the pose of the child in ``frame_id``)."""
-    q = rotation_to_quaternion(T[:3, :3])
+    q = matrix_to_quat_xyzw(T[:3, :3])[0]
     t = T[:3, 3]
     return {
         "header": header(stamp_ns_, frame_id),
@@ -227,14 +198,14 @@ def pose_matrix(pose_msg) -> np.ndarray:
     """4x4 matrix of a decoded geometry_msgs/Pose."""
     p, o = pose_msg.position, pose_msg.orientation
     T = np.eye(4)
-    T[:3, :3] = quaternion_to_rotation([o.x, o.y, o.z, o.w])
+    T[:3, :3] = quat_xyzw_to_matrix([o.x, o.y, o.z, o.w])
     T[:3, 3] = [p.x, p.y, p.z]
     return T
 
 
 def tf_message(stamp_ns_: int, parent: str, child: str, T: np.ndarray) -> dict:
     """tf2_msgs/TFMessage with one transform: ``child`` expressed in ``parent``."""
-    q = rotation_to_quaternion(T[:3, :3])
+    q = matrix_to_quat_xyzw(T[:3, :3])[0]
     t = T[:3, 3]
     return {
         "transforms": [

@@ -4,10 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gslog import messages as M
 from gslog.export import FLAT_SCALE, SH_C0, export_run, write_ply
 from gslog.run_reader import open_run
-from gslog.trajectory import read_tum
+from gslog.trajectory import quat_xyzw_to_matrix, read_tum
 from slam.events import SplatArrays
 
 TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
@@ -51,7 +50,7 @@ def test_ply_holds_3dgs_parameters_of_2d_splats(tmp_path):
     for i in range(n):  # the normal is the splat's third rotation axis
         w, x, y, z = unit[i]
         np.testing.assert_allclose([v["nx"][i], v["ny"][i], v["nz"][i]],
-                                   M.quaternion_to_rotation([x, y, z, w])[:, 2], atol=1e-6)
+                                   quat_xyzw_to_matrix([x, y, z, w])[:, 2], atol=1e-6)
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ from gslog import run_format as R
 from gslog.mcap_io import McapReader, _plain
 from gslog.recorder import RunRecorder, event_messages, splat_array
 from gslog.run_reader import EVENT_TOPICS, open_run
+from gslog.trajectory import quat_xyzw_to_matrix
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
     PoseGraphResult, SplatArrays, Timing,
@@ -23,7 +24,7 @@ RNG = np.random.default_rng(7)
 def rigid(rng) -> np.ndarray:
     q = rng.normal(size=4)
     T = np.eye(4)
-    T[:3, :3] = M.quaternion_to_rotation(q)
+    T[:3, :3] = quat_xyzw_to_matrix(q)
     T[:3, 3] = rng.normal(size=3)
     return T
 
