@@ -10,6 +10,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import click  # noqa: E402
 
 from gslog.errors import InputError  # noqa: E402
+from converters.synthetic import TRAJECTORIES  # noqa: E402
 
 
 @click.group()
@@ -51,8 +52,10 @@ def _intrinsics_option(text: str | None):
 @click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Frame rate: synthetic, Replica (30), realsense live (30).")
 @click.option("--seed", type=int, default=0, show_default=True, help="synthetic: texture and noise seed.")
-@click.option("--trajectory", type=click.Choice(["loop", "open"]), default="loop", show_default=True,
-              help="synthetic: closed loop or never-revisiting path.")
+@click.option("--trajectory", type=click.Choice(list(TRAJECTORIES)), default="loop", show_default=True,
+              help="synthetic: small closed loop, never-revisiting path, or a walk round the room back to the start.")
+@click.option("--laps", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
+              help="synthetic tour: times round the room (past 1 the walk goes on over mapped ground).")
 @click.option("--depth-noise", type=click.FloatRange(min=0), default=0.0, show_default=True,
               help="synthetic: Gaussian depth noise std (m).")
 @click.option("--depth-mm", is_flag=True, help="synthetic: depth as uint16 millimetres (like a RealSense).")
@@ -69,7 +72,7 @@ def _intrinsics_option(text: str | None):
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True)
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def record(source, output, fmt, start, end, stride, scale, frames, duration, width, height, fps, seed, trajectory,
-           depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, no_progress):
+           laps, depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, no_progress):
     """Convert SOURCE into a session .mcap.
 
     SOURCE: a TUM RGB-D / Replica / exported ScanNet folder, a ScanNet .sens, a RealSense .bag/.db3,
@@ -80,7 +83,7 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
     vals = _intrinsics_option(intrinsics)
     cam = tuple(vals) if vals is not None else camera
     opts = SourceOptions(frames=frames, duration_s=duration, width=width, height=height, fps=fps, seed=seed,
-                         trajectory=trajectory, depth_noise=depth_noise, depth_mm=depth_mm, max_dt=max_dt, camera=cam,
+                         trajectory=trajectory, laps=laps, depth_noise=depth_noise, depth_mm=depth_mm, max_dt=max_dt, camera=cam,
                          depth_factor=depth_factor)
     try:
         result = record_session(source, output, fmt=fmt, opts=opts, start=start, end=end, stride=stride,

@@ -7,7 +7,10 @@ tracking. Depth is the exact z-distance (float32 metres; or rounded to uint16 mi
 Gaussian noise is seeded per frame. The camera (OpenCV axes, ~60 degree horizontal field of view) follows either
 - "loop": a closed ellipse with gentle yaw/pitch/roll; frame N would equal frame 0, so the last
   frames revisit the first (at 60 frames a step is <= 4 cm and <= 4 degrees), or
-- "open": a sweep across the room that never comes back to a place.
+- "open": a sweep across the room that never comes back to a place, or
+- "tour": a walk round a circle of 0.8 m radius, looking ahead (``laps`` times; frame N/laps
+  equals frame 0), so every wall is seen and the start leaves the view for most of a lap before
+  the walk returns to it — where odometry drift shows and loop closure has work to do.
 The same arguments give the same frames, bit for bit.
 """
 from __future__ import annotations
@@ -33,7 +36,7 @@ BOXES = [
     ((-0.9, -2.0, 0.35), (0.7, 0.6, 0.7)),
 ]
 LIGHT = np.array([0.4, 0.2, 2.6])
-TRAJECTORIES = ("loop", "open")
+TRAJECTORIES = ("loop", "open", "tour")
 _NOISE_GRID = 64
 
 
@@ -60,8 +63,8 @@ def _direction(yaw, pitch) -> np.ndarray:
     return np.stack([-np.sin(yaw) * np.cos(pitch), np.cos(yaw) * np.cos(pitch), np.sin(pitch)], -1)
 
 
-def trajectory(kind: str, n: int) -> np.ndarray:
-    """(n, 4, 4) camera-to-world poses of the named trajectory."""
+def trajectory(kind: str, n: int, laps: float = 1.0) -> np.ndarray:
+    """(n, 4, 4) camera-to-world poses of the named trajectory; a "tour" goes ``laps`` times round."""
     if kind not in TRAJECTORIES:
         raise ValueError(f"trajectory must be one of {TRAJECTORIES}, not {kind!r}")
     i = np.arange(n, dtype=float)
@@ -71,6 +74,12 @@ def trajectory(kind: str, n: int) -> np.ndarray:
         yaw = np.radians(15) * np.sin(phi)
         pitch = np.radians(-15 + 6 * np.sin(2 * phi))
         roll = np.radians(3) * np.sin(phi)
+    elif kind == "tour":
+        phi = 2 * np.pi * laps * i / n
+        pos = np.stack([0.8 * np.cos(phi), -0.3 + 0.8 * np.sin(phi), 1.3 + 0.05 * np.sin(2 * phi)], -1)
+        yaw = phi  # looking ahead along the circle
+        pitch = np.radians(-10 + 4 * np.sin(phi))
+        roll = np.zeros(n)
     else:
         s = i / max(n - 1, 1)
         pos = np.stack([-1.0 + 2.0 * s, -1.2 + 0.4 * s, 1.2 + 0.2 * s], -1)
@@ -187,15 +196,18 @@ class SyntheticSource:
     """converters.base.Source of the synthetic room; frames are rendered on demand."""
 
     def __init__(self, frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0,
-                 seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False):
-        if frames < 1 or width < 8 or height < 8 or fps <= 0 or depth_noise < 0:
-            raise ValueError("synthetic: frames >= 1, width/height >= 8, fps > 0, depth_noise >= 0")
+                 seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,
+                 laps: float = 1.0):
+        if frames < 1 or width < 8 or height < 8 or fps <= 0 or depth_noise < 0 or not laps > 0:
+            raise ValueError("synthetic: frames >= 1, width/height >= 8, fps > 0, depth_noise >= 0, laps > 0")
         self.n, self.fps, self.seed, self.depth_noise, self.depth_mm = frames, fps, seed, depth_noise, depth_mm
-        self.poses = trajectory(trajectory_kind, frames)
+        self.poses = trajectory(trajectory_kind, frames, laps)
         self.intrinsics = default_intrinsics(width, height)
         self._room = _Room(seed)
         params = dict(frames=frames, width=width, height=height, fps=fps, seed=seed,
                       trajectory=trajectory_kind, depth_noise=depth_noise, depth_mm=depth_mm)
+        if trajectory_kind == "tour":
+            params["laps"] = laps
         digest = hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()
         self.info = SourceInfo(
             source_format="synthetic",
@@ -236,7 +248,8 @@ class SyntheticSource:
 
 
 def open_synthetic(frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0, seed: int = 0,
-                   trajectory: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False) -> SyntheticSource:
-    """The synthetic source; ``trajectory`` "loop" or "open", ``depth_noise`` std in metres,
-    ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact float32 metres."""
-    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise, depth_mm)
+                   trajectory: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,
+                   laps: float = 1.0) -> SyntheticSource:
+    """The synthetic source; ``trajectory`` "loop", "open" or "tour" (``laps`` times round), ``depth_noise``
+    std in metres, ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact float32 metres."""
+    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise, depth_mm, laps)

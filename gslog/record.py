@@ -41,6 +41,7 @@ class SourceOptions:
     fps: float | None = None
     seed: int = 0
     trajectory: str = "loop"
+    laps: float = 1.0  # synthetic "tour": times round the circle
     depth_noise: float = 0.0
     depth_mm: bool = False  # synthetic: uint16 millimetre depth
     max_dt: float = 0.02  # TUM association window
@@ -80,7 +81,7 @@ def open_source(source: str, fmt: str | None = None, opts: SourceOptions | None 
         try:
             return open_synthetic(frames=opts.frames or 60, width=opts.width or 160, height=opts.height or 120,
                                   fps=opts.fps or 30.0, seed=opts.seed, trajectory=opts.trajectory,
-                                  depth_noise=opts.depth_noise, depth_mm=opts.depth_mm)
+                                  depth_noise=opts.depth_noise, depth_mm=opts.depth_mm, laps=opts.laps)
         except ValueError as e:
             raise InputError("synthetic", str(e)) from None
     if source == "realsense":
