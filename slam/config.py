@@ -96,10 +96,19 @@ class LoopConfig:
     overlap_ratio: float = 0.5  # delta_o
     tracking_error: float = 0.045  # epsilon_t metres, per dataset
     min_inliers: int = 30  # RANSAC inliers needed for a relocalization
+    max_sigma_translation: float = 0.03  # metres: relocalized poses less certain than this are rejected ...
+    max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
     orb_fast_threshold: int = 20  # ORB corner threshold (lower finds more corners in small images)
     min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older
     reactivation_keyframes: int = 5  # T
     pgo_max_iterations: int = 50
+    # wrong-loop guard (slam.pose_graph): a loop may disagree with the estimate by as much as odometry
+    # drifts over the path between its keyframes, and must agree with the rest of its cycle
+    pgo_drift_translation: float = 0.3  # metres, plus ...
+    pgo_drift_translation_per_m: float = 0.1  # ... this share of the path
+    pgo_drift_rotation_deg: float = 10.0  # degrees, plus ...
+    pgo_drift_rotation_deg_per_m: float = 5.0  # ... this many per metre of path
+    pgo_consistency_ratio: float = 10.0  # loop chi2 over the mean odometry chi2 of its cycle
     odometry_sigma_rotation_deg: float = 0.03
     odometry_sigma_translation: float = 0.01
     loop_sigma_rotation_deg: float = 0.03

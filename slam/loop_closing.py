@@ -46,10 +46,16 @@ class LoopCloser:
             loop_sigma_rotation_deg=lc.loop_sigma_rotation_deg,
             loop_sigma_translation=lc.loop_sigma_translation,
             max_iterations=lc.pgo_max_iterations,
+            drift_translation=lc.pgo_drift_translation,
+            drift_translation_per_m=lc.pgo_drift_translation_per_m,
+            drift_rotation_deg=lc.pgo_drift_rotation_deg,
+            drift_rotation_deg_per_m=lc.pgo_drift_rotation_deg_per_m,
+            consistency_ratio=lc.pgo_consistency_ratio,
         ))
         self.reloc = RelocalizationParams(orb=orb, overlap_depth=lc.overlap_depth, overlap_ratio=lc.overlap_ratio,
-                                          min_inliers=lc.min_inliers, seed=cfg.seed)
-        self._features: dict[int, object] = {}
+                                          min_inliers=lc.min_inliers, seed=cfg.seed,
+                                          max_sigma_translation=lc.max_sigma_translation,
+                                          max_sigma_rotation_deg=lc.max_sigma_rotation_deg)
         self._previous: Keyframe | None = None
         self._rays = pixel_rays(mapper.K, mapper.device)
 
@@ -61,7 +67,6 @@ class LoopCloser:
         self._add_to_graph(kf)
         candidates = self._candidates(kf, feats)
         self.detector.add_features(kf.keyframe_id, feats)
-        self._features[kf.keyframe_id] = feats
         events: list = []
         corrected = False
         for cand_id, trigger, similarity in candidates:
@@ -129,7 +134,7 @@ class LoopCloser:
         cand = self.mapper.keyframes[cand_id]
         K = self.mapper.K
         r = relocalize(kf.color_u8, kf.depth_np, K, cand.color_u8, cand.depth_np, K, self.reloc,
-                       current_features=feats, candidate_features=self._features[cand_id])
+                       current_features=feats, candidate_features=self.detector.features(cand_id))
         if not r.accepted:
             pose = _NO_POSE if r.T_candidate_current is None else r.T_candidate_current
             return [self._verdict(kf, cand_id, trigger, similarity, "relocalization: " + r.reason,
