@@ -41,6 +41,20 @@ def test_record_synthetic_and_info_json(tmp_path, gslog_cli):
     assert "frames:       6" in text and "ground truth: yes" in text and "resolution:   32x24" in text
 
 
+def test_record_a_synthetic_tour_from_the_cli(tmp_path, gslog_cli):
+    from converters.synthetic import trajectory
+
+    out = tmp_path / "tour.mcap"
+    r = gslog_cli("record", "synthetic", "-o", out, "--trajectory", "tour", "--laps", 1.5, "--frames", 9,
+                  "--width", 16, "--height", 12, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    with open_session(out) as s:
+        gt = np.array([f.gt_pose for f in s.frames()])
+    np.testing.assert_allclose(gt, trajectory("tour", 9, laps=1.5), atol=1e-12)
+    r = gslog_cli("record", "synthetic", "-o", tmp_path / "bad.mcap", "--trajectory", "tour", "--laps", 0)
+    assert r.returncode == 2 and "--laps" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_frame_range_stride_scale(tmp_path, gslog_cli):
     out = tmp_path / "sel.mcap"
     r = gslog_cli("record", "synthetic", "-o", out, "--frames", 12, "--width", 32, "--height", 24,

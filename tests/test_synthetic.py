@@ -33,6 +33,25 @@ def test_depth_is_exact_distance_to_a_wall():
     assert color.dtype == np.uint8 and color.shape == (30, 40, 3)
 
 
+def test_tour_goes_round_the_room_and_back_laps_times():
+    from converters.synthetic import trajectory
+
+    P = trajectory("tour", 150, laps=1.25)  # 120 frames a lap
+    np.testing.assert_allclose(P[120], P[0], atol=1e-9)  # back at the start after one lap
+    np.testing.assert_allclose(P[149], P[29], atol=1e-9)  # the second lap walks the first again
+    steps = [_step(P, i, i + 1) for i in range(149)]
+    assert max(t for t, _ in steps) <= 0.045 and max(r for _, r in steps) <= 3.5
+    forward, centre = P[:120, :3, 2], P[:120, :3, 3]
+    assert forward[:, 2].max() < 0  # looking a little down, never up
+    # the start's view is left behind: for half of the lap the camera looks away from it (> 90 degrees)
+    assert (forward @ forward[0] < 0).mean() >= 0.45
+    assert np.linalg.norm(centre[60] - centre[0]) == pytest.approx(1.6, abs=1e-6)  # the far side of the circle
+    s = open_synthetic(10, 32, 24, trajectory="tour", laps=2.0)
+    assert s.info.extra["laps"] == "2.0" and "laps" not in open_synthetic(2, 32, 24).info.extra
+    with pytest.raises(ValueError, match="laps"):
+        open_synthetic(10, 32, 24, trajectory="tour", laps=0)
+
+
 def test_loop_trajectory_steps_and_closure():
     s = open_synthetic(60, 32, 24)
     P = s.poses
