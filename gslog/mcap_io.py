@@ -14,6 +14,8 @@ Writer (``McapWriter``)
   file keeps every message written more than a second before the kill. ``flush_interval_s=None``
   turns this off (chunk boundaries then depend only on sizes).
 - Context manager: a normal exit or KeyboardInterrupt finishes a valid file (summary, footer).
+  A Ctrl-C that arrives while a message or chunk is being written waits until that write is
+  complete (a torn chunk would lose every message in it), then raises KeyboardInterrupt.
   On any other exception the output is removed, unless ``keep_on_error=True`` (the run recorder
   keeps what it recorded), in which case the file is finished too.
 - Metadata records: the constructor's ``metadata`` (name -> {str: str}) and ``add_metadata``.
@@ -32,9 +34,11 @@ from __future__ import annotations
 
 import io
 import os
+import signal
 import struct
 import threading
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator
@@ -80,6 +84,23 @@ def _plain(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
     return value
+
+
+@contextmanager
+def _sigint_held():
+    """Hold a main-thread SIGINT back until the block is done, then raise it as KeyboardInterrupt."""
+    if threading.current_thread() is not threading.main_thread() \
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
 
 
 class McapWriter:
@@ -158,7 +179,7 @@ class McapWriter:
     def write(self, topic: str, schema_name: str, log_time_ns: int, msg: dict,
               publish_time_ns: int | None = None) -> None:
         """Encode ``msg`` (a dict following the schema) to CDR and add it at ``log_time_ns``."""
-        with self._lock:
+        with _sigint_held(), self._lock:
             self._channel(topic, schema_name)
             data = self._encoders[schema_name](_plain(msg))
             self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
@@ -166,7 +187,7 @@ class McapWriter:
     def write_encoded(self, topic: str, schema_name: str, log_time_ns: int, data: bytes,
                       publish_time_ns: int | None = None) -> None:
         """Add an already CDR-encoded message (used by ``recover`` to copy without re-encoding)."""
-        with self._lock:
+        with _sigint_held(), self._lock:
             self._channel(topic, schema_name)
             self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
 
@@ -182,13 +203,13 @@ class McapWriter:
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A metadata record; values are converted to str."""
-        with self._lock:
+        with _sigint_held(), self._lock:
             self._w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
             self._stream.flush()
 
     def flush(self) -> None:
         """Close the open chunk and hand everything written so far to the OS."""
-        with self._lock:
+        with _sigint_held(), self._lock:
             if self._closed:
                 return
             if self._pending:
@@ -205,7 +226,7 @@ class McapWriter:
     def close(self) -> None:
         """Finish a valid file: last chunk, summary, footer."""
         self._stop_flusher()
-        with self._lock:
+        with _sigint_held(), self._lock:
             if self._closed:
                 return
             self._w.finish()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -32,6 +33,12 @@ def real_data():
     if not SHARED_REAL.is_dir():
         pytest.skip(f"real test data not present at {SHARED_REAL}")
     return SHARED_REAL
+
+
+def default_sigint() -> None:
+    """preexec_fn for a child that a test interrupts with SIGINT: a shell that starts the tests in the
+    background (nohup, ``&``) hands SIG_IGN down, and Python keeps an ignored SIGINT ignored."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def run_gslog(*args, timeout=120, **kw) -> subprocess.CompletedProcess:

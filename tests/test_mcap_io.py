@@ -152,3 +152,34 @@ def test_truncated_file_with_out_of_order_chunks_is_sorted(tmp_path):
         assert r.truncated
         got = [t for _, t, _ in r.messages()]
     assert got == sorted(got) and len(got) >= 6 and set(got) <= set(times)
+
+
+def test_ctrl_c_during_a_write_waits_for_the_write_then_interrupts(tmp_path):
+    import os
+    import signal
+
+    from gslog.mcap_io import _sigint_held
+
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with _sigint_held():
+            os.kill(os.getpid(), signal.SIGINT)  # delivered now, held back ...
+            done.append(True)  # ... so the write goes on to its end
+    assert done and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    path = tmp_path / "held.mcap"
+    img = np.zeros((2, 2, 3), np.uint8)
+    with pytest.raises(KeyboardInterrupt):
+        with McapWriter(path, flush_interval_s=None) as w:
+            w.write(M.COLOR_TOPIC, M.IMAGE, 1, M.image(1, "cam", img))
+            add = w._w.add_message
+
+            def interrupted_add(**kw):  # Ctrl-C lands in the middle of adding the second message
+                os.kill(os.getpid(), signal.SIGINT)
+                add(**kw)
+
+            w._w.add_message = interrupted_add
+            w.write(M.COLOR_TOPIC, M.IMAGE, 2, M.image(2, "cam", img))
+            done.append("after")  # not reached: the interrupt is raised when the write is complete
+    assert done == [True]
+    with McapReader(path) as r:
+        assert not r.truncated and [t for _, t, _ in r.messages()] == [1, 2]

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from conftest import REPO
+from conftest import REPO, default_sigint
 from converters.synthetic import open_synthetic
 from gslog.mcap_io import McapReader
 from gslog.session import open_session
@@ -22,7 +22,7 @@ ARGS = ["record", "synthetic", "--frames", "100000", "--width", "40", "--height"
 def _start(out):
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
     return subprocess.Popen([sys.executable, "-m", "cli", *ARGS, "-o", str(out)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=default_sigint)
 
 
 def _progress_reader(proc, reports):

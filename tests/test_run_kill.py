@@ -9,7 +9,7 @@ import threading
 import time
 from pathlib import Path
 
-from conftest import REPO
+from conftest import REPO, default_sigint
 
 from gslog import run_format as R
 from gslog.run_reader import open_run
@@ -29,7 +29,8 @@ def _start_run(tmp_path, frames: int = 400):
     args = [sys.executable, "-m", "cli", "run", str(session), "-o", str(out)]
     for kv in TINY:
         args += ["--set", kv]
-    proc = subprocess.Popen(args, cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(args, cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                            preexec_fn=default_sigint)
     seen: list[tuple[float, int]] = []
     tail: list[bytes] = [b""]
 

@@ -23,7 +23,7 @@ from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays,
     Timing, apply_map_delta,
 )
-from tests.conftest import REPO
+from tests.conftest import REPO, default_sigint
 
 N_FRAMES, W, H = 8, 48, 36
 KEYFRAME_AT = (0, 3, 6)
@@ -155,7 +155,8 @@ def test_serve_hosts_a_web_viewer_until_ctrl_c(session_path):
     env = dict(os.environ, PYTHONPATH=str(REPO))
     p = subprocess.Popen([sys.executable, "-m", "cli", "view", str(session_path), "--serve", "--no-progress",
                           "--grpc-port", str(grpc_port), "--web-port", str(web_port)],
-                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=default_sigint)
     try:
         line = p.stdout.readline()
         assert f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy" in line
