@@ -83,8 +83,8 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
     vals = _intrinsics_option(intrinsics)
     cam = tuple(vals) if vals is not None else camera
     opts = SourceOptions(frames=frames, duration_s=duration, width=width, height=height, fps=fps, seed=seed,
-                         trajectory=trajectory, laps=laps, depth_noise=depth_noise, depth_mm=depth_mm, max_dt=max_dt, camera=cam,
-                         depth_factor=depth_factor)
+                         trajectory=trajectory, laps=laps, depth_noise=depth_noise, depth_mm=depth_mm, max_dt=max_dt,
+                         camera=cam, depth_factor=depth_factor)
     try:
         result = record_session(source, output, fmt=fmt, opts=opts, start=start, end=end, stride=stride,
                                 scale=scale, color_format=None if color == "raw" else color,

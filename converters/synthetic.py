@@ -251,5 +251,6 @@ def open_synthetic(frames: int = 60, width: int = 160, height: int = 120, fps: f
                    trajectory: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,
                    laps: float = 1.0) -> SyntheticSource:
     """The synthetic source; ``trajectory`` "loop", "open" or "tour" (``laps`` times round), ``depth_noise``
-    std in metres, ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact float32 metres."""
+    std in metres, ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact
+    float32 metres."""
     return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise, depth_mm, laps)
