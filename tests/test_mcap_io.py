@@ -1,4 +1,6 @@
 """The MCAP layer: ROS 2 encoding round trip, custom schemas, truncated files, recover, error handling."""
+import os
+import signal
 import time
 
 import numpy as np
@@ -6,7 +8,7 @@ import pytest
 
 from gslog import messages as M
 from gslog.errors import InputError
-from gslog.mcap_io import McapReader, McapWriter, recover
+from gslog.mcap_io import McapReader, McapWriter, _sigint_held, recover
 
 DELTA = "gslog_msgs/msg/MapDelta"
 DELTA_TEXT = M.msgdef(
@@ -154,12 +156,15 @@ def test_truncated_file_with_out_of_order_chunks_is_sorted(tmp_path):
     assert got == sorted(got) and len(got) >= 6 and set(got) <= set(times)
 
 
-def test_ctrl_c_during_a_write_waits_for_the_write_then_interrupts(tmp_path):
-    import os
-    import signal
+@pytest.fixture
+def python_sigint():
+    """Python's own Ctrl-C handler, also when the tests were started with SIGINT ignored (nohup, &)."""
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, inherited)
 
-    from gslog.mcap_io import _sigint_held
 
+def test_ctrl_c_during_a_write_waits_for_the_write_then_interrupts(tmp_path, python_sigint):
     done = []
     with pytest.raises(KeyboardInterrupt):
         with _sigint_held():
