@@ -35,17 +35,30 @@ def real_data():
     return SHARED_REAL
 
 
-def default_sigint() -> None:
-    """preexec_fn for a child that a test interrupts with SIGINT: a shell that starts the tests in the
-    background (nohup, ``&``) hands SIG_IGN down, and Python keeps an ignored SIGINT ignored."""
+def _gslog_argv(args) -> list[str]:
+    return [sys.executable, "-m", "cli", *map(str, args)]
+
+
+def _gslog_env(**extra: str) -> dict[str, str]:
+    return dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), **extra)
+
+
+def _default_sigint() -> None:
+    """A shell that starts the tests in the background (nohup, ``&``) hands SIG_IGN down, and Python
+    keeps an ignored SIGINT ignored: children a test interrupts get the default back."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def run_gslog(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
     """Run the `gslog` command (this checkout's cli.py) and capture its output."""
-    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=kw.pop("cwd", REPO), env=env,
+    return subprocess.run(_gslog_argv(args), cwd=kw.pop("cwd", REPO), env=_gslog_env(),
                           capture_output=True, text=True, timeout=timeout, **kw)
+
+
+def start_gslog(*args, env: dict[str, str] | None = None, **popen_kw) -> subprocess.Popen:
+    """Start the `gslog` command as a child the test can Ctrl-C (SIGINT) or kill."""
+    return subprocess.Popen(_gslog_argv(args), cwd=REPO, env=_gslog_env(**(env or {})),
+                            preexec_fn=_default_sigint, **popen_kw)
 
 
 @dataclass

@@ -6,17 +6,15 @@ slower rotation step leave every frame's rotation a little short of converged, s
 by tens of degrees over a lap (translation steps are large enough to keep up). Nothing edits poses.
 Three runs go side by side: loop closure on in this process (for the back-end's final map), the same
 through the CLI (determinism), and ``--set loop.enabled=false`` through the CLI (the baseline).
-About 4-5 minutes on 2 cores.
+About 5-6.5 minutes on 2 cores.
 """
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import start_gslog
 
 from gslog import metrics
 from gslog import run_format as R
@@ -33,9 +31,7 @@ DRIFTING = ["threads=1", "tracking.max_iterations=40", "tracking.lr_translation=
 
 
 def _gslog(*args) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.Popen([sys.executable, "-m", "cli", *map(str, args)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return start_gslog(*args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 @pytest.fixture(scope="module")

@@ -1,17 +1,15 @@
 """A recording killed with SIGKILL keeps every frame older than one second; Ctrl-C finishes the file."""
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
 
-from conftest import REPO, default_sigint
+from conftest import start_gslog
 from converters.synthetic import open_synthetic
 from gslog.mcap_io import McapReader
 from gslog.session import open_session
@@ -20,9 +18,8 @@ ARGS = ["record", "synthetic", "--frames", "100000", "--width", "40", "--height"
 
 
 def _start(out):
-    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-    return subprocess.Popen([sys.executable, "-m", "cli", *ARGS, "-o", str(out)], cwd=REPO, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=default_sigint)
+    return start_gslog(*ARGS, "-o", out, env={"PYTHONUNBUFFERED": "1"},
+                       stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
 def _progress_reader(proc, reports):

@@ -4,12 +4,11 @@ from __future__ import annotations
 import re
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
-from conftest import REPO, default_sigint
+from conftest import start_gslog
 
 from gslog import run_format as R
 from gslog.run_reader import open_run
@@ -26,11 +25,8 @@ def _start_run(tmp_path, frames: int = 400):
     session = tmp_path / "s.mcap"
     record("synthetic", session, opts=SourceOptions(frames=frames, width=32, height=24), progress=False)
     out = tmp_path / "run.mcap"
-    args = [sys.executable, "-m", "cli", "run", str(session), "-o", str(out)]
-    for kv in TINY:
-        args += ["--set", kv]
-    proc = subprocess.Popen(args, cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL,
-                            preexec_fn=default_sigint)
+    sets = [x for kv in TINY for x in ("--set", kv)]
+    proc = start_gslog("run", session, "-o", out, *sets, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
     seen: list[tuple[float, int]] = []
     tail: list[bytes] = [b""]
 

@@ -1,11 +1,9 @@
 """gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows."""
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess
-import sys
 import urllib.request
 from collections import defaultdict
 from pathlib import Path
@@ -23,7 +21,7 @@ from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays,
     Timing, apply_map_delta,
 )
-from tests.conftest import REPO, default_sigint
+from tests.conftest import REPO, start_gslog
 
 N_FRAMES, W, H = 8, 48, 36
 KEYFRAME_AT = (0, 3, 6)
@@ -152,11 +150,8 @@ def _free_port() -> int:
 
 def test_serve_hosts_a_web_viewer_until_ctrl_c(session_path):
     grpc_port, web_port = _free_port(), _free_port()
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    p = subprocess.Popen([sys.executable, "-m", "cli", "view", str(session_path), "--serve", "--no-progress",
-                          "--grpc-port", str(grpc_port), "--web-port", str(web_port)],
-                         cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         preexec_fn=default_sigint)
+    p = start_gslog("view", session_path, "--serve", "--no-progress", "--grpc-port", grpc_port,
+                    "--web-port", web_port, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = p.stdout.readline()
         assert f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy" in line
