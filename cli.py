@@ -93,6 +93,8 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
         click.echo(f"gslog: interrupted; frames recorded so far are in {output}", err=True)
         raise
     gt = f", ground truth for {result['ground_truth']}" if result["ground_truth"] else ", no ground truth"
+    if 0 < result["ground_truth"] < result["frames"]:
+        gt += f" ({result['frames'] - result['ground_truth']} frames without a valid pose)"
     click.echo(f"{result['path']}: {result['frames']} frames{gt}")
 
 
@@ -114,8 +116,9 @@ def recover(broken, output):
     """Rewrite a truncated .mcap (a killed recording or run) into a valid file."""
     from gslog.mcap_io import recover as recover_file
 
-    counts = recover_file(broken, output)
-    click.echo(f"{output}: recovered {sum(counts.values())} messages on {len(counts)} topics")
+    r = recover_file(broken, output)
+    click.echo(f"{output}: kept {r['kept']} messages on {len(r['counts'])} topics; dropped "
+               f"{r['damaged_chunks']} damaged chunk(s) and {r['cut_bytes']} cut-off bytes")
 
 
 
@@ -229,7 +232,9 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
     reproduce A: same poses (to 1e-9), keyframes, loops, config and messages.
     """
     from gslog.diff import Settings, Tolerances, diff_files, format_report, to_json
+    from gslog.outputs import check_outputs
 
+    check_outputs([rerun_path], [a, b, ground_truth, tolerances_file])
     tol = Tolerances.from_yaml(tolerances_file) if tolerances_file else Tolerances()
     tol = tol.merged(Tolerances.from_mapping({k: v for k, v in limits.items() if v is not None}, "command line"))
     result = diff_files(a, b, tol, Settings(align=align, assoc=assoc, max_diff=max_diff, rpe_delta=rpe_delta),

@@ -6,7 +6,10 @@
   pairs are then sorted by rgb stamp. A frame's stamp is its colour stamp.
 - Ground truth: interpolated at the colour stamp (linear in translation, slerp in rotation)
   between the two ground-truth samples around it, when they are at most ``GT_MAX_GAP_S`` apart;
-  frames outside the ground truth, or in a gap, have none.
+  frames outside the ground truth, or in a gap, have none. A row with a NaN/inf value or a zero
+  quaternion is rejected (InputError naming the line): it would turn into NaN ground truth that
+  passes a diff gate unseen. (Replica and ScanNet, whose files mark invalid poses with -inf, drop
+  them and count them in ``invalid_poses``; ``gslog record`` says how many frames have no pose.)
 - Camera: fr1 / fr2 / fr3 intrinsics and distortion (TUM's published calibration) chosen from the
   ``freiburgN`` in the folder name, or ``camera=`` a name ("fr1", "fr2", "fr3", "ros"), a
   converters.base.Calibration, or values (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) for the image size. Depth: uint16 PNG, metres = raw / depth_factor (5000).
@@ -118,6 +121,15 @@ def _pose(t: np.ndarray, q: np.ndarray) -> np.ndarray:
     return T
 
 
+def _line_of(path: Path, stamp: str) -> int:
+    """The line number of the row of a TUM list file whose stamp field is ``stamp``."""
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        fields = line.replace(",", " ").replace("\t", " ").split()
+        if fields and fields[0] == stamp:
+            return n
+    return 0
+
+
 class GroundTruth:
     """TUM groundtruth.txt (stamp tx ty tz qx qy qz qw), interpolated at query stamps."""
 
@@ -131,6 +143,10 @@ class GroundTruth:
             raise InputError(path, "ground-truth rows must be: stamp tx ty tz qx qy qz qw") from None
         if vals.ndim != 2 or vals.shape[1] != 7:
             raise InputError(path, "ground-truth rows must be: stamp tx ty tz qx qy qz qw")
+        bad = ~np.all(np.isfinite(vals), axis=1) | ~np.isfinite(self.stamps) | (np.linalg.norm(vals[:, 3:], axis=1) == 0)
+        if bad.any():  # rejected, not dropped: a NaN pose would pass a diff gate unseen
+            key = keys[int(np.argmax(bad))]
+            raise InputError(path, f"line {_line_of(path, key)}: non-finite value or zero quaternion in ground truth")
         self.t, self.q = vals[:, :3], vals[:, 3:]
 
     def at(self, stamp: float) -> np.ndarray | None:

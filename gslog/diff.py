@@ -415,14 +415,18 @@ def compare(a: RunRecord, b: RunRecord, tolerances: Tolerances | None = None,
 
     gt_rec = ground_truth or (a if a.ground_truth is not None else b if b.ground_truth is not None else None)
     gt = None if gt_rec is None else (gt_rec.ground_truth if gt_rec.ground_truth is not None else gt_rec.trajectory)
+    own_gt = ground_truth is None and different_sessions(a, b)
+    if own_gt:  # B's ground truth is not A's: each run is measured against its own
+        report["different_sessions"] = {"a": _session_of(a), "b": _session_of(b)}
     ate_gt: dict[str, metrics.AteResult | None] = {}
     if gt is not None:
-        report["ground_truth"] = {"from": gt_rec.path}
+        report["ground_truth"] = {"from": f"each run's own ({a.path}, {b.path})" if own_gt else gt_rec.path}
         for name, rec in (("a", a), ("b", b)):
-            if rec.trajectory is gt:
+            rec_gt = rec.ground_truth if own_gt and rec.ground_truth is not None else gt
+            if rec.trajectory is rec_gt:
                 continue
-            res, why = _metric(metrics.ate, rec.trajectory, gt, s.align, **kw)
-            r2, why2 = _metric(metrics.rpe, rec.trajectory, gt, s.rpe_delta, s.align, **kw)
+            res, why = _metric(metrics.ate, rec.trajectory, rec_gt, s.align, **kw)
+            r2, why2 = _metric(metrics.rpe, rec.trajectory, rec_gt, s.rpe_delta, s.align, **kw)
             ate_gt[name] = res
             report["ground_truth"][f"ate_{name}"] = res.to_dict() if res else {"unavailable": why}
             report["ground_truth"][f"rpe_{name}"] = r2.to_dict() if r2 else {"unavailable": why2}
@@ -442,11 +446,52 @@ def compare(a: RunRecord, b: RunRecord, tolerances: Tolerances | None = None,
         report["streams"] = compare_streams(a.streams, b.streams)
 
     violations = _check(report, tol, ate_ab, rpe_ab, ate_gt)
+    not_finite = non_finite_quantities(report)
+    if not_finite:  # a NaN passes every `value > bound` test: it is a failure of its own
+        violations.insert(0, {"check": "finite", "not_finite": not_finite})
     report["divergence"] = _first_divergence(report, tol)
     report["tolerances"] = tol.given()
     report["violations"] = violations
     report["within_tolerance"] = not violations
     return DiffResult(a, b, gt, report, violations, ate_ab)
+
+
+def _session_of(rec: RunRecord) -> str | None:
+    """What identifies the session a run was made from: its content hash, else its file hash."""
+    from gslog.run_format import RUN_METADATA
+
+    meta = rec.metadata.get(RUN_METADATA, {}) if rec.kind == "run" else {}
+    return meta.get("session_content_hash") or meta.get("session_hash") or None
+
+
+def different_sessions(a: RunRecord, b: RunRecord) -> bool:
+    """True for two runs that name different sessions (runs that name none are not told apart)."""
+    sa, sb = _session_of(a), _session_of(b)
+    return sa is not None and sb is not None and sa != sb
+
+
+# Compared quantities (report sections) that must be finite; the chamfer distance of an empty and
+# a non-empty map is inf by definition and is checked by its tolerance instead.
+_FINITE_SECTIONS = ("poses", "ate_b_wrt_a", "rpe_b_wrt_a", "ground_truth")
+
+
+def non_finite_quantities(report: dict) -> list[str]:
+    """Dotted names of the NaN/inf numbers among the compared quantities of ``report``."""
+    found: list[str] = []
+
+    def walk(value, name):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{name}.{k}")
+        elif isinstance(value, float | np.floating) and not math.isfinite(value):
+            found.append(name)
+
+    for section in _FINITE_SECTIONS:
+        walk(report.get(section), section)
+    chamfer = report.get("map", {}).get("final", {}).get("chamfer_m")
+    if chamfer is not None and math.isnan(chamfer):
+        found.append("map.final.chamfer_m")
+    return found
 
 
 def _require(result, name: str, what: str, path: str):
@@ -557,7 +602,9 @@ def _ate_line(label: str, d: dict) -> list[str]:
 def format_report(result: DiffResult) -> str:
     r = result.report
     s = r["settings"]
-    out = [f"A: {r['a']['path']} ({r['a']['kind']}, {r['a']['poses']} poses)",
+    out = ["note: A and B are runs of different sessions; each is measured against its own ground truth", ""] \
+        if "different_sessions" in r else []
+    out += [f"A: {r['a']['path']} ({r['a']['kind']}, {r['a']['poses']} poses)",
            f"B: {r['b']['path']} ({r['b']['kind']}, {r['b']['poses']} poses)",
            f"association {s['assoc']} (max {s['max_diff_s']} s), alignment {s['align']}, RPE delta {s['rpe_delta_frames']} frame(s)",
            "", "poses (B vs A, raw)",
@@ -623,6 +670,8 @@ def to_json(result: DiffResult) -> str:
 
 
 def violation_text(v: dict) -> str:
+    if v["check"] == "finite":
+        return "not finite: " + ", ".join(v["not_finite"])
     if "value" in v:
         return f"{v['check']} {v['value']:.6g} > {v['limit']:.6g}"
     return v["check"] + " (" + ", ".join(f"{k}={val}" for k, val in v.items() if k != "check") + ")"

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from gslog.errors import InputError
+from gslog.outputs import atomic_output, check_outputs
 from gslog.run_reader import open_run
 from gslog.trajectory import write_tum
 from slam.events import SplatArrays
@@ -81,8 +82,7 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
     for out in (ply, tum):
         if not out.parent.exists():
             raise InputError(out, "output folder does not exist")
-        if out.exists() and out.resolve() == run_path.resolve():
-            raise InputError(out, "output would overwrite the run file")
+    check_outputs([ply, tum], [run_path])
     with open_run(run_path) as run:
         traj = run.trajectory()
         if time_ns is not None:
@@ -92,6 +92,7 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
         splats = run.map_at(time_ns)
     if len(traj) == 0:
         raise InputError(run_path, "the run has no tracked poses")
-    n = write_ply(ply, splats)
-    write_tum(tum, traj)
+    with atomic_output(ply) as ply_partial, atomic_output(tum) as tum_partial:  # both or neither
+        n = write_ply(ply_partial, splats)
+        write_tum(tum_partial, traj)
     return {"ply": str(ply), "splats": n, "tum": str(tum), "poses": len(traj)}

@@ -17,6 +17,7 @@ def file_info(path: str | os.PathLike) -> dict:
 
     path = Path(path)
     with McapReader(path) as r:
+        r.verify()  # every chunk's CRC: a damaged file is reported, not described
         counts, schemas = r.topic_counts(), r.topic_schemas()
         rng = r.time_range()
         out = {

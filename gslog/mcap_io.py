@@ -13,10 +13,14 @@ Writer (``McapWriter``)
   time (default 0.5 s, by a background thread even while nothing is written), so a SIGKILLed
   file keeps every message written more than a second before the kill. ``flush_interval_s=None``
   turns this off (chunk boundaries then depend only on sizes).
+- The file is written under a temporary name beside ``path`` (``NAME.<random>.partial``,
+  :mod:`gslog.outputs`) and renamed to ``path`` when finished, so ``path`` keeps its old content
+  until then; a SIGKILLed writer leaves the ``.partial`` file, readable and recoverable.
+  A failed write (a full disk, no permission) is an InputError naming ``path``, nothing left behind.
 - Context manager: a normal exit or KeyboardInterrupt finishes a valid file (summary, footer).
   A Ctrl-C that arrives while a message or chunk is being written waits until that write is
   complete (a torn chunk would lose every message in it), then raises KeyboardInterrupt.
-  On any other exception the output is removed, unless ``keep_on_error=True`` (the run recorder
+  On any other exception the partial file is removed, unless ``keep_on_error=True`` (the run recorder
   keeps what it recorded), in which case the file is finished too.
 - Metadata records: the constructor's ``metadata`` (name -> {str: str}) and ``add_metadata``.
 
@@ -58,6 +62,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from gslog.errors import InputError
 from gslog.messages import SCHEMAS as STANDARD_SCHEMAS
+from gslog.outputs import check_outputs, commit, partial_path, write_error, writes_in_place
 
 PROFILE = "ros2"
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
@@ -121,11 +126,8 @@ class McapWriter:
         self.keep_on_error = keep_on_error
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}")
-        if self.path.parent and not self.path.parent.exists():
-            raise InputError(self.path, "output folder does not exist")
-        self._stream = open(self.path, "wb")
-        self._w = _RawWriter(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
-        self._w.start(profile=PROFILE, library=_library())
+        # written under partial_path until finished (gslog.outputs); devices and pipes directly
+        self.partial_path = self.path if writes_in_place(self.path) else partial_path(self.path)
         self._lock = threading.RLock()
         self._texts: dict[str, str] = {}
         self._schema_ids: dict[str, int] = {}
@@ -133,11 +135,19 @@ class McapWriter:
         self._channels: dict[str, tuple[int, str]] = {}
         self._pending = False  # messages in the open chunk not yet flushed to the OS
         self._closed = False
+        self._write_failed: OSError | None = None  # a failed background flush, raised by the next write
         self.message_count = 0
-        for name, text in (schemas or {}).items():
-            self.register_schema(name, text)
-        for name, data in (metadata or {}).items():
-            self.add_metadata(name, data)
+        try:
+            self._stream = open(self.partial_path, "wb")
+            self._w = _RawWriter(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+            self._w.start(profile=PROFILE, library=_library())
+            for name, text in (schemas or {}).items():
+                self.register_schema(name, text)
+            for name, data in (metadata or {}).items():
+                self.add_metadata(name, data)
+        except OSError as e:
+            self._remove_partial()
+            raise write_error(self.path, e) from None
         self._stop = threading.Event()
         self._flusher = None
         if flush_interval_s is not None:
@@ -194,6 +204,8 @@ class McapWriter:
     def _add(self, topic, schema_name, log_time_ns, data, publish_time_ns):
         if self._closed:
             raise ValueError(f"{self.path}: writer is closed")
+        if self._write_failed is not None:
+            raise self._write_failed
         cid = self._channels[topic][0]
         log_time_ns = int(log_time_ns)
         pub = log_time_ns if publish_time_ns is None else int(publish_time_ns)
@@ -220,27 +232,49 @@ class McapWriter:
 
     def _flush_loop(self, interval: float) -> None:
         while not self._stop.wait(interval):
-            self.flush()
+            try:
+                self.flush()
+            except OSError as e:  # a full disk: the writing thread reports it at its next write
+                self._write_failed = e
+                return
 
     # --- finishing --------------------------------------------------------------------------
     def close(self) -> None:
-        """Finish a valid file: last chunk, summary, footer."""
+        """Finish a valid file (last chunk, summary, footer) and put it in place of ``path``."""
         self._stop_flusher()
         with _sigint_held(), self._lock:
             if self._closed:
                 return
-            self._w.finish()
-            self._stream.close()
+            try:
+                if self._write_failed is not None:
+                    raise self._write_failed
+                self._w.finish()
+                self._stream.close()
+            except OSError as e:
+                self._closed = True
+                self._remove_partial()
+                raise write_error(self.path, e) from None
             self._closed = True
+            if self.partial_path != self.path:
+                commit(self.partial_path, self.path)
 
     def discard(self) -> None:
-        """Stop writing and remove the output file."""
+        """Stop writing and remove what was written (``path`` keeps its old content, if any)."""
         self._stop_flusher()
         with self._lock:
             if not self._closed:
-                self._stream.close()
                 self._closed = True
-        self.path.unlink(missing_ok=True)
+                self._remove_partial()
+
+    def _remove_partial(self) -> None:
+        stream = getattr(self, "_stream", None)
+        if stream is not None:
+            try:
+                stream.close()
+            except OSError:  # the unflushed rest of a file being thrown away
+                pass
+        if self.partial_path != self.path:
+            self.partial_path.unlink(missing_ok=True)
 
     def _stop_flusher(self) -> None:
         self._stop.set()
@@ -251,6 +285,10 @@ class McapWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None and issubclass(exc_type, OSError) \
+                and getattr(exc, "filename", None) in (None, str(self.partial_path)):  # not some input's error
+            self.discard()
+            raise write_error(self.path, exc) from None
         if exc_type is None or issubclass(exc_type, KeyboardInterrupt) or self.keep_on_error:
             self.close()
         else:
@@ -276,11 +314,14 @@ class McapReader:
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(self.path, "no such file")
-        self._file = open(self.path, "rb")
         try:
-            self._reader = make_reader(self._file, decoder_factories=[DecoderFactory()])
+            self._file = open(self.path, "rb")
+        except OSError as e:
+            raise InputError(self.path, f"cannot read ({e.strerror})") from None
+        try:
+            self._reader = make_reader(self._file, validate_crcs=True, decoder_factories=[DecoderFactory()])
             header = self._reader.get_header()
-        except (McapError, EOFError, ValueError, OSError) as e:
+        except Exception as e:  # McapError, EOFError, struct.error ...: whatever a short or foreign file gives
             self._file.close()
             raise InputError(self.path, f"not an MCAP file ({type(e).__name__})") from None
         self.profile = header.profile
@@ -299,14 +340,25 @@ class McapReader:
             self._scan = _Scan.read(self.path)
         return self._scan
 
+    def _damaged(self, e: Exception) -> InputError:
+        """The one-line error for bytes the mcap library could not make sense of (a bit flip, a bad CRC)."""
+        if isinstance(e, InputError):
+            return e
+        text = str(e).splitlines()[0][:120] if str(e) else ""
+        return InputError(self.path, f"damaged file ({type(e).__name__}{': ' + text if text else ''}); "
+                                     "`gslog recover` rewrites what is intact")
+
     @property
     def metadata(self) -> dict[str, dict[str, str]]:
         """Metadata records by name (a later record of the same name wins)."""
         if self.truncated:
             return {m.name: dict(m.metadata) for m in self._scanned().metadata}
         out = {}
-        for m in self._reader.iter_metadata():
-            out[m.name] = dict(m.metadata)
+        try:
+            for m in self._reader.iter_metadata():
+                out[m.name] = dict(m.metadata)
+        except Exception as e:
+            raise self._damaged(e) from None
         return out
 
     def topic_counts(self) -> dict[str, int]:
@@ -315,10 +367,13 @@ class McapReader:
             return dict(self._scanned().counts)
         s = self._summary
         counts = Counter()
-        for cid, n in (s.statistics.channel_message_counts if s.statistics else {}).items():
-            counts[s.channels[cid].topic] += n
-        if not counts and s.statistics is None:
-            counts = Counter(ch.topic for _, ch, _ in self._reader.iter_messages())
+        try:
+            for cid, n in (s.statistics.channel_message_counts if s.statistics else {}).items():
+                counts[s.channels[cid].topic] += n
+            if not counts and s.statistics is None:
+                counts = Counter(ch.topic for _, ch, _ in self._reader.iter_messages())
+        except Exception as e:
+            raise self._damaged(e) from None
         return dict(counts)
 
     def topic_schemas(self) -> dict[str, str]:
@@ -326,7 +381,15 @@ class McapReader:
         if self.truncated:
             return self._scanned().topic_schema()
         s = self._summary
-        return {ch.topic: s.schemas[ch.schema_id].name for ch in s.channels.values()}
+        try:
+            return {ch.topic: s.schemas[ch.schema_id].name for ch in s.channels.values()}
+        except KeyError as e:
+            raise self._damaged(e) from None
+
+    def verify(self) -> None:
+        """Read every chunk, checking its CRC: InputError on the first damaged one."""
+        for _ in self.raw_messages():
+            pass
 
     def time_range(self) -> tuple[int, int] | None:
         """(first, last) log time in ns, or None for a file without messages."""
@@ -343,18 +406,29 @@ class McapReader:
         if self.truncated:
             yield from self._scanned().messages(topics)
             return
-        for schema, channel, message in self._reader.iter_messages(
-            topics=None if topics is None else list(topics), log_time_order=True
-        ):
-            yield RawMessage(channel.topic, schema, message.log_time, message.publish_time, message.data)
+        try:
+            for schema, channel, message in self._reader.iter_messages(
+                topics=None if topics is None else list(topics), log_time_order=True
+            ):
+                yield RawMessage(channel.topic, schema, message.log_time, message.publish_time, message.data)
+        except Exception as e:  # a chunk whose CRC does not match, an index pointing at garbage
+            raise self._damaged(e) from None
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
         """Decoded ``(topic, log_time_ns, msg)`` in log-time order."""
         for m in self.raw_messages(topics):
-            decode = self._decoders.decoder_for(MessageEncoding.CDR, m.schema)
+            try:
+                decode = self._decoders.decoder_for(MessageEncoding.CDR, m.schema)
+            except Exception as e:  # a schema text that does not parse
+                raise InputError(self.path, f"topic {m.topic}: damaged schema {m.schema.name} ({type(e).__name__})") from None
             if decode is None:
                 raise InputError(self.path, f"topic {m.topic}: schema {m.schema.name} is not ros2msg/CDR")
-            yield m.topic, m.log_time_ns, decode(m.data)
+            try:
+                msg = decode(m.data)
+            except Exception as e:
+                raise InputError(self.path, f"topic {m.topic}: damaged message at {m.log_time_ns} ns "
+                                            f"({type(e).__name__})") from None
+            yield m.topic, m.log_time_ns, msg
 
     def close(self) -> None:
         self._file.close()
@@ -366,8 +440,8 @@ class McapReader:
         self.close()
 
 
-def _records(path: Path) -> Iterator[tuple[int, Any]]:
-    """(offset, record) of every complete, parseable top-level record, stopping at the first bad one."""
+def _records(path: Path) -> Iterator[tuple[int, Any, int]]:
+    """(offset, record, end offset) of every complete, parseable top-level record, stopping at the first bad one."""
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         if f.read(8) != MCAP_MAGIC:
@@ -384,7 +458,7 @@ def _records(path: Path) -> Iterator[tuple[int, Any]]:
                                            emit_chunks=True).records)
             except Exception:  # damaged bytes: the readable file ends here
                 return
-            yield pos, record
+            yield pos, record, pos + 9 + length
             if isinstance(record, (Footer, DataEnd)):
                 return
             pos += 9 + length
@@ -402,7 +476,9 @@ def _chunk_at(path: Path, offset: int) -> list:
 @dataclass
 class _Scan:
     """What a front-to-back read of a file without summary found: every complete chunk before the
-    first bad byte. Messages stay on disk; ``counts`` and ``topic_schema`` are per topic."""
+    first unparseable or cut-off record. Messages stay on disk; ``counts`` and ``topic_schema`` are
+    per topic. A complete chunk whose CRC or compression is damaged is an InputError, or with
+    ``skip_damaged`` (``gslog recover``) left out and counted in ``damaged_chunks``."""
 
     path: Path
     schemas: dict[int, Schema]
@@ -412,11 +488,21 @@ class _Scan:
     loose: list[Message]  # messages outside chunks (unchunked files)
     counts: Counter
     time_range: tuple[int, int] | None
+    damaged_chunks: int = 0
+    end: int = 0  # where the readable records end
+    size: int = 0  # the file's size
+    complete: bool = False  # the data section ended properly (DataEnd or Footer read)
+
+    @property
+    def cut_bytes(self) -> int:
+        """Bytes after the last readable record of a file that does not end properly."""
+        return 0 if self.complete else self.size - self.end
 
     @classmethod
-    def read(cls, path: Path) -> "_Scan":
+    def read(cls, path: Path, skip_damaged: bool = False) -> "_Scan":
         schemas, channels, metadata, chunks, loose, counts = {}, {}, [], [], [], Counter()
         lo = hi = None
+        damaged, end, complete = 0, 8, False
 
         def visit(r):
             nonlocal lo, hi
@@ -431,12 +517,17 @@ class _Scan:
                 return True
             return False
 
-        for offset, record in _records(path):
+        for offset, record, end in _records(path):
+            complete = isinstance(record, (DataEnd, Footer))
             if isinstance(record, Chunk):
                 try:
                     inner = breakup_chunk(record, validate_crc=True)
-                except Exception:  # a damaged chunk ends the readable part
-                    break
+                except Exception as e:
+                    if not skip_damaged:
+                        raise InputError(path, f"damaged chunk at byte {offset} ({type(e).__name__}); "
+                                               "`gslog recover` rewrites the file without it") from None
+                    damaged += 1
+                    continue
                 if any([visit(r) for r in inner]):
                     chunks.append((offset, record.message_start_time, record.message_end_time))
             elif isinstance(record, Metadata):
@@ -444,7 +535,8 @@ class _Scan:
             elif visit(record):
                 loose.append(record)
         rng = None if lo is None else (lo, hi)
-        return cls(path, schemas, channels, metadata, chunks, loose, counts, rng)
+        return cls(path, schemas, channels, metadata, chunks, loose, counts, rng, damaged, end, path.stat().st_size,
+                   complete)
 
     def _raw(self, m: Message) -> RawMessage:
         ch = self.channels[m.channel_id]
@@ -474,18 +566,27 @@ class _Scan:
             yield self._raw(m)
 
 
-def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict[str, int]:
-    """Rewrite ``src`` (truncated or not) into a valid MCAP ``dst``; returns the per-topic counts."""
+def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
+    """Rewrite ``src`` (truncated, damaged or not) into a valid MCAP ``dst``: every intact message, in order.
+
+    Reads ``src`` front to back, leaving out chunks whose CRC does not match and whatever follows
+    the last complete record. Returns ``{"counts": {topic: n}, "kept": n, "damaged_chunks": k,
+    "cut_bytes": b}``; InputError (no file written) when no message is intact.
+    """
     src, dst = Path(src), Path(dst)
-    if dst.exists() and src.resolve() == dst.resolve():
-        raise InputError(dst, "output must differ from the input")
-    with McapReader(src) as r:
-        meta = r.metadata
-        with McapWriter(dst, meta, flush_interval_s=None) as w:
-            texts = {}
-            for m in r.raw_messages():
-                if m.schema.name not in texts:
-                    texts[m.schema.name] = m.schema.data.decode()
-                    w.register_schema(m.schema.name, texts[m.schema.name])
-                w.write_encoded(m.topic, m.schema.name, m.log_time_ns, m.data, m.publish_time_ns)
-        return r.topic_counts()
+    check_outputs([dst], [src])
+    McapReader(src).close()  # a missing or non-MCAP file is reported as such
+    scan = _Scan.read(src, skip_damaged=True)
+    kept = sum(scan.counts.values())
+    if kept == 0:
+        raise InputError(src, f"nothing to recover: no intact message ({scan.damaged_chunks} damaged chunk(s), "
+                              f"{scan.cut_bytes} cut-off bytes)")
+    with McapWriter(dst, {m.name: dict(m.metadata) for m in scan.metadata}, flush_interval_s=None) as w:
+        texts = {}
+        for m in scan.messages(None):
+            if m.schema.name not in texts:
+                texts[m.schema.name] = m.schema.data.decode()
+                w.register_schema(m.schema.name, texts[m.schema.name])
+            w.write_encoded(m.topic, m.schema.name, m.log_time_ns, m.data, m.publish_time_ns)
+    return {"counts": dict(scan.counts), "kept": kept, "damaged_chunks": scan.damaged_chunks,
+            "cut_bytes": scan.cut_bytes}

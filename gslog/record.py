@@ -25,6 +25,7 @@ import numpy as np
 
 from converters.base import Calibration, Source, SourceFrame
 from gslog.errors import InputError
+from gslog.outputs import check_outputs
 
 FOLDER_FORMATS = ("tum", "replica", "scannet")
 LIBUSB_HINT = "needs pyrealsense2 and the system library libusb-1.0 (Debian package libusb-1.0-0)"
@@ -190,8 +191,7 @@ def record(source: str, output: str | os.PathLike, *, fmt: str | None = None, op
         raise InputError(out, "output is a folder; give a file name such as session.mcap")
     if not out.parent.exists():
         raise InputError(out, "output folder does not exist")
-    if source not in ("synthetic", "realsense") and Path(source).exists() and Path(source).resolve() == out.resolve():
-        raise InputError(out, "output would overwrite the input")
+    check_outputs([out], [] if source in ("synthetic", "realsense") else [source])
     opts = opts or SourceOptions()
     src = open_source(source, fmt, opts)
     # synthetic and live sources take --frames themselves; for recorded data it caps the count

@@ -148,4 +148,4 @@ class RunRecorder:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        self._w.__exit__(*exc)

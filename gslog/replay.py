@@ -33,6 +33,7 @@ from gslog.jsonout import dumps
 from gslog import metrics
 from gslog import run_format as R
 from gslog.errors import InputError
+from gslog.outputs import check_outputs
 from gslog.recorder import RunRecorder
 from gslog.session import SESSION_METADATA, SessionFrame, open_session
 from gslog.trajectory import Trajectory
@@ -259,8 +260,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
         raise InputError(out, "output is a folder; give a file name such as run.mcap")
     if not out.parent.exists():
         raise InputError(out, "output folder does not exist")
-    if session_path.exists() and out.exists() and session_path.resolve() == out.resolve():
-        raise InputError(out, "output would overwrite the input session")
+    check_outputs([out], [session_path, config_path])
     with open_session(session_path) as session:
         if "format_version" not in session.metadata:
             raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")

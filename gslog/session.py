@@ -144,6 +144,8 @@ class _FrameWriter:
         w.write(M.DEPTH_INFO_TOPIC, M.CAMERA_INFO, t, cam)
         if f.gt_pose is not None:
             T = np.asarray(f.gt_pose, dtype=np.float64)
+            if not np.all(np.isfinite(T)):
+                raise InputError(where, "ground-truth pose is not finite")
             w.write(M.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, t, M.pose_stamped(t, M.WORLD_FRAME, T))
             w.write(M.TF_TOPIC, M.TF_MESSAGE, t, M.tf_message(t, M.WORLD_FRAME, M.COLOR_OPTICAL_FRAME, T))
             self.n_gt += 1
@@ -253,7 +255,7 @@ class SessionReader:
         stamps, poses = [], []
         for _, t, msg in self._mcap.messages([M.GROUND_TRUTH_TOPIC]):
             stamps.append(t)
-            poses.append(M.pose_matrix(msg.pose))
+            poses.append(self._gt_pose(msg, t))
         return np.array(stamps, dtype=np.int64), np.array(poses, dtype=np.float64).reshape(-1, 4, 4)
 
     def frames(self) -> Iterator[SessionFrame]:
@@ -279,9 +281,23 @@ class SessionReader:
         if cmsg is None or dmsg is None:
             return None
         where = f"{self.path} frame {index}"
-        color = _decode_compressed(cmsg, where) if self.color_topic == M.COLOR_COMPRESSED_TOPIC else M.image_array(cmsg)
+        try:
+            color = _decode_compressed(cmsg, where) if self.color_topic == M.COLOR_COMPRESSED_TOPIC \
+                else M.image_array(cmsg)
+            depth = _depth_metres(dmsg, self.depth_unit)
+        except ValueError as e:  # an image whose size fields do not fit its bytes, an unknown encoding
+            raise InputError(where, f"bad image ({str(e).splitlines()[0]})") from None
         gt = parts.get(M.GROUND_TRUTH_TOPIC)
-        return SessionFrame(index, t, color, _depth_metres(dmsg, self.depth_unit), None if gt is None else M.pose_matrix(gt.pose))
+        return SessionFrame(index, t, color, depth, None if gt is None else self._gt_pose(gt, t))
+
+    def _gt_pose(self, msg, t: int) -> np.ndarray:
+        try:
+            T = M.pose_matrix(msg.pose)
+        except ValueError:  # a zero or NaN quaternion
+            T = None
+        if T is None or not np.all(np.isfinite(T)):
+            raise InputError(self.path, f"ground truth at {t} ns is not a finite pose")
+        return T
 
     def close(self) -> None:
         self._mcap.close()

@@ -27,12 +27,14 @@ sensor time). Wall-clock log time is turned off.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 import rerun as rr
@@ -40,6 +42,7 @@ import rerun.blueprint as rrb
 
 from gslog import metrics
 from gslog.errors import InputError
+from gslog.outputs import atomic_output, check_outputs
 from gslog.trajectory import Trajectory
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult,
@@ -85,6 +88,16 @@ class Output:
     serve: bool = False
     grpc_port: int = 9876
     web_port: int = 9090
+
+
+@contextmanager
+def saving(output: Output) -> Iterator[Output]:
+    """``output`` with its .rrd written under a partial name beside it, renamed when the block succeeds."""
+    if output.save is None:
+        yield output
+        return
+    with atomic_output(output.save) as partial:
+        yield dataclasses.replace(output, save=partial)
 
 
 def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple[rr.RecordingStream, str | None]:
@@ -623,20 +636,23 @@ def view(path, output: Output, *, session=None, render_keyframes: bool = True, p
     from gslog.session import open_session
 
     path = Path(path)
-    if _file_kind(path) == "run":
-        rec, grpc_url, summary = _view_run(path, output, session, render_keyframes, progress)
-    else:
-        if session is not None:
-            raise InputError(session, "--session applies to run files; this is a session")
-        with open_session(path) as s:
-            rec, grpc_url = open_recording(output, session_blueprint(), path.name)
-            summary = log_session(rec, s, progress=progress)
-    try:
-        rec.flush()
-    except RuntimeError as e:  # the spawned viewer never came up (e.g. no display)
-        raise InputError(f"rerun viewer on port {output.grpc_port}",
-                         f"not reachable ({str(e).splitlines()[0]}); use --save or --serve") from None
-    if output.serve:
-        serve_until_interrupted(web_viewer_url(output, grpc_url), on_serve)
-    rec.disconnect()  # finishes the .rrd (footer) and stops a served recording
+    check_outputs([output.save], [path, session])
+    with saving(output) as out:
+        if _file_kind(path) == "run":
+            rec, grpc_url, summary = _view_run(path, out, session, render_keyframes, progress)
+            check_outputs([output.save], [summary["session"]])  # the session the run names
+        else:
+            if session is not None:
+                raise InputError(session, "--session applies to run files; this is a session")
+            with open_session(path) as s:
+                rec, grpc_url = open_recording(out, session_blueprint(), path.name)
+                summary = log_session(rec, s, progress=progress)
+        try:
+            rec.flush()
+        except RuntimeError as e:  # the spawned viewer never came up (e.g. no display)
+            raise InputError(f"rerun viewer on port {output.grpc_port}",
+                             f"not reachable ({str(e).splitlines()[0]}); use --save or --serve") from None
+        if output.serve:
+            serve_until_interrupted(web_viewer_url(output, grpc_url), on_serve)
+        rec.disconnect()  # finishes the .rrd (footer) and stops a served recording
     return {"path": str(path), **summary}

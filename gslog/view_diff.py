@@ -20,7 +20,7 @@ import rerun.blueprint as rrb
 from gslog import metrics
 from gslog.diff import DiffResult, RunRecord, violation_text
 from gslog.view import (
-    FRAME_TIMELINE, GT_COLOR, LOOP_COLOR, Output, log_world, open_recording, set_frame_time, transform,
+    FRAME_TIMELINE, GT_COLOR, LOOP_COLOR, Output, log_world, open_recording, saving, set_frame_time, transform,
 )
 
 A_COLOR = (255, 140, 0)
@@ -118,8 +118,9 @@ def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
 
 def write_overlay(result: DiffResult, path: str | os.PathLike) -> dict:
     """Write the overlay of A and B to the .rrd ``path``."""
-    rec, _ = open_recording(Output(save=path), overlay_blueprint(), f"diff {result.a.path} {result.b.path}")
-    counts = log_overlay(rec, result)
-    rec.flush()
-    rec.disconnect()
+    with saving(Output(save=path)) as out:
+        rec, _ = open_recording(out, overlay_blueprint(), f"diff {result.a.path} {result.b.path}")
+        counts = log_overlay(rec, result)
+        rec.flush()
+        rec.disconnect()
     return {"path": str(path), **counts}

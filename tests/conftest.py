@@ -61,6 +61,13 @@ def start_gslog(*args, env: dict[str, str] | None = None, **popen_kw) -> subproc
                             preexec_fn=_default_sigint, **popen_kw)
 
 
+def partial_of(out: Path) -> Path:
+    """The one ``NAME.<random>.partial`` file a SIGKILLed command left beside its output ``out``."""
+    found = sorted(out.parent.glob(out.name + ".*.partial"))
+    assert len(found) == 1, f"expected one partial file of {out.name}, found {found}"
+    return found[0]
+
+
 @dataclass
 class CliResult:
     returncode: int

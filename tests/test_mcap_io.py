@@ -74,7 +74,7 @@ def test_truncated_file_keeps_complete_chunks_and_recovers(tmp_path):
     assert 10 < counts[M.COLOR_TOPIC] < 40
     assert frames == list(range(len(frames)))
     fixed = tmp_path / "fixed.mcap"
-    assert recover(cut, fixed) == counts
+    assert recover(cut, fixed)["counts"] == counts
     with McapReader(fixed) as r:
         assert not r.truncated and r.topic_counts() == counts and r.metadata == {"test": {"k": "v"}}
 
@@ -84,9 +84,13 @@ def test_periodic_flush_puts_data_on_disk(tmp_path):
     w = McapWriter(p, flush_interval_s=0.1)
     w.write(M.COLOR_TOPIC, M.IMAGE, 5, M.image(5, "cam", np.zeros((4, 4, 3), np.uint8)))
     time.sleep(0.5)  # no further writes: the background flush must still close the chunk
-    with McapReader(p) as r:  # the file has no footer yet
+    assert not p.exists() and w.partial_path.name.startswith("live.mcap.")  # written beside, renamed at the end
+    with McapReader(w.partial_path) as r:  # the file has no footer yet
         assert r.truncated and r.topic_counts() == {M.COLOR_TOPIC: 1}
     w.close()
+    assert not w.partial_path.exists()
+    with McapReader(p) as r:
+        assert not r.truncated and r.topic_counts() == {M.COLOR_TOPIC: 1}
 
 
 def test_error_removes_output_unless_kept(tmp_path):

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from conftest import start_gslog
+from conftest import partial_of, start_gslog
 from converters.synthetic import open_synthetic
 from gslog.mcap_io import McapReader
 from gslog.session import open_session
@@ -71,11 +71,13 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path, gslog_cli):
     reader.join(timeout=10)
     safe = max(n for t, n in reports if t <= kill_time - 1.0)
     assert safe > 0
-    with McapReader(out) as r:
+    assert not out.exists()  # the killed recording stays under its partial name
+    partial = partial_of(out)
+    with McapReader(partial) as r:
         assert r.truncated
-    kept = _check_frames(out, safe)
+    kept = _check_frames(partial, safe)
     fixed = tmp_path / "fixed.mcap"
-    res = gslog_cli("recover", out, "-o", fixed)
+    res = gslog_cli("recover", partial, "-o", fixed)
     assert res.returncode == 0, res.stderr
     with McapReader(fixed) as r:
         assert not r.truncated
@@ -90,6 +92,7 @@ def test_ctrl_c_leaves_a_finished_file(tmp_path):
     proc.wait(timeout=30)
     reader.join(timeout=10)
     assert proc.returncode == 130
+    assert not list(tmp_path.glob("*.partial"))  # finished and renamed
     done = reports[-1][1]
     with McapReader(out) as r:
         assert not r.truncated

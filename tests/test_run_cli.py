@@ -45,7 +45,7 @@ def test_bad_input_is_one_line_and_exit_2(tiny_session, tmp_path, gslog_cli, rea
         (("run", tiny_session, "-o", out, "--set", "seed"), "is not key=value"),
         (("run", tiny_session, "-o", out, "--config", tmp_path / "none.yaml"), "no such config file"),
         (("run", tiny_session, "-o", tmp_path / "nope" / "r.mcap"), "output folder does not exist"),
-        (("run", tiny_session, "-o", tiny_session), "overwrite the input"),
+        (("run", tiny_session, "-o", tiny_session), "would overwrite the input"),
     ]
     for args, words in cases:
         r = gslog_cli(*args)

@@ -8,7 +8,7 @@ import threading
 import time
 from pathlib import Path
 
-from conftest import start_gslog
+from conftest import partial_of, start_gslog
 
 from gslog import run_format as R
 from gslog.run_reader import open_run
@@ -94,7 +94,8 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
     done_before = max(n for t, n in seen if t <= killed_at - 1.0)
     assert done_before >= 1 and seen[-1][1] < 400
 
-    with open_run(out) as run:
+    assert not out.exists()
+    with open_run(partial_of(out)) as run:
         assert run.truncated
         assert run.config["tracking"]["max_iterations"] == 5  # metadata written at the start survives
         traj = run.trajectory()
@@ -118,6 +119,7 @@ def test_ctrl_c_finishes_the_file_with_what_was_recorded(tmp_path):
     watcher.join(timeout=5)
     assert code == 130
     assert b"interrupted; what was recorded so far is in" in tail[0]
+    assert not list(tmp_path.glob("*.partial"))
     with open_run(out) as run:
         assert not run.truncated  # a finished file: summary and footer written
         summary = run.metadata[R.SUMMARY_METADATA]
