@@ -41,8 +41,8 @@ def _intrinsics_option(text: str | None):
 @click.option("--start", type=click.IntRange(min=0), default=0, show_default=True, help="First source frame.")
 @click.option("--end", type=click.IntRange(min=1), default=None, help="Stop before this source frame.")
 @click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True, help="Keep every N-th frame.")
-@click.option("--scale", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
-              help="Resolution scale (intrinsics scaled to match).")
+@click.option("--scale", type=click.FloatRange(min=0, max=4, min_open=True), default=1.0, show_default=True,
+              help="Resolution scale, at most 4 (intrinsics scaled to match).")
 @click.option("--frames", type=click.IntRange(min=1), default=None,
               help="synthetic: frame count (60); realsense: stop after N; datasets: at most N.")
 @click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
@@ -129,8 +129,8 @@ def recover(broken, output):
 @click.option("--config", "config_path", type=click.Path(), default=None, help="YAML config (over the source's preset).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Config override, e.g. --set tracking.max_iterations=60 (repeatable).")
-@click.option("--scale", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Resolution scale, intrinsics scaled to match (same as --set input.scale=S).")
+@click.option("--scale", type=click.FloatRange(min=0, max=4, min_open=True), default=None,
+              help="Resolution scale, at most 4, intrinsics scaled to match (same as --set input.scale=S).")
 @click.option("--seed", type=int, default=None, help="Random seed (same as --set seed=N).")
 @click.option("--realtime", is_flag=True, help="Free-running mode: frames paced by their stamps, late ones dropped.")
 @click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after this many frames.")
@@ -279,15 +279,20 @@ def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port,
 def main() -> None:
     """Entry point: bad input is one line on stderr and exit code 2, never a traceback."""
     try:
-        sys.exit(gslog.main(standalone_mode=False) or 0)
+        sys.exit(gslog.main(standalone_mode=False, prog_name="gslog") or 0)
     except InputError as e:
         click.echo(f"gslog: error: {e}", err=True)
         sys.exit(2)
     except click.exceptions.Abort:
         click.echo("gslog: interrupted", err=True)
         sys.exit(130)
+    except click.UsageError as e:  # one line, not click's usage block
+        where = e.ctx.command_path if e.ctx is not None else "gslog"
+        message = " ".join(e.format_message().split())
+        click.echo(f"gslog: error: {message} (see '{where} --help')", err=True)
+        sys.exit(e.exit_code)
     except click.ClickException as e:
-        e.show()
+        click.echo(f"gslog: error: {' '.join(e.format_message().split())}", err=True)
         sys.exit(e.exit_code)
     except click.exceptions.Exit as e:
         sys.exit(e.exit_code)

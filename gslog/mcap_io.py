@@ -312,8 +312,10 @@ class McapReader:
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
+        if self.path.is_dir():
+            raise InputError(self.path, "is a folder, not an .mcap file")
         if not self.path.is_file():
-            raise InputError(self.path, "no such file")
+            raise InputError(self.path, "no such file" if not self.path.exists() else "not a regular file")
         try:
             self._file = open(self.path, "rb")
         except OSError as e:

@@ -71,6 +71,7 @@ def resolve_config(source_format: str | None, config_path: str | os.PathLike | N
         cfg = load_config(preset)
     try:
         cfg.override(overrides)
+        cfg.check_device()
     except ValueError as e:
         raise InputError("--set", str(e)) from None
     return cfg

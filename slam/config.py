@@ -6,12 +6,17 @@ Resolution order: defaults → preset of the session's source format → YAML fi
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 import yaml
+
+
+PRESET_NAMES = ("default", "replica", "synthetic", "tum", "scannet", "realsense")  # the keys of PRESETS
 
 
 @dataclass
@@ -184,20 +189,120 @@ class Config:
         return self
 
     def validate(self) -> None:
-        if self.mode not in ("deterministic", "realtime"):
-            raise ValueError(f"config mode: {self.mode!r} is not 'deterministic' or 'realtime'")
-        if self.threads < 1:
-            raise ValueError("config threads: must be >= 1")
-        if not self.input.scale > 0:
-            raise ValueError("config input.scale: must be > 0")
-        if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
-            raise ValueError(f"config device: {self.device!r} is not auto, cpu or cuda[:N]")
+        """Every value against :data:`LIMITS` (numbers finite, in range; strings one of their choices)."""
+        for key, value in _flatten(self.to_dict()):
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"config {key}: must be a finite number, got {value!r}")
+            limit = LIMITS.get(key)
+            if limit is not None:
+                limit.check(key, value)
+        for low, high in ORDERED:
+            if not self._get(low) < self._get(high):
+                raise ValueError(f"config {low} ({self._get(low)!r}) must be below {high} ({self._get(high)!r})")
+        if not _DEVICE.fullmatch(self.device):
+            raise ValueError(f"config device: {self.device!r} is not auto, cpu, cuda or cuda:N")
+
+    def check_device(self) -> None:
+        """A ``cuda`` device must exist here (checked when a run is resolved, not when a recorded config is read)."""
+        if not self.device.startswith("cuda"):
+            return
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"config device: {self.device!r} but this torch ({torch.__version__}) has no CUDA "
+                             "device; use device=cpu or device=auto")
+        index = int(self.device.partition(":")[2] or 0)
+        if index >= torch.cuda.device_count():
+            raise ValueError(f"config device: {self.device!r} but only {torch.cuda.device_count()} CUDA device(s)")
+
+    def _get(self, key: str) -> Any:
+        obj: Any = self
+        for part in key.split("."):
+            obj = getattr(obj, part)
+        return obj
+
+
+@dataclass(frozen=True)
+class Range:
+    """Allowed numbers: ``low <= v <= high`` (``low < v`` / ``v < high`` when open); None = unbounded."""
+
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def check(self, key: str, value) -> None:
+        ok = (self.low is None or (value > self.low if self.low_open else value >= self.low)) and \
+             (self.high is None or (value < self.high if self.high_open else value <= self.high))
+        if not ok:
+            lo = "" if self.low is None else ("(" if self.low_open else "[") + f"{self.low:g}"
+            hi = "" if self.high is None else f"{self.high:g}" + (")" if self.high_open else "]")
+            text = f"in {lo}, {hi}" if lo and hi else f"{'>' if self.low_open else '>='} {self.low:g}" if lo \
+                else f"{'<' if self.high_open else '<='} {self.high:g}"
+            raise ValueError(f"config {key}: must be {text}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Choice:
+    """Allowed strings."""
+
+    values: tuple[str, ...]
+
+    def check(self, key: str, value) -> None:
+        if value not in self.values:
+            raise ValueError(f"config {key}: {value!r} is not one of {', '.join(self.values)}")
+
+
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
+POSITIVE = Range(0, low_open=True)
+NON_NEGATIVE = Range(0)
+FRACTION = Range(0, 1)  # a share or a probability
+SHARE = Range(0, 1, low_open=True)  # a share that must keep something
+RATE = Range(0, 1)  # an optimiser learning rate
+STEPS = Range(0, 100_000)  # iteration counts: bounded so a typo cannot run for days or overflow
+COUNT = Range(0, 1_000_000)
+
+# The allowed values of every config key, beside the defaults above; Config.validate checks them
+# when a config is resolved. Numbers are also always finite. A key missing here is type-checked only.
+LIMITS: dict[str, Range | Choice] = {
+    "seed": Range(0, 2**63 - 1), "threads": Range(1, 1024),
+    "render_backend": Choice(("auto", "reference", "cpu")),  # slam.render.BACKENDS
+    "mode": Choice(("deterministic", "realtime")), "preset": Choice(tuple(PRESET_NAMES)),
+    "input.scale": Range(0, 4, low_open=True),  # past 4x the source resolution only allocates memory
+    "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE,
+    "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
+    "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION,
+    "keyframes.covisibility": FRACTION, "keyframes.distance": NON_NEGATIVE, "keyframes.visibility": NON_NEGATIVE,
+    "splat_init.sample_fraction": SHARE, "splat_init.first_sample_fraction": SHARE,
+    "splat_init.depth_min": NON_NEGATIVE, "splat_init.depth_max": POSITIVE,
+    "splat_init.opacity": Range(0, 1, low_open=True, high_open=True),  # its logit is optimised
+    "splat_init.max_depth_jump": POSITIVE, "splat_init.scale_factor": POSITIVE, "splat_init.min_scale": POSITIVE,
+    "mapping.first_iterations": STEPS, "mapping.iterations": STEPS, "mapping.ssim_weight": FRACTION,
+    "mapping.depth_weight": NON_NEGATIVE, "mapping.normal_weight": NON_NEGATIVE,
+    "mapping.n_active": Range(0, 1000), "mapping.n_inactive": Range(0, 1000), "mapping.voxel_size": POSITIVE,
+    "mapping.lr_means": RATE, "mapping.lr_colors": RATE, "mapping.lr_opacities": RATE, "mapping.lr_scales": RATE,
+    "mapping.lr_quats": RATE, "mapping.inactive_after": Range(1, 1_000_000),
+    "mapping.prune_contribution": NON_NEGATIVE, "mapping.prune_max_scale": POSITIVE,
+    "mapping.prune_min_opacity": FRACTION, "mapping.prune_keyframes": Range(0, 1000),
+    "loop.similarity_threshold": FRACTION, "loop.revisit_area": FRACTION, "loop.revisit_opacity": FRACTION,
+    "loop.overlap_depth": POSITIVE, "loop.overlap_ratio": FRACTION, "loop.tracking_error": POSITIVE,
+    "loop.min_inliers": Range(3, 1_000_000), "loop.max_sigma_translation": POSITIVE,
+    "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
+    "loop.min_keyframe_gap": COUNT, "loop.reactivation_keyframes": COUNT, "loop.pgo_max_iterations": STEPS,
+    "loop.pgo_drift_translation": NON_NEGATIVE, "loop.pgo_drift_translation_per_m": NON_NEGATIVE,
+    "loop.pgo_drift_rotation_deg": NON_NEGATIVE, "loop.pgo_drift_rotation_deg_per_m": NON_NEGATIVE,
+    "loop.pgo_consistency_ratio": POSITIVE,
+    "loop.odometry_sigma_rotation_deg": POSITIVE, "loop.odometry_sigma_translation": POSITIVE,
+    "loop.loop_sigma_rotation_deg": POSITIVE, "loop.loop_sigma_translation": POSITIVE,
+    "realtime.max_lag_s": NON_NEGATIVE, "record.snapshot_every": COUNT,
+}
+ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) with a < b
 
 
 # Per-dataset values from the paper and the authors' code (PAPER.md): the tracking depth weight
 # lambda_d and the loop acceptance threshold epsilon_t; TUM also uses larger tracking lrs.
 # RealSense follows TUM (a comparable consumer depth sensor); synthetic data is noise-free like Replica.
-PRESETS: dict[str, dict[str, Any]] = {
+PRESETS: dict[str, dict[str, Any]] = {  # names in PRESET_NAMES
     "default": {},
     "replica": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
     "synthetic": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
@@ -231,6 +336,7 @@ def load_config(
             raise ValueError(f"config file {yaml_path}: top level must be a mapping")
         cfg.update(data)
     cfg.override(overrides)
+    cfg.check_device()
     return cfg
 
 

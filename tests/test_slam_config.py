@@ -63,3 +63,41 @@ def test_to_dict_round_trip():
     d = c.to_dict()
     assert d["tracking"]["depth_weight"] == 5.0 and d["seed"] == 3
     assert Config.from_dict(d) == c
+
+
+@pytest.mark.parametrize("bad,match", [
+    ("mapping.first_iterations=-1", r"mapping.first_iterations: must be in \[0, 100000\], got -1"),
+    ("tracking.max_iterations=100000000000000000000", "tracking.max_iterations: must be in"),
+    ("splat_init.sample_fraction=5", r"sample_fraction: must be in \(0, 1\]"),
+    ("tracking.lr_translation=nan", "lr_translation: must be a finite number"),
+    ("input.scale=1e400", "input.scale: must be a finite number"),
+    ("input.scale=1e6", r"input.scale: must be in \(0, 4\]"),
+    ("splat_init.depth_max=-1", "depth_max: must be > 0"),
+    ("splat_init.depth_min=6", "depth_min .* must be below splat_init.depth_max"),
+    ("render_backend=bogus", "render_backend: 'bogus' is not one of auto, reference, cpu"),
+    ("device=gpu", "device: 'gpu' is not auto, cpu, cuda or cuda:N"),
+])
+def test_values_out_of_range_are_rejected_at_resolve_time(bad, match):
+    with pytest.raises(ValueError, match=match):
+        load_config("tum", overrides=[bad])
+
+
+def test_every_limit_names_a_config_key_and_the_defaults_and_presets_pass():
+    from slam.config import LIMITS, PRESET_NAMES, PRESETS, _flatten
+    from slam.render.api import BACKENDS
+
+    keys = {k for k, _ in _flatten(Config().to_dict())}
+    assert set(LIMITS) <= keys
+    assert LIMITS["render_backend"].values == BACKENDS and tuple(PRESETS) == PRESET_NAMES
+    for name in PRESETS:
+        load_config(name).validate()
+
+
+def test_cuda_without_cuda_says_so():
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this torch has CUDA")
+    with pytest.raises(ValueError, match="has no CUDA device"):
+        load_config(None, overrides=["device=cuda"])
+    assert Config.from_dict(Config(device="cuda").to_dict()).device == "cuda"  # a recorded config still reads
