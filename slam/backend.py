@@ -18,6 +18,7 @@ from slam.config import Config
 from slam.events import MapDelta, MapSnapshot, SplatArrays, Timing, diff_maps
 from slam.loop_closing import LoopCloser
 from slam.mapping import Keyframe, Mapper, frame_tensors
+from slam.parent_watch import exit_with_parent
 from slam.types import Intrinsics
 
 
@@ -149,6 +150,7 @@ def _next_request(requests, parent):
 
 def backend_main(cfg_dict: dict, K: Intrinsics, requests, replies) -> None:
     """Entry point of the spawned back-end process."""
+    exit_with_parent()  # a killed run leaves no back-end behind, whatever it is doing
     cfg = Config.from_dict(cfg_dict)
     configure_process(cfg)
     backend = BackEnd(cfg, K)

@@ -8,6 +8,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 from conftest import partial_of, start_gslog
 
 from gslog import run_format as R
@@ -87,7 +88,7 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
         if proc.poll() is None:
             proc.kill()
     watcher.join(timeout=5)
-    deadline = time.monotonic() + 15  # the back-end notices its front-end is gone and exits
+    deadline = time.monotonic() + 2  # the back-end dies with its front-end (slam.parent_watch)
     while any(Path(f"/proc/{c}").exists() and _state(c) != "Z" for c in children) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not [c for c in children if Path(f"/proc/{c}").exists() and _state(c) != "Z"], "back-end outlived the run"
@@ -126,3 +127,55 @@ def test_ctrl_c_finishes_the_file_with_what_was_recorded(tmp_path):
         assert summary["interrupted"] == "true"
         assert int(summary["frames"]) == run.topic_counts[R.POSE_TOPIC] >= seen[-1][1]
         assert run.topic_counts[R.POSE_TOPIC] < 400
+
+
+def _sigkill_run_with_back_end(tmp_path, delay_s: float) -> float:
+    """SIGKILL a `gslog run` whose back-end process is up ``delay_s`` s; seconds until every child was gone."""
+    from gslog.record import SourceOptions, record
+
+    session = tmp_path / "s.mcap"
+    if not session.exists():
+        record("synthetic", session, opts=SourceOptions(frames=200, width=32, height=24), progress=False)
+    sets = [x for kv in TINY[:3] for x in ("--set", kv)]  # the back-end in its own process (the default)
+    proc = start_gslog("run", session, "-o", tmp_path / f"run{delay_s}.mcap", *sets, "--no-progress",
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while not (kids := [c for c in _children(proc.pid) if "slam-backend" in _cmdline(c) or _is_python(c)]):
+            assert proc.poll() is None and time.monotonic() < deadline, "no back-end process started"
+            time.sleep(0.05)
+        time.sleep(delay_s)
+        kids = _children(proc.pid)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    t0 = time.monotonic()
+    while any(Path(f"/proc/{c}").exists() and _state(c) != "Z" for c in kids) and time.monotonic() - t0 < 10:
+        time.sleep(0.05)
+    left = [c for c in kids if Path(f"/proc/{c}").exists() and _state(c) != "Z"]
+    assert not left, f"processes {left} outlived the killed run"
+    return time.monotonic() - t0
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _is_python(pid: int) -> bool:
+    return "multiprocessing" in _cmdline(pid)
+
+
+def test_sigkill_leaves_no_back_end_within_two_seconds(tmp_path):
+    assert _sigkill_run_with_back_end(tmp_path, 2.0) < 2.0
+
+
+@pytest.mark.slow
+def test_repeated_sigkills_leave_no_back_end(tmp_path):
+    """Five kills at different moments (start-up, first keyframe's mapping, later keyframes)."""
+    for delay in (0.0, 0.5, 1.5, 3.0, 5.0):
+        assert _sigkill_run_with_back_end(tmp_path, delay) < 2.0, f"kill {delay} s after the back-end started"
