@@ -252,7 +252,8 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
 @click.argument("file", type=click.Path())
 @click.option("--save", type=click.Path(dir_okay=False), default=None, help="Write the recording to this .rrd file.")
 @click.option("--spawn", is_flag=True, help="Open the Rerun viewer (the default when neither --save nor --serve is given).")
-@click.option("--serve", is_flag=True, help="Serve a web viewer until Ctrl-C.")
+@click.option("--serve", is_flag=True,
+              help="Serve a web viewer until Ctrl-C, on this machine only (127.0.0.1) unless --bind opens it wider.")
 @click.option("--session", "session_path", type=click.Path(), default=None,
               help="Run files: the session to take images from (default: the one the run names).")
 @click.option("--no-render", is_flag=True, help="Run files: do not render the map at keyframes.")
@@ -260,13 +261,16 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
               help="Port of the viewer's gRPC server (--spawn, --serve).")
 @click.option("--web-port", type=click.IntRange(1, 65535), default=9090, show_default=True,
               help="Port of the web viewer (--serve).")
+@click.option("--bind", metavar="ADDRESS", default="127.0.0.1", show_default=True,
+              help="--serve: address the gRPC server and web viewer listen on; 0.0.0.0 serves the recording, "
+                   "unauthenticated, to anyone on the network.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port, no_progress):
+def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port, bind, no_progress):
     """Show a session or run .mcap in Rerun (colour, depth, trajectories, map, loops, decisions, plots)."""
     from gslog.view import Output, view as view_file
 
     output = Output(save=save, spawn=spawn or not (save or serve), serve=serve, grpc_port=grpc_port,
-                    web_port=web_port)
+                    web_port=web_port, bind=bind)
     result = view_file(file, output, session=session_path, render_keyframes=not no_render,
                        progress=not no_progress,
                        on_serve=lambda url: click.echo(f"serving the web viewer at {url} (Ctrl-C stops)"))

@@ -88,6 +88,7 @@ class Output:
     serve: bool = False
     grpc_port: int = 9876
     web_port: int = 9090
+    bind: str = "127.0.0.1"  # --serve: the address the gRPC server and the web viewer listen on
 
 
 @contextmanager
@@ -121,17 +122,68 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple
                  recording=rec)
         sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{output.grpc_port}/proxy"))
     if output.serve:
-        server = rr.GrpcServerSink(port=output.grpc_port + 1 if output.spawn else output.grpc_port)
+        server = rr.GrpcServerSink(bind_ip=output.bind, port=output.grpc_port + 1 if output.spawn else output.grpc_port)
         sinks.append(server)
         url = server.uri
     try:
         rec.set_sinks(*sinks, default_blueprint=blueprint)
     except RuntimeError as e:  # e.g. the .rrd cannot be created, a port is taken
-        raise InputError(output.save or f"port {output.grpc_port}", str(e).splitlines()[0]) from None
+        where = f"{output.bind}:{output.grpc_port}" if output.serve else f"port {output.grpc_port}"
+        raise InputError(output.save or where, str(e).splitlines()[0]) from None
     rec.send_recording_name(name)
     if output.serve:
-        rr.serve_web_viewer(web_port=output.web_port, open_browser=False, connect_to=url)
+        serve_web_viewer(output, local_url(url))
     return rec, url
+
+
+_WEB_VIEWERS: list = []  # the served web viewer processes, stopped by serve_until_interrupted
+
+
+def local_url(url: str) -> str:
+    """A server URL as this machine reaches it (a server on every interface is reached on the loopback)."""
+    return url.replace("://0.0.0.0:", "://127.0.0.1:").replace("://[::]:", "://[::1]:")
+
+
+def serve_web_viewer(output: Output, grpc_url: str) -> None:
+    """Host the web viewer on ``output.bind``:``output.web_port``, pointed at ``grpc_url``.
+
+    rerun-sdk's ``serve_web_viewer`` always listens on every interface; the ``rerun`` executable
+    that ships with it takes ``--bind``, so it serves the page (and dies with this process).
+    """
+    import socket
+    import subprocess
+    import tempfile
+
+    from slam.parent_watch import set_pdeathsig
+
+    try:
+        import rerun_cli
+
+        exe = str(Path(rerun_cli.__file__).parent / "rerun")
+    except ImportError:
+        exe = str(Path(sys.executable).parent / "rerun")
+    log = tempfile.TemporaryFile()
+    try:
+        proc = subprocess.Popen([exe, "--serve-web", "--bind", output.bind, "--web-viewer-port", str(output.web_port),
+                                 grpc_url], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log,
+                                preexec_fn=set_pdeathsig)
+    except OSError as e:
+        raise InputError(exe, f"cannot start the web viewer ({e.strerror})") from None
+    host = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(output.bind, output.bind)
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            socket.create_connection((host, output.web_port), timeout=0.5).close()
+            _WEB_VIEWERS.append(proc)
+            return
+        except OSError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            log.seek(0)
+            why = [ln for ln in log.read().decode(errors="replace").splitlines() if "rror" in ln][-1:] or ["no answer"]
+            raise InputError(f"{output.bind}:{output.web_port}", f"the web viewer did not start ({why[0].strip()})")
+        time.sleep(0.1)
 
 
 def _panels() -> list:
@@ -536,8 +588,8 @@ def log_run(rec: rr.RecordingStream, events: Iterable, *, frames: Iterable | Non
 def web_viewer_url(output: Output, grpc_url: str) -> str:
     from urllib.parse import quote
 
-    local = grpc_url.replace("://0.0.0.0:", "://127.0.0.1:")  # the server listens on every interface
-    return f"http://127.0.0.1:{output.web_port}/?url={quote(local, safe='')}"
+    host = {"0.0.0.0": "127.0.0.1", "::": "[::1]"}.get(output.bind, output.bind)
+    return f"http://{host}:{output.web_port}/?url={quote(local_url(grpc_url), safe='')}"
 
 
 def serve_until_interrupted(url: str, on_serve: Callable[[str], None] | None) -> None:
@@ -549,6 +601,9 @@ def serve_until_interrupted(url: str, on_serve: Callable[[str], None] | None) ->
             time.sleep(0.5)
     except KeyboardInterrupt:
         pass
+    finally:
+        while _WEB_VIEWERS:
+            _WEB_VIEWERS.pop().terminate()
 
 
 # The run metadata (gslog.run, written by gslog.replay) names its session by file name and hash.

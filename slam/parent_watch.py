@@ -24,7 +24,7 @@ POLL_S = 0.2
 EXIT_CODE = 3  # the process ended because its parent was gone
 
 
-def _set_pdeathsig() -> bool:
+def set_pdeathsig() -> bool:
     """Ask the kernel for SIGKILL at the parent's death; False where prctl is not available."""
     if not sys.platform.startswith("linux"):
         return False
@@ -48,7 +48,7 @@ def _watch(parent_pid: int, sentinel: int | None) -> None:
 def exit_with_parent(pdeathsig: bool = True) -> None:
     """Call first thing in a child process: it ends when its parent process ends (see the module docstring)."""
     if pdeathsig:
-        _set_pdeathsig()
+        set_pdeathsig()
     parent = multiprocessing.parent_process()  # None when not started by multiprocessing: watch the pid only
     parent_pid = parent.pid if parent is not None and parent.pid is not None else os.getppid()
     sentinel = parent.sentinel if parent is not None else None

@@ -148,6 +148,17 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _listening_on(port: int) -> set[str]:
+    """The IPv4 addresses a TCP socket listens on at ``port`` (Linux /proc/net/tcp)."""
+    out = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        addr, hexport = local.split(":")
+        if state == "0A" and int(hexport, 16) == port:
+            out.add(socket.inet_ntoa(bytes.fromhex(addr)[::-1]))
+    return out
+
+
 def test_serve_hosts_a_web_viewer_until_ctrl_c(session_path):
     grpc_port, web_port = _free_port(), _free_port()
     p = start_gslog("view", session_path, "--serve", "--no-progress", "--grpc-port", grpc_port,
@@ -157,6 +168,8 @@ def test_serve_hosts_a_web_viewer_until_ctrl_c(session_path):
         assert f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy" in line
         with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as r:
             assert r.status == 200 and b"Rerun" in r.read()
+        # both servers on this machine only, unless --bind says otherwise
+        assert _listening_on(grpc_port) == {"127.0.0.1"} and _listening_on(web_port) == {"127.0.0.1"}
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=30)
     finally:
