@@ -41,6 +41,7 @@ import os
 import signal
 import struct
 import threading
+import zlib
 from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -139,7 +140,8 @@ class McapWriter:
         self.message_count = 0
         try:
             self._stream = open(self.partial_path, "wb")
-            self._w = _RawWriter(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression])
+            self._w = _RawWriter(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression],
+                             enable_data_crcs=True)
             self._w.start(profile=PROFILE, library=_library())
             for name, text in (schemas or {}).items():
                 self.register_schema(name, text)
@@ -332,6 +334,14 @@ class McapReader:
             self._summary = self._reader.get_summary()
         except Exception:  # truncated or damaged footer/summary: fall back to a stream scan
             self._summary = None
+        if self._summary is not None:
+            summary_ok, data_ok = _section_crcs(self.path)
+            if not data_ok:
+                self._file.close()
+                raise InputError(self.path, "damaged file (data section CRC mismatch); "
+                                            "`gslog recover` rewrites what is intact")
+            if not summary_ok:  # a damaged index: read the data itself, front to back
+                self._summary = None
         self.truncated = self._summary is None
         self._scan: _Scan | None = None
         self._decoders = DecoderFactory()
@@ -440,6 +450,53 @@ class McapReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+_FOOTER_SIZE = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, summary_crc
+_DATA_END_SIZE = 1 + 8 + 4
+_crc_checked: dict[tuple, tuple[bool, bool]] = {}  # (path, inode, size, mtime) -> result, once per process
+
+
+def _section_crcs(path: Path) -> tuple[bool, bool]:
+    """(summary CRC matches, data section CRC matches) of a finished file; a CRC of 0 is "not recorded".
+
+    The chunk CRCs cover the messages; these cover the records outside chunks (metadata, schemas,
+    the index that says where the chunks are).
+    """
+    st = path.stat()
+    ident = (str(path.resolve()), st.st_ino, st.st_size, st.st_mtime_ns)
+    if ident in _crc_checked:
+        return _crc_checked[ident]
+    with open(path, "rb") as f:
+        size = st.st_size
+        footer_at = size - len(MCAP_MAGIC) - _FOOTER_SIZE
+        f.seek(footer_at)
+        footer = f.read(_FOOTER_SIZE)
+        summary_start, _, summary_crc = struct.unpack("<QQI", footer[9:])
+        summary_ok = True
+        if summary_crc != 0 and 0 < summary_start <= footer_at:
+            f.seek(summary_start)
+            crc = zlib.crc32(f.read(footer_at - summary_start))
+            summary_ok = zlib.crc32(footer[:-4], crc) == summary_crc
+        data_end_at = (summary_start if summary_start else footer_at) - _DATA_END_SIZE
+        data_ok = True
+        if 0 < data_end_at <= footer_at:
+            f.seek(data_end_at)
+            record = f.read(_DATA_END_SIZE)
+            (data_crc,) = struct.unpack("<I", record[9:])
+            if record[0] == 0x0F and data_crc != 0:
+                f.seek(0)
+                crc = 0
+                left = data_end_at
+                while left > 0:
+                    block = f.read(min(left, 1 << 22))
+                    if not block:
+                        break
+                    crc = zlib.crc32(block, crc)
+                    left -= len(block)
+                data_ok = crc == data_crc
+    _crc_checked[ident] = (summary_ok, data_ok)
+    return summary_ok, data_ok
 
 
 def _records(path: Path) -> Iterator[tuple[int, Any, int]]:
@@ -577,7 +634,11 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
     """
     src, dst = Path(src), Path(dst)
     check_outputs([dst], [src])
-    McapReader(src).close()  # a missing or non-MCAP file is reported as such
+    if src.is_dir() or not src.is_file():
+        raise InputError(src, "no such file" if not src.exists() else "not a regular file")
+    with open(src, "rb") as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise InputError(src, "not an MCAP file")
     scan = _Scan.read(src, skip_damaged=True)
     kept = sum(scan.counts.values())
     if kept == 0:

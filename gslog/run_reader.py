@@ -111,7 +111,11 @@ class RunReader:
         if R.RUN_METADATA not in self.metadata:
             self._mcap.close()
             raise InputError(self.path, f"not a gslog run file (no {R.RUN_METADATA} metadata)")
-        self.config: dict[str, Any] = unflatten(self.metadata.get(R.CONFIG_METADATA, {}))
+        try:
+            self.config: dict[str, Any] = unflatten(self.metadata.get(R.CONFIG_METADATA, {}))
+        except (ValueError, AttributeError, TypeError) as e:  # a damaged record of a killed run (no CRC covers it)
+            self._mcap.close()
+            raise InputError(self.path, f"damaged {R.CONFIG_METADATA} metadata ({type(e).__name__})") from None
         self.topic_counts = self._mcap.topic_counts()
         self.truncated = self._mcap.truncated
         self._deltas: list[tuple[int, MapDelta]] | None = None
