@@ -92,7 +92,8 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
         splats = run.map_at(time_ns)
     if len(traj) == 0:
         raise InputError(run_path, "the run has no tracked poses")
-    with atomic_output(ply) as ply_partial, atomic_output(tum) as tum_partial:  # both or neither
+    with atomic_output(ply) as ply_partial:  # both or neither; a failed write names its own file
         n = write_ply(ply_partial, splats)
-        write_tum(tum_partial, traj)
+        with atomic_output(tum) as tum_partial:
+            write_tum(tum_partial, traj)
     return {"ply": str(ply), "splats": n, "tum": str(tum), "poses": len(traj)}

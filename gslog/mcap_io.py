@@ -327,7 +327,9 @@ class McapReader:
             header = self._reader.get_header()
         except Exception as e:  # McapError, EOFError, struct.error ...: whatever a short or foreign file gives
             self._file.close()
-            raise InputError(self.path, f"not an MCAP file ({type(e).__name__})") from None
+            why = "cut short" if isinstance(e, (struct.error, EOFError)) or type(e).__name__ == "EndOfFile" \
+                else type(e).__name__
+            raise InputError(self.path, f"not an MCAP file ({why})") from None
         self.profile = header.profile
         self._summary = None
         try:
