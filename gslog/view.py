@@ -139,8 +139,13 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple
 _WEB_VIEWERS: list = []  # the served web viewer processes, stopped by serve_until_interrupted
 
 
+def local_host(bind: str) -> str:
+    """The address this machine reaches a server bound to ``bind`` on (every interface: the loopback)."""
+    return {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(bind, bind)
+
+
 def local_url(url: str) -> str:
-    """A server URL as this machine reaches it (a server on every interface is reached on the loopback)."""
+    """A server URL as this machine reaches it."""
     return url.replace("://0.0.0.0:", "://127.0.0.1:").replace("://[::]:", "://[::1]:")
 
 
@@ -162,6 +167,12 @@ def serve_web_viewer(output: Output, grpc_url: str) -> None:
         exe = str(Path(rerun_cli.__file__).parent / "rerun")
     except ImportError:
         exe = str(Path(sys.executable).parent / "rerun")
+    host = local_host(output.bind)
+    try:  # a port held by another program would answer the readiness check below
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+            probe.bind((output.bind, output.web_port))
+    except OSError as e:
+        raise InputError(f"{output.bind}:{output.web_port}", f"cannot serve the web viewer ({e.strerror})") from None
     log = tempfile.TemporaryFile()
     try:
         proc = subprocess.Popen([exe, "--serve-web", "--bind", output.bind, "--web-viewer-port", str(output.web_port),
@@ -169,7 +180,6 @@ def serve_web_viewer(output: Output, grpc_url: str) -> None:
                                 preexec_fn=set_pdeathsig)
     except OSError as e:
         raise InputError(exe, f"cannot start the web viewer ({e.strerror})") from None
-    host = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(output.bind, output.bind)
     deadline = time.monotonic() + 30
     while True:
         try:
@@ -588,7 +598,8 @@ def log_run(rec: rr.RecordingStream, events: Iterable, *, frames: Iterable | Non
 def web_viewer_url(output: Output, grpc_url: str) -> str:
     from urllib.parse import quote
 
-    host = {"0.0.0.0": "127.0.0.1", "::": "[::1]"}.get(output.bind, output.bind)
+    host = local_host(output.bind)
+    host = f"[{host}]" if ":" in host else host
     return f"http://{host}:{output.web_port}/?url={quote(local_url(grpc_url), safe='')}"
 
 

@@ -16,9 +16,6 @@ from typing import Any, Iterable
 import yaml
 
 
-PRESET_NAMES = ("default", "replica", "synthetic", "tum", "scannet", "realsense")  # the keys of PRESETS
-
-
 @dataclass
 class InputConfig:
     """How the replayer prepares frames before the SLAM sees them."""
@@ -267,7 +264,7 @@ COUNT = Range(0, 1_000_000)
 LIMITS: dict[str, Range | Choice] = {
     "seed": Range(0, 2**63 - 1), "threads": Range(1, 1024),
     "render_backend": Choice(("auto", "reference", "cpu")),  # slam.render.BACKENDS
-    "mode": Choice(("deterministic", "realtime")), "preset": Choice(tuple(PRESET_NAMES)),
+    "mode": Choice(("deterministic", "realtime")),  # "preset": the names of PRESETS, added below them
     "input.scale": Range(0, 4, low_open=True),  # past 4x the source resolution only allocates memory
     "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE,
     "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
@@ -302,7 +299,7 @@ ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) wi
 # Per-dataset values from the paper and the authors' code (PAPER.md): the tracking depth weight
 # lambda_d and the loop acceptance threshold epsilon_t; TUM also uses larger tracking lrs.
 # RealSense follows TUM (a comparable consumer depth sensor); synthetic data is noise-free like Replica.
-PRESETS: dict[str, dict[str, Any]] = {  # names in PRESET_NAMES
+PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "replica": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
     "synthetic": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
@@ -316,6 +313,7 @@ PRESETS: dict[str, dict[str, Any]] = {  # names in PRESET_NAMES
         "loop": {"tracking_error": 0.045},
     },
 }
+LIMITS["preset"] = Choice(tuple(PRESETS))
 
 
 def load_config(
