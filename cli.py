@@ -291,6 +291,9 @@ def main() -> None:
         click.echo("gslog: interrupted", err=True)
         sys.exit(130)
     except click.UsageError as e:  # one line, not click's usage block
+        if isinstance(e, getattr(click.exceptions, "NoArgsIsHelpError", ())) and e.ctx is not None:
+            click.echo(e.ctx.get_help())  # plain `gslog`: the help text, as click shows it
+            sys.exit(e.exit_code)
         where = e.ctx.command_path if e.ctx is not None else "gslog"
         message = " ".join(e.format_message().split())
         click.echo(f"gslog: error: {message} (see '{where} --help')", err=True)
