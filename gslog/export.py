@@ -79,9 +79,6 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
     stem = run_path.with_suffix("") if run_path.suffix == ".mcap" else run_path
     ply = Path(ply) if ply is not None else stem.with_name(stem.name + ".ply")
     tum = Path(tum) if tum is not None else stem.with_name(stem.name + ".tum")
-    for out in (ply, tum):
-        if not out.parent.exists():
-            raise InputError(out, "output folder does not exist")
     check_outputs([ply, tum], [run_path])
     with open_run(run_path) as run:
         traj = run.trajectory()

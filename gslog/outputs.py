@@ -51,12 +51,18 @@ def _folder_files(folder: Path) -> set[tuple[int, int]]:
 
 
 def check_outputs(outputs: Iterable[str | os.PathLike | None], inputs: Iterable[str | os.PathLike | None]) -> None:
-    """Refuse outputs that would overwrite an input or each other (see the module docstring).
+    """Refuse outputs that are folders, lie in no folder, or would overwrite an input or each other
+    (see the module docstring).
 
     ``None`` entries (an option not given) are skipped; inputs that do not exist are ignored.
     """
     outs = [Path(p) for p in outputs if p is not None]
     ins = [Path(p) for p in inputs if p is not None]
+    for out in outs:  # before any work is done, not when the output is opened at the end
+        if out.is_dir():
+            raise InputError(out, "output is a folder; give a file name")
+        if not out.parent.is_dir():
+            raise InputError(out, "output folder does not exist")
     seen: dict[Path, Path] = {}
     for out in outs:
         resolved = out.resolve()

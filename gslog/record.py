@@ -187,10 +187,6 @@ def record(source: str, output: str | os.PathLike, *, fmt: str | None = None, op
     # converters report unreadable images themselves, in one line; OpenCV's own log would add more
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     out = Path(output)
-    if out.is_dir():
-        raise InputError(out, "output is a folder; give a file name such as session.mcap")
-    if not out.parent.exists():
-        raise InputError(out, "output folder does not exist")
     check_outputs([out], [] if source in ("synthetic", "realsense") else [source])
     opts = opts or SourceOptions()
     src = open_source(source, fmt, opts)

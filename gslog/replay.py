@@ -257,10 +257,6 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
     from slam.pipeline import SlamPipeline
 
     session_path, out = Path(session_path), Path(output)
-    if out.is_dir():
-        raise InputError(out, "output is a folder; give a file name such as run.mcap")
-    if not out.parent.exists():
-        raise InputError(out, "output folder does not exist")
     check_outputs([out], [session_path, config_path])
     with open_session(session_path) as session:
         if "format_version" not in session.metadata:
