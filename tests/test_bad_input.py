@@ -91,9 +91,11 @@ def test_no_command_writes_over_an_input_or_another_output(files, tmp_path, gslo
     (tmp_path / "c.yaml").write_text("seed: 3\n")
     os.link(s, tmp_path / "hard.mcap")
     (tmp_path / "link.mcap").symlink_to(s.name)
+    os.link(tum / "rgb.txt", tmp_path / "rgb-link.mcap")
     cases = [
         (("record", tum, "-o", tum / "groundtruth.txt"), "a file of the input folder"),
         (("record", tum, "-o", frame), "a file of the input folder"),
+        (("record", tum, "-o", tmp_path / "rgb-link.mcap"), "a hard link to a file of the input folder"),
         (("run", s, "--config", tmp_path / "c.yaml", "-o", tmp_path / "c.yaml", *_sets()), "would overwrite the input"),
         (("diff", s, s, "--rerun", s), "would overwrite the input"),
         (("view", s, "--save", s, "--no-progress"), "would overwrite the input"),
