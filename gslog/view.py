@@ -148,12 +148,31 @@ def session_blueprint() -> rrb.Blueprint:
     )
 
 
-def run_blueprint() -> rrb.Blueprint:
+def map_eye(points: np.ndarray, poses: np.ndarray) -> rrb.EyeControls3D | None:
+    """A 3D-view eye that sees the whole map: above it (the cameras' mean up) and behind the first
+    camera, looking at the map's centre. Rerun's own default eye, fitted to the scene's bounding
+    box, can end up inside a room-sized map, where nothing of it is drawn."""
+    if len(points) == 0 or len(poses) == 0:
+        return None
+    lo, hi = np.percentile(points, 2, axis=0), np.percentile(points, 98, axis=0)
+    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    up = -np.asarray(poses)[:, :3, 1].mean(axis=0)
+    forward = np.asarray(poses)[0, :3, 2]
+    if not (np.linalg.norm(up) > 1e-6 and size > 0):
+        return None
+    up /= np.linalg.norm(up)
+    back = forward - (forward @ up) * up
+    back = -back / np.linalg.norm(back) if np.linalg.norm(back) > 1e-6 else np.zeros(3)
+    return rrb.EyeControls3D(position=centre + 0.8 * size * (up + back), look_target=centre, eye_up=up)
+
+
+def run_blueprint(eye: rrb.EyeControls3D | None = None) -> rrb.Blueprint:
+    """``eye``: where the 3D view looks from (:func:`map_eye`); None: Rerun's default."""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 # the input depth as a point cloud would hide the map; it stays one click away
-                rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops",
+                rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops", eye_controls=eye,
                                   overrides={DEPTH: rrb.EntityBehavior(visible=False),
                                              EST_TRAJECTORY: [_up_to_cursor()]}),
                 rrb.TextLogView(origin=DECISIONS, name="decisions"),
@@ -285,28 +304,17 @@ def render_map(splats: SplatArrays, k: Intrinsics, T_wc: np.ndarray) -> tuple[np
     return color, out.depth.cpu().numpy().astype(np.float32)
 
 
-def map_entity(active: bool, keyframe: int) -> str:
-    """The entity of one map group: the active or inactive splats anchored to one keyframe (t_c)."""
-    return f"{MAP}/{'active' if active else 'inactive'}/kf{keyframe}"
+def map_entity(active: bool) -> str:
+    """The entity of the active or the inactive map (one GaussianSplats3D each)."""
+    return f"{MAP}/{'active' if active else 'inactive'}"
 
 
-def group_mask(splats: SplatArrays, active: bool, keyframe: int) -> np.ndarray:
-    return (splats.active == active) & (splats.t_c == keyframe)
-
-
-def touched_groups(old: SplatArrays, new: SplatArrays, delta: MapDelta) -> set[tuple[bool, int]]:
-    """(active, anchor keyframe) groups whose splats ``delta`` changed, before or after it.
-
-    Mapping touches the splats of a few recent keyframes, so re-logging only these groups at a
-    sync keeps a recording of a long run small while every sync still shows the whole map.
-    """
-    before = np.concatenate([delta.removed_ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
-    after = np.concatenate([delta.added.ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
-    groups = set()
-    for splats, ids in ((old, before), (new, after)):
-        rows = np.isin(splats.ids, ids)
-        groups |= set(zip(splats.active[rows].tolist(), splats.t_c[rows].tolist()))
-    return groups
+def map_changed(delta: MapDelta) -> tuple[bool, bool]:
+    """(active map changed, inactive map changed) by ``delta``; conservative: any row change counts for
+    both states, since a row's state before the delta is not known here."""
+    rows = len(delta.added) + len(delta.removed_ids) + len(delta.updated)
+    flips = len(delta.activated_ids) + len(delta.deactivated_ids)
+    return (rows + flips > 0,) * 2
 
 
 def _num(x: float, digits: int = 3) -> str:
@@ -333,7 +341,7 @@ class RunLogger:
         self._ate_gt: list[np.ndarray] = []
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.edges: list[tuple[int, int]] = []
-        self._dirty: set[tuple[bool, int]] = set()  # map groups changed since the last sync
+        self._dirty = [False, False]  # (active, inactive) map changed since the last sync
         self._keyframe_waiting: dict[int, int] = {}  # frame index -> keyframe id decided before its pose
         # The SLAM's world is its own (often the first camera's); ground truth is drawn in it, anchored
         # so that both trajectories start at the first tracked frame.
@@ -422,18 +430,18 @@ class RunLogger:
         self.counts["keyframes"] += 1
 
     def _map_delta(self, e: MapDelta) -> None:
-        old = self.map
-        self.map = apply_map_delta(old, e)
-        self._dirty |= touched_groups(old, self.map, e)
+        self.map = apply_map_delta(self.map, e)
+        self._dirty = [a or b for a, b in zip(self._dirty, map_changed(e))]
         self._at(e.stamp_ns, e.frame_index)
         self._scalar("mapping/iterations", e.iterations)
         self._scalar("mapping/loss", e.loss)
         if not e.synced:
             return
-        for active, keyframe in sorted(self._dirty):
-            rows = np.flatnonzero(group_mask(self.map, active, keyframe))  # indices: a small take of a big map
-            self.rec.log(map_entity(active, keyframe), splats_archetype(self.map.take(rows), inactive=not active))
-        self._dirty.clear()
+        for active, dirty in zip((True, False), self._dirty):
+            if dirty:  # the whole state at this sync: latest-at then shows the map of the last sync
+                rows = self.map.active if active else ~self.map.active
+                self.rec.log(map_entity(active), splats_archetype(self.map.take(rows), inactive=not active))
+        self._dirty = [False, False]
         n_active = int(self.map.active.sum())
         self._scalar("map/total", len(self.map))
         self._scalar("map/active", n_active)
@@ -598,7 +606,9 @@ def _view_run(path: Path, output: Output, session, render_keyframes: bool, progr
         total = sum(run.topic_counts.get(t, 0) for t in EVENT_TOPICS)
         events = tqdm((e for _, _, e in run.iter_events()), total=total, disable=not progress, desc="view",
                       unit="event")
-        rec, grpc_url = open_recording(output, run_blueprint(), path.name)
+        final_map = run.map_at()
+        eye = map_eye(final_map.means, run.trajectory(corrected=False).poses)
+        rec, grpc_url = open_recording(output, run_blueprint(eye), path.name)
         if session_path is None:
             summary = log_run(rec, events, ground_truth=gt, render_keyframes=render_keyframes)
         else:
