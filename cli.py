@@ -216,13 +216,16 @@ def _diff_options(f):
 @click.option("--rpe-delta", type=click.IntRange(min=1), default=1, show_default=True, help="RPE step in frames.")
 @click.option("--ground-truth", "ground_truth", type=click.Path(), default=None,
               help="Ground truth (TUM file or session) when neither input has one.")
+@click.option("--session", "session_path", type=click.Path(), default=None,
+              help="The session the runs were made from (checked against their recorded hash; default: where they recorded it).")
 @click.option("--tolerances", "tolerances_file", type=click.Path(), default=None,
               help="YAML file of tolerances (names as the flags, e.g. max_ate: 0.01); flags override it.")
 @_diff_options
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
               help="Also write a Rerun recording (.rrd) overlaying A and B.")
-def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file, as_json, rerun_path, **limits):
+def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, session_path, tolerances_file, as_json, rerun_path,
+         **limits):
     """Compare B with A (runs, sessions' ground truth, or TUM trajectory files).
 
     Exit 0 within tolerance, 1 beyond it, 2 on bad input. With no tolerance given, B must
@@ -233,7 +236,7 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
     tol = Tolerances.from_yaml(tolerances_file) if tolerances_file else Tolerances()
     tol = tol.merged(Tolerances.from_mapping({k: v for k, v in limits.items() if v is not None}, "command line"))
     result = diff_files(a, b, tol, Settings(align=align, assoc=assoc, max_diff=max_diff, rpe_delta=rpe_delta),
-                        ground_truth=ground_truth)
+                        ground_truth=ground_truth, session=session_path)
     click.echo(to_json(result) if as_json else format_report(result))
     if rerun_path:
         from gslog.view_diff import write_overlay

@@ -527,13 +527,35 @@ def _first_divergence(report: dict, tol: Tolerances) -> dict | None:
     return {"stamp_ns": int(stamp), "time": format_stamp(stamp), "topic": topic}
 
 
+def run_sessions(records: list[RunRecord], session=None) -> Path | None:
+    """The session the run inputs were made from: ``session`` (``--session``), checked against every
+    run's recorded content hash (InputError if one was made from another), else the first one found
+    where a run recorded it (gslog.run_reader.find_session); None when there is none."""
+    from gslog.run_format import RUN_METADATA
+    from gslog.run_reader import find_session
+
+    found = None
+    for r in records:
+        if r.kind == "run":
+            path, _ = find_session(r.path, r.metadata.get(RUN_METADATA, {}), session)
+            found = found or path
+    return found
+
+
 def diff_files(path_a, path_b, tolerances: Tolerances | None = None, settings: Settings = Settings(),
-               ground_truth=None) -> DiffResult:
-    """Load both inputs (message digests only when both are MCAP files) and compare them."""
+               ground_truth=None, session=None) -> DiffResult:
+    """Load both inputs (message digests only when both are MCAP files) and compare them.
+
+    Ground truth: ``ground_truth`` if given, else an input's own, else the runs' session (``session``
+    or the one they recorded, :func:`run_sessions`)."""
     both_mcap = _is_mcap(Path(path_a)) and _is_mcap(Path(path_b))
     a = load_record(path_a, with_streams=both_mcap)
     b = load_record(path_b, with_streams=both_mcap)
     gt = None if ground_truth is None else load_record(ground_truth)
+    if session is not None or (gt is None and a.ground_truth is None and b.ground_truth is None):
+        found = run_sessions([a, b], session)
+        if gt is None and found is not None and a.ground_truth is None and b.ground_truth is None:
+            gt = _load_session(found, False)
     return compare(a, b, tolerances, settings, gt)
 
 

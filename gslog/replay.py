@@ -153,13 +153,19 @@ def _version(package: str) -> str:
         return "unknown"
 
 
-def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, frames: int | None) -> dict[str, str]:
-    """The ``gslog.run`` record: what the run was made from and with."""
+def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, frames: int | None,
+                 run_path: Path | None = None) -> dict[str, str]:
+    """The ``gslog.run`` record: what the run was made from and with, and where that session is
+    (relative to the run's folder and absolute, so view and diff find it after the run moved)."""
     import torch
 
+    absolute = Path(os.path.abspath(session_path))
+    relative = os.path.relpath(absolute, os.path.abspath(run_path.parent)) if run_path is not None else ""
     return {
         "format_version": R.FORMAT_VERSION,
         "session": session_path.name,
+        "session_path": Path(relative).as_posix() if relative else "",
+        "session_abspath": str(absolute),
         "session_hash": file_sha256(session_path),
         "session_content_hash": session_content_hash(session_path),
         "session_input_hash": session_meta.get("input_hash", ""),
@@ -266,7 +272,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
             raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
         cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides)
         prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
-        meta = {R.RUN_METADATA: run_metadata(session_path, session.metadata, cfg, frames),
+        meta = {R.RUN_METADATA: run_metadata(session_path, session.metadata, cfg, frames, Path(out)),
                 R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
         total = session.frame_count if frames is None else min(frames, session.frame_count)
         result = RunResult(str(out))

@@ -230,6 +230,51 @@ class RunReader:
         self.close()
 
 
+def find_session(run_path: str | os.PathLike, run_meta: dict[str, str],
+                 override: str | os.PathLike | None = None) -> tuple[Path | None, str | None]:
+    """The session a run was made from, or (None, why not) when it cannot be found.
+
+    ``override`` (``--session``) is used if given; otherwise the run's recorded location
+    (``session_path`` relative to the run's folder, then ``session_abspath``), then the session's
+    file name beside the run and in the working directory. A file found (or given) must have the
+    content hash the run recorded (``session_content_hash``; older runs: the file's
+    ``session_hash``): one that does not is bad input (InputError), never silently used.
+    """
+    from gslog.replay import file_sha256, session_content_hash
+
+    run_path = Path(run_path)
+
+    def check(path: Path) -> Path:
+        if run_meta.get("session_content_hash"):
+            same = session_content_hash(path) == run_meta["session_content_hash"]
+        elif run_meta.get("session_hash"):
+            same = file_sha256(path) == run_meta["session_hash"]
+        else:
+            same = True
+        if not same:
+            raise InputError(path, f"not the session run {run_path.name} was made from (its content hash differs); "
+                                   "give the right one with --session")
+        return path
+
+    if override is not None:
+        path = Path(override)
+        if not path.is_file():
+            raise InputError(path, "no such file")
+        return check(path), None
+    name = run_meta.get("session", "")
+    candidates = [run_path.parent / run_meta["session_path"]] if run_meta.get("session_path") else []
+    candidates += [Path(run_meta["session_abspath"])] if run_meta.get("session_abspath") else []
+    candidates += [run_path.parent / name, Path(name)] if name else []
+    for candidate in candidates:
+        if candidate.is_file():
+            return check(candidate), None
+    if not candidates:
+        return None, "the run names no session; give --session"
+    if run_meta.get("session_abspath"):
+        return None, f"session {run_meta['session_abspath']} not found, nor {name} beside the run; give --session"
+    return None, f"session {name} not found beside the run; give --session"
+
+
 def open_run(path: str | os.PathLike) -> RunReader:
     """Open a run .mcap (InputError when it is missing or not a run)."""
     return RunReader(path)

@@ -309,12 +309,11 @@ def map_entity(active: bool) -> str:
     return f"{MAP}/{'active' if active else 'inactive'}"
 
 
-def map_changed(delta: MapDelta) -> tuple[bool, bool]:
-    """(active map changed, inactive map changed) by ``delta``; conservative: any row change counts for
-    both states, since a row's state before the delta is not known here."""
-    rows = len(delta.added) + len(delta.removed_ids) + len(delta.updated)
-    flips = len(delta.activated_ids) + len(delta.deactivated_ids)
-    return (rows + flips > 0,) * 2
+def touched_states(old: SplatArrays, new: SplatArrays, delta: MapDelta) -> set[bool]:
+    """The states (True: active, False: inactive) whose splats ``delta`` changed, before or after it."""
+    before = np.concatenate([delta.removed_ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
+    after = np.concatenate([delta.added.ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
+    return {bool(a) for splats, ids in ((old, before), (new, after)) for a in np.unique(splats.active[np.isin(splats.ids, ids)])}
 
 
 def _num(x: float, digits: int = 3) -> str:
@@ -341,7 +340,7 @@ class RunLogger:
         self._ate_gt: list[np.ndarray] = []
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.edges: list[tuple[int, int]] = []
-        self._dirty = [False, False]  # (active, inactive) map changed since the last sync
+        self._dirty: set[bool] = set()  # map states (active: True) changed since the last sync
         self._keyframe_waiting: dict[int, int] = {}  # frame index -> keyframe id decided before its pose
         # The SLAM's world is its own (often the first camera's); ground truth is drawn in it, anchored
         # so that both trajectories start at the first tracked frame.
@@ -430,18 +429,18 @@ class RunLogger:
         self.counts["keyframes"] += 1
 
     def _map_delta(self, e: MapDelta) -> None:
-        self.map = apply_map_delta(self.map, e)
-        self._dirty = [a or b for a, b in zip(self._dirty, map_changed(e))]
+        old = self.map
+        self.map = apply_map_delta(old, e)
+        self._dirty |= touched_states(old, self.map, e)
         self._at(e.stamp_ns, e.frame_index)
         self._scalar("mapping/iterations", e.iterations)
         self._scalar("mapping/loss", e.loss)
         if not e.synced:
             return
-        for active, dirty in zip((True, False), self._dirty):
-            if dirty:  # the whole state at this sync: latest-at then shows the map of the last sync
-                rows = self.map.active if active else ~self.map.active
-                self.rec.log(map_entity(active), splats_archetype(self.map.take(rows), inactive=not active))
-        self._dirty = [False, False]
+        for active in sorted(self._dirty, reverse=True):  # the whole state: latest-at shows the last sync's map
+            rows = self.map.active if active else ~self.map.active
+            self.rec.log(map_entity(active), splats_archetype(self.map.take(rows), inactive=not active))
+        self._dirty.clear()
         n_active = int(self.map.active.sum())
         self._scalar("map/total", len(self.map))
         self._scalar("map/active", n_active)
@@ -546,11 +545,6 @@ def serve_until_interrupted(url: str, on_serve: Callable[[str], None] | None) ->
         pass
 
 
-# The run metadata (gslog.run, written by gslog.replay) names its session by file name and hash.
-RUN_SESSION_NAME_KEY = "session"
-RUN_SESSION_HASH_KEY = "session_hash"
-
-
 def _file_kind(path: Path) -> str:
     from gslog.mcap_io import McapReader
     from gslog.run_format import RUN_METADATA
@@ -565,43 +559,17 @@ def _file_kind(path: Path) -> str:
     raise InputError(path, "MCAP file without gslog session or run metadata: gslog view shows gslog sessions and runs")
 
 
-def run_session_path(run_path: Path, run_meta: dict[str, str], override) -> tuple[Path | None, str | None]:
-    """The session to take a run's images from, or None and why.
-
-    The session must be the file the run was made from (same SHA-256, when the run records it): an
-    override that is not is bad input; the session the run names is looked up beside the run file,
-    then in the working directory.
-    """
-    from gslog.replay import file_sha256
-
-    expected = run_meta.get(RUN_SESSION_HASH_KEY) or None
-    if override is not None:
-        path = Path(override)
-        if not path.is_file():
-            raise InputError(path, "no such file")
-        if expected is not None and file_sha256(path) != expected:
-            raise InputError(path, f"not the session run {run_path.name} was made from (its SHA-256 differs)")
-        return path, None
-    name = run_meta.get(RUN_SESSION_NAME_KEY)
-    if not name:
-        return None, "the run names no session; give --session for images and renders"
-    for candidate in (run_path.parent / name, Path(name)):
-        if candidate.is_file():
-            if expected is not None and file_sha256(candidate) != expected:
-                return None, f"{candidate} is not the session this run was made from; give --session"
-            return candidate, None
-    return None, f"session {name} not found beside the run; give --session for images and renders"
-
-
 def _view_run(path: Path, output: Output, session, render_keyframes: bool, progress: bool):
     from tqdm import tqdm
 
     from gslog.run_format import RUN_METADATA
-    from gslog.run_reader import EVENT_TOPICS, open_run
+    from gslog.run_reader import EVENT_TOPICS, find_session, open_run
     from gslog.session import open_session
 
     with open_run(path) as run:
-        session_path, note = run_session_path(path, run.metadata[RUN_METADATA], session)
+        session_path, note = find_session(path, run.metadata[RUN_METADATA], session)
+        if note is not None:
+            note += " for images and renders"
         gt = run.ground_truth()
         total = sum(run.topic_counts.get(t, 0) for t in EVENT_TOPICS)
         events = tqdm((e for _, _, e in run.iter_events()), total=total, disable=not progress, desc="view",

@@ -257,11 +257,10 @@ def test_run_view_entities_and_rows(run_rrd):
     assert rows["/world/ground_truth/camera"]["Transform3D:translation"] == n
     assert rows["/world/trajectory/ground_truth"]["static:LineStrips3D:strips"] == 1
     assert rows["/world/camera/color"]["Image:buffer"] == n and rows["/world/camera/depth"]["DepthImage:buffer"] == n
-    # the map at every keyframe sync, per anchor keyframe and state: only the groups a sync changed
-    # are logged again (sync 3 deactivates five splats of keyframe 0), the debug delta logs nothing
+    # the map at every keyframe sync, one entity per state, logged whole when the sync changed it
+    # (the inactive map first at sync 3, which deactivates five splats), the debug delta logs nothing
     map_rows = {e: c["GaussianSplats3D:centers"] for e, c in rows.items() if e.startswith("/world/map/")}
-    assert map_rows == {"/world/map/active/kf0": 2, "/world/map/active/kf1": 1, "/world/map/active/kf2": 1,
-                        "/world/map/inactive/kf0": 1}
+    assert map_rows == {"/world/map/active": n_kf, "/world/map/inactive": 1}
     assert rows["/keyframe/render/color"]["Image:buffer"] == n_kf
     assert rows["/keyframe/render/depth"]["DepthImage:buffer"] == n_kf
     # keyframes re-drawn at each keyframe, the loop edge and the pose-graph correction
@@ -356,7 +355,7 @@ def _map_at(rrd, frame: int, state: str) -> np.ndarray:
     """Centres of the splats of ``state`` ("active"/"inactive") a viewer shows at ``frame`` (latest at)."""
     latest: dict[str, tuple[int, list]] = {}
     for chunk in rc.RrdReader(rrd).store().stream():
-        if not chunk.entity_path.startswith(f"/world/map/{state}/"):
+        if chunk.entity_path != f"/world/map/{state}":
             continue
         rb = chunk.to_record_batch()
         for fr, v in zip(rb.column("frame").to_pylist(), rb.column("GaussianSplats3D:centers").to_pylist()):
