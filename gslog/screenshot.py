@@ -59,49 +59,74 @@ def _settled_shot(viewer, path: Path, view_id, attempts: int, pause_s: float) ->
     return previous
 
 
-def screenshot(rrd: str | Path, out: str | Path, *, view: str | None = None, frame: int | None = None,
-               size: str = "1280x800", timeout_s: float = 120.0) -> np.ndarray:
-    """Open ``rrd`` in a headless bundled viewer and save a screenshot of it (or of the view named
-    ``view``) at ``frame`` on the frame timeline (default: its last frame) to ``out``; returns the BGR image."""
-    import rerun as rr
+class HeadlessViewer:
+    """The bundled viewer, headless, with one recording loaded; ``shot`` paints it at a frame.
 
-    rrd, out = Path(rrd).resolve(), Path(out).resolve()
-    if not rrd.is_file():
-        raise ScreenshotError(f"{rrd}: no such file")
-    bundled = Path(sys.executable).parent / "rerun"
-    os.environ.setdefault("RUST_LOG", "error")  # the viewer inherits it: no info lines on stderr
-    viewer = rr.Viewer.spawn(headless=True, port=_free_port(), executable_path=str(bundled) if bundled.is_file() else None,
-                             extra_args=["--window-size", size])
-    try:
-        viewer.open(str(rrd))
-        deadline = time.monotonic() + timeout_s
+        with HeadlessViewer("run.rrd") as v:
+            image = v.shot("end.png")                      # the whole viewer at the last frame
+            image = v.shot("kf.png", frame=40, view="3D")  # one view at frame 40
+    """
+
+    def __init__(self, rrd: str | Path, size: str = "1280x800", timeout_s: float = 120.0):
+        import rerun as rr
+
+        self.rrd, self.timeout_s = Path(rrd).resolve(), timeout_s
+        if not self.rrd.is_file():
+            raise ScreenshotError(f"{self.rrd}: no such file")
+        bundled = Path(sys.executable).parent / "rerun"
+        os.environ.setdefault("RUST_LOG", "error")  # the viewer inherits it: no info lines on stderr
+        self.viewer = rr.Viewer.spawn(headless=True, port=_free_port(),
+                                      executable_path=str(bundled) if bundled.is_file() else None,
+                                      extra_args=["--window-size", size])
+        try:
+            self._load()
+        except BaseException:
+            self.close()
+            raise
+
+    def _load(self) -> None:
+        self.viewer.open(str(self.rrd))
+        deadline = time.monotonic() + self.timeout_s
         while True:
-            state = viewer.get_state()
-            recordings = [r for r in state.recordings if r.timelines]
+            state = self.viewer.get_state()
             if not state.loading:
                 break
             if time.monotonic() > deadline:
-                raise ScreenshotError(f"{rrd}: still loading after {timeout_s:.0f} s")
+                raise ScreenshotError(f"{self.rrd}: still loading after {self.timeout_s:.0f} s")
             time.sleep(0.2)
+        recordings = [r for r in state.recordings if r.timelines]
         if not recordings:
-            raise ScreenshotError(f"{rrd}: the viewer loaded no recording with data")
-        timelines = {t.name: t for t in recordings[0].timelines}
-        if FRAME_TIMELINE in timelines:
-            end = timelines[FRAME_TIMELINE].end if frame is None else frame
-            viewer.set_time(FRAME_TIMELINE, sequence=int(end), play_state="paused")
+            raise ScreenshotError(f"{self.rrd}: the viewer loaded no recording with data")
+        self.timelines = {t.name: t for t in recordings[0].timelines}
+
+    def shot(self, out: str | Path, *, frame: int | None = None, view: str | None = None) -> np.ndarray:
+        """Save a screenshot (of the view named ``view``, or all) at ``frame`` (default: the last)
+        to ``out`` once it has settled; returns the BGR image. A view reporting an error fails it."""
+        if FRAME_TIMELINE in self.timelines:
+            at = self.timelines[FRAME_TIMELINE].end if frame is None else frame
+            self.viewer.set_time(FRAME_TIMELINE, sequence=int(at), play_state="paused")
+        views = self.viewer.get_state().views
         view_id = None
         if view is not None:
-            match = [v for v in state.views if v.name == view]
+            match = [v for v in views if v.name == view]
             if not match:
-                raise ScreenshotError(f"{rrd}: no view named {view!r} (views: {', '.join(v.name for v in state.views)})")
+                raise ScreenshotError(f"{self.rrd}: no view named {view!r} (views: {', '.join(v.name for v in views)})")
             view_id = match[0].view_id
-        image = _settled_shot(viewer, out, view_id, attempts=int(timeout_s), pause_s=1.0)
-        errors = [f"{v.name}: {r.summary}" for v in viewer.get_state().views for r in v.reports if r.severity == "error"]
+        image = _settled_shot(self.viewer, Path(out).resolve(), view_id, attempts=int(self.timeout_s), pause_s=1.0)
+        errors = [f"{v.name}: {r.summary}" for v in self.viewer.get_state().views for r in v.reports
+                  if r.severity == "error"]
         if errors:
-            raise ScreenshotError(f"{rrd}: the viewer reported " + "; ".join(errors))
+            raise ScreenshotError(f"{self.rrd}: the viewer reported " + "; ".join(errors))
         return image
-    finally:
-        viewer.quit()
+
+    def close(self) -> None:
+        self.viewer.quit()
+
+    def __enter__(self) -> "HeadlessViewer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,8 +141,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="fail when fewer pixels than this share are colourful (default 0.02)")
     args = ap.parse_args(argv)
     try:
-        image = screenshot(args.rrd, args.out, view=args.view, frame=args.frame, size=args.size,
-                           timeout_s=args.timeout)
+        with HeadlessViewer(args.rrd, size=args.size, timeout_s=args.timeout) as v:
+            image = v.shot(args.out, frame=args.frame, view=args.view)
     except ScreenshotError as e:
         print(f"screenshot: {e}", file=sys.stderr)
         return 1
