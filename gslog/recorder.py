@@ -15,6 +15,7 @@ import numpy as np
 
 from gslog import messages as M
 from gslog import run_format as R
+from gslog.map_codec import MapCoder
 from gslog.mcap_io import McapWriter
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
@@ -46,13 +47,15 @@ def _keyframe(e: KeyframeDecision) -> list[tuple[str, dict]]:
         "distance": R.optional(e.distance), "reason": e.reason})]
 
 
-def _map_delta(e: MapDelta) -> list[tuple[str, dict]]:
-    return [(R.MAP_DELTA_TOPIC, {
+def map_delta_message(e: MapDelta, coder: MapCoder) -> dict:
+    """gslog_msgs/MapDelta of ``e``, its updated rows coded against ``coder``'s map (which moves on)."""
+    update, correction = coder.encode(e)
+    return {
         "header": _header(e.stamp_ns), "frame_index": e.frame_index, "keyframe_id": e.keyframe_id,
         "sequence": e.sequence, "synced": bool(e.synced), "reason": e.reason,
-        "added": splat_array(e.added), "removed_ids": e.removed_ids, "updated": splat_array(e.updated),
-        "activated_ids": e.activated_ids, "deactivated_ids": e.deactivated_ids,
-        "n_splats": e.n_splats, "n_active": e.n_active, "iterations": e.iterations, "loss": R.optional(e.loss)})]
+        "added": splat_array(e.added), "removed_ids": e.removed_ids, "updated": update,
+        "activated_ids": e.activated_ids, "deactivated_ids": e.deactivated_ids, **correction,
+        "n_splats": e.n_splats, "n_active": e.n_active, "iterations": e.iterations, "loss": R.optional(e.loss)}
 
 
 def _snapshot(e: MapSnapshot) -> list[tuple[str, dict]]:
@@ -94,14 +97,19 @@ def _timing(e: Timing) -> list[tuple[str, dict]]:
 
 
 _MESSAGES = {
-    PoseEstimate: _pose_estimate, KeyframeDecision: _keyframe, MapDelta: _map_delta, MapSnapshot: _snapshot,
+    PoseEstimate: _pose_estimate, KeyframeDecision: _keyframe, MapSnapshot: _snapshot,
     LoopCandidate: _loop_candidate, LoopEdge: _loop_edge, PoseGraphResult: _pose_graph,
     DroppedFrame: _dropped, Timing: _timing,
 }
 
 
-def event_messages(event) -> list[tuple[str, dict]]:
-    """The (topic, message dict) pairs that record ``event``."""
+def event_messages(event, coder: MapCoder | None = None) -> list[tuple[str, dict]]:
+    """The (topic, message dict) pairs that record ``event``; ``coder``: the map so far (map deltas
+    are coded against it, and an applied pose-graph correction is kept for the next delta)."""
+    if isinstance(event, MapDelta):
+        return [(R.MAP_DELTA_TOPIC, map_delta_message(event, MapCoder() if coder is None else coder))]
+    if isinstance(event, PoseGraphResult) and coder is not None:
+        coder.pose_graph(event)
     fn = _MESSAGES.get(type(event))
     if fn is None:
         raise TypeError(f"no run topic for event {type(event).__name__}")
@@ -115,6 +123,7 @@ class RunRecorder:
         self._w = McapWriter(path, metadata, schemas=R.SCHEMAS, keep_on_error=True, flush_interval_s=0.5)
         self.path = self._w.path
         self.seconds = 0.0
+        self._map = MapCoder()
 
     def _write(self, topic: str, stamp_ns: int, msg: dict) -> None:
         schema = R.TOPIC_SCHEMAS[topic]
@@ -124,7 +133,7 @@ class RunRecorder:
         """Write events in the order given."""
         t0 = time.perf_counter()
         for e in events:
-            for topic, msg in event_messages(e):
+            for topic, msg in event_messages(e, self._map):
                 self._write(topic, e.stamp_ns, msg)
         self.seconds += time.perf_counter() - t0
 

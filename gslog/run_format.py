@@ -38,7 +38,8 @@ TIMING_TOPIC = "/slam/timing"  # the only topic with wall-clock values
 GROUND_TRUTH_TOPIC = M.GROUND_TRUTH_TOPIC  # copied from the session, for diff and view
 
 # --- metadata records -----------------------------------------------------------------------
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"  # 2: updated map rows coded against their prediction (gslog.map_codec); 1: plain rows
+READABLE_VERSIONS = ("1", "2")
 RUN_METADATA = "gslog.run"  # provenance: session hash, versions, platform, seed
 CONFIG_METADATA = "gslog.config"  # the fully resolved config, dotted keys -> JSON values
 SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
@@ -47,6 +48,7 @@ SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
 TRACKING_STATS = "gslog_msgs/msg/TrackingStats"
 KEYFRAME_DECISION = "gslog_msgs/msg/KeyframeDecision"
 SPLAT_ARRAY = "gslog_msgs/msg/SplatArray"
+SPLAT_UPDATE = "gslog_msgs/msg/SplatUpdate"
 MAP_DELTA = "gslog_msgs/msg/MapDelta"
 MAP_SNAPSHOT = "gslog_msgs/msg/MapSnapshot"
 LOOP_CANDIDATE = "gslog_msgs/msg/LoopCandidate"
@@ -78,6 +80,24 @@ float32[] d_c            # N: distance to that keyframe's camera centre (m)
 int64[] t_l              # N: last observing keyframe id
 """
 
+_SPLAT_UPDATE = """\
+# N rows of the map overwritten by a delta, coded against the values they are predicted to have
+# (gslog.map_codec): their values before the delta, moved by the delta's correction when it has
+# one. Each field: bits of the new values XOR bits of the predicted ones (row-major, as in
+# SplatArray), as byte planes (every value's first byte, then every second byte, ...); empty when
+# no row's value changed.
+int64[] id_steps         # N: the first row's id, then each id minus the previous one (rows sorted by id)
+uint8[] means            # N*3 float32
+uint8[] quats            # N*4 float32
+uint8[] scales           # N*2 float32
+uint8[] colors           # N*3 float32
+uint8[] opacities        # N float32
+uint8[] active           # N bool
+uint8[] t_c              # N int64
+uint8[] d_c              # N float32
+uint8[] t_l              # N int64
+"""
+
 _DEFS: dict[str, tuple[str, tuple[tuple[str, str], ...]]] = {
     TRACKING_STATS: ("""\
 # How tracking of one frame went (its pose is on /slam/pose at the same stamp).
@@ -100,9 +120,11 @@ float64[<=1] distance      # camera-centre distance to the last keyframe (m); em
 string reason              # first, covisibility, distance, covisibility+distance, or empty
 """, _HEADER_DEPS),
     SPLAT_ARRAY: (_SPLAT_ARRAY, ()),
+    SPLAT_UPDATE: (_SPLAT_UPDATE, ()),
     MAP_DELTA: ("""\
 # A change of the back-end map. Apply in sequence order: drop removed_ids, overwrite the rows of
-# updated (all fields), append added, then set active for activated_ids / deactivated_ids.
+# updated (all fields; decoded against the map before this delta), append added, then set active
+# for activated_ids / deactivated_ids.
 std_msgs/Header header   # stamp: the sensor time of the keyframe that caused it
 uint32 frame_index
 int32 keyframe_id
@@ -111,14 +133,16 @@ bool synced              # the front-end tracks against this map from now on
 string reason            # init, keyframe, loop, refine, iteration
 SplatArray added
 int64[] removed_ids
-SplatArray updated
+SplatUpdate updated
 int64[] activated_ids
 int64[] deactivated_ids
+int32[] correction_keyframes  # a loop correction: the keyframes it moved (their splats move with them)
+float64[] correction     # 16 per keyframe: row-major 4x4 world motion T_after * T_before^-1
 uint32 n_splats          # after the delta
 uint32 n_active
 uint32 iterations        # mapping iterations since the previous delta
 float64[<=1] loss        # mean mapping loss over them; empty when there were none
-""", (("gslog_msgs/SplatArray", _SPLAT_ARRAY), *_HEADER_DEPS)),
+""", (("gslog_msgs/SplatArray", _SPLAT_ARRAY), ("gslog_msgs/SplatUpdate", _SPLAT_UPDATE), *_HEADER_DEPS)),
     MAP_SNAPSHOT: ("""\
 # The whole back-end map right after the delta with this sequence number.
 std_msgs/Header header

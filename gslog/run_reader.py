@@ -21,6 +21,7 @@ import numpy as np
 from gslog import messages as M
 from gslog import run_format as R
 from gslog.errors import InputError
+from gslog.map_codec import MapCoder, correction_from
 from gslog.mcap_io import McapReader, RawMessage
 from gslog.trajectory import Trajectory
 from slam.events import (
@@ -45,13 +46,20 @@ def _keyframe(m) -> KeyframeDecision:
                             R.optional_value(m.covisibility), R.optional_value(m.distance), m.reason)
 
 
-def _map_delta(m) -> MapDelta:
-    return MapDelta(
+def _map_delta(m, coder: MapCoder) -> MapDelta:
+    """A decoded gslog_msgs/MapDelta; version 2 updated rows are decoded against ``coder``'s map
+    (every delta before this one, in order), version 1 rows are plain."""
+    plain = hasattr(m.updated, "ids")  # version 1: a SplatArray
+    d = MapDelta(
         stamp_ns=M.stamp_ns(m.header.stamp), frame_index=m.frame_index, keyframe_id=m.keyframe_id,
         sequence=m.sequence, synced=m.synced, reason=m.reason, added=splats_of(m.added),
-        removed_ids=m.removed_ids, updated=splats_of(m.updated), activated_ids=m.activated_ids,
-        deactivated_ids=m.deactivated_ids, n_splats=m.n_splats, n_active=m.n_active,
+        removed_ids=m.removed_ids, updated=splats_of(m.updated) if plain else SplatArrays.empty(),
+        activated_ids=m.activated_ids, deactivated_ids=m.deactivated_ids, n_splats=m.n_splats, n_active=m.n_active,
         iterations=m.iterations, loss=R.optional_value(m.loss))
+    if plain:
+        coder.state = apply_map_delta(coder.state, d)
+        return d
+    return coder.decode(d, m.updated, correction_from(m))
 
 
 def _snapshot(m) -> MapSnapshot:
@@ -78,7 +86,6 @@ def _pose_graph(m) -> PoseGraphResult:
 
 _EVENTS = {
     R.KEYFRAME_TOPIC: _keyframe,
-    R.MAP_DELTA_TOPIC: _map_delta,
     R.MAP_SNAPSHOT_TOPIC: _snapshot,
     R.LOOP_CANDIDATE_TOPIC: _loop_candidate,
     R.LOOP_EDGE_TOPIC: _loop_edge,
@@ -86,7 +93,7 @@ _EVENTS = {
     R.DROPPED_FRAME_TOPIC: lambda m: DroppedFrame(M.stamp_ns(m.header.stamp), m.frame_index),
     R.TIMING_TOPIC: lambda m: Timing(M.stamp_ns(m.header.stamp), m.frame_index, m.stage, m.wall_ms),
 }
-EVENT_TOPICS = (R.TRACKING_TOPIC, *_EVENTS)  # the topics that decode to slam.events
+EVENT_TOPICS = (R.TRACKING_TOPIC, R.MAP_DELTA_TOPIC, *_EVENTS)  # the topics that decode to slam.events
 
 
 def unflatten(flat: dict[str, str]) -> dict[str, Any]:
@@ -111,6 +118,11 @@ class RunReader:
         if R.RUN_METADATA not in self.metadata:
             self._mcap.close()
             raise InputError(self.path, f"not a gslog run file (no {R.RUN_METADATA} metadata)")
+        version = self.metadata[R.RUN_METADATA].get("format_version", "1")
+        if version not in R.READABLE_VERSIONS:
+            self._mcap.close()
+            raise InputError(self.path, f"run format version {version}; this gslog reads versions "
+                                        f"{', '.join(R.READABLE_VERSIONS)} (a newer gslog wrote it)")
         self.config: dict[str, Any] = unflatten(self.metadata.get(R.CONFIG_METADATA, {}))
         self.topic_counts = self._mcap.topic_counts()
         self.truncated = self._mcap.truncated
@@ -138,6 +150,7 @@ class RunReader:
             raise ValueError(f"topics {sorted(unknown)} do not hold SLAM events")
         read = wanted | ({R.POSE_TOPIC} if R.TRACKING_TOPIC in wanted else set())
         poses: dict[int, np.ndarray] = {}
+        coder = MapCoder()
         for topic, t, m in self.decoded(read):
             if topic == R.POSE_TOPIC:
                 poses[M.stamp_ns(m.header.stamp)] = M.pose_matrix(m.pose)
@@ -146,6 +159,11 @@ class RunReader:
                 if stamp not in poses:
                     raise InputError(self.path, f"tracking stats at {stamp} ns without a pose on {R.POSE_TOPIC}")
                 yield topic, t, _tracking(m, poses.pop(stamp))
+            elif topic == R.MAP_DELTA_TOPIC:
+                try:
+                    yield topic, t, _map_delta(m, coder)
+                except ValueError as e:  # a delta that does not fit the map before it
+                    raise InputError(self.path, f"{R.MAP_DELTA_TOPIC}: {e}") from None
             else:
                 yield topic, t, _EVENTS[topic](m)
 

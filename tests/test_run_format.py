@@ -9,6 +9,7 @@ from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 
 from gslog import messages as M
 from gslog import run_format as R
+from gslog.map_codec import MapCoder
 from gslog.mcap_io import McapReader, _plain
 from gslog.recorder import RunRecorder, event_messages, splat_array
 from gslog.run_reader import EVENT_TOPICS, open_run
@@ -71,7 +72,10 @@ def test_every_run_topic_has_a_schema_that_mcap_ros2_parses():
 
 @pytest.mark.parametrize("event", all_events(), ids=lambda e: type(e).__name__)
 def test_codec_writes_the_bytes_mcap_ros2_writes_and_reads_them_back(event):
-    for topic, msg in event_messages(event):
+    coder = MapCoder()  # a map holding the rows a delta updates, with other values than the update's
+    if isinstance(event, MapDelta) and len(event.updated):
+        coder.state = splats(len(event.updated), int(event.updated.ids[0]))
+    for topic, msg in event_messages(event, coder):
         schema = R.TOPIC_SCHEMAS[topic]
         data = R.encode(schema, msg)
         assert data == serialize_dynamic(schema, R.SCHEMAS[schema])[schema](_flat(msg))

@@ -291,11 +291,11 @@ def run_file(session_path, run_rrd) -> Path:
     """The events of ``run_rrd`` recorded into a run .mcap beside the session, with its ground truth."""
     from gslog.recorder import RunRecorder
     from gslog.replay import file_sha256
-    from gslog.run_format import RUN_METADATA
+    from gslog.run_format import FORMAT_VERSION, RUN_METADATA
 
     _, _, frames, events = run_rrd
     path = session_path.parent / "run.mcap"
-    meta = {RUN_METADATA: {"format_version": "1", "session": session_path.name,
+    meta = {RUN_METADATA: {"format_version": FORMAT_VERSION, "session": session_path.name,
                            "session_hash": file_sha256(session_path)}}
     with RunRecorder(path, meta) as rec:
         for f in frames:
