@@ -200,6 +200,23 @@ float64 wall_ms
 SCHEMAS: dict[str, str] = {name: M.msgdef(main, *deps) for name, (main, deps) in _DEFS.items()}
 SCHEMAS[M.POSE_STAMPED] = M.SCHEMAS[M.POSE_STAMPED]
 
+
+
+def map_delta_v1_schema() -> str:
+    """gslog_msgs/MapDelta as format version 1 defined it (updated rows as a plain SplatArray, no
+    correction), for writing version-1 files to compare with (tests, benchmarks/run_size.py)."""
+    sep = M.msgdef("", ("x", "")).splitlines()[1] + "\n"
+    main, *deps = SCHEMAS[MAP_DELTA].split(sep)
+    main = main.replace("SplatUpdate updated", "SplatArray updated")
+    main = "\n".join(line for line in main.splitlines() if not line.startswith(("int32[] correction", "float64[] correction")))
+    return main + "\n" + "".join(sep + d for d in deps if not d.startswith("MSG: gslog_msgs/SplatUpdate"))
+
+
+def map_delta_v1_message(message: dict, updated) -> dict:
+    """A format-2 MapDelta message dict as version 1 wrote it, with ``updated`` (gslog_msgs/SplatArray) rows."""
+    return {**{k: v for k, v in message.items() if not k.startswith("correction")}, "updated": updated}
+
+
 TOPIC_SCHEMAS: dict[str, str] = {
     POSE_TOPIC: M.POSE_STAMPED,
     TRACKING_TOPIC: TRACKING_STATS,

@@ -9,7 +9,7 @@ from gslog import map_codec as C
 from gslog import run_format as R
 from gslog.errors import InputError
 from gslog.mcap_io import McapWriter
-from gslog.recorder import RunRecorder, splat_array
+from gslog.recorder import RunRecorder, event_messages, splat_array
 from gslog.run_reader import open_run
 from slam.events import MapDelta, PoseGraphResult, SplatArrays, apply_map_delta, diff_maps
 from tests.test_run_format import rigid, splats
@@ -89,29 +89,17 @@ def test_a_delta_that_does_not_fit_the_map_is_bad_input(tmp_path):
         run.map_deltas()
 
 
-def _v1_schema() -> str:
-    """gslog_msgs/MapDelta as format version 1 defined it: updated rows as a plain SplatArray."""
-    sep = "=" * 80 + "\n"
-    main, *deps = R.SCHEMAS[R.MAP_DELTA].split(sep)
-    main = main.replace("SplatUpdate updated", "SplatArray updated")
-    main = "\n".join(line for line in main.splitlines() if not line.startswith(("int32[] correction", "float64[] correction")))
-    return main + "\n" + "".join(sep + d for d in deps if not d.startswith("MSG: gslog_msgs/SplatUpdate"))
-
-
 def test_version_1_run_files_still_read(tmp_path):
     old, new = splats(30), None
     new = _nudged(old)
     deltas = [_delta(0, "init", SplatArrays.empty(), old), _delta(1, "keyframe", old, new)]
     path = tmp_path / "v1.mcap"
-    with McapWriter(path, {R.RUN_METADATA: {"format_version": "1"}}, schemas={R.MAP_DELTA: _v1_schema()}) as w:
+    with McapWriter(path, {R.RUN_METADATA: {"format_version": "1"}},
+                    schemas={R.MAP_DELTA: R.map_delta_v1_schema()}) as w:
+        coder = C.MapCoder()
         for d in deltas:
-            w.write(R.MAP_DELTA_TOPIC, R.MAP_DELTA, d.stamp_ns, {
-                "header": {"stamp": {"sec": 0, "nanosec": int(d.stamp_ns)}, "frame_id": "world"},
-                "frame_index": d.frame_index, "keyframe_id": d.keyframe_id, "sequence": d.sequence, "synced": True,
-                "reason": d.reason, "added": splat_array(d.added), "removed_ids": d.removed_ids,
-                "updated": splat_array(d.updated), "activated_ids": d.activated_ids,
-                "deactivated_ids": d.deactivated_ids, "n_splats": d.n_splats, "n_active": d.n_active,
-                "iterations": 5, "loss": [0.1]})
+            (topic, msg), = event_messages(d, coder)
+            w.write(topic, R.MAP_DELTA, d.stamp_ns, R.map_delta_v1_message(msg, splat_array(d.updated)))
     with open_run(path) as run:
         assert run.map_at().equals(apply_map_delta(old, deltas[1]))
 
