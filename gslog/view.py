@@ -12,10 +12,16 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
   shows every segment up to the time cursor, so the line is the trajectory tracked so far.
 - ``world/keyframes``: Points3D of the keyframe centres, after each keyframe and each pose-graph
   correction; ``world/loops``: LineStrips3D, the accepted loop edges between those centres.
-- ``world/map/active/kf<K>``, ``world/map/inactive/kf<K>``: GaussianSplats3D, the map rebuilt
-  from the run's deltas, one entity per anchor keyframe K (t_c) and state, re-logged at a map sync
-  when the sync changed it, so the latest value of every group is the map at that sync (inactive
-  splats greyed and fainter).
+- ``world/map/active``, ``world/map/inactive``: GaussianSplats3D, the map rebuilt from the run's
+  deltas, one entity per state (inactive splats greyed and fainter), each logged whole at every map
+  sync that changed it, so latest-at shows the map of the last sync at any time on the timeline.
+  Why this layout: Rerun's latest-at query answers one entity from its last logged row, so a few
+  entities with one large row per sync are what the viewer loads and draws quickly; the earlier
+  layout (one entity per anchor keyframe and state, partial re-logs) made hundreds of small entity
+  streams that the 0.46 viewer had not loaded when it painted. A sync re-sends the whole state, but
+  mapping changes nearly every splat at every sync anyway (docs/format.md, "Updated rows").
+  The 3D view's eye (:func:`map_eye`) is set from the final map and the camera's up: Rerun's
+  default eye, fitted to the scene's bounds, can sit inside a room-sized map and show none of it.
 - ``keyframe/render/color``, ``keyframe/render/depth``: the rebuilt map rendered at the keyframe's
   pose with slam.render at every map sync.
 - ``plots/...``: Scalars (tracking loss and iterations, ATE so far, splat counts, mapping loss and
