@@ -15,13 +15,14 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
 - ``world/map/active``, ``world/map/inactive``: GaussianSplats3D, the map rebuilt from the run's
   deltas, one entity per state (inactive splats greyed and fainter), each logged whole at every map
   sync that changed it, so latest-at shows the map of the last sync at any time on the timeline.
-  Why this layout: Rerun's latest-at query answers one entity from its last logged row, so a few
-  entities with one large row per sync are what the viewer loads and draws quickly; the earlier
-  layout (one entity per anchor keyframe and state, partial re-logs) made hundreds of small entity
-  streams that the 0.46 viewer had not loaded when it painted. A sync re-sends the whole state, but
-  mapping changes nearly every splat at every sync anyway (docs/format.md, "Updated rows").
-  The 3D view's eye (:func:`map_eye`) is set from the final map and the camera's up: Rerun's
+  Why this layout: the viewer's cost grows with the number of chunks (Rerun's "Optimize chunk
+  count" guide), and a chunk holds one entity; mapping changes nearly every splat at every sync
+  (docs/format.md, "Updated rows"), so re-logging per anchor keyframe saved little data and made
+  many small chunks (the sample run: 372 map chunks in 39 entities, now 11 in 2).
+  The 3D view's eye (:func:`map_eye`) is set from the final map and the cameras' up: Rerun's
   default eye, fitted to the scene's bounds, can sit inside a room-sized map and show none of it.
+  (A run's recording that "did not load" was also the screenshot: ``rerun --screenshot-to`` paints
+  before the lazily loaded chunks arrive; gslog/screenshot.py waits for them.)
 - ``keyframe/render/color``, ``keyframe/render/depth``: the rebuilt map rendered at the keyframe's
   pose with slam.render at every map sync.
 - ``plots/...``: Scalars (tracking loss and iterations, ATE so far, splat counts, mapping loss and
