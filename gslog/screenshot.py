@@ -112,7 +112,7 @@ class HeadlessViewer:
             if not match:
                 raise ScreenshotError(f"{self.rrd}: no view named {view!r} (views: {', '.join(v.name for v in views)})")
             view_id = match[0].view_id
-        image = _settled_shot(self.viewer, Path(out).resolve(), view_id, attempts=int(self.timeout_s), pause_s=1.0)
+        image = _settled_shot(self.viewer, Path(out).resolve(), view_id, attempts=int(2 * self.timeout_s), pause_s=0.5)
         errors = [f"{v.name}: {r.summary}" for v in self.viewer.get_state().views for r in v.reports
                   if r.severity == "error"]
         if errors:

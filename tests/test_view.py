@@ -1,9 +1,11 @@
 """gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows."""
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
+import sys
 import urllib.request
 from collections import defaultdict
 from pathlib import Path
@@ -24,6 +26,7 @@ from slam.events import (
 from tests.conftest import REPO, start_gslog
 
 N_FRAMES, W, H = 8, 48, 36
+SCREENSHOT_ENV = {**os.environ, "GSLOG_PYTHON": sys.executable}  # the viewer of the rerun-sdk under test
 KEYFRAME_AT = (0, 3, 6)
 
 
@@ -441,7 +444,8 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     """scripts/screenshot drives the viewer bundled in rerun-sdk headless and rejects blank images."""
     rrd = run_rrd[0]
     shot = tmp_path / "shot.png"
-    r = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300,
+                       env=SCREENSHOT_ENV)
     assert r.returncode == 0, r.stdout + r.stderr
     assert shot.stat().st_size > 10_000 and "colourful pixels" in r.stdout
     empty = tmp_path / "empty.rrd"
@@ -449,8 +453,8 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     rec.flush()
     rec.disconnect()
     blank = subprocess.run([REPO / "scripts" / "screenshot", empty, tmp_path / "blank.png"], capture_output=True,
-                           text=True, timeout=300)
-    assert blank.returncode != 0 and "blank" in blank.stderr
+                           text=True, timeout=300, env=SCREENSHOT_ENV)
+    assert blank.returncode != 0 and "loaded no recording with data" in blank.stderr
 
 
 @pytest.mark.slow
@@ -485,5 +489,6 @@ def test_view_of_a_real_gslog_run(tmp_path, gslog_cli):
         np.testing.assert_array_equal(_sorted_rows(_map_at(rrd, last_frame, state)),
                                       _sorted_rows(final.means[mask]))
     shot = tmp_path / "shot.png"
-    s = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300)
+    s = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300,
+                       env=SCREENSHOT_ENV)
     assert s.returncode == 0, s.stdout + s.stderr

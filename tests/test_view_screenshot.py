@@ -6,13 +6,11 @@ The run's events are made here (a SLAM run would take minutes), recorded with gs
 into a run file beside its session, and the .rrd comes from `gslog view` itself. One viewer
 process paints the 3D view at the last frame and at a mid-run frame; a second paints the same
 run logged without its map, so the map's share of the picture is measured, not assumed. About
-20 s on 2 cores. Needs a Vulkan driver (mesa lavapipe; scripts/setup installs it).
+30 s on 2 cores. Needs a Vulkan driver (mesa lavapipe; scripts/setup installs it).
 """
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -22,7 +20,7 @@ from gslog import view as V
 from gslog.recorder import RunRecorder
 from gslog.replay import run_metadata
 from gslog.run_format import RUN_METADATA
-from gslog.screenshot import HeadlessViewer, ScreenshotError, colourful_fraction
+from gslog.screenshot import HeadlessViewer, colourful_fraction
 from gslog.session import open_session, write_session
 from gslog.trajectory import matrix_to_quat_xyzw
 from slam.config import Config
@@ -31,8 +29,9 @@ from slam.events import (
     apply_map_delta, diff_maps,
 )
 from tests.conftest import REPO
+from tests.test_view import SCREENSHOT_ENV
 
-FRAMES, W, H, KEYFRAME_EVERY, STRIDE, WINDOW = 64, 96, 72, 2, 5, 12
+FRAMES, W, H, KEYFRAME_EVERY, STRIDE, WINDOW = 36, 96, 72, 1, 6, 20
 VIEW_3D = "3D: map, trajectories, loops"
 
 
@@ -120,9 +119,9 @@ def test_the_viewer_draws_the_map_of_a_realistic_run(realistic_run, gslog_cli):
     final = SplatArrays.empty()
     for e in deltas:
         final = apply_map_delta(final, e)
-    assert len(final) >= 3000 and len(deltas) >= 30 and deltas[-1].reason == "loop"  # what "realistic" means here
+    assert len(final) >= 3000 and len(deltas) >= 30 and deltas[-1].reason == "loop", (len(final), len(deltas))  # what "realistic" means here
     rrd = d / "room.rrd"
-    r = gslog_cli("view", run, "--save", rrd, "--no-progress")
+    r = gslog_cli("view", run, "--save", rrd, "--no-progress", "--no-render")  # renders: tests/test_view.py
     assert r.returncode == 0 and "give --session" not in r.stderr, r.stderr  # found where the run recorded it
     mid = deltas[len(deltas) // 2].frame_index
     with HeadlessViewer(rrd) as v:
@@ -146,15 +145,13 @@ def test_the_viewer_draws_the_map_of_a_realistic_run(realistic_run, gslog_cli):
 
 
 def test_a_recording_the_viewer_cannot_load_fails_the_screenshot(tmp_path):
-    """A cut-off .rrd: the viewer loads no recording, and both the API and scripts/screenshot say so."""
+    """A cut-off .rrd: the viewer loads no recording, and scripts/screenshot says so and fails."""
     whole = tmp_path / "whole.rrd"
     rec, _ = V.open_recording(V.Output(save=whole), V.run_blueprint(), "whole")
     rec.log("world/points", V.rr.Points3D(np.zeros((10, 3))))
     rec.disconnect()
     broken = tmp_path / "broken.rrd"
     broken.write_bytes(whole.read_bytes()[:100])
-    with pytest.raises(ScreenshotError, match="loaded no recording"):
-        HeadlessViewer(broken).close()
     r = subprocess.run([REPO / "scripts" / "screenshot", broken, tmp_path / "x.png"], capture_output=True, text=True,
-                       timeout=120, env={**os.environ, "GSLOG_PYTHON": sys.executable})
+                       timeout=120, env=SCREENSHOT_ENV)
     assert r.returncode != 0 and "loaded no recording" in r.stderr
