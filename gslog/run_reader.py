@@ -21,6 +21,7 @@ import numpy as np
 from gslog import messages as M
 from gslog import run_format as R
 from gslog.errors import InputError
+from gslog.map_codec import MapCoder, correction_from
 from gslog.mcap_io import McapReader, RawMessage
 from gslog.trajectory import Trajectory
 from slam.events import (
@@ -45,13 +46,20 @@ def _keyframe(m) -> KeyframeDecision:
                             R.optional_value(m.covisibility), R.optional_value(m.distance), m.reason)
 
 
-def _map_delta(m) -> MapDelta:
-    return MapDelta(
+def _map_delta(m, coder: MapCoder) -> MapDelta:
+    """A decoded gslog_msgs/MapDelta; version 2 updated rows are decoded against ``coder``'s map
+    (every delta before this one, in order), version 1 rows are plain."""
+    plain = hasattr(m.updated, "ids")  # version 1: a SplatArray
+    d = MapDelta(
         stamp_ns=M.stamp_ns(m.header.stamp), frame_index=m.frame_index, keyframe_id=m.keyframe_id,
         sequence=m.sequence, synced=m.synced, reason=m.reason, added=splats_of(m.added),
-        removed_ids=m.removed_ids, updated=splats_of(m.updated), activated_ids=m.activated_ids,
-        deactivated_ids=m.deactivated_ids, n_splats=m.n_splats, n_active=m.n_active,
+        removed_ids=m.removed_ids, updated=splats_of(m.updated) if plain else SplatArrays.empty(),
+        activated_ids=m.activated_ids, deactivated_ids=m.deactivated_ids, n_splats=m.n_splats, n_active=m.n_active,
         iterations=m.iterations, loss=R.optional_value(m.loss))
+    if plain:
+        coder.state = apply_map_delta(coder.state, d)
+        return d
+    return coder.decode(d, m.updated, correction_from(m))
 
 
 def _snapshot(m) -> MapSnapshot:
@@ -78,7 +86,6 @@ def _pose_graph(m) -> PoseGraphResult:
 
 _EVENTS = {
     R.KEYFRAME_TOPIC: _keyframe,
-    R.MAP_DELTA_TOPIC: _map_delta,
     R.MAP_SNAPSHOT_TOPIC: _snapshot,
     R.LOOP_CANDIDATE_TOPIC: _loop_candidate,
     R.LOOP_EDGE_TOPIC: _loop_edge,
@@ -86,7 +93,7 @@ _EVENTS = {
     R.DROPPED_FRAME_TOPIC: lambda m: DroppedFrame(M.stamp_ns(m.header.stamp), m.frame_index),
     R.TIMING_TOPIC: lambda m: Timing(M.stamp_ns(m.header.stamp), m.frame_index, m.stage, m.wall_ms),
 }
-EVENT_TOPICS = (R.TRACKING_TOPIC, *_EVENTS)  # the topics that decode to slam.events
+EVENT_TOPICS = (R.TRACKING_TOPIC, R.MAP_DELTA_TOPIC, *_EVENTS)  # the topics that decode to slam.events
 
 
 def unflatten(flat: dict[str, str]) -> dict[str, Any]:
@@ -111,6 +118,11 @@ class RunReader:
         if R.RUN_METADATA not in self.metadata:
             self._mcap.close()
             raise InputError(self.path, f"not a gslog run file (no {R.RUN_METADATA} metadata)")
+        version = self.metadata[R.RUN_METADATA].get("format_version", "1")
+        if version not in R.READABLE_VERSIONS:
+            self._mcap.close()
+            raise InputError(self.path, f"run format version {version}; this gslog reads versions "
+                                        f"{', '.join(R.READABLE_VERSIONS)} (a newer gslog wrote it)")
         try:
             self.config: dict[str, Any] = unflatten(self.metadata.get(R.CONFIG_METADATA, {}))
         except (ValueError, AttributeError, TypeError) as e:  # a damaged record of a killed run (no CRC covers it)
@@ -142,6 +154,7 @@ class RunReader:
             raise ValueError(f"topics {sorted(unknown)} do not hold SLAM events")
         read = wanted | ({R.POSE_TOPIC} if R.TRACKING_TOPIC in wanted else set())
         poses: dict[int, np.ndarray] = {}
+        coder = MapCoder()
         for topic, t, m in self.decoded(read):
             if topic == R.POSE_TOPIC:
                 poses[M.stamp_ns(m.header.stamp)] = M.pose_matrix(m.pose)
@@ -150,6 +163,11 @@ class RunReader:
                 if stamp not in poses:
                     raise InputError(self.path, f"tracking stats at {stamp} ns without a pose on {R.POSE_TOPIC}")
                 yield topic, t, _tracking(m, poses.pop(stamp))
+            elif topic == R.MAP_DELTA_TOPIC:
+                try:
+                    yield topic, t, _map_delta(m, coder)
+                except ValueError as e:  # a delta that does not fit the map before it
+                    raise InputError(self.path, f"{R.MAP_DELTA_TOPIC}: {e}") from None
             else:
                 yield topic, t, _EVENTS[topic](m)
 
@@ -232,6 +250,51 @@ class RunReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def find_session(run_path: str | os.PathLike, run_meta: dict[str, str],
+                 override: str | os.PathLike | None = None) -> tuple[Path | None, str | None]:
+    """The session a run was made from, or (None, why not) when it cannot be found.
+
+    ``override`` (``--session``) is used if given; otherwise the run's recorded location
+    (``session_path`` relative to the run's folder, then ``session_abspath``), then the session's
+    file name beside the run and in the working directory. A file found (or given) must have the
+    content hash the run recorded (``session_content_hash``; older runs: the file's
+    ``session_hash``): one that does not is bad input (InputError), never silently used.
+    """
+    from gslog.replay import file_sha256, session_content_hash
+
+    run_path = Path(run_path)
+
+    def check(path: Path) -> Path:
+        if run_meta.get("session_content_hash"):
+            same = session_content_hash(path) == run_meta["session_content_hash"]
+        elif run_meta.get("session_hash"):
+            same = file_sha256(path) == run_meta["session_hash"]
+        else:
+            same = True
+        if not same:
+            raise InputError(path, f"not the session run {run_path.name} was made from (its content hash differs); "
+                                   "give the right one with --session")
+        return path
+
+    if override is not None:
+        path = Path(override)
+        if not path.is_file():
+            raise InputError(path, "no such file")
+        return check(path), None
+    name = run_meta.get("session", "")
+    candidates = [run_path.parent / run_meta["session_path"]] if run_meta.get("session_path") else []
+    candidates += [Path(run_meta["session_abspath"])] if run_meta.get("session_abspath") else []
+    candidates += [run_path.parent / name, Path(name)] if name else []
+    for candidate in candidates:
+        if candidate.is_file():
+            return check(candidate), None
+    if not candidates:
+        return None, "the run names no session; give --session"
+    if run_meta.get("session_abspath"):
+        return None, f"session {run_meta['session_abspath']} not found, nor {name} beside the run; give --session"
+    return None, f"session {name} not found beside the run; give --session"
 
 
 def open_run(path: str | os.PathLike) -> RunReader:

@@ -12,10 +12,17 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
   shows every segment up to the time cursor, so the line is the trajectory tracked so far.
 - ``world/keyframes``: Points3D of the keyframe centres, after each keyframe and each pose-graph
   correction; ``world/loops``: LineStrips3D, the accepted loop edges between those centres.
-- ``world/map/active/kf<K>``, ``world/map/inactive/kf<K>``: GaussianSplats3D, the map rebuilt
-  from the run's deltas, one entity per anchor keyframe K (t_c) and state, re-logged at a map sync
-  when the sync changed it, so the latest value of every group is the map at that sync (inactive
-  splats greyed and fainter).
+- ``world/map/active``, ``world/map/inactive``: GaussianSplats3D, the map rebuilt from the run's
+  deltas, one entity per state (inactive splats greyed and fainter), each logged whole at every map
+  sync that changed it, so latest-at shows the map of the last sync at any time on the timeline.
+  Why this layout: the viewer's cost grows with the number of chunks (Rerun's "Optimize chunk
+  count" guide), and a chunk holds one entity; mapping changes nearly every splat at every sync
+  (docs/format.md, "Updated rows"), so re-logging per anchor keyframe saved little data and made
+  many small chunks (the sample run: 372 map chunks in 39 entities, now 11 in 2).
+  The 3D view's eye (:func:`map_eye`) is set from the final map and the cameras' up: Rerun's
+  default eye, fitted to the scene's bounds, can sit inside a room-sized map and show none of it.
+  (A run's recording that "did not load" was also the screenshot: ``rerun --screenshot-to`` paints
+  before the lazily loaded chunks arrive; gslog/screenshot.py waits for them.)
 - ``keyframe/render/color``, ``keyframe/render/depth``: the rebuilt map rendered at the keyframe's
   pose with slam.render at every map sync.
 - ``plots/...``: Scalars (tracking loss and iterations, ATE so far, splat counts, mapping loss and
@@ -223,12 +230,31 @@ def session_blueprint() -> rrb.Blueprint:
     )
 
 
-def run_blueprint() -> rrb.Blueprint:
+def map_eye(points: np.ndarray, poses: np.ndarray) -> rrb.EyeControls3D | None:
+    """A 3D-view eye that sees the whole map: above it (the cameras' mean up) and behind the first
+    camera, looking at the map's centre. Rerun's own default eye, fitted to the scene's bounding
+    box, can end up inside a room-sized map, where nothing of it is drawn."""
+    if len(points) == 0 or len(poses) == 0:
+        return None
+    lo, hi = np.percentile(points, 2, axis=0), np.percentile(points, 98, axis=0)
+    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    up = -np.asarray(poses)[:, :3, 1].mean(axis=0)
+    forward = np.asarray(poses)[0, :3, 2]
+    if not (np.linalg.norm(up) > 1e-6 and size > 0):
+        return None
+    up /= np.linalg.norm(up)
+    back = forward - (forward @ up) * up
+    back = -back / np.linalg.norm(back) if np.linalg.norm(back) > 1e-6 else np.zeros(3)
+    return rrb.EyeControls3D(position=centre + 0.8 * size * (up + back), look_target=centre, eye_up=up)
+
+
+def run_blueprint(eye: rrb.EyeControls3D | None = None) -> rrb.Blueprint:
+    """``eye``: where the 3D view looks from (:func:`map_eye`); None: Rerun's default."""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 # the input depth as a point cloud would hide the map; it stays one click away
-                rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops",
+                rrb.Spatial3DView(origin=WORLD, name="3D: map, trajectories, loops", eye_controls=eye,
                                   overrides={DEPTH: rrb.EntityBehavior(visible=False),
                                              EST_TRAJECTORY: [_up_to_cursor()]}),
                 rrb.TextLogView(origin=DECISIONS, name="decisions"),
@@ -360,28 +386,16 @@ def render_map(splats: SplatArrays, k: Intrinsics, T_wc: np.ndarray) -> tuple[np
     return color, out.depth.cpu().numpy().astype(np.float32)
 
 
-def map_entity(active: bool, keyframe: int) -> str:
-    """The entity of one map group: the active or inactive splats anchored to one keyframe (t_c)."""
-    return f"{MAP}/{'active' if active else 'inactive'}/kf{keyframe}"
+def map_entity(active: bool) -> str:
+    """The entity of the active or the inactive map (one GaussianSplats3D each)."""
+    return f"{MAP}/{'active' if active else 'inactive'}"
 
 
-def group_mask(splats: SplatArrays, active: bool, keyframe: int) -> np.ndarray:
-    return (splats.active == active) & (splats.t_c == keyframe)
-
-
-def touched_groups(old: SplatArrays, new: SplatArrays, delta: MapDelta) -> set[tuple[bool, int]]:
-    """(active, anchor keyframe) groups whose splats ``delta`` changed, before or after it.
-
-    Mapping touches the splats of a few recent keyframes, so re-logging only these groups at a
-    sync keeps a recording of a long run small while every sync still shows the whole map.
-    """
+def touched_states(old: SplatArrays, new: SplatArrays, delta: MapDelta) -> set[bool]:
+    """The states (True: active, False: inactive) whose splats ``delta`` changed, before or after it."""
     before = np.concatenate([delta.removed_ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
     after = np.concatenate([delta.added.ids, delta.updated.ids, delta.activated_ids, delta.deactivated_ids])
-    groups = set()
-    for splats, ids in ((old, before), (new, after)):
-        rows = np.isin(splats.ids, ids)
-        groups |= set(zip(splats.active[rows].tolist(), splats.t_c[rows].tolist()))
-    return groups
+    return {bool(a) for splats, ids in ((old, before), (new, after)) for a in np.unique(splats.active[np.isin(splats.ids, ids)])}
 
 
 def _num(x: float, digits: int = 3) -> str:
@@ -408,7 +422,7 @@ class RunLogger:
         self._ate_gt: list[np.ndarray] = []
         self.keyframe_poses: dict[int, np.ndarray] = {}
         self.edges: list[tuple[int, int]] = []
-        self._dirty: set[tuple[bool, int]] = set()  # map groups changed since the last sync
+        self._dirty: set[bool] = set()  # map states (active: True) changed since the last sync
         self._keyframe_waiting: dict[int, int] = {}  # frame index -> keyframe id decided before its pose
         # The SLAM's world is its own (often the first camera's); ground truth is drawn in it, anchored
         # so that both trajectories start at the first tracked frame.
@@ -499,15 +513,15 @@ class RunLogger:
     def _map_delta(self, e: MapDelta) -> None:
         old = self.map
         self.map = apply_map_delta(old, e)
-        self._dirty |= touched_groups(old, self.map, e)
+        self._dirty |= touched_states(old, self.map, e)
         self._at(e.stamp_ns, e.frame_index)
         self._scalar("mapping/iterations", e.iterations)
         self._scalar("mapping/loss", e.loss)
         if not e.synced:
             return
-        for active, keyframe in sorted(self._dirty):
-            rows = np.flatnonzero(group_mask(self.map, active, keyframe))  # indices: a small take of a big map
-            self.rec.log(map_entity(active, keyframe), splats_archetype(self.map.take(rows), inactive=not active))
+        for active in sorted(self._dirty, reverse=True):  # the whole state: latest-at shows the last sync's map
+            rows = self.map.active if active else ~self.map.active
+            self.rec.log(map_entity(active), splats_archetype(self.map.take(rows), inactive=not active))
         self._dirty.clear()
         n_active = int(self.map.active.sum())
         self._scalar("map/total", len(self.map))
@@ -617,11 +631,6 @@ def serve_until_interrupted(url: str, on_serve: Callable[[str], None] | None) ->
             _WEB_VIEWERS.pop().terminate()
 
 
-# The run metadata (gslog.run, written by gslog.replay) names its session by file name and hash.
-RUN_SESSION_NAME_KEY = "session"
-RUN_SESSION_HASH_KEY = "session_hash"
-
-
 def _file_kind(path: Path) -> str:
     from gslog.mcap_io import McapReader
     from gslog.run_format import RUN_METADATA
@@ -636,48 +645,24 @@ def _file_kind(path: Path) -> str:
     raise InputError(path, "MCAP file without gslog session or run metadata: gslog view shows gslog sessions and runs")
 
 
-def run_session_path(run_path: Path, run_meta: dict[str, str], override) -> tuple[Path | None, str | None]:
-    """The session to take a run's images from, or None and why.
-
-    The session must be the file the run was made from (same SHA-256, when the run records it): an
-    override that is not is bad input; the session the run names is looked up beside the run file,
-    then in the working directory.
-    """
-    from gslog.replay import file_sha256
-
-    expected = run_meta.get(RUN_SESSION_HASH_KEY) or None
-    if override is not None:
-        path = Path(override)
-        if not path.is_file():
-            raise InputError(path, "no such file")
-        if expected is not None and file_sha256(path) != expected:
-            raise InputError(path, f"not the session run {run_path.name} was made from (its SHA-256 differs)")
-        return path, None
-    name = run_meta.get(RUN_SESSION_NAME_KEY)
-    if not name:
-        return None, "the run names no session; give --session for images and renders"
-    for candidate in (run_path.parent / name, Path(name)):
-        if candidate.is_file():
-            if expected is not None and file_sha256(candidate) != expected:
-                return None, f"{candidate} is not the session this run was made from; give --session"
-            return candidate, None
-    return None, f"session {name} not found beside the run; give --session for images and renders"
-
-
 def _view_run(path: Path, output: Output, session, render_keyframes: bool, progress: bool):
     from tqdm import tqdm
 
     from gslog.run_format import RUN_METADATA
-    from gslog.run_reader import EVENT_TOPICS, open_run
+    from gslog.run_reader import EVENT_TOPICS, find_session, open_run
     from gslog.session import open_session
 
     with open_run(path) as run:
-        session_path, note = run_session_path(path, run.metadata[RUN_METADATA], session)
+        session_path, note = find_session(path, run.metadata[RUN_METADATA], session)
+        if note is not None:
+            note += " for images and renders"
         gt = run.ground_truth()
         total = sum(run.topic_counts.get(t, 0) for t in EVENT_TOPICS)
         events = tqdm((e for _, _, e in run.iter_events()), total=total, disable=not progress, desc="view",
                       unit="event")
-        rec, grpc_url = open_recording(output, run_blueprint(), path.name)
+        final_map = run.map_at()
+        eye = map_eye(final_map.means, run.trajectory(corrected=False).poses)
+        rec, grpc_url = open_recording(output, run_blueprint(eye), path.name)
         if session_path is None:
             summary = log_run(rec, events, ground_truth=gt, render_keyframes=render_keyframes)
         else:

@@ -1,9 +1,11 @@
 """gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows."""
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
+import sys
 import urllib.request
 from collections import defaultdict
 from pathlib import Path
@@ -24,6 +26,7 @@ from slam.events import (
 from tests.conftest import REPO, start_gslog
 
 N_FRAMES, W, H = 8, 48, 36
+SCREENSHOT_ENV = {**os.environ, "GSLOG_PYTHON": sys.executable}  # the viewer of the rerun-sdk under test
 KEYFRAME_AT = (0, 3, 6)
 
 
@@ -270,11 +273,10 @@ def test_run_view_entities_and_rows(run_rrd):
     assert rows["/world/ground_truth/camera"]["Transform3D:translation"] == n
     assert rows["/world/trajectory/ground_truth"]["static:LineStrips3D:strips"] == 1
     assert rows["/world/camera/color"]["Image:buffer"] == n and rows["/world/camera/depth"]["DepthImage:buffer"] == n
-    # the map at every keyframe sync, per anchor keyframe and state: only the groups a sync changed
-    # are logged again (sync 3 deactivates five splats of keyframe 0), the debug delta logs nothing
+    # the map at every keyframe sync, one entity per state, logged whole when the sync changed it
+    # (the inactive map first at sync 3, which deactivates five splats), the debug delta logs nothing
     map_rows = {e: c["GaussianSplats3D:centers"] for e, c in rows.items() if e.startswith("/world/map/")}
-    assert map_rows == {"/world/map/active/kf0": 2, "/world/map/active/kf1": 1, "/world/map/active/kf2": 1,
-                        "/world/map/inactive/kf0": 1}
+    assert map_rows == {"/world/map/active": n_kf, "/world/map/inactive": 1}
     assert rows["/keyframe/render/color"]["Image:buffer"] == n_kf
     assert rows["/keyframe/render/depth"]["DepthImage:buffer"] == n_kf
     # keyframes re-drawn at each keyframe, the loop edge and the pose-graph correction
@@ -305,11 +307,11 @@ def run_file(session_path, run_rrd) -> Path:
     """The events of ``run_rrd`` recorded into a run .mcap beside the session, with its ground truth."""
     from gslog.recorder import RunRecorder
     from gslog.replay import file_sha256
-    from gslog.run_format import RUN_METADATA
+    from gslog.run_format import FORMAT_VERSION, RUN_METADATA
 
     _, _, frames, events = run_rrd
     path = session_path.parent / "run.mcap"
-    meta = {RUN_METADATA: {"format_version": "1", "session": session_path.name,
+    meta = {RUN_METADATA: {"format_version": FORMAT_VERSION, "session": session_path.name,
                            "session_hash": file_sha256(session_path)}}
     with RunRecorder(path, meta) as rec:
         for f in frames:
@@ -369,7 +371,7 @@ def _map_at(rrd, frame: int, state: str) -> np.ndarray:
     """Centres of the splats of ``state`` ("active"/"inactive") a viewer shows at ``frame`` (latest at)."""
     latest: dict[str, tuple[int, list]] = {}
     for chunk in rc.RrdReader(rrd).store().stream():
-        if not chunk.entity_path.startswith(f"/world/map/{state}/"):
+        if chunk.entity_path != f"/world/map/{state}":
             continue
         rb = chunk.to_record_batch()
         for fr, v in zip(rb.column("frame").to_pylist(), rb.column("GaussianSplats3D:centers").to_pylist()):
@@ -455,7 +457,8 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     """scripts/screenshot drives the viewer bundled in rerun-sdk headless and rejects blank images."""
     rrd = run_rrd[0]
     shot = tmp_path / "shot.png"
-    r = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300)
+    r = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300,
+                       env=SCREENSHOT_ENV)
     assert r.returncode == 0, r.stdout + r.stderr
     assert shot.stat().st_size > 10_000 and "colourful pixels" in r.stdout
     empty = tmp_path / "empty.rrd"
@@ -463,8 +466,8 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     rec.flush()
     rec.disconnect()
     blank = subprocess.run([REPO / "scripts" / "screenshot", empty, tmp_path / "blank.png"], capture_output=True,
-                           text=True, timeout=300)
-    assert blank.returncode != 0 and "blank" in blank.stderr
+                           text=True, timeout=300, env=SCREENSHOT_ENV)
+    assert blank.returncode != 0 and "loaded no recording with data" in blank.stderr
 
 
 @pytest.mark.slow
@@ -499,5 +502,6 @@ def test_view_of_a_real_gslog_run(tmp_path, gslog_cli):
         np.testing.assert_array_equal(_sorted_rows(_map_at(rrd, last_frame, state)),
                                       _sorted_rows(final.means[mask]))
     shot = tmp_path / "shot.png"
-    s = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300)
+    s = subprocess.run([REPO / "scripts" / "screenshot", rrd, shot], capture_output=True, text=True, timeout=300,
+                       env=SCREENSHOT_ENV)
     assert s.returncode == 0, s.stdout + s.stderr
