@@ -279,6 +279,45 @@ def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port,
     click.echo(f"{file}: {result['kind']}, {result['frames']} frames" + (f" -> {save}" if save else ""))
 
 
+# --- suites -------------------------------------------------------------------------------
+@gslog.command()
+@click.argument("suite_file", metavar="SUITE", type=click.Path())
+@click.option("-o", "--output", required=True, type=click.Path(file_okay=False),
+              help="Result folder: jobs/ (run files), results.json, results.md; re-runs skip finished jobs.")
+@click.option("--baseline", type=click.Path(file_okay=False), default=None,
+              help="Previous result folder to compare with (overrides the suite file's baseline).")
+@click.option("--jobs", type=click.IntRange(min=1), default=None,
+              help="Local pool size (default: CPUs / the jobs' thread count).")
+@click.option("--ray", "ray_address", metavar="ADDRESS", default=None,
+              help="Run the jobs on a Ray cluster instead: 'auto' (the local cluster `ray start` made) or its address.")
+@click.option("--json", "as_json", is_flag=True, help="Print the results as JSON.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def suite(suite_file, output, baseline, jobs, ray_address, as_json, no_progress):
+    """Run every session × config of SUITE, compare each with the baseline; exit 1 on a regression or failure."""
+    from pathlib import Path
+
+    from gslog.suite import PoolExecutor, RayExecutor, format_table, results_dict, run_suite
+    from gslog.suite_file import RESULTS_NAME, load_suite
+    from gslog.jsonout import dumps
+
+    if jobs is not None and ray_address is not None:
+        raise click.UsageError("--jobs is for the local pool; a Ray cluster schedules by its CPUs")
+    spec = load_suite(suite_file)
+    if baseline is not None:
+        if not (Path(baseline) / RESULTS_NAME).is_file():
+            raise InputError(baseline, f"not a suite result folder (no {RESULTS_NAME})")
+        spec.baseline = Path(baseline)
+    executor = RayExecutor(ray_address) if ray_address else PoolExecutor(jobs)
+    try:
+        result = run_suite(spec, output, executor, progress=not no_progress,
+                           on_note=lambda s: click.echo(f"gslog: {s}", err=True))
+    except KeyboardInterrupt:
+        click.echo(f"gslog: interrupted; finished jobs are kept in {output} (run again to resume)", err=True)
+        raise
+    click.echo(dumps(results_dict(result, spec)) if as_json else format_table(result))
+    if result.exit_code:
+        sys.exit(result.exit_code)
+
 
 def main() -> None:
     """Entry point: bad input is one line on stderr and exit code 2, never a traceback."""

@@ -104,11 +104,16 @@ def _load_built(name: str, directory: Path):
     return module
 
 
+def module_name() -> str:
+    """The keyed name of this checkout's build here (what a suite job's key records as the renderer)."""
+    return f"gslog_render_{build_key(SOURCE.read_text(), _flags())}"
+
+
 def build(verbose: bool = False):
     """Compile (or load the cached build of) the extension module; raises on failure."""
     flags = _flags()
     text = SOURCE.read_text()
-    name = f"gslog_render_{build_key(text, flags)}"
+    name = module_name()
     directory = cache_dir() / name
     if (directory / BUILT_MARKER).is_file():
         return _load_built(name, directory)
