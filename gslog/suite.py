@@ -92,9 +92,9 @@ def plan(suite: Suite) -> list[Job]:
                 source_format = session.metadata.get("source_format")
             content = session_content_hash(s.path)
         except InputError as e:
-            problem = e.problem
+            problem = str(e)
         except Exception as e:  # a damaged file: this session's jobs fail, the others run
-            problem = f"cannot read the session ({type(e).__name__}: {e})"
+            problem = f"{s.path}: cannot read the session ({type(e).__name__}: {e})"
         for c in suite.configs:
             overrides = list(c.overrides) + ([f"input.scale={s.scale!r}"] if s.scale is not None else [])
             job = Job(s.name, c.name, str(s.path), None if c.config_path is None else str(c.config_path), overrides,

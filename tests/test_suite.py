@@ -125,7 +125,7 @@ def test_killed_suite_resumes_and_reproduces_the_pool_results(first, workspace, 
 def test_changed_config_reruns_only_its_jobs_and_a_worse_one_regresses(first, workspace, tmp_path):
     out = tmp_path / "changed"
     shutil.copytree(first[0], out)
-    suite = write_suite(workspace / "worse.yaml", suite_configs(fewer={"tracking.max_iterations": 0}),
+    suite = write_suite(workspace / "worse.yaml", suite_configs(fewer={"tracking.max_iterations": 1}),
                         tolerances={"max_trans": 0.002, "max_ate_gt_increase": 0.002}, baseline="first")
     r = run_gslog("suite", suite, "-o", out, "--no-progress", timeout=600)
     assert r.returncode == 1, r.stdout + r.stderr
