@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -199,17 +200,19 @@ def ray_cluster(tmp_path):
     token.write_text(secrets.token_hex(32))
     port = _free_port()
     env = dict(os.environ, RAY_AUTH_TOKEN_PATH=str(token), PYTHONPATH=str(REPO))
+    temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's unix sockets live under it
+    log = open(tmp_path / "ray_start.log", "w")
     head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
                              "--port", str(port), "--num-cpus", "2", "--include-dashboard", "false",
-                             "--disable-usage-stats", "--temp-dir", str(tmp_path / "ray")], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                             "--disable-usage-stats", "--temp-dir", str(temp)], env=env,
+                            stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     old = os.environ.get("RAY_AUTH_TOKEN_PATH")
     os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)  # the suite's driver (run_gslog inherits it)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             if head.poll() is not None:
-                pytest.fail("ray start --head exited")
+                pytest.fail("ray start --head exited: " + (tmp_path / "ray_start.log").read_text()[-2000:])
             with socket.socket() as s:
                 if s.connect_ex(("127.0.0.1", port)) == 0:
                     break
@@ -220,16 +223,18 @@ def ray_cluster(tmp_path):
             os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
         else:
             os.environ["RAY_AUTH_TOKEN_PATH"] = old
-        os.killpg(head.pid, signal.SIGTERM)  # --block: ray start stops the head it started
         try:
+            os.killpg(head.pid, signal.SIGTERM)  # --block: ray start stops the head it started
             head.wait(30)
-        except subprocess.TimeoutExpired:
+        except (ProcessLookupError, subprocess.TimeoutExpired):
             pass
         try:
             os.killpg(head.pid, signal.SIGKILL)  # what is left of this head's own process group
         except ProcessLookupError:
             pass
         head.wait()
+        log.close()
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 @pytest.mark.slow
