@@ -17,7 +17,8 @@ After the jobs, each one is compared with the baseline's job of the same session
 gslog.diff's library API under the suite's tolerances (``IDENTICAL`` when none are given):
 verdict ``within``, ``regressed`` (with the first diverging frame and topic), ``improved`` (beyond
 the tolerances, but closer to the ground truth than the baseline), ``failed`` or ``new`` (no
-baseline job). The table goes to ``results.json`` and ``results.md`` in the output folder.
+baseline job). The table goes to ``results.json``, ``results.md`` and ``report.html`` (with plots,
+gslog.suite_report) in the output folder.
 """
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ from gslog.outputs import atomic_output
 from gslog.suite_file import RESULTS_NAME, Suite
 
 JOBS_DIR = "jobs"
+REPORT_NAME = "report.html"
 VERDICTS = ("within", "improved", "new", "regressed", "failed")
 FAILING = ("regressed", "failed")  # verdicts that make `gslog suite` exit 1
 # env vars a Ray worker needs as the driver has them (the compiled-renderer cache, OpenMP's idle policy)
@@ -428,6 +430,12 @@ def write_results(result: SuiteResult, suite: Suite, out: Path) -> None:
         Path(tmp).write_text(dumps(results_dict(result, suite)))
     with atomic_output(out / "results.md") as tmp:
         Path(tmp).write_text(format_markdown(result, suite))
+    from gslog.suite_report import write_report
+
+    text = write_report(result.rows, out, f"gslog suite: {suite.path.name}",
+                        ([h for h, _, _ in COLUMNS], [_cells(r) for r in result.rows]), note)
+    with atomic_output(out / REPORT_NAME) as tmp:
+        Path(tmp).write_text(text)
 
 
 def default_jobs(threads: Iterable[int]) -> int:
