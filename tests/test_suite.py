@@ -253,3 +253,39 @@ def test_ray_cluster_gives_the_pool_runs_byte_for_byte(first, workspace, ray_clu
         assert all(d["first_difference"] is None for d in compare_streams(a, b).values())
         for k in ("ate_rmse_m", "keyframes", "splats", "loops_accepted"):
             assert row[k] == pool[job][k]
+
+
+# --- the HTML report in a real browser -------------------------------------------------------
+def _chromium() -> str | None:
+    return shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def test_html_report_renders_in_headless_chromium(first, tmp_path):
+    """Debian's chromium draws report.html: the table, the ATE bars (matplotlib's blue and orange, one
+    colour per config) and the four trajectory panels; a blank or broken page fails."""
+    import cv2
+    import numpy as np
+
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("no chromium (Debian: apt-get install chromium)")
+    report = first[0] / "report.html"
+    text = report.read_text()
+    assert text.count("<svg") == 1 + SESSIONS and "Trajectories seen from above" in text
+    shot = tmp_path / "report.png"
+    r = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                        f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,1400",
+                        f"--screenshot={shot}", report.as_uri()], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and shot.is_file(), r.stderr[-2000:]
+    img = cv2.imread(str(shot))  # BGR
+    assert img is not None and img.shape[:2] == (1400, 1200)
+
+    def share(bgr, tol=40):
+        return float(np.mean(np.all(np.abs(img.astype(int) - bgr) < tol, axis=2)))
+
+    blue, orange = share((180, 119, 31)), share((14, 127, 255))  # matplotlib C0 #1f77b4, C1 #ff7f0e
+    assert blue > 0.005 and orange > 0.005, (blue, orange)  # both configs' bars (and trajectories) drawn
+    dark = float(np.mean(img.max(axis=2) < 80))  # text, axes, table borders, the ground truth's dashes
+    assert 0.005 < dark < 0.3, dark
+    rows_top = img[60:300, :]  # the results table: the verdict "new" rows are grey, not white
+    assert np.mean(np.all(np.abs(rows_top.astype(int) - 238) < 3, axis=2)) > 0.05
