@@ -35,7 +35,7 @@ import numpy as np
 
 from gslog.errors import InputError
 from gslog.jsonout import dumps, plain
-from gslog.outputs import atomic_output
+from gslog.outputs import PARTIAL_SUFFIX, atomic_output
 from gslog.suite_file import RESULTS_NAME, Suite
 
 JOBS_DIR = "jobs"
@@ -120,8 +120,44 @@ def job_paths(out: Path, key: str) -> tuple[Path, Path]:
     return out / JOBS_DIR / f"{key}.mcap", out / JOBS_DIR / f"{key}.json"
 
 
+_worker = {"running": False, "interrupted": False}  # a pool worker's state, for its SIGINT handler
+
+
+def _on_sigint(signum, frame) -> None:
+    """Ctrl-C in a pool worker: the running job stops (its run file is finished, as gslog run's);
+    an idle worker only notes it, so it neither dies with a traceback nor starts another job."""
+    _worker["interrupted"] = True
+    if _worker["running"]:
+        raise KeyboardInterrupt
+
+
+def _pool_worker_init() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, _on_sigint)
+
+
 def run_job(spec: dict) -> dict:
     """Run one job (gslog.replay.run), measure it and write ``KEY.json``; failures are returned, not raised."""
+    row = {k: spec[k] for k in ("session", "config", "key")}
+    if _worker["interrupted"]:
+        return {**row, "error": "interrupted", "interrupted": True}
+    _worker["running"] = True
+    try:
+        return _run_job(spec, row)
+    except KeyboardInterrupt:
+        _worker["interrupted"] = True
+        # a Ctrl-C that lands as the run file is being opened or closed can leave its .partial; the job
+        # runs again on resume, so it goes (a run interrupted while running is finished, as gslog run's)
+        run_path = job_paths(Path(spec["out"]), spec["key"])[0]
+        for leftover in run_path.parent.glob(run_path.name + ".*" + PARTIAL_SUFFIX):
+            leftover.unlink(missing_ok=True)
+        return {**row, "error": "interrupted", "interrupted": True}
+    finally:
+        _worker["running"] = False
+
+
+def _run_job(spec: dict, row: dict) -> dict:
     import torch
 
     from gslog import metrics, replay
@@ -130,7 +166,6 @@ def run_job(spec: dict) -> dict:
 
     out = Path(spec["out"])
     run_path, result_path = job_paths(out, spec["key"])
-    row = {k: spec[k] for k in ("session", "config", "key")}
     row["run"] = str(run_path.relative_to(out))
     torch.set_num_threads(spec["threads"])  # the job's own thread count, whatever the pool's size
     t0 = time.perf_counter()
@@ -191,7 +226,8 @@ class PoolExecutor:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_pool_worker_init)
         return self
 
     def run(self, specs: list[dict]) -> Iterator[dict]:
@@ -304,6 +340,8 @@ def run_suite(suite: Suite, out: str | os.PathLike, executor, progress: bool = T
             left = len(todo)
             bar.set_postfix(running=min(ex.workers, left), left=left, refresh=True)
             for row in ex.run([j.spec(out) for j in todo]):
+                if row.get("interrupted"):  # the workers saw a Ctrl-C before this process did
+                    raise KeyboardInterrupt
                 rows[(row["session"], row["config"])] = row
                 left -= 1
                 bar.set_postfix(running=min(ex.workers, left), left=left, refresh=False)

@@ -22,6 +22,7 @@ import yaml
 from conftest import REPO, run_gslog, start_gslog
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
+from gslog.run_reader import open_run
 
 TINY = {"mapping.first_iterations": 20, "mapping.iterations": 3, "tracking.max_iterations": 10,
         "keyframes.distance": 0.02, "backend_process": False, "threads": 1}
@@ -121,6 +122,29 @@ def test_killed_suite_resumes_and_reproduces_the_pool_results(first, workspace, 
     assert f"{done} finished job(s) skipped" in r.stderr
     table = rows(out)
     assert all(row["verdict"] == "within" for row in table.values()), r.stdout  # pool size 1 vs 2: same runs
+
+
+def test_ctrl_c_stops_cleanly_and_keeps_finished_jobs(workspace, tmp_path):
+    out = tmp_path / "interrupted"
+    p = start_gslog("suite", workspace / "suite.yaml", "-o", out, "--jobs", "2", "--no-progress",
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not list((out / "jobs").glob("*.json")) and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.2)
+    assert p.poll() is None, "the suite ended before Ctrl-C"
+    os.killpg(p.pid, signal.SIGINT)  # a terminal's Ctrl-C: the whole foreground group
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "interrupted; finished jobs are kept in" in err and "Traceback" not in err, err
+    finished = sorted((out / "jobs").glob("*.json"))
+    assert 1 <= len(finished) < 8 and not list((out / "jobs").glob("*.partial"))
+    for f in finished:
+        row = json.loads(f.read_text())
+        assert row["frames"] == 6 and load_record(out / row["run"]).kind == "run"
+    for run in (out / "jobs").glob("*.mcap"):  # an interrupted job's run file is complete, with its frames so far
+        if not run.with_suffix(".json").exists():
+            with open_run(run) as r:
+                assert r.metadata[R.SUMMARY_METADATA]["interrupted"] == "true"
 
 
 def test_changed_config_reruns_only_its_jobs_and_a_worse_one_regresses(first, workspace, tmp_path):
