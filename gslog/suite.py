@@ -316,7 +316,10 @@ def run_suite(suite: Suite, out: str | os.PathLike, executor, progress: bool = T
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(out, "output is not a folder")
-    (out / JOBS_DIR).mkdir(parents=True, exist_ok=True)
+    try:
+        (out / JOBS_DIR).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(out, f"cannot create the result folder ({e.strerror or type(e).__name__})") from None
     t0 = time.perf_counter()
     jobs = plan(suite)
     rows: dict[tuple[str, str], dict] = {}
