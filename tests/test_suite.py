@@ -29,10 +29,14 @@ TINY = {"mapping.first_iterations": 20, "mapping.iterations": 3, "tracking.max_i
 SESSIONS = 4
 
 
-def write_suite(path: Path, configs: dict, **extra) -> Path:
-    path.write_text(yaml.safe_dump({"sessions": [{"path": "sessions/*.mcap", "frames": 6}], "configs": configs,
-                                    **extra}))
+def write_suite(path: Path, configs: dict, sessions: str = "sessions/*.mcap", **extra) -> Path:
+    path.write_text(yaml.safe_dump({"sessions": [{"path": sessions, "frames": 6}], "configs": configs, **extra}))
     return path
+
+
+def small_suite(workspace: Path) -> Path:
+    """Two of the sessions with the base config: 2 jobs, for the kill and Ctrl-C tests."""
+    return write_suite(workspace / "small.yaml", {"base": suite_configs()["base"]}, sessions="sessions/s[01].mcap")
 
 
 def suite_configs(**changes) -> dict:
@@ -104,7 +108,7 @@ def test_rerun_skips_finished_jobs_and_runs_a_removed_one(first, tmp_path):
 
 def test_killed_suite_resumes_and_reproduces_the_pool_results(first, workspace, tmp_path):
     out = tmp_path / "killed"
-    p = start_gslog("suite", workspace / "suite.yaml", "-o", out, "--jobs", "1", "--no-progress",
+    p = start_gslog("suite", small_suite(workspace), "-o", out, "--jobs", "1", "--no-progress",
                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
         deadline = time.monotonic() + 300
@@ -115,18 +119,19 @@ def test_killed_suite_resumes_and_reproduces_the_pool_results(first, workspace, 
         os.killpg(p.pid, signal.SIGKILL)  # the suite, its pool worker and what they started
         p.wait()
     done = len(list((out / "jobs").glob("*.json")))
-    assert 1 <= done < 8 and not (out / "results.json").exists()
-    r = run_gslog("suite", workspace / "suite.yaml", "-o", out, "--baseline", first[0], "--jobs", "2", "--no-progress",
+    assert done == 1 and not (out / "results.json").exists()
+    r = run_gslog("suite", small_suite(workspace), "-o", out, "--baseline", first[0], "--jobs", "2", "--no-progress",
                   timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert f"{done} finished job(s) skipped" in r.stderr
+    assert "1 finished job(s) skipped, 1 to run" in r.stderr
     table = rows(out)
+    assert sorted(table) == [("s0", "base"), ("s1", "base")]
     assert all(row["verdict"] == "within" for row in table.values()), r.stdout  # pool size 1 vs 2: same runs
 
 
 def test_ctrl_c_stops_cleanly_and_keeps_finished_jobs(workspace, tmp_path):
     out = tmp_path / "interrupted"
-    p = start_gslog("suite", workspace / "suite.yaml", "-o", out, "--jobs", "2", "--no-progress",
+    p = start_gslog("suite", small_suite(workspace), "-o", out, "--jobs", "1", "--no-progress",
                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 300
     while not list((out / "jobs").glob("*.json")) and time.monotonic() < deadline and p.poll() is None:
@@ -137,7 +142,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_finished_jobs(workspace, tmp_path):
     assert p.returncode == 130, err
     assert "interrupted; finished jobs are kept in" in err and "Traceback" not in err, err
     finished = sorted((out / "jobs").glob("*.json"))
-    assert 1 <= len(finished) < 8 and not list((out / "jobs").glob("*.partial"))
+    assert len(finished) == 1 and not list((out / "jobs").glob("*.partial"))
     for f in finished:
         row = json.loads(f.read_text())
         assert row["frames"] == 6 and load_record(out / row["run"]).kind == "run"
