@@ -170,6 +170,18 @@ def test_changed_config_reruns_only_its_jobs_and_a_worse_one_regresses(first, wo
     assert "first divergence at frame" in r.stdout and "regressed" in (out / "results.md").read_text()
     assert json.loads((out / "results.json").read_text())["exit_code"] == 1
 
+    # the other way round: the 4-iteration runs against the 1-iteration baseline are improvements
+    back = tmp_path / "back"
+    shutil.copytree(first[0], back)
+    r = run_gslog("suite", workspace / "suite.yaml", "-o", back, "--baseline", out, "--no-progress", timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "(0 run, 8 already finished" in r.stdout
+    back_rows = rows(back)
+    for i in range(SESSIONS):
+        assert back_rows[(f"s{i}", "base")]["verdict"] == "within"
+        better = back_rows[(f"s{i}", "fewer")]
+        assert better["verdict"] == "improved" and better["ate_rmse_m"] < table[(f"s{i}", "fewer")]["ate_rmse_m"]
+
 
 def test_corrupt_session_fails_alone(workspace, tmp_path):
     sessions = tmp_path / "sessions"
