@@ -283,7 +283,7 @@ def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port,
 @gslog.command()
 @click.argument("suite_file", metavar="SUITE", type=click.Path())
 @click.option("-o", "--output", required=True, type=click.Path(file_okay=False),
-              help="Result folder: jobs/ (run files), results.json, results.md; re-runs skip finished jobs.")
+              help="Result folder: jobs/ (run files), results.json, results.md, report.html; re-runs skip finished jobs.")
 @click.option("--baseline", type=click.Path(file_okay=False), default=None,
               help="Previous result folder to compare with (overrides the suite file's baseline).")
 @click.option("--jobs", type=click.IntRange(min=1), default=None,
