@@ -70,9 +70,12 @@ def _intrinsics_option(text: str | None):
 @click.option("--color", "color", type=click.Choice(["raw", "jpeg", "png"]), default="raw", show_default=True,
               help="Colour as raw rgb8 Image or CompressedImage.")
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True)
+@click.option("--mesh", "mesh_path", type=click.Path(dir_okay=False), default=None,
+              help="synthetic: also write the room's exact mesh (PLY), a reference for gslog eval --reference-mesh.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def record(source, output, fmt, start, end, stride, scale, frames, duration, width, height, fps, seed, trajectory,
-           laps, depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, no_progress):
+           laps, depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, mesh_path,
+           no_progress):
     """Convert SOURCE into a session .mcap.
 
     SOURCE: a TUM RGB-D / Replica / exported ScanNet folder, a ScanNet .sens, a RealSense .bag/.db3,
@@ -80,6 +83,8 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
     """
     from gslog.record import SourceOptions, record as record_session
 
+    if mesh_path is not None and source != "synthetic":
+        raise click.BadParameter("only the synthetic source has an exact mesh", param_hint="--mesh")
     vals = _intrinsics_option(intrinsics)
     cam = tuple(vals) if vals is not None else camera
     opts = SourceOptions(frames=frames, duration_s=duration, width=width, height=height, fps=fps, seed=seed,
@@ -94,6 +99,12 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
         raise
     gt = f", ground truth for {result['ground_truth']}" if result["ground_truth"] else ", no ground truth"
     click.echo(f"{result['path']}: {result['frames']} frames{gt}")
+    if mesh_path is not None:
+        from converters.synthetic import room_mesh
+        from gslog.mesh import triangle_mesh, write_mesh
+
+        write_mesh(mesh_path, triangle_mesh(*room_mesh()))
+        click.echo(f"{mesh_path}: the room's exact mesh")
 
 
 @gslog.command()
@@ -173,12 +184,51 @@ def _seconds_ns(text: str | None) -> int | None:
 @click.option("--tum", type=click.Path(dir_okay=False), default=None, help="Trajectory TUM file to write (default RUN.tum).")
 @click.option("--time", "at", default=None,
               help="Sensor time in seconds (as in the TUM file) of the map to export (default: end of the run).")
-def export(run_file, ply, tum, at):
-    """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it)."""
+@click.option("--mesh", "mesh_path", type=click.Path(dir_okay=False), default=None,
+              help="Also write a triangle mesh (PLY): the map's rendered depth at the keyframes, TSDF-fused.")
+@click.option("--voxel", type=click.FloatRange(min=0, min_open=True), default=0.01, show_default=True,
+              help="--mesh: TSDF voxel size (m).")
+@click.option("--session", "session_path", type=click.Path(), default=None,
+              help="--mesh: the session (its cameras; default: the one the run names).")
+def export(run_file, ply, tum, at, mesh_path, voxel, session_path):
+    """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it), and optionally a mesh."""
     from gslog.export import export_run
 
     d = export_run(run_file, ply, tum, _seconds_ns(at))
     click.echo(f"{d['ply']}: {d['splats']} splats\n{d['tum']}: {d['poses']} poses")
+    if mesh_path is not None:
+        from gslog.evaluation import export_mesh
+
+        m = export_mesh(run_file, mesh_path, session=session_path, time_ns=_seconds_ns(at), voxel=voxel)
+        click.echo(f"{m['mesh']}: {m['vertices']} vertices, {m['triangles']} triangles "
+                   f"(rendered depth of {m['keyframes']} keyframes, TSDF)")
+
+
+@gslog.command("eval")
+@click.argument("run_file", metavar="RUN", type=click.Path())
+@click.option("--session", "session_path", type=click.Path(), default=None,
+              help="The session the run was made from (default: the one the run names, beside it).")
+@click.option("--time", "at", default=None, help="Sensor time in seconds of the map to evaluate (default: end).")
+@click.option("--every", type=click.IntRange(min=1), default=5, show_default=True,
+              help="Also evaluate every N-th tracked frame (besides every keyframe).")
+@click.option("--reference-mesh", type=click.Path(), default=None,
+              help="Reference mesh (PLY/OBJ, e.g. from record synthetic --mesh or ScanNet _vh_clean_2.ply).")
+@click.option("--mesh", "mesh_path", type=click.Path(dir_okay=False), default=None, help="Write the fused mesh (PLY).")
+@click.option("--voxel", type=click.FloatRange(min=0, min_open=True), default=0.01, show_default=True,
+              help="TSDF voxel size (m) of the fused mesh.")
+@click.option("--mesh-density", type=click.FloatRange(min=0, min_open=True), default=40000.0, show_default=True,
+              help="Points sampled per square metre of each mesh for accuracy/completion/F1.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def evaluate(run_file, session_path, at, every, reference_mesh, mesh_path, voxel, mesh_density, as_json, no_progress):
+    """The paper's evaluation of a run: ATE/RPE, PSNR/SSIM/depth L1 of renders, map size, speed, memory,
+    loops, and with --reference-mesh the TSDF mesh's accuracy/completion/F1 at 1 cm."""
+    from gslog.evaluation import evaluate_run, format_report, to_json
+
+    report = evaluate_run(run_file, session=session_path, time_ns=_seconds_ns(at), every=every,
+                          reference_mesh=reference_mesh, mesh_out=mesh_path, voxel=voxel, density=mesh_density,
+                          progress=not no_progress)
+    click.echo(to_json(report) if as_json else format_report(report))
 
 
 

@@ -187,6 +187,30 @@ class _Room:
         return np.clip(albedo * light[:, None] * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+# the 12 triangles of an axis-aligned box as corner indices (bit 0: x, 1: y, 2: z), wound outwards
+_BOX_TRIANGLES = np.array([
+    [0, 2, 3], [0, 3, 1], [4, 5, 7], [4, 7, 6],  # z low, z high
+    [0, 1, 5], [0, 5, 4], [2, 6, 7], [2, 7, 3],  # y low, y high
+    [0, 4, 6], [0, 6, 2], [1, 3, 7], [1, 7, 5],  # x low, x high
+])
+
+
+def _box_corners(lo, hi) -> np.ndarray:
+    return np.array([[(hi if i & 1 else lo)[0], (hi if i & 2 else lo)[1], (hi if i & 4 else lo)[2]] for i in range(8)])
+
+
+def room_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """The exact surfaces the ray caster hits, as (V,3) vertices and (F,3) triangles (world frame,
+    metres; the room's faces wound inwards, the boxes' outwards): a reference for mesh metrics."""
+    boxes = [(ROOM_LO, ROOM_HI, True)] + [(np.subtract(c, np.divide(s, 2)), np.add(c, np.divide(s, 2)), False)
+                                          for c, s in BOXES]
+    verts, tris = [], []
+    for i, (lo, hi, inward) in enumerate(boxes):
+        verts.append(_box_corners(lo, hi))
+        tris.append((_BOX_TRIANGLES[:, ::-1] if inward else _BOX_TRIANGLES) + 8 * i)
+    return np.concatenate(verts), np.concatenate(tris)
+
+
 def default_intrinsics(width: int, height: int, hfov_deg: float = 60.0) -> Intrinsics:
     f = width / (2 * math.tan(math.radians(hfov_deg) / 2))
     return Intrinsics(fx=f, fy=f, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height)

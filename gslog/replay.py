@@ -221,6 +221,15 @@ class RunResult:
             d["ate_rmse_m"] = repr(self.ate.rmse)
         return {k: str(v) for k, v in d.items()}
 
+    def resources_metadata(self) -> dict[str, str]:
+        """The ``gslog.run_resources`` record: wall time, frames/s and peak resident memory (MB) of the
+        gslog process and of its largest finished child (the back-end), for ``gslog eval``."""
+        import resource
+
+        kib = lambda who: resource.getrusage(who).ru_maxrss / 1024.0  # noqa: E731 - Linux: KiB
+        return {"wall_s": repr(self.wall_s), "fps": repr(self.fps), "peak_rss_mb": repr(kib(resource.RUSAGE_SELF)),
+                "peak_rss_mb_backend": repr(kib(resource.RUSAGE_CHILDREN))}
+
     def to_dict(self) -> dict:
         return {
             "path": self.path, "frames": self.frames, "keyframes": self.keyframes, "splats": self.splats,
@@ -306,6 +315,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 result.stage_s["recording"] = rec.seconds
                 result.ate, result.ate_unavailable = _ate(estimates, gt)
                 rec.add_metadata(R.SUMMARY_METADATA, result.summary_metadata())
+                rec.add_metadata(R.RESOURCES_METADATA, result.resources_metadata())
     return result
 
 

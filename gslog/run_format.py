@@ -42,6 +42,7 @@ FORMAT_VERSION = "1"
 RUN_METADATA = "gslog.run"  # provenance: session hash, versions, platform, seed
 CONFIG_METADATA = "gslog.config"  # the fully resolved config, dotted keys -> JSON values
 SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
+RESOURCES_METADATA = "gslog.run_resources"  # wall time, fps, peak memory: the only wall-clock record
 
 # --- message definitions (ros2msg, rosbag2 layout) -------------------------------------------
 TRACKING_STATS = "gslog_msgs/msg/TrackingStats"
