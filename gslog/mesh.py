@@ -2,9 +2,9 @@
 precision / recall / F1 against a reference mesh, computed the way NICE-SLAM's ``eval_recon.py``
 (which Point-SLAM, Loopy-SLAM, LoopSplat and 2DGS-SLAM report with) does.
 
-Fusion: Open3D's ``ScalableTSDFVolume`` (voxel ``voxel`` m, truncation ``4 * voxel``, RGB), each
-view integrated at its camera-to-world pose, depth beyond ``depth_max`` left out; the mesh is its
-marching-cubes surface.
+Fusion: Open3D's TSDF integration (voxel ``voxel`` m, truncation ``4 * voxel``, RGB), each view
+integrated at its camera-to-world pose, depth beyond ``depth_max`` left out; the mesh is its
+marching-cubes surface (:func:`fuse_tsdf` says why the volume is tiled).
 
 Metrics (:func:`mesh_metrics`): points are sampled uniformly by area on both meshes (Open3D,
 seeded; ``density`` points per m², so the sampling's own nearest-neighbour spacing stays well
@@ -54,21 +54,60 @@ def _o3d():
     return o3d
 
 
+TILE_VOXELS = 128  # voxels along each side of one fusion tile
+
+
+def _backproject(v: DepthView, depth_max: float, stride: int = 2) -> np.ndarray:
+    """World points of (every ``stride``-th pixel of) a view's depth in (0, ``depth_max``]."""
+    k, d = v.intrinsics, np.asarray(v.depth)[::stride, ::stride]
+    vv, uu = np.nonzero((d > 0) & (d <= depth_max))
+    z = d[vv, uu]
+    p = np.stack([(uu * stride - k.cx) / k.fx * z, (vv * stride - k.cy) / k.fy * z, z], 1)
+    T = np.asarray(v.T_wc, np.float64)
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
 def fuse_tsdf(views, voxel: float = 0.01, depth_max: float = 5.0):
-    """An Open3D TriangleMesh fused from ``views`` (DepthView) with a scalable TSDF volume."""
+    """An Open3D TriangleMesh fused from ``views`` (DepthView) by TSDF integration.
+
+    Open3D's ScalableTSDFVolume (and the tensor VoxelBlockGrid) integrate nothing in open3d-cpu
+    0.20 (a flat wall at 2 m gives 0 triangles), so the volume is tiled: one UniformTSDFVolume of
+    ``TILE_VOXELS``³ voxels for each tile the views' depth (grown by the truncation) reaches, tiles
+    one voxel apart in overlap so their surfaces meet, each fed the views that reach it.
+    """
     o3d = _o3d()
-    vol = o3d.pipelines.integration.ScalableTSDFVolume(
-        voxel_length=voxel, sdf_trunc=4 * voxel, color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8)
+    trunc = 4 * voxel
+    views = list(views)
+    step = (TILE_VOXELS - 1) * voxel  # tiles share one voxel plane
+    shifts = np.array([[0, 0, 0]] + [[sx * trunc, 0, 0] for sx in (-1, 1)] + [[0, sy * trunc, 0] for sy in (-1, 1)]
+                      + [[0, 0, sz * trunc] for sz in (-1, 1)])
+    tiles: dict[tuple, list[int]] = {}
+    for i, v in enumerate(views):
+        p = _backproject(v, depth_max)
+        keys = np.unique(np.floor((p[None] + shifts[:, None]).reshape(-1, 3) / step).astype(np.int64), axis=0)
+        for key in map(tuple, keys):
+            tiles.setdefault(key, []).append(i)
+    rgbd, intr = [], []
     for v in views:
         k = v.intrinsics
         color = v.color if v.color is not None else np.full((k.height, k.width, 3), 128, np.uint8)
-        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+        rgbd.append(o3d.geometry.RGBDImage.create_from_color_and_depth(
             o3d.geometry.Image(np.ascontiguousarray(color, np.uint8)),
             o3d.geometry.Image(np.ascontiguousarray(v.depth, np.float32)),
-            depth_scale=1.0, depth_trunc=depth_max, convert_rgb_to_intensity=False)
-        intr = o3d.camera.PinholeCameraIntrinsic(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
-        vol.integrate(rgbd, intr, np.linalg.inv(np.asarray(v.T_wc, np.float64)))
-    mesh = vol.extract_triangle_mesh()
+            depth_scale=1.0, depth_trunc=depth_max, convert_rgb_to_intensity=False))
+        intr.append(o3d.camera.PinholeCameraIntrinsic(k.width, k.height, k.fx, k.fy, k.cx, k.cy))
+    mesh = o3d.geometry.TriangleMesh()
+    for key in sorted(tiles):
+        # voxel centres at origin + (i + 0.5) voxel: shift so the tile grids coincide with one world grid
+        origin = np.array(key, np.float64) * step - 0.5 * voxel
+        vol = o3d.pipelines.integration.UniformTSDFVolume(
+            length=TILE_VOXELS * voxel, resolution=TILE_VOXELS, sdf_trunc=trunc,
+            color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8, origin=origin)
+        for i in tiles[key]:
+            vol.integrate(rgbd[i], intr[i], np.linalg.inv(np.asarray(views[i].T_wc, np.float64)))
+        mesh += vol.extract_triangle_mesh()
+    mesh.merge_close_vertices(voxel * 1e-3)
+    mesh.remove_duplicated_triangles()
     mesh.compute_vertex_normals()
     return mesh
 
