@@ -257,6 +257,14 @@ class SyntheticSource:
         # rays have unit z in the camera, so the ray parameter is the depth
         return color, t.reshape(k.height, k.width).astype(np.float32)
 
+    def normals(self, T_wc: np.ndarray) -> np.ndarray:
+        """(H,W,3) world-frame unit normals (towards the free space) of the surfaces seen from ``T_wc``."""
+        k = self.intrinsics
+        _, _, axis, nsign = self._room.cast(T_wc[:3, 3], self._rays_cam @ T_wc[:3, :3].T)
+        n = np.zeros((len(axis), 3))
+        n[np.arange(len(axis)), axis] = nsign
+        return n.reshape(k.height, k.width, 3)
+
     def stamp_ns(self, i: int) -> int:
         return int(round(i * 1e9 / self.fps))
 

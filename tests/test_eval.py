@@ -1,0 +1,266 @@
+"""gslog eval: image metrics against hand-computed cases and scikit-image; a map placed from the
+synthetic room's exact geometry scores near-perfect depth L1 and mesh F1, a map displaced along
+the surface normals scores worse by what the geometry predicts; meshes open in Open3D and trimesh."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from converters.synthetic import look_at, open_synthetic, room_mesh
+from gslog import image_metrics
+from gslog import run_format as R
+from gslog.evaluation import evaluate_run, headline
+from gslog.recorder import RunRecorder
+from gslog.replay import file_sha256, flatten_config
+from gslog.session import write_session
+from gslog.trajectory import matrix_to_quat_xyzw
+from slam.config import load_config
+from slam.events import KeyframeDecision, MapDelta, PoseEstimate, SplatArrays
+
+W, H, FRAMES = 64, 48, 4
+KEYFRAMES = (0, 2)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# --- image metrics ----------------------------------------------------------------------------
+def test_psnr_hand_computed():
+    target = np.full((8, 8, 3), 0.5)
+    assert image_metrics.psnr(target + 0.1, target) == pytest.approx(20.0, abs=1e-9)  # MSE 0.01
+    assert image_metrics.psnr(target, target) == math.inf
+    # values where the input is 0 (undistortion borders) are left out
+    t = target.copy()
+    t[:4] = 0.0
+    r = t + 0.1
+    r[:4] = 0.9
+    assert image_metrics.psnr(r, t) == pytest.approx(20.0, abs=1e-9)
+    # uint8 input is scaled by 1/255
+    assert image_metrics.psnr(np.full((4, 4, 3), 110, np.uint8), np.full((4, 4, 3), 100, np.uint8)) == \
+        pytest.approx(20 * math.log10(25.5), abs=1e-9)
+
+
+def test_ssim_hand_computed():
+    rng = np.random.default_rng(0)
+    a = rng.random((20, 24, 3))
+    assert image_metrics.ssim(a, a) == pytest.approx(1.0, abs=1e-12)
+    # constant images: no variance, SSIM = (2ab + C1) / (a² + b² + C1)
+    x, y, c1 = 0.3, 0.6, 0.01**2
+    assert image_metrics.ssim(np.full((16, 16, 3), x), np.full((16, 16, 3), y)) == \
+        pytest.approx((2 * x * y + c1) / (x * x + y * y + c1), abs=1e-12)
+    assert math.isnan(image_metrics.ssim(a[:10], a[:10]))  # smaller than the window
+
+
+def test_psnr_ssim_match_scikit_image():
+    skm = pytest.importorskip("skimage.metrics")
+    import cv2
+
+    rng = np.random.default_rng(1)
+    target = cv2.GaussianBlur(rng.random((48, 64, 3)), (0, 0), 2.0) * 0.8 + 0.1  # no zeros: nothing masked
+    render = np.clip(target + rng.normal(0, 0.05, target.shape), 0, 1)
+    assert image_metrics.psnr(render, target) == pytest.approx(
+        skm.peak_signal_noise_ratio(target, render, data_range=1.0), abs=1e-9)
+    ref = skm.structural_similarity(target, render, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+                                    data_range=1.0, channel_axis=2)
+    assert image_metrics.ssim(render, target) == pytest.approx(ref, abs=1e-9)
+
+
+def test_depth_l1_counts_holes():
+    depth = np.array([[1.0, 2.0], [0.0, 4.0]])  # one invalid pixel
+    render = np.array([[1.1, 0.0], [9.0, 4.0]])  # one hole
+    l1, coverage = image_metrics.depth_l1(render, depth)
+    assert l1 == pytest.approx((0.1 + 2.0 + 0.0) / 3)
+    assert coverage == pytest.approx(2 / 3)
+
+
+# --- a map from the exact geometry ------------------------------------------------------------
+def _quats_wxyz(rot: np.ndarray) -> np.ndarray:
+    q = matrix_to_quat_xyzw(rot)
+    return np.concatenate([q[:, 3:], q[:, :3]], axis=1)
+
+
+def exact_splats(src, displace: float = 0.0) -> SplatArrays:
+    """One splat per pixel of the keyframes: on the surface it sees (exact ray-cast depth), oriented
+    with the surface normal, the input colour, its axes and extents 0.8 of the pixel's footprint
+    on that surface (so that neighbours overlap on the plane even where it is seen at a grazing
+    angle); moved ``displace`` metres along its normal (towards the free space)."""
+    k = src.intrinsics
+    vv, uu = np.mgrid[0:k.height, 0:k.width]
+    rays = np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(uu, float)], -1).reshape(-1, 3)
+    means, rots, colors, scales = [], [], [], []
+    for i in KEYFRAMES:
+        T = src.poses[i]
+        color, depth = src.render(T)
+        z = depth.reshape(-1, 1).astype(np.float64)
+        n_w = src.normals(T).reshape(-1, 3)
+        n = n_w @ T[:3, :3]  # camera frame
+        nr = np.einsum("ij,ij->i", n, rays)[:, None]
+        # the surface point's change per pixel step: d(z r) with z = c / (n·r)
+        steps = []
+        for dr in (np.array([1 / k.fx, 0, 0]), np.array([0, 1 / k.fy, 0])):
+            steps.append(z * dr - z * (n @ dr)[:, None] / nr * rays)
+        t1 = steps[0] / np.linalg.norm(steps[0], axis=1, keepdims=True)
+        t2 = np.cross(n, t1)
+        s_u = np.maximum(np.abs(np.einsum("ij,ij->i", steps[0], t1)), np.abs(np.einsum("ij,ij->i", steps[1], t1)))
+        s_v = np.maximum(np.abs(np.einsum("ij,ij->i", steps[0], t2)), np.abs(np.einsum("ij,ij->i", steps[1], t2)))
+        means.append((z * rays) @ T[:3, :3].T + T[:3, 3] + displace * n_w)
+        rots.append(T[:3, :3] @ np.stack([t1, t2, n], axis=2))
+        colors.append(color.reshape(-1, 3) / 255.0)
+        scales.append(0.8 * np.stack([s_u, s_v], 1))
+    means = np.concatenate(means)
+    n = len(means)
+    return SplatArrays(ids=np.arange(n), means=means, quats=_quats_wxyz(np.concatenate(rots)),
+                       scales=np.concatenate(scales), colors=np.concatenate(colors), opacities=np.full(n, 0.99),
+                       active=np.ones(n, bool), t_c=np.zeros(n), d_c=np.ones(n), t_l=np.zeros(n))
+
+
+def write_run(path: Path, session: Path, src, splats: SplatArrays) -> Path:
+    """A run file whose poses are the ground truth and whose map is ``splats`` (one delta)."""
+    cfg = load_config(None)
+    meta = {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION, "session": session.name,
+                             "session_hash": file_sha256(session)},
+            R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
+    with RunRecorder(path, meta) as rec:
+        for i, T in enumerate(src.poses):
+            stamp = src.stamp_ns(i)
+            rec.ground_truth(stamp, T)
+            events = [PoseEstimate(stamp, i, T, 0, math.nan, True, np.zeros(2)),
+                      KeyframeDecision(stamp, i, i in KEYFRAMES, KEYFRAMES.index(i) if i in KEYFRAMES else -1,
+                                       math.nan, math.nan, "first" if i == 0 else "distance" if i in KEYFRAMES else "")]
+            if i == 0:
+                empty = np.zeros(0, np.int64)
+                events.append(MapDelta(stamp, 0, 0, 0, True, "init", splats, empty, SplatArrays.empty(), empty, empty,
+                                       len(splats), len(splats), 0, math.nan))
+            rec.record(events)
+    return path
+
+
+def wall_source():
+    """The synthetic room seen by cameras that look at its x = -3 wall from 2 m, turned up to 12°
+    and tilted up to 8°: every pixel on one plane, none at a grazing angle or on a silhouette (where
+    the renderer's screen-space low-pass filter blends neighbours' centre depths), so the geometry
+    alone predicts the depth error."""
+    src = open_synthetic(frames=FRAMES, width=W, height=H)
+    yaw = np.radians([0.0, 12.0, -6.0, 6.0])
+    pitch = np.radians([0.0, 8.0, -4.0, 0.0])
+    pos = np.array([[-1.0, -1.0, 1.4], [-1.1, -0.8, 1.45], [-1.0, -0.9, 1.45], [-1.0, -1.1, 1.4]])
+    src.poses = look_at(pos, np.stack([-np.ones(4), np.tan(yaw), np.tan(pitch)], 1))
+    return src
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory):
+    d = tmp_path_factory.mktemp("eval")
+    session = d / "room.mcap"
+    src = wall_source()
+    write_session(src, session)
+    from gslog.mesh import triangle_mesh, write_mesh
+
+    write_mesh(d / "room.ply", triangle_mesh(*room_mesh()))
+    perfect = write_run(d / "perfect.mcap", session, src, exact_splats(src))
+    return d, session, src, perfect
+
+
+def test_room_mesh_is_the_ray_cast_geometry(room):
+    """Every pixel's exact depth point lies on a face of the written mesh (distance ~0)."""
+    d, _, src, _ = room
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.io.read_triangle_mesh(str(d / "room.ply"))))
+    k = src.intrinsics
+    vv, uu = np.mgrid[0:k.height, 0:k.width]
+    T = src.poses[2]
+    _, depth = src.render(T)
+    cam = np.stack([(uu - k.cx) / k.fx * depth, (vv - k.cy) / k.fy * depth, depth], -1).reshape(-1, 3)
+    pts = (cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+    dist = scene.compute_distance(o3d.core.Tensor(pts)).numpy()
+    assert dist.max() < 1e-5
+
+
+def test_perfect_map_scores_near_perfect(room, tmp_path):
+    d, session, _, perfect = room
+    report = evaluate_run(perfect, every=4, reference_mesh=d / "room.ply", mesh_out=tmp_path / "mesh.ply",
+                          density=10_000)
+    h = headline(report)
+    r = report["rendering"]
+    assert r["keyframes"]["frames"] == list(KEYFRAMES) and r["every_4"]["frames"] == [0]
+    assert "not computed" in r["lpips"]
+    assert h["ate_rmse_m"] < 1e-9
+    assert h["depth_l1_keyframes_cm"] < 0.01  # every splat on the wall plane: the depth is exact
+    assert r["keyframes"]["coverage"] > 0.999
+    # colour: one pixel's colour per splat, blended with its neighbours' — a blurred copy of the texture
+    assert h["psnr_keyframes_db"] > 20 and h["ssim_keyframes"] > 0.6
+    # two independent samplings of one plane at ρ points/m² alone put a point's nearest neighbour
+    # 0.5/√ρ away on average and within r with probability 1 - exp(-πr²ρ): 0.5 cm and 95.7% here
+    rho = 10_000
+    assert h["mesh_accuracy_cm"] == pytest.approx(100 * 0.5 / math.sqrt(rho), rel=0.1)
+    assert h["mesh_completion_cm"] == pytest.approx(100 * 0.5 / math.sqrt(rho), rel=0.1)
+    assert h["mesh_f1"] == pytest.approx(1 - math.exp(-math.pi * 0.01**2 * rho), abs=0.02)
+    # map size: 13 float32 parameters + bookkeeping per splat; the PLY has 17 float32 per splat
+    n = report["map"]["splats"]
+    assert n == len(KEYFRAMES) * W * H
+    assert report["map"]["ply_mb"] == pytest.approx(n * 17 * 4 / 1e6, rel=0.01)
+    assert report["loops"] == {"candidates": 0, "accepted": 0, "rejected": 0, "pose_graph_applied": 0}
+    assert "unavailable" in report["resources"]  # written by gslog run only
+
+
+def test_displaced_map_scores_worse_by_the_geometry(room, tmp_path):
+    """Splats moved δ along their normals: the z-depth at a pixel changes by δ / |n·r| (r: the
+    pixel's ray with unit z), the mesh lies δ from the reference."""
+    d, session, src, perfect = room
+    delta = 0.02
+    moved = write_run(tmp_path / "moved.mcap", session, src, exact_splats(src, displace=delta))
+    base = headline(evaluate_run(perfect, every=100, reference_mesh=d / "room.ply", density=10_000))
+    worse = headline(evaluate_run(moved, session=session, every=100, reference_mesh=d / "room.ply", density=10_000))
+    k = src.intrinsics
+    vv, uu = np.mgrid[0:k.height, 0:k.width]
+    rays = np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(uu, float)], -1)
+    predicted = np.mean([np.mean(delta / np.abs(np.einsum("hwc,hwc->hw", src.normals(src.poses[i]) @ src.poses[i][:3, :3], rays)))
+                         for i in KEYFRAMES]) * 100
+    measured = worse["depth_l1_keyframes_cm"]
+    assert measured == pytest.approx(predicted, rel=0.1, abs=base["depth_l1_keyframes_cm"])
+    assert worse["mesh_accuracy_cm"] == pytest.approx(100 * delta, rel=0.2)
+    assert worse["mesh_f1"] < 0.2 < 0.9 < base["mesh_f1"]
+    assert worse["psnr_keyframes_db"] < base["psnr_keyframes_db"]
+
+
+def _gslog(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=cwd, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_cli_eval_json_and_export_mesh_open_in_open3d_and_trimesh(room, tmp_path):
+    import open3d as o3d
+    import trimesh
+
+    d, session, _, perfect = room
+    p = _gslog("eval", perfect, "--every", "3", "--json", "--no-progress", cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    report = json.loads(p.stdout)
+    assert report["rendering"]["every_3"]["frames"] == [0, 3]
+    assert report["session"] == str(session)
+    p = _gslog("export", perfect, "--mesh", tmp_path / "m.ply", "--ply", tmp_path / "m-splats.ply",
+               "--tum", tmp_path / "m.tum", "--voxel", "0.02", cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    o = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
+    t = trimesh.load(tmp_path / "m.ply", force="mesh")
+    assert len(o.triangles) == len(t.faces) > 1000
+    lo, hi = np.asarray(o.vertices).min(0), np.asarray(o.vertices).max(0)
+    assert np.all(lo > [-3.05, -3.05, -0.05]) and np.all(hi < [3.05, 3.05, 2.85])  # inside the room
+
+
+def test_cli_eval_bad_input(room, tmp_path):
+    d, session, _, perfect = room
+    bad = tmp_path / "bad.ply"
+    bad.write_text("not a mesh")
+    p = _gslog("eval", perfect, "--reference-mesh", bad, cwd=ROOT)
+    assert p.returncode == 2 and "bad.ply" in p.stderr and "Traceback" not in p.stderr
+    p = _gslog("record", tmp_path, "-o", tmp_path / "x.mcap", "--mesh", tmp_path / "x.ply", cwd=ROOT)
+    assert p.returncode == 2 and "--mesh" in p.stderr and "synthetic" in p.stderr
+    p = _gslog("eval", session, cwd=ROOT)  # a session, not a run
+    assert p.returncode == 2 and "not a gslog run" in p.stderr
