@@ -209,24 +209,28 @@ def test_perfect_map_scores_near_perfect(room, tmp_path):
     assert "unavailable" in report["resources"]  # written by gslog run only
 
 
-def test_displaced_map_scores_worse_by_the_geometry(room, tmp_path):
-    """Splats moved δ along their normals: the z-depth at a pixel changes by δ / |n·r| (r: the
-    pixel's ray with unit z), the mesh lies δ from the reference."""
+@pytest.mark.parametrize("delta", [0.005, 0.02])
+def test_displaced_map_scores_worse_by_the_geometry(room, tmp_path, delta):
+    """Splats moved δ along their normals. Depth: the z-depth at a pixel changes by δ / |n·r| (r: the
+    pixel's ray with unit z). Mesh: a sample's nearest reference point lies √(δ² + s²) away, s the
+    in-plane gap of two independent samplings of density ρ (P(s < x) = 1 - exp(-πρx²)), so
+    precision = recall = 1 - exp(-πρ(τ² - δ²)) for δ < τ = 1 cm, and 0 beyond."""
     d, session, src, perfect = room
-    delta = 0.02
+    rho, tau = 10_000, 0.01
     moved = write_run(tmp_path / "moved.mcap", session, src, exact_splats(src, displace=delta))
-    base = headline(evaluate_run(perfect, every=100, reference_mesh=d / "room.ply", density=10_000))
-    worse = headline(evaluate_run(moved, session=session, every=100, reference_mesh=d / "room.ply", density=10_000))
+    h = headline(evaluate_run(moved, session=session, every=100, reference_mesh=d / "room.ply", density=rho))
     k = src.intrinsics
     vv, uu = np.mgrid[0:k.height, 0:k.width]
     rays = np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(uu, float)], -1)
-    predicted = np.mean([np.mean(delta / np.abs(np.einsum("hwc,hwc->hw", src.normals(src.poses[i]) @ src.poses[i][:3, :3], rays)))
-                         for i in KEYFRAMES]) * 100
-    measured = worse["depth_l1_keyframes_cm"]
-    assert measured == pytest.approx(predicted, rel=0.1, abs=base["depth_l1_keyframes_cm"])
-    assert worse["mesh_accuracy_cm"] == pytest.approx(100 * delta, rel=0.2)
-    assert worse["mesh_f1"] < 0.2 < 0.9 < base["mesh_f1"]
-    assert worse["psnr_keyframes_db"] < base["psnr_keyframes_db"]
+    cos = [np.abs(np.einsum("hwc,hwc->hw", src.normals(src.poses[i]) @ src.poses[i][:3, :3], rays)) for i in KEYFRAMES]
+    assert h["depth_l1_keyframes_cm"] == pytest.approx(100 * np.mean([np.mean(delta / c) for c in cos]), rel=0.01)
+    s = np.linspace(0, 0.05, 20001)
+    density = 2 * math.pi * rho * s * np.exp(-math.pi * rho * s * s)
+    expected_accuracy = np.trapezoid(np.sqrt(delta**2 + s * s) * density, s)
+    assert h["mesh_accuracy_cm"] == pytest.approx(100 * expected_accuracy, rel=0.05)
+    assert h["mesh_completion_cm"] == pytest.approx(100 * expected_accuracy, rel=0.05)
+    expected_f1 = 1 - math.exp(-math.pi * rho * (tau**2 - delta**2)) if delta < tau else 0.0
+    assert h["mesh_f1"] == pytest.approx(expected_f1, abs=0.03)
 
 
 def _gslog(*args, cwd):
