@@ -243,6 +243,13 @@ _DIFF_LIMITS = (
     ("--max-rpe-rot", float, "RPE RMSE of B w.r.t. A, rotation (deg)"),
     ("--max-map-chamfer", float, "chamfer distance of the final splat centres (m)"),
     ("--max-splat-count-diff", int, "splat count difference at a common map sync"),
+    ("--max-psnr-drop", float, "keyframe PSNR, A minus B (dB; renders: gslog eval)"),
+    ("--max-ssim-drop", float, "keyframe SSIM, A minus B (renders)"),
+    ("--max-depth-l1-increase", float, "keyframe depth L1, B minus A (cm; renders)"),
+    ("--max-map-mb-increase", float, "map PLY size, B minus A (MB)"),
+    ("--max-fps-drop", float, "frames/s of the run, A minus B"),
+    ("--max-peak-memory-increase", float, "peak resident memory, gslog + back-end, B minus A (MB)"),
+    ("--max-f1-drop", float, "mesh F1 at 1 cm, A minus B (needs --reference-mesh)"),
 )
 _DIFF_REQUIRE = ("--same-keyframes", "--same-loops", "--same-config", "--identical-streams")
 
@@ -269,10 +276,16 @@ def _diff_options(f):
 @click.option("--tolerances", "tolerances_file", type=click.Path(), default=None,
               help="YAML file of tolerances (names as the flags, e.g. max_ate: 0.01); flags override it.")
 @_diff_options
+@click.option("--eval", "evaluate", is_flag=True,
+              help="Runs: also compare the renders' metrics (PSNR, SSIM, depth L1; needs their sessions).")
+@click.option("--every", type=click.IntRange(min=1), default=5, show_default=True,
+              help="--eval: also evaluate every N-th frame.")
+@click.option("--reference-mesh", type=click.Path(), default=None, help="--eval: reference mesh for mesh F1.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--rerun", "rerun_path", type=click.Path(dir_okay=False), default=None,
               help="Also write a Rerun recording (.rrd) overlaying A and B.")
-def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file, as_json, rerun_path, **limits):
+def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file, evaluate, every, reference_mesh,
+         as_json, rerun_path, **limits):
     """Compare B with A (runs, sessions' ground truth, or TUM trajectory files).
 
     Exit 0 within tolerance, 1 beyond it, 2 on bad input. With no tolerance given, B must
@@ -283,7 +296,7 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, tolerances_file,
     tol = Tolerances.from_yaml(tolerances_file) if tolerances_file else Tolerances()
     tol = tol.merged(Tolerances.from_mapping({k: v for k, v in limits.items() if v is not None}, "command line"))
     result = diff_files(a, b, tol, Settings(align=align, assoc=assoc, max_diff=max_diff, rpe_delta=rpe_delta),
-                        ground_truth=ground_truth)
+                        ground_truth=ground_truth, evaluate=evaluate, every=every, reference_mesh=reference_mesh)
     click.echo(to_json(result) if as_json else format_report(result))
     if rerun_path:
         from gslog.view_diff import write_overlay

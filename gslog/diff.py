@@ -29,6 +29,7 @@ import yaml
 from gslog.jsonout import dumps
 from gslog import metrics
 from gslog.errors import InputError
+from gslog.run_format import RESOURCES_METADATA
 from gslog.trajectory import Trajectory, format_stamp, read_tum
 from slam.events import KeyframeDecision, LoopCandidate, LoopEdge, SplatArrays
 
@@ -159,6 +160,14 @@ class Tolerances:
     same_loops: bool | None = None
     same_config: bool | None = None
     identical_streams: bool | None = None      # every topic equal message for message
+    # gslog eval metrics (EVAL_TOLERANCES): B worse than A by at most
+    max_psnr_drop: float | None = None         # dB, PSNR at the keyframes
+    max_ssim_drop: float | None = None         # SSIM at the keyframes
+    max_depth_l1_increase: float | None = None  # cm, depth L1 at the keyframes
+    max_map_mb_increase: float | None = None   # MB, the map's PLY
+    max_fps_drop: float | None = None          # frames/s of the run
+    max_peak_memory_increase: float | None = None  # MB, peak resident memory, gslog + back-end
+    max_f1_drop: float | None = None           # mesh F1 at 1 cm (needs --reference-mesh)
 
     @classmethod
     def names(cls) -> list[str]:
@@ -437,7 +446,8 @@ def compare(a: RunRecord, b: RunRecord, tolerances: Tolerances | None = None,
         report["map"] = maps
     if a.config is not None and b.config is not None:
         report["config"] = dict_changes(a.config, b.config)
-    report["metadata"] = dict_changes(a.metadata, b.metadata)
+    report["metadata"] = dict_changes(*({k: v for k, v in r.metadata.items() if k != RESOURCES_METADATA}
+                                        for r in (a, b)))  # wall-clock values: compared in "eval"
     if a.streams is not None and b.streams is not None:
         report["streams"] = compare_streams(a.streams, b.streams)
 
@@ -528,13 +538,66 @@ def _first_divergence(report: dict, tol: Tolerances) -> dict | None:
 
 
 def diff_files(path_a, path_b, tolerances: Tolerances | None = None, settings: Settings = Settings(),
-               ground_truth=None) -> DiffResult:
-    """Load both inputs (message digests only when both are MCAP files) and compare them."""
+               ground_truth=None, evaluate: bool = False, every: int = 5, reference_mesh=None) -> DiffResult:
+    """Load both inputs (message digests only when both are MCAP files) and compare them; two runs
+    also get their gslog eval metrics compared (:func:`add_eval`)."""
     both_mcap = _is_mcap(Path(path_a)) and _is_mcap(Path(path_b))
     a = load_record(path_a, with_streams=both_mcap)
     b = load_record(path_b, with_streams=both_mcap)
     gt = None if ground_truth is None else load_record(ground_truth)
-    return compare(a, b, tolerances, settings, gt)
+    result = compare(a, b, tolerances, settings, gt)
+    tol = tolerances or Tolerances()
+    if a.kind == b.kind == "run" or evaluate or any(getattr(tol, t) is not None for t in EVAL_TOLERANCES):
+        add_eval(result, tol, render=evaluate or reference_mesh is not None or any(
+            getattr(tol, t) is not None for t, (_, _, renders) in EVAL_TOLERANCES.items() if renders),
+            every=every, reference_mesh=reference_mesh)
+    return result
+
+
+# --- gslog eval metrics ---------------------------------------------------------------------
+EVAL_TOLERANCES = {  # tolerance: (gslog.evaluation.headline metric, +1 if a rise is worse / -1 a fall, needs renders)
+    "max_psnr_drop": ("psnr_keyframes_db", -1, True),
+    "max_ssim_drop": ("ssim_keyframes", -1, True),
+    "max_depth_l1_increase": ("depth_l1_keyframes_cm", 1, True),
+    "max_map_mb_increase": ("ply_mb", 1, False),
+    "max_fps_drop": ("fps", -1, False),
+    "max_peak_memory_increase": ("peak_rss_mb_total", 1, False),
+    "max_f1_drop": ("mesh_f1", -1, True),
+}
+
+
+def add_eval(result: DiffResult, tol: Tolerances, *, render: bool, every: int = 5, reference_mesh=None) -> None:
+    """Both runs' gslog eval metrics (with ``render``: the renders' too, which needs their sessions),
+    B minus A, into ``report["eval"]``, and the eval tolerances checked."""
+    from gslog.evaluation import evaluate_run, headline
+
+    for rec in (result.a, result.b):
+        if rec.kind != "run":
+            raise InputError(rec.path, "gslog eval metrics compare two run files")
+    ha, hb = (headline(evaluate_run(rec.path, every=every, reference_mesh=reference_mesh, render=render))
+              for rec in (result.a, result.b))
+    r = result.report
+    r["eval"] = {name: {"a": ha[name], "b": hb[name], "delta": hb[name] - ha[name]} for name in ha}
+    for name, (metric, sign, _) in EVAL_TOLERANCES.items():
+        bound = getattr(tol, name)
+        if bound is None:
+            continue
+        worse = sign * (hb[metric] - ha[metric])
+        if not math.isfinite(worse):
+            raise InputError(result.b.path, f"tolerance {name} needs {metric} of both runs, which cannot be computed")
+        if worse > bound:
+            result.violations.append({"check": name, "value": worse, "limit": bound})
+    r["within_tolerance"] = not result.violations
+
+
+def _eval_lines(r: dict) -> list[str]:
+    ev = r.get("eval")
+    if not ev:
+        return []
+    fmt = lambda v: "n/a" if v is None or not math.isfinite(v) else f"{v:.6g}"  # noqa: E731
+    return ["", "gslog eval metrics (A -> B, delta)"] + [
+        f"  {name:<24} {fmt(d['a'])} -> {fmt(d['b'])}  ({fmt(d['delta'])})" for name, d in ev.items()
+        if math.isfinite(d["a"]) or math.isfinite(d["b"])]
 
 
 # --- terminal report ------------------------------------------------------------------------
@@ -606,6 +669,7 @@ def format_report(result: DiffResult) -> str:
         out += ["", f"message streams: {len(st)} topics, {len(differing)} differ"]
         out += [f"  {t}: A {d['a']}, B {d['b']} messages, first difference at #{d['first_difference']['index']}"
                 for t, d in differing.items()]
+    out += _eval_lines(r)
     dv = r["divergence"]
     out.append("")
     if dv:

@@ -263,8 +263,9 @@ def _mesh_against_reference(mesh, views: KeyframeViews, st: RunState, reference_
 
 def evaluate_run(run_path, *, session=None, time_ns: int | None = None, every: int = DEFAULT_EVERY,
                  reference_mesh=None, mesh_out=None, voxel: float = 0.01,
-                 density: float = meshes.DEFAULT_DENSITY, progress: bool = False) -> dict:
-    """The evaluation report of a run (see the module docstring), JSON-ready."""
+                 density: float = meshes.DEFAULT_DENSITY, progress: bool = False, render: bool = True) -> dict:
+    """The evaluation report of a run (see the module docstring), JSON-ready; ``render`` False leaves
+    out what needs renders (rendering, mesh), so the session is not needed."""
     if every < 1:
         raise InputError("--every", "must be at least 1")
     run_path = Path(run_path)
@@ -273,7 +274,7 @@ def evaluate_run(run_path, *, session=None, time_ns: int | None = None, every: i
     st = read_run(run_path, time_ns)
     report: dict = {"run": str(run_path), "time_ns": time_ns, "trajectory": _trajectory_metrics(st),
                     "map": map_size(st.splats), "resources": _resources(st.metadata), "loops": _loops(st)}
-    session_path, why = _find_session(st, session)
+    session_path, why = _find_session(st, session) if render else (None, "not rendered")
     report["session"] = None if session_path is None else str(session_path)
     if session_path is None:
         report["rendering"] = {"unavailable": why, "lpips": LPIPS_NOTE}
@@ -330,6 +331,7 @@ def headline(report: dict) -> dict[str, float]:
         "memory_mb": g(report, "map", "memory_mb"),
         "fps": g(report, "resources", "fps"), "peak_rss_mb": g(report, "resources", "peak_rss_mb"),
         "peak_rss_mb_backend": g(report, "resources", "peak_rss_mb_backend"),
+        "peak_rss_mb_total": _sum(g(report, "resources", "peak_rss_mb"), g(report, "resources", "peak_rss_mb_backend")),
         "loops_accepted": g(report, "loops", "accepted"), "loops_rejected": g(report, "loops", "rejected"),
     }
     if "mesh" in report and "f1" in report["mesh"]:
@@ -338,6 +340,10 @@ def headline(report: dict) -> dict[str, float]:
                     "mesh_precision": report["mesh"]["precision"], "mesh_recall": report["mesh"]["recall"],
                     "mesh_f1": report["mesh"]["f1"]})
     return {k: (math.nan if v is None else float(v)) for k, v in out.items()}
+
+
+def _sum(*values):
+    return None if any(v is None for v in values) else sum(values)
 
 
 def _dig(d, keys):

@@ -268,3 +268,22 @@ def test_cli_eval_bad_input(room, tmp_path):
     assert p.returncode == 2 and "--mesh" in p.stderr and "synthetic" in p.stderr
     p = _gslog("eval", session, cwd=ROOT)  # a session, not a run
     assert p.returncode == 2 and "not a gslog run" in p.stderr
+
+
+def test_diff_compares_eval_metrics_with_tolerances(room):
+    """gslog diff of the perfect map and one displaced 2 cm: the depth L1 delta is the displacement's,
+    --max-depth-l1-increase below it fails (exit 1), above it passes; PSNR deltas are reported."""
+    d, session, src, perfect = room
+    moved = write_run(d / "moved-2cm.mcap", session, src, exact_splats(src, displace=0.02))
+    p = _gslog("diff", perfect, moved, "--eval", "--max-depth-l1-increase", "1.5", "--max-psnr-drop", "5",
+               "--json", cwd=ROOT)
+    assert p.returncode == 1, p.stderr
+    report = json.loads(p.stdout)
+    assert report["eval"]["depth_l1_keyframes_cm"]["delta"] == pytest.approx(2.0, rel=0.02)
+    assert report["eval"]["psnr_keyframes_db"]["a"] > report["eval"]["psnr_keyframes_db"]["b"]
+    assert [v["check"] for v in report["violations"]] == ["max_depth_l1_increase"]
+    p = _gslog("diff", perfect, moved, "--max-depth-l1-increase", "2.5", cwd=ROOT)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "depth_l1_keyframes_cm" in p.stdout and "within tolerance" in p.stdout
+    p = _gslog("diff", perfect, moved, "--max-fps-drop", "1", cwd=ROOT)  # written without gslog run
+    assert p.returncode == 2 and "max_fps_drop" in p.stderr
