@@ -19,7 +19,8 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
 - ``keyframe/render/color``, ``keyframe/render/depth``: the rebuilt map rendered at the keyframe's
   pose with slam.render at every map sync.
 - ``plots/...``: Scalars (tracking loss and iterations, ATE so far, splat counts, mapping loss and
-  iterations, fps and stage times); ``log/decisions``: TextLog of keyframe, loop, pose-graph and
+  iterations, fps and stage times; for a run file with its session, ``plots/eval/psnr_db``: gslog
+  eval's PSNR of the final map at each keyframe); ``log/decisions``: TextLog of keyframe, loop, pose-graph and
   dropped-frame decisions.
 
 Timelines: ``frame`` (sequence, the frame index) and ``sensor_time`` (timestamp, the frame's
@@ -65,6 +66,7 @@ RENDER = "keyframe/render"
 RENDER_COLOR = "keyframe/render/color"
 RENDER_DEPTH = "keyframe/render/depth"
 PLOTS = "plots"
+PSNR_PLOT = f"{PLOTS}/eval/psnr_db"  # gslog eval's PSNR of the final map at each keyframe
 DECISIONS = "log/decisions"
 
 EST_COLOR = (255, 140, 0)
@@ -172,6 +174,7 @@ def run_blueprint() -> rrb.Blueprint:
                     rrb.TimeSeriesView(origin=f"{PLOTS}/ate", name="ATE so far (m)"),
                     rrb.TimeSeriesView(origin=f"{PLOTS}/map", name="splats"),
                     rrb.TimeSeriesView(origin=f"{PLOTS}/timing", name="fps and stage times"),
+                    rrb.TimeSeriesView(origin=PSNR_PLOT, name="PSNR at keyframes, final map (dB)"),
                     grid_columns=2,
                 ),
                 row_shares=[1, 1],
@@ -610,7 +613,21 @@ def _view_run(path: Path, output: Output, session, render_keyframes: bool, progr
                 summary = log_run(rec, events, frames=s.frames(), intrinsics=k, ground_truth=gt,
                                   render_intrinsics=k.scaled(scale) if scale != 1.0 else k,
                                   render_keyframes=render_keyframes)
+            if render_keyframes:
+                summary["psnr_keyframes"] = log_keyframe_psnr(rec, path, session_path)
     return rec, grpc_url, {**summary, "session": None if session_path is None else str(session_path), "note": note}
+
+
+def log_keyframe_psnr(rec: rr.RecordingStream, run_path: Path, session_path: Path) -> int:
+    """The PSNR (gslog eval's) of the run's final map rendered at each keyframe, at the keyframe's time."""
+    from gslog.evaluation import read_run, render_scores
+
+    scores, _ = render_scores(read_run(run_path, None), session_path, every=None)
+    for s in scores:
+        set_frame_time(rec, s.stamp_ns, s.frame_index)
+        if np.isfinite(s.psnr_db):
+            rec.log(PSNR_PLOT, rr.Scalars(s.psnr_db))
+    return len(scores)
 
 
 def view(path, output: Output, *, session=None, render_keyframes: bool = True, progress: bool = True,

@@ -311,7 +311,9 @@ def test_run_file_view_equals_the_events_view(run_file, run_rrd, tmp_path, gslog
     r = gslog_cli("view", run_file, "--save", rrd, "--no-progress")
     assert r.returncode == 0, r.stderr
     assert f"run, {N_FRAMES} frames" in r.stdout and "give --session" not in r.stderr
-    assert rrd_rows(rrd) == rrd_rows(run_rrd[0])
+    rows = rrd_rows(rrd)
+    assert rows.pop("/" + V.PSNR_PLOT)["Scalars:scalars"] == len(KEYFRAME_AT)  # the run file's view adds gslog eval's PSNR
+    assert rows == rrd_rows(run_rrd[0])
     quick = tmp_path / "quick.rrd"
     assert gslog_cli("view", run_file, "--save", quick, "--no-progress", "--no-render").returncode == 0
     rows = rrd_rows(quick)
