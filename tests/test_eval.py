@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,7 +22,6 @@ from slam.events import KeyframeDecision, MapDelta, PoseEstimate, SplatArrays
 
 W, H, FRAMES = 64, 48, 4
 KEYFRAMES = (0, 2)
-ROOT = Path(__file__).resolve().parents[1]
 
 
 # --- image metrics ----------------------------------------------------------------------------
@@ -233,23 +229,18 @@ def test_displaced_map_scores_worse_by_the_geometry(room, tmp_path, delta):
     assert h["mesh_f1"] == pytest.approx(expected_f1, abs=0.03)
 
 
-def _gslog(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=cwd, capture_output=True, text=True,
-                          timeout=600)
-
-
-def test_cli_eval_json_and_export_mesh_open_in_open3d_and_trimesh(room, tmp_path):
+def test_cli_eval_json_and_export_mesh_open_in_open3d_and_trimesh(room, tmp_path, gslog_cli):
     import open3d as o3d
     import trimesh
 
     d, session, _, perfect = room
-    p = _gslog("eval", perfect, "--every", "3", "--json", "--no-progress", cwd=ROOT)
+    p = gslog_cli("eval", perfect, "--every", "3", "--json", "--no-progress")
     assert p.returncode == 0, p.stderr
     report = json.loads(p.stdout)
     assert report["rendering"]["every_3"]["frames"] == [0, 3]
     assert report["session"] == str(session)
-    p = _gslog("export", perfect, "--mesh", tmp_path / "m.ply", "--ply", tmp_path / "m-splats.ply",
-               "--tum", tmp_path / "m.tum", "--voxel", "0.02", cwd=ROOT)
+    p = gslog_cli("export", perfect, "--mesh", tmp_path / "m.ply", "--ply", tmp_path / "m-splats.ply",
+               "--tum", tmp_path / "m.tum", "--voxel", "0.02")
     assert p.returncode == 0, p.stderr
     o = o3d.io.read_triangle_mesh(str(tmp_path / "m.ply"))
     t = trimesh.load(tmp_path / "m.ply", force="mesh")
@@ -258,32 +249,79 @@ def test_cli_eval_json_and_export_mesh_open_in_open3d_and_trimesh(room, tmp_path
     assert np.all(lo > [-3.05, -3.05, -0.05]) and np.all(hi < [3.05, 3.05, 2.85])  # inside the room
 
 
-def test_cli_eval_bad_input(room, tmp_path):
+def test_cli_eval_bad_input(room, tmp_path, gslog_cli):
     d, session, _, perfect = room
     bad = tmp_path / "bad.ply"
     bad.write_text("not a mesh")
-    p = _gslog("eval", perfect, "--reference-mesh", bad, cwd=ROOT)
+    p = gslog_cli("eval", perfect, "--reference-mesh", bad)
     assert p.returncode == 2 and "bad.ply" in p.stderr and "Traceback" not in p.stderr
-    p = _gslog("record", tmp_path, "-o", tmp_path / "x.mcap", "--mesh", tmp_path / "x.ply", cwd=ROOT)
+    p = gslog_cli("record", tmp_path, "-o", tmp_path / "x.mcap", "--mesh", tmp_path / "x.ply")
     assert p.returncode == 2 and "--mesh" in p.stderr and "synthetic" in p.stderr
-    p = _gslog("eval", session, cwd=ROOT)  # a session, not a run
+    p = gslog_cli("eval", session)  # a session, not a run
     assert p.returncode == 2 and "not a gslog run" in p.stderr
 
 
-def test_diff_compares_eval_metrics_with_tolerances(room):
+def test_diff_compares_eval_metrics_with_tolerances(room, gslog_cli):
     """gslog diff of the perfect map and one displaced 2 cm: the depth L1 delta is the displacement's,
     --max-depth-l1-increase below it fails (exit 1), above it passes; PSNR deltas are reported."""
     d, session, src, perfect = room
     moved = write_run(d / "moved-2cm.mcap", session, src, exact_splats(src, displace=0.02))
-    p = _gslog("diff", perfect, moved, "--eval", "--max-depth-l1-increase", "1.5", "--max-psnr-drop", "5",
-               "--json", cwd=ROOT)
+    p = gslog_cli("diff", perfect, moved, "--eval", "--max-depth-l1-increase", "1.5", "--max-psnr-drop", "5",
+               "--json")
     assert p.returncode == 1, p.stderr
     report = json.loads(p.stdout)
     assert report["eval"]["depth_l1_keyframes_cm"]["delta"] == pytest.approx(2.0, rel=0.02)
     assert report["eval"]["psnr_keyframes_db"]["a"] > report["eval"]["psnr_keyframes_db"]["b"]
     assert [v["check"] for v in report["violations"]] == ["max_depth_l1_increase"]
-    p = _gslog("diff", perfect, moved, "--max-depth-l1-increase", "2.5", cwd=ROOT)
+    p = gslog_cli("diff", perfect, moved, "--max-depth-l1-increase", "2.5")
     assert p.returncode == 0, p.stdout + p.stderr
     assert "depth_l1_keyframes_cm" in p.stdout and "within tolerance" in p.stdout
-    p = _gslog("diff", perfect, moved, "--max-fps-drop", "1", cwd=ROOT)  # written without gslog run
+    p = gslog_cli("diff", perfect, moved, "--max-fps-drop", "1")  # written without gslog run
     assert p.returncode == 2 and "max_fps_drop" in p.stderr
+
+
+def test_eval_at_a_time(room):
+    """--time: the poses and keyframes up to it, the map as it was then."""
+    _, _, src, perfect = room
+    report = evaluate_run(perfect, time_ns=src.stamp_ns(1), every=1, render=False)
+    assert report["trajectory"]["frames"] == 2 and report["trajectory"]["keyframes"] == 1
+    assert report["map"]["splats"] == len(KEYFRAMES) * W * H
+    assert "unavailable" in report["rendering"]
+
+
+def test_reference_mesh_in_scannet_layout(tmp_path):
+    """A ScanNet _vh_clean_2.ply (binary, float xyz, uchar RGBA, uchar-counted int faces) reads as a mesh."""
+    from gslog.mesh import read_mesh
+
+    v, t = room_mesh()
+    verts = np.zeros(len(v), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
+                                    ("blue", "u1"), ("alpha", "u1")])
+    verts["x"], verts["y"], verts["z"], verts["alpha"] = v[:, 0], v[:, 1], v[:, 2], 255
+    faces = np.zeros(len(t), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    faces["n"], faces["i"] = 3, t
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\nproperty float x\nproperty float y\n"
+              "property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nproperty uchar alpha\n"
+              f"element face {len(t)}\nproperty list uchar int vertex_indices\nend_header\n")
+    path = tmp_path / "scene0000_00_vh_clean_2.ply"
+    path.write_bytes(header.encode() + verts.tobytes() + faces.tobytes())
+    mesh = read_mesh(path)
+    assert len(mesh.triangles) == len(t)
+    assert mesh.get_surface_area() == pytest.approx(152.18)
+
+
+def test_eval_of_a_real_run_reports_its_speed_and_memory(room, tmp_path, gslog_cli):
+    """gslog run records wall time, frames/s and peak memory; gslog eval reports them."""
+    d, session, _, _ = room
+    run = d / "slam-run.mcap"
+    r = gslog_cli("run", session, "-o", run, "--no-progress", "--set", "tracking.max_iterations=5",
+                  "--set", "mapping.first_iterations=10", "--set", "mapping.iterations=2")
+    assert r.returncode == 0, r.stderr
+    r = gslog_cli("eval", run, "--json", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    res = report["resources"]
+    assert res["fps"] == pytest.approx(FRAMES / res["wall_s"])
+    assert res["peak_rss_mb"] > 100 and res["peak_rss_mb_backend"] > 50  # torch alone is more
+    assert report["rendering"]["keyframes"]["count"] >= 1 and report["rendering"]["keyframes"]["psnr_db"] > 10
+    r = gslog_cli("eval", run, "--no-progress")
+    assert "frames/s" in r.stdout and "LPIPS       not computed" in r.stdout
