@@ -272,20 +272,10 @@ def log_session(rec: rr.RecordingStream, session, progress: bool = False) -> dic
 # --- run view -------------------------------------------------------------------------------
 def render_map(splats: SplatArrays, k: Intrinsics, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The map rendered at camera pose ``T_wc``: (colour HxWx3 uint8, depth HxW float32 metres, 0 = nothing)."""
-    import torch
+    from gslog.evaluation import render_splats
 
-    from slam.render import Camera, Splats, render
-
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-
-    def t(a):
-        return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)).to(device)
-
-    with torch.no_grad():
-        out = render(Splats(t(splats.means), t(splats.quats), t(splats.scales), t(splats.colors), t(splats.opacities)),
-                     Camera.from_intrinsics(k, t(np.linalg.inv(T_wc))))
-    color = (out.color.clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).cpu().numpy()
-    return color, out.depth.cpu().numpy().astype(np.float32)
+    r = render_splats(splats, k, T_wc)
+    return (r.color * 255.0).round().astype(np.uint8), r.depth
 
 
 def map_entity(active: bool, keyframe: int) -> str:
