@@ -319,6 +319,7 @@ def headline(report: dict) -> dict[str, float]:
     """The scalar metrics of a report by name (NaN where not computed): what gslog diff compares."""
     g = lambda d, *keys: _dig(d, keys)  # noqa: E731
     every = g(report, "rendering", "every")
+    rss = g(report, "resources", "peak_rss_mb")
     out = {
         "ate_rmse_m": g(report, "trajectory", "ate", "translation_m", "rmse"),
         "psnr_keyframes_db": g(report, "rendering", "keyframes", "psnr_db"),
@@ -331,7 +332,7 @@ def headline(report: dict) -> dict[str, float]:
         "memory_mb": g(report, "map", "memory_mb"),
         "fps": g(report, "resources", "fps"), "peak_rss_mb": g(report, "resources", "peak_rss_mb"),
         "peak_rss_mb_backend": g(report, "resources", "peak_rss_mb_backend"),
-        "peak_rss_mb_total": _sum(g(report, "resources", "peak_rss_mb"), g(report, "resources", "peak_rss_mb_backend")),
+        "peak_rss_mb_total": None if rss is None else rss + (g(report, "resources", "peak_rss_mb_backend") or 0),
         "loops_accepted": g(report, "loops", "accepted"), "loops_rejected": g(report, "loops", "rejected"),
     }
     if "mesh" in report and "f1" in report["mesh"]:
@@ -340,10 +341,6 @@ def headline(report: dict) -> dict[str, float]:
                     "mesh_precision": report["mesh"]["precision"], "mesh_recall": report["mesh"]["recall"],
                     "mesh_f1": report["mesh"]["f1"]})
     return {k: (math.nan if v is None else float(v)) for k, v in out.items()}
-
-
-def _sum(*values):
-    return None if any(v is None for v in values) else sum(values)
 
 
 def _dig(d, keys):
@@ -391,7 +388,9 @@ def format_report(report: dict) -> str:
     rs = report["resources"]
     lines.append("speed       " + (f"n/a ({rs['unavailable']})" if "unavailable" in rs else
                                   f"{rs['fps']:.2f} frames/s ({rs['wall_s']:.1f} s); peak memory "
-                                  f"{rs['peak_rss_mb']:.0f} MB (gslog), {rs['peak_rss_mb_backend']:.0f} MB (back-end)"))
+                                  f"{rs['peak_rss_mb']:.0f} MB (gslog), " + (
+                                      f"{rs['peak_rss_mb_backend']:.0f} MB (back-end)" if "peak_rss_mb_backend" in rs
+                                      else "back-end in the same process")))
     lp = report["loops"]
     lines.append(f"loops       {lp['accepted']} accepted, {lp['rejected']} rejected; "
                  f"{lp['pose_graph_applied']} pose-graph corrections applied")

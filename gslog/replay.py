@@ -221,14 +221,16 @@ class RunResult:
             d["ate_rmse_m"] = repr(self.ate.rmse)
         return {k: str(v) for k, v in d.items()}
 
-    def resources_metadata(self) -> dict[str, str]:
+    def resources_metadata(self, backend_process: bool) -> dict[str, str]:
         """The ``gslog.run_resources`` record: wall time, frames/s and peak resident memory (MB) of the
-        gslog process and of its largest finished child (the back-end), for ``gslog eval``."""
+        gslog process and, when the back-end is a process, of its largest finished child (the back-end)."""
         import resource
 
         kib = lambda who: resource.getrusage(who).ru_maxrss / 1024.0  # noqa: E731 - Linux: KiB
-        return {"wall_s": repr(self.wall_s), "fps": repr(self.fps), "peak_rss_mb": repr(kib(resource.RUSAGE_SELF)),
-                "peak_rss_mb_backend": repr(kib(resource.RUSAGE_CHILDREN))}
+        d = {"wall_s": self.wall_s, "fps": self.fps, "peak_rss_mb": kib(resource.RUSAGE_SELF)}
+        if backend_process:
+            d["peak_rss_mb_backend"] = kib(resource.RUSAGE_CHILDREN)
+        return {k: repr(v) for k, v in d.items()}
 
     def to_dict(self) -> dict:
         return {
@@ -315,7 +317,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 result.stage_s["recording"] = rec.seconds
                 result.ate, result.ate_unavailable = _ate(estimates, gt)
                 rec.add_metadata(R.SUMMARY_METADATA, result.summary_metadata())
-                rec.add_metadata(R.RESOURCES_METADATA, result.resources_metadata())
+                rec.add_metadata(R.RESOURCES_METADATA, result.resources_metadata(cfg.backend_process))
     return result
 
 
