@@ -574,17 +574,21 @@ def add_eval(result: DiffResult, tol: Tolerances, *, render: bool, every: int = 
     for rec in (result.a, result.b):
         if rec.kind != "run":
             raise InputError(rec.path, "gslog eval metrics compare two run files")
-    ha, hb = (headline(evaluate_run(rec.path, every=every, reference_mesh=reference_mesh, render=render))
+    ea, eb = (evaluate_run(rec.path, every=every, reference_mesh=reference_mesh, render=render)
               for rec in (result.a, result.b))
+    ha, hb = headline(ea), headline(eb)
     r = result.report
     r["eval"] = {name: {"a": ha[name], "b": hb[name], "delta": hb[name] - ha[name]} for name in ha}
-    for name, (metric, sign, _) in EVAL_TOLERANCES.items():
+    for name, (metric, sign, renders) in EVAL_TOLERANCES.items():
         bound = getattr(tol, name)
         if bound is None:
             continue
         worse = sign * (hb[metric] - ha[metric])
         if not math.isfinite(worse):
-            raise InputError(result.b.path, f"tolerance {name} needs {metric} of both runs, which cannot be computed")
+            part = "rendering" if renders else "resources"
+            why = "; ".join(sorted({str(e[part]["unavailable"]) for e in (ea, eb) if "unavailable" in e[part]}))
+            raise InputError(result.b.path, f"tolerance {name} needs {metric} of both runs, which cannot be computed"
+                             + (f" ({why})" if why else ""))
         if worse > bound:
             result.violations.append({"check": name, "value": worse, "limit": bound})
     r["within_tolerance"] = not result.violations
