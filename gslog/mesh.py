@@ -7,8 +7,8 @@ integrated at its camera-to-world pose, depth beyond ``depth_max`` left out; the
 marching-cubes surface (:func:`fuse_tsdf` says why the volume is tiled).
 
 Metrics (:func:`mesh_metrics`): points are sampled uniformly by area on both meshes (Open3D,
-seeded; ``density`` points per m², so the sampling's own nearest-neighbour spacing stays well
-under the 1 cm threshold whatever the room size). Both point sets are culled to what the cameras
+seeded; ``density`` points per m², so the sampling's own nearest-neighbour gap is the same whatever
+the room size; :data:`DEFAULT_DENSITY` says what it costs a perfect mesh). Both point sets are culled to what the cameras
 saw: a point is kept when at least one view sees it (it projects inside the image, in front of the
 camera, no more than ``CULL_MARGIN`` behind that view's input depth at the pixel), so surfaces no
 camera saw, or saw only through others, count neither as missing nor as extra. Nearest neighbours
@@ -34,7 +34,11 @@ from slam.types import Intrinsics
 
 CULL_MARGIN = 0.05  # m behind the input depth a point may lie and still count as seen
 COMPLETION_RATIO_RADIUS = 0.05  # m, NICE-SLAM's completion ratio
-DEFAULT_DENSITY = 40_000.0  # points per m²: mean spacing 5 mm, nearest-neighbour gap ~2.5 mm
+# points per m²: two samplings of one surface put a point's nearest neighbour 0.5/√ρ = 5 mm away on
+# average and within 1 cm with probability 1 - exp(-π ρ (1 cm)²) = 95.7%: the floor of accuracy /
+# completion and the ceiling of precision / recall a perfect mesh scores (tests check both). 4x the
+# density halves the floor, at 4x the time: points far from the other surface cost most.
+DEFAULT_DENSITY = 10_000.0
 
 
 @dataclass
