@@ -24,7 +24,6 @@ then (pose-graph corrections up to that time applied):
 from __future__ import annotations
 
 import math
-import os
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
