@@ -205,6 +205,7 @@ class RunResult:
     interrupted: bool = False
     error: str | None = None  # why the run stopped early, other than Ctrl-C
     final_map: SplatArrays | None = None
+    backend_peak_rss_mb: float | None = None
 
     @property
     def fps(self) -> float:
@@ -221,15 +222,15 @@ class RunResult:
             d["ate_rmse_m"] = repr(self.ate.rmse)
         return {k: str(v) for k, v in d.items()}
 
-    def resources_metadata(self, backend_process: bool) -> dict[str, str]:
+    def resources_metadata(self) -> dict[str, str]:
         """The ``gslog.run_resources`` record: wall time, frames/s and peak resident memory (MB) of the
-        gslog process and, when the back-end is a process, of its largest finished child (the back-end)."""
+        gslog process and, when the back-end is a process, of the back-end (for ``gslog eval``)."""
         import resource
 
-        kib = lambda who: resource.getrusage(who).ru_maxrss / 1024.0  # noqa: E731 - Linux: KiB
-        d = {"wall_s": self.wall_s, "fps": self.fps, "peak_rss_mb": kib(resource.RUSAGE_SELF)}
-        if backend_process:
-            d["peak_rss_mb_backend"] = kib(resource.RUSAGE_CHILDREN)
+        d = {"wall_s": self.wall_s, "fps": self.fps,
+             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}  # Linux: KiB
+        if self.backend_peak_rss_mb is not None:
+            d["peak_rss_mb_backend"] = self.backend_peak_rss_mb
         return {k: repr(v) for k, v in d.items()}
 
     def to_dict(self) -> dict:
@@ -288,6 +289,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 tqdm(total=total, unit="frame", desc=f"run {out.name}", disable=not progress, file=sys.stderr) as bar:
             try:
                 with SlamPipeline(cfg, prep.intrinsics) as slam:
+                    children = ChildrenPeakMemory()
                     for sf in session.frames():
                         if sf.index >= total:
                             break
@@ -298,6 +300,8 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                         rec.record_frame(sf.index, sf.stamp_ns, events)
                         result._tally(events)
                         estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
+                        children.update()
+                        result.backend_peak_rss_mb = children.peak_mb
                         bar.update(1)
                         bar.set_postfix(keyframes=result.keyframes, splats=result.splats, refresh=False)
                     events = slam.finish()
@@ -317,8 +321,38 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 result.stage_s["recording"] = rec.seconds
                 result.ate, result.ate_unavailable = _ate(estimates, gt)
                 rec.add_metadata(R.SUMMARY_METADATA, result.summary_metadata())
-                rec.add_metadata(R.RESOURCES_METADATA, result.resources_metadata(cfg.backend_process))
+                rec.add_metadata(R.RESOURCES_METADATA, result.resources_metadata())
     return result
+
+
+class ChildrenPeakMemory:
+    """The largest peak resident memory (VmHWM, MB) of this process's children — the back-end
+    process — read from /proc while they live: call :meth:`update` after each frame; ``peak_mb`` is
+    None where there are none (back-end in this process) or /proc cannot tell."""
+
+    def __init__(self) -> None:
+        self._pids: list[Path] | None = None
+        self.peak_mb: float | None = None
+
+    def update(self) -> None:
+        if self._pids is None:  # the children are started with the pipeline and live until it stops
+            me = os.getpid()
+            self._pids = [p for p in Path("/proc").glob("[0-9]*") if _ppid(p) == me]
+        for proc in self._pids:
+            try:
+                status = (proc / "status").read_text()
+            except OSError:
+                continue
+            for line in status.splitlines():
+                if line.startswith("VmHWM:"):
+                    self.peak_mb = max(self.peak_mb or 0.0, int(line.split()[1]) / 1024.0)
+
+
+def _ppid(proc: Path) -> int | None:
+    try:
+        return int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _ate(events: list, gt: list) -> tuple[metrics.AteResult | None, str | None]:
