@@ -218,7 +218,7 @@ def export(run_file, ply, tum, at, mesh_path, voxel, session_path):
               help="TSDF voxel size (m) of the fused mesh.")
 @click.option("--mesh-density", type=click.FloatRange(min=0, min_open=True), default=10000.0, show_default=True,
               help="Points sampled per square metre of each mesh for accuracy/completion/F1 (a perfect mesh: "
-                   "0.5 cm accuracy, 95.7%% F1 at the default).")
+                   "0.5 cm accuracy, 95.7% F1 at the default).")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def evaluate(run_file, session_path, at, every, reference_mesh, mesh_path, voxel, mesh_density, as_json, no_progress):
