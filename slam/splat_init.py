@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from slam.config import SplatInitConfig
 from slam.geometry import rotmat_to_quat
@@ -77,18 +78,13 @@ def depth_normals(points: np.ndarray, valid: np.ndarray, max_jump: float) -> tup
     return n, ok
 
 
-def nearest_neighbour_distance(points: np.ndarray, chunk: int = 2048) -> np.ndarray:
-    """Distance of each point to its nearest other point (exact, chunked)."""
-    p = torch.as_tensor(points, dtype=torch.float64)
-    n = len(p)
-    if n < 2:
-        return np.full(n, np.inf)
-    out = torch.empty(n, dtype=torch.float64)
-    for s in range(0, n, chunk):
-        d = torch.cdist(p[s : s + chunk], p)
-        d[torch.arange(d.shape[0]), torch.arange(s, s + d.shape[0])] = float("inf")
-        out[s : s + chunk] = d.min(dim=1).values
-    return out.numpy()
+def nearest_neighbour_distance(points: np.ndarray) -> np.ndarray:
+    """Distance of each point to its nearest other point (exact; a KD-tree, O(N log N))."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 2:
+        return np.full(len(p), np.inf)
+    d, _ = cKDTree(p).query(p, k=2)
+    return d[:, 1]
 
 
 def init_splats(
