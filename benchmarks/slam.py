@@ -1,17 +1,20 @@
-"""`gslog run` speed and record size on the sample session, at 160x120 and 320x240.
+"""`gslog run` speed, accuracy and record size on the sample session, today's defaults next to the old ones.
 
-    .venv/bin/python benchmarks/slam.py                      # both resolutions, the first 30 frames
-    .venv/bin/python benchmarks/slam.py --frames 90 --res 320x240 --set tracking.max_iterations=60
+    .venv/bin/python benchmarks/slam.py                          # all 90 frames at 320x240 and 160x120
+    .venv/bin/python benchmarks/slam.py --res 640x480 --session big.mcap   # a scaled-up session
+    .venv/bin/python benchmarks/slam.py --frames 30 --res 160x120 --set tracking.coarse_levels=1 --no-baseline
 
-Prints frames per second (whole run, wall clock), the time split between tracking, mapping and
-recording (summed from the run's /slam/timing messages and the recorder's own cost), the run file's
-size per frame next to the session's, and the ATE RMSE. Target on 2 cores: >= 1 frame/s at 320x240.
-Timings are wall-clock: on a shared machine, read them together with the load average printed.
+For every resolution it runs the defaults and then the previous defaults (``BASELINE``: the values
+the config had before the speed work, so a speed-up is a ratio measured side by side on the same
+machine in the same minute) and prints per run: frames/s (wall clock), ATE RMSE, tracking ms and
+iterations per frame, mapping ms per keyframe, each process's busy share of the wall clock (front-end:
+tracking + recording; back-end: mapping + loop closure), and the run file's KiB per frame with its
+share of the session's. Targets on 2 cores (issue 10): >= 2 frames/s at 320x240, >= 4 at 160x120.
+Timings are wall-clock: on a shared machine read them with the load averages printed before and after.
 """
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 from pathlib import Path
@@ -19,18 +22,59 @@ from pathlib import Path
 # this script shares its name with the slam package: keep its own folder off the import path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
+import numpy as np  # noqa: E402
+
+from gslog import run_format as R  # noqa: E402
 from gslog.replay import run  # noqa: E402
+from gslog.run_reader import open_run  # noqa: E402
 from gslog.session import open_session  # noqa: E402
 
 SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
+
+# the defaults before issue 10's speed work (tracking from the last pose at full resolution only,
+# the front-end waiting for every keyframe's map, every pixel in every mapping iteration)
+BASELINE = [
+    "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.motion_prior=false",
+    "pipeline_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
+]
+
+
+def loadavg() -> str:
+    return Path("/proc/loadavg").read_text().strip()
+
+
+def measure(session: Path, res: str, scale: float, frames: int | None, overrides: list[str]) -> dict:
+    """One `gslog run` of the session and the figures read back from its run file."""
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "run.mcap"
+        r = run(session, out, overrides=[f"input.scale={scale!r}", *overrides], frames=frames, progress=True)
+        size = out.stat().st_size
+        with open_run(out) as rr:
+            iters = np.array([e.iterations for _, e in rr.events(R.TRACKING_TOPIC)][1:], dtype=float)
+            timing: dict[str, list[float]] = {}
+            for _, e in rr.events(R.TIMING_TOPIC):
+                timing.setdefault(e.stage, []).append(e.wall_ms)
+    total = {k: sum(v) / 1e3 for k, v in timing.items()}
+    return {
+        "res": res, "frames": r.frames, "keyframes": r.keyframes, "fps": r.fps, "wall": r.wall_s,
+        "ate": r.ate.rmse if r.ate is not None else float("nan"),
+        "track_ms": float(np.mean(timing.get("tracking", [np.nan])[1:])),
+        "iters": float(iters.mean()) if len(iters) else float("nan"),
+        "map_ms": float(np.mean(timing.get("mapping", [np.nan]))),
+        "front": (total.get("tracking", 0) + r.stage_s["recording"]) / r.wall_s,
+        "back": (total.get("mapping", 0) + total.get("loop", 0)) / r.wall_s,
+        "kib": size / max(r.frames, 1) / 1024,
+    }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--session", type=Path, default=SAMPLE)
-    ap.add_argument("--frames", type=int, default=30, help="frames of the session to run (default 30)")
-    ap.add_argument("--res", default="160x120,320x240", help="comma-separated WxH (must divide the session's size)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--frames", type=int, default=None, help="frames of the session to run (default: all)")
+    ap.add_argument("--res", default="320x240,160x120", help="comma-separated WxH (the session's aspect ratio)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override of the new defaults (the baseline run does not get it)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the previous defaults' run")
     args = ap.parse_args()
 
     from slam.render import cpu
@@ -39,28 +83,33 @@ def main() -> None:
     with open_session(args.session) as s:
         k = s.calibration.intrinsics
         session_frames = s.frame_count
-    session_per_frame = args.session.stat().st_size / session_frames
+    session_per_frame = args.session.stat().st_size / session_frames / 1024
     print(f"session {args.session.name}: {k.width}x{k.height}, {session_frames} frames, "
-          f"{session_per_frame / 1024:.1f} KiB/frame; load average {os.getloadavg()[0]:.2f}")
-    header = (f"{'res':>9} {'frames':>6} {'fps':>6} {'wall s':>7} {'track s':>8} {'map s':>7} {'rec s':>6} "
-              f"{'run KiB/frame':>13} {'of session':>10} {'ATE m':>9}")
-    print(header)
+          f"{session_per_frame:.1f} KiB/frame; /proc/loadavg {loadavg()}", flush=True)
+    rows = []
     for res in args.res.split(","):
         w, h = (int(x) for x in res.lower().split("x"))
         scale = w / k.width
         if round(k.height * scale) != h:
             raise SystemExit(f"{res} is not the session's aspect ratio ({k.width}x{k.height})")
-        with tempfile.TemporaryDirectory() as d:
-            out = Path(d) / "run.mcap"
-            r = run(args.session, out, overrides=[f"input.scale={scale!r}", *args.overrides], frames=args.frames,
-                    progress=True)
-            per_frame = out.stat().st_size / max(r.frames, 1)
-        st = r.stage_s
-        ate = f"{r.ate.rmse:.5f}" if r.ate is not None else "n/a"
-        print(f"{res:>9} {r.frames:>6} {r.fps:>6.2f} {r.wall_s:>7.1f} {st['tracking']:>8.1f} {st['mapping']:>7.1f} "
-              f"{st['recording']:>6.2f} {per_frame / 1024:>13.1f} {per_frame / session_per_frame:>9.1%} {ate:>9}",
-              flush=True)
-    print(f"load average {os.getloadavg()[0]:.2f}")
+        runs = [("defaults", args.overrides)] + ([] if args.no_baseline else [("baseline", BASELINE)])
+        for name, overrides in runs:
+            m = measure(args.session, res, scale, args.frames, overrides)
+            m["config"] = name
+            m["load"] = loadavg()
+            rows.append(m)
+    print(f"{'res':>8} {'config':>8} {'frames':>6} {'kf':>3} {'fps':>6} {'ATE mm':>7} {'track ms/f':>10} "
+          f"{'iters/f':>7} {'map ms/kf':>9} {'front busy':>10} {'back busy':>9} {'KiB/frame':>9} "
+          f"{'of session':>10}  load after")
+    for m in rows:
+        print(f"{m['res']:>8} {m['config']:>8} {m['frames']:>6} {m['keyframes']:>3} {m['fps']:>6.2f} "
+              f"{m['ate'] * 1e3:>7.2f} {m['track_ms']:>10.1f} {m['iters']:>7.1f} {m['map_ms']:>9.0f} "
+              f"{m['front']:>10.0%} {m['back']:>9.0%} {m['kib']:>9.1f} {m['kib'] / session_per_frame:>10.1%}  "
+              f"{m['load']}")
+    if not args.no_baseline:
+        for res in dict.fromkeys(m["res"] for m in rows):
+            new, old = (next(m for m in rows if m["res"] == res and m["config"] == c) for c in ("defaults", "baseline"))
+            print(f"{res}: {new['fps'] / old['fps']:.2f}x frames/s, ATE {new['ate'] / old['ate']:.2f}x of the baseline's")
 
 
 if __name__ == "__main__":

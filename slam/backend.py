@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from slam.config import Config
-from slam.events import MapDelta, MapSnapshot, SplatArrays, Timing, diff_maps
+from slam.events import MapDelta, MapSnapshot, PoseGraphResult, SplatArrays, Timing, diff_maps
 from slam.loop_closing import LoopCloser
 from slam.mapping import Keyframe, Mapper, frame_tensors
 from slam.types import Intrinsics
@@ -29,6 +29,7 @@ class KeyframeMessage:
     color: np.ndarray  # (H,W,3) uint8
     depth: np.ndarray  # (H,W) float32 metres
     T_wc: np.ndarray  # (4,4) float64 tracked pose
+    answers_applied: int = 0  # keyframe answers the front-end had applied when it tracked this pose
 
 
 @dataclass
@@ -60,6 +61,7 @@ class BackEnd:
         self._sequence = 0
         self._syncs = 0
         self._last_kf: KeyframeMessage | None = None
+        self._corrections: list[tuple[int, np.ndarray]] = []  # (keyframe id, ΔT of that keyframe) per applied loop
 
     def handle(self, msg) -> Reply:
         if isinstance(msg, KeyframeMessage):
@@ -72,7 +74,7 @@ class BackEnd:
         t0 = time.perf_counter()
         color, depth = frame_tensors(msg.color, msg.depth, self.device)
         kf = Keyframe(msg.keyframe_id, msg.frame_index, msg.stamp_ns, color, depth, msg.color, msg.depth,
-                      np.asarray(msg.T_wc, dtype=np.float64))
+                      self._corrected_pose(msg))
         first = not self.mapper.keyframes
         self._last_kf = msg
         events: list = []
@@ -93,6 +95,8 @@ class BackEnd:
             loop_events, corrected = self.loop.process(kf)
             loop_events.append(Timing(msg.stamp_ns, msg.frame_index, "loop", (time.perf_counter() - t1) * 1e3))
         if corrected:
+            self._corrections += [(msg.keyframe_id, e.poses_after[-1] @ np.linalg.inv(e.poses_before[-1]))
+                                  for e in loop_events if isinstance(e, PoseGraphResult) and e.applied]
             events += loop_events
             events += self._sync(msg, "loop", 0, float("nan"))
         else:
@@ -101,6 +105,16 @@ class BackEnd:
             events += loop_events
         events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", mapping_ms))
         return events
+
+    def _corrected_pose(self, msg: KeyframeMessage) -> np.ndarray:
+        """The keyframe's pose in the corrected frame: a pose tracked before the front-end applied a loop
+        correction (answer of keyframe j >= ``answers_applied``) moves with keyframe j, as the front-end's
+        own pose does when that answer arrives (slam.frontend.FrontEnd.correct)."""
+        T = np.asarray(msg.T_wc, dtype=np.float64)
+        for j, dT in self._corrections:
+            if j >= msg.answers_applied:
+                T = dT @ T
+        return T
 
     def refine(self) -> list:
         """Realtime idle work: one more block of iterations on stored keyframes, then a sync."""

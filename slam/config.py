@@ -26,8 +26,11 @@ class InputConfig:
 class TrackingConfig:
     """Frame-to-map tracking (paper Sec. Tracking; lrs from the authors' code)."""
 
-    max_iterations: int = 120  # n_iter
-    converge_threshold: float = 1e-4  # stop when ||tau|| < this after a step
+    max_iterations: int = 120  # n_iter: most steps at full resolution
+    coarse_levels: int = 0  # coarse-to-fine: this many halved resolutions first (0: full resolution only)
+    coarse_iterations: int = 30  # most steps at each coarse level
+    converge_threshold: float = 1e-4  # a level stops when ||tau|| < this after a step
+    motion_prior: bool = False  # start from the constant-velocity prediction instead of the last pose
     lr_translation: float = 0.001
     lr_rotation: float = 0.0025
     lr_exposure: float = 0.01  # per-frame gain/offset
@@ -66,6 +69,7 @@ class MappingConfig:
 
     first_iterations: int = 300  # on the first keyframe
     iterations: int = 15  # per keyframe message
+    pixel_fraction: float = 1.0  # share of a view's pixels (a seeded random window) each iteration's loss uses
     ssim_weight: float = 0.125  # colour loss (1-w)·L1 + w·(1-SSIM)
     depth_weight: float = 0.5  # w_d
     normal_weight: float = 0.02  # w_n
@@ -140,6 +144,9 @@ class Config:
     render_backend: str = "auto"  # slam.render backend
     mode: str = "deterministic"  # or "realtime"
     backend_process: bool = True  # back-end in a spawned process; False: same process (tests)
+    # deterministic mode: frames after keyframe k are tracked against the map synced after keyframe
+    # k - sync_lag, so the back-end maps keyframe k while the front-end tracks on (0: wait for k's own map)
+    sync_lag: int = 1
     preset: str = "default"
     input: InputConfig = field(default_factory=InputConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -188,6 +195,10 @@ class Config:
             raise ValueError(f"config mode: {self.mode!r} is not 'deterministic' or 'realtime'")
         if self.threads < 1:
             raise ValueError("config threads: must be >= 1")
+        if self.sync_lag < 0:
+            raise ValueError("config sync_lag: must be >= 0")
+        if not 0 < self.mapping.pixel_fraction <= 1:
+            raise ValueError("config mapping.pixel_fraction: must be in (0, 1]")
         if not self.input.scale > 0:
             raise ValueError("config input.scale: must be > 0")
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):

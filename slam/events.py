@@ -255,7 +255,8 @@ def diff_maps(old: SplatArrays, new: SplatArrays) -> tuple[SplatArrays, np.ndarr
 
 def corrected_trajectory(events) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(frame indices, stamps_ns, (N,4,4) camera-to-world) of every tracked frame, with each applied
-    pose-graph correction that came after it: a frame moves with the last keyframe at or before it."""
+    pose-graph correction that came after it: a frame moves with the last keyframe at or before it, or
+    with the graph's newest keyframe when its own is newer still (tracked while the correction was under way)."""
     index, stamps, poses, anchor = [], [], [], []
     last_kf = -1
     for e in events:
@@ -270,7 +271,8 @@ def corrected_trajectory(events) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                 anchor[-1] = last_kf
         elif isinstance(e, PoseGraphResult) and e.applied:
             dT = {int(k): a @ np.linalg.inv(b) for k, b, a in zip(e.keyframe_ids, e.poses_before, e.poses_after)}
+            newest = max(dT, default=-1)
             for i, a in enumerate(anchor):
-                if a in dT:
-                    poses[i] = dT[a] @ poses[i]
+                if a in dT or a > newest >= 0:
+                    poses[i] = dT[min(a, newest)] @ poses[i]
     return np.array(index, dtype=np.int64), np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)

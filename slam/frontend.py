@@ -27,6 +27,7 @@ class FrontEnd:
         self._active_splats: Splats | None = None
         self.selector = KeyframeSelector(cfg.keyframes)
         self.T_cw: torch.Tensor | None = None  # last tracked pose (float64 world-to-camera)
+        self._motion = torch.eye(4, dtype=torch.float64)  # T_cw(t) · T_cw(t-1)⁻¹ of the last two frames
         self.next_keyframe_id = 0
         self._pending_reference: np.ndarray | None = None  # pose of a keyframe whose sync has not arrived
 
@@ -52,12 +53,11 @@ class FrontEnd:
         return visible_ids(out.contribution.cpu().numpy(), self._active_ids, self.cfg.keyframes.visibility)
 
     def correct(self, result: PoseGraphResult) -> None:
-        """Adopt a pose-graph correction: the current pose and the last keyframe's move with that keyframe."""
-        last = self.next_keyframe_id - 1
-        where = np.flatnonzero(result.keyframe_ids == last)
-        if not result.applied or len(where) == 0 or self.T_cw is None:
+        """Adopt a pose-graph correction: the current pose and the last keyframe's move with the newest
+        keyframe of the graph (with ``sync_lag`` > 0 the front-end may have decided newer ones since)."""
+        if not result.applied or len(result.keyframe_ids) == 0 or self.T_cw is None:
             return
-        i = int(where[0])
+        i = int(np.argmax(result.keyframe_ids))
         dT = result.poses_after[i] @ np.linalg.inv(result.poses_before[i])
         T_wc = dT @ torch.linalg.inv(self.T_cw).numpy()
         self.T_cw = torch.as_tensor(np.linalg.inv(T_wc), dtype=torch.float64)
@@ -81,13 +81,16 @@ class FrontEnd:
             visible = np.zeros(0, dtype=np.int64)
         else:
             color, depth = frame_tensors(frame.color, frame.depth, self.device)
-            res = track(self._active_splats, self.K, self.T_cw.to(self.device), color, depth, self.rays,
+            start = self._motion @ self.T_cw if self.cfg.tracking.motion_prior else self.T_cw
+            res = track(self._active_splats, self.K, start.to(self.device), color, depth, self.rays,
                         self.cfg.tracking, backend=self.cfg.render_backend)
             T_cw = res.T_cw.cpu()
             T_wc = torch.linalg.inv(T_cw).numpy()
             pose = PoseEstimate(frame.stamp_ns, frame.index, T_wc, res.iterations, res.loss, res.converged, res.exposure)
             visible = visible_ids(res.contribution.detach().cpu().numpy(), self._active_ids,
                                   self.cfg.keyframes.visibility)
+        if self.T_cw is not None:  # relative, so a pose-graph correction of both poses leaves it unchanged
+            self._motion = T_cw @ torch.linalg.inv(self.T_cw)
         self.T_cw = T_cw
         d = self.selector.decide(pose.T_wc, visible)
         kf_id = -1

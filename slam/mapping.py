@@ -3,10 +3,12 @@
 Per keyframe message a fixed amount of work (deterministic): state update of the active map seen
 from the keyframe, deactivation of splats unseen for ``inactive_after`` keyframes, voxel-gated
 splat creation, ``iterations`` optimisation steps (``first_iterations`` on the first keyframe)
-over N_a keyframes sampled from S_a for M_A and N_i other keyframes for M_I, then pruning.
+over N_a keyframes sampled from S_a for M_A and N_i other keyframes for M_I (each view's loss over
+a seeded random window of ``pixel_fraction`` of its pixels), then pruning.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Callable
 
@@ -56,6 +58,7 @@ class Mapper:
         self.voxels = VoxelHash(cfg.mapping.voxel_size)
         self._init_rng = np.random.default_rng([cfg.seed, 1])
         self._sample_rng = np.random.default_rng([cfg.seed, 2])
+        self._window_rng = np.random.default_rng([cfg.seed, 3])
         self.reactivate_until = -1  # keyframe id up to which observed inactive splats are reactivated
         self.reactivate_after = -1  # ... if their t_c is newer than this loop keyframe h
         m = cfg.mapping
@@ -146,6 +149,19 @@ class Mapper:
             return list(pool)
         return sorted(self._sample_rng.choice(pool, size=k, replace=False).tolist())
 
+    def _window(self, fraction: float) -> tuple[Intrinsics, slice, slice]:
+        """The pixels one view of a mapping iteration optimises: a window of ``fraction`` of the image at
+        a seeded random place (the whole image at 1), and the intrinsics that render exactly it."""
+        K = self.K
+        if fraction >= 1:
+            return K, slice(None), slice(None)
+        w = max(1, min(K.width, round(K.width * fraction ** 0.5)))
+        h = max(1, min(K.height, round(K.height * fraction ** 0.5)))
+        x0 = int(self._window_rng.integers(0, K.width - w + 1))
+        y0 = int(self._window_rng.integers(0, K.height - h + 1))
+        return (dataclasses.replace(K, cx=K.cx - x0, cy=K.cy - y0, width=w, height=h),
+                slice(y0, y0 + h), slice(x0, x0 + w))
+
     def optimise(self, iterations: int, on_iteration: Callable[[int, float], None] | None = None) -> float:
         """``iterations`` steps of L_m; returns the mean loss (NaN when nothing was optimised)."""
         mc = self.cfg.mapping
@@ -168,9 +184,11 @@ class Mapper:
             loss = 0.0
             for k, group in views:
                 kf = self.keyframes[k]
-                out = render(groups[group], self._camera(kf), backend=self.cfg.render_backend)
+                K, rows, cols = self._window(mc.pixel_fraction)
+                out = render(groups[group], Camera.from_intrinsics(K, world_to_camera(kf.T_wc, self.device)),
+                             backend=self.cfg.render_backend)
                 loss = loss + mapping_loss(
-                    out.color, out.depth, out.normal, out.opacity, kf.color, kf.depth, self.K,
+                    out.color, out.depth, out.normal, out.opacity, kf.color[rows, cols], kf.depth[rows, cols], K,
                     mc.ssim_weight, mc.depth_weight, mc.normal_weight,
                 )
             loss = loss / len(views)

@@ -5,9 +5,11 @@
             events = slam.process(frame)
         events = slam.finish()        # slam.backend_map: the back-end's final map
 
-Deterministic mode (default): after each keyframe the front-end waits for the back-end's answer,
-which ends in a map sync, so every frame is tracked against a map fixed by the input and config
-alone. Realtime mode: frames are paced by their stamps, the back-end answers (and keeps refining)
+Deterministic mode (default): the back-end answers keyframes in order, each answer ending in a
+map sync. After sending keyframe k the front-end waits for the answer to keyframe k − ``sync_lag``
+(for the first keyframe: its own), applies it and nothing newer, and tracks on; so the back-end maps
+keyframe k while the front-end tracks the next frames, and every frame is tracked against a map
+fixed by the input and config alone (docs/architecture.md, "Sync rule"). Realtime mode: frames are paced by their stamps, the back-end answers (and keeps refining)
 when it can, and frames that arrive while tracking lags behind the clock are dropped.
 ``config.backend_process = False`` runs the same back-end code in the caller's process (it then
 works only when a message arrives, so realtime mode has no idle refinement there).
@@ -85,6 +87,7 @@ class SlamPipeline:
         self._link = _ProcessLink(config, intrinsics) if config.backend_process else _InProcessLink(config, intrinsics)
         self._realtime = config.mode == "realtime"
         self._outstanding = 0  # keyframe messages not yet answered
+        self._answered = 0  # keyframe answers applied
         self._clock0: tuple[float, int] | None = None  # (wall time, stamp_ns) of the first frame
         self.backend_map: SplatArrays | None = None
         self._finished = False
@@ -116,10 +119,12 @@ class SlamPipeline:
         events += tracked
         if decision.is_keyframe:
             self._link.send(KeyframeMessage(decision.keyframe_id, frame.index, frame.stamp_ns,
-                                            frame.color, frame.depth, tracked[0].T_wc))
+                                            frame.color, frame.depth, tracked[0].T_wc, self._answered))
             self._outstanding += 1
-            if not self._realtime or not self.frontend.has_map:
+            if not self.frontend.has_map:
                 events += self._drain(block=True)
+            elif not self._realtime:
+                events += self._drain(block=True, keep=self.config.sync_lag)
         return events
 
     def finish(self) -> list:
@@ -149,11 +154,12 @@ class SlamPipeline:
             raise RuntimeError(f"SLAM back-end failed:\n{reply.error}")
         return reply
 
-    def _drain(self, block: bool) -> list:
-        """Apply the back-end's answers. Blocking: until every keyframe message is answered."""
+    def _drain(self, block: bool, keep: int = 0) -> list:
+        """Apply the back-end's answers. Blocking: until at most ``keep`` keyframe messages are unanswered
+        (answers come in order, so which ones are applied depends on the input alone)."""
         events: list = []
         while True:
-            if block and self._outstanding == 0:
+            if block and self._outstanding <= keep:
                 break
             reply = self._recv(block)
             if reply is None:
@@ -165,6 +171,7 @@ class SlamPipeline:
                     self.frontend.correct(e)
             if reply.answers_keyframe:
                 self._outstanding -= 1
+                self._answered += 1
             events += reply.events
         return events
 

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from slam.config import TrackingConfig
-from slam.losses import tracking_mask, tracking_residual
+from slam.losses import pixel_rays, tracking_mask, tracking_residual
 from slam.render import Camera, Splats, render
 from slam.render.se3 import se3_exp
 from slam.types import Intrinsics
@@ -31,6 +31,26 @@ class TrackingResult:
     contribution: torch.Tensor  # (N,) per-splat contribution at the last rendered pose
 
 
+def pyramid(K: Intrinsics, color: torch.Tensor, depth: torch.Tensor, levels: int) -> list[tuple[Intrinsics, torch.Tensor, torch.Tensor]]:
+    """Up to ``levels`` 2×2-averaged copies of the frame below full resolution, coarsest first, then the frame.
+
+    Colour is the block mean; depth the mean of the block's valid (> 0) depths, 0 where none is.
+    Halving stops at an odd or small (< 16 px) side, so every level's pixels tile the full image.
+    """
+    out = [(K, color, depth)]
+    for _ in range(levels):
+        k, c, d = out[0]
+        if k.width % 2 or k.height % 2 or min(k.width, k.height) < 32:
+            break
+        c2 = torch.nn.functional.avg_pool2d(c.permute(2, 0, 1)[None], 2)[0].permute(1, 2, 0).contiguous()
+        valid = (d > 0).to(d.dtype)[None, None]
+        n = torch.nn.functional.avg_pool2d(valid, 2)[0, 0]
+        s = torch.nn.functional.avg_pool2d(d[None, None], 2)[0, 0]
+        d2 = torch.where(n > 0, s / n.clamp_min(1e-12), torch.zeros_like(s))
+        out.insert(0, (k.scaled(0.5), c2, d2))
+    return out
+
+
 def track(
     splats: Splats,
     K: Intrinsics,
@@ -42,7 +62,13 @@ def track(
     backend: str = "auto",
     max_iterations: int | None = None,
 ) -> TrackingResult:
-    """Refine ``T_cw`` (float64, 4×4) so the rendering of ``splats`` matches ``color`` (H,W,3 in [0,1]) and ``depth``."""
+    """Refine ``T_cw`` (float64, 4×4) so the rendering of ``splats`` matches ``color`` (H,W,3 in [0,1]) and ``depth``.
+
+    Coarse to fine: up to ``cfg.coarse_iterations`` steps at each of ``cfg.coarse_levels`` halved
+    resolutions, then up to ``max_iterations`` (default ``cfg.max_iterations``) at full resolution;
+    each level stops early once a step moves the pose less than ``cfg.converge_threshold``. The
+    optimiser (its moments) carries over from level to level. Splats get no gradient (pose-only backward).
+    """
     dtype, device = splats.means.dtype, splats.means.device
     T = T_cw.to(torch.float64).clone()
     rho = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
@@ -55,40 +81,47 @@ def track(
     if cfg.exposure:
         groups.append({"params": [expo], "lr": cfg.lr_exposure})
     opt = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
-    n_pix = K.width * K.height
-    n_max = cfg.max_iterations if max_iterations is None else max_iterations
+    n_full = cfg.max_iterations if max_iterations is None else max_iterations
+    levels = pyramid(K, color, depth, cfg.coarse_levels)
     loss_value, converged, it = float("nan"), False, 0
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.clone(), math.inf, np.zeros(2)
-    for it in range(1, n_max + 1):
-        tau = torch.cat([rho, phi])
-        cam = Camera.from_intrinsics(K, T.to(dtype))
-        out = render(splats, cam, tau=tau, backend=backend)
-        col = torch.exp(expo[0]) * out.color + expo[1]
-        mask = tracking_mask(out.opacity, out.normal, rays, cfg.opacity_mask)
-        residual = tracking_residual(col, out.depth, color, depth, cfg.depth_weight)
-        loss = torch.where(mask, residual, torch.zeros_like(residual)).sum() / n_pix
-        value = float(loss.detach())
-        if not math.isfinite(value):  # the pose T (or the exposure) this loss was rendered with diverged
-            return _diverged(best_T, it, best_loss, best_expo, contribution)
-        loss_value = value
-        contribution = out.contribution
-        if value < best_loss:
-            best_T, best_loss, best_expo = T.clone(), value, expo.detach().cpu().numpy().astype(np.float64)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        with torch.no_grad():
-            step = torch.cat([rho, phi]).to(torch.float64)
-            T = se3_exp(step) @ T
-            rho.zero_()
-            phi.zero_()
-        exposure = expo.detach().cpu().numpy().astype(np.float64)
-        if not (bool(torch.isfinite(T).all()) and np.isfinite(exposure).all()):
-            return _diverged(best_T, it, best_loss, best_expo, contribution)
-        if float(step.norm()) < cfg.converge_threshold:
-            converged = True
-            break
+    for level, (K_l, color_l, depth_l) in enumerate(levels):
+        full = level == len(levels) - 1
+        rays_l = rays if full else pixel_rays(K_l, device)
+        n_pix = K_l.width * K_l.height
+        converged = False
+        for _ in range(n_full if full else cfg.coarse_iterations):
+            it += 1
+            tau = torch.cat([rho, phi])
+            cam = Camera.from_intrinsics(K_l, T.to(dtype))
+            out = render(splats, cam, tau=tau, backend=backend)
+            col = torch.exp(expo[0]) * out.color + expo[1]
+            mask = tracking_mask(out.opacity, out.normal, rays_l, cfg.opacity_mask)
+            residual = tracking_residual(col, out.depth, color_l, depth_l, cfg.depth_weight)
+            loss = torch.where(mask, residual, torch.zeros_like(residual)).sum() / n_pix
+            value = float(loss.detach())
+            if not math.isfinite(value):  # the pose T (or the exposure) this loss was rendered with diverged
+                return _diverged(best_T, it, best_loss, best_expo, contribution)
+            loss_value = value
+            if full:  # contributions of coarser levels are in other pixel units
+                contribution = out.contribution
+            if value < best_loss:  # a per-pixel mean: comparable across levels
+                best_T, best_loss, best_expo = T.clone(), value, expo.detach().cpu().numpy().astype(np.float64)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            with torch.no_grad():
+                step = torch.cat([rho, phi]).to(torch.float64)
+                T = se3_exp(step) @ T
+                rho.zero_()
+                phi.zero_()
+            exposure = expo.detach().cpu().numpy().astype(np.float64)
+            if not (bool(torch.isfinite(T).all()) and np.isfinite(exposure).all()):
+                return _diverged(best_T, it, best_loss, best_expo, contribution)
+            if float(step.norm()) < cfg.converge_threshold:
+                converged = True
+                break
     return TrackingResult(
         T_cw=T,
         iterations=it,

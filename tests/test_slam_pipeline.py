@@ -156,3 +156,29 @@ def test_realtime_drops_frames_when_tracking_lags(short):
     for d in (e for e in events if isinstance(e, MapDelta)):
         state = apply_map_delta(state, d)
     assert state.equals(slam.backend_map)
+
+
+@pytest.mark.parametrize("lag", [0, 2])
+def test_overlapped_mode_syncs_by_keyframe_count_and_is_deterministic(lag):
+    """sync_lag = L: the answer to keyframe j is applied when keyframe j + L is decided (keyframe 0's at
+    once), whatever the clock did; one process = two processes, run to run."""
+    K, frames = _frames(12)
+    more = ["keyframes.distance=0.03"]  # a keyframe every few frames
+    a, _ = _run(K, frames, more + ["backend_process=true", f"sync_lag={lag}"])
+    b, _ = _run(K, frames, more + ["backend_process=false", f"sync_lag={lag}"])
+    a, b = _payload(a), _payload(b)
+    assert len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    kfs = [e.keyframe_id for e in a if isinstance(e, KeyframeDecision) and e.is_keyframe]
+    assert len(kfs) >= 4
+    decided = 0
+    applied = []  # (keyframe answered, keyframes decided when its sync was handed to the front-end)
+    for e in a:
+        if isinstance(e, KeyframeDecision) and e.is_keyframe:
+            decided += 1
+        elif isinstance(e, MapDelta) and e.synced:
+            applied.append((e.keyframe_id, decided))
+    for j, n in applied:
+        assert n == (1 if j == 0 else min(j + lag + 1, len(kfs))), applied
+    if lag:
+        c = _payload(_run(K, frames, more + ["backend_process=false", "sync_lag=0"])[0])
+        assert not (len(c) == len(b) and all(_same(x, y) for x, y in zip(c, b)))
