@@ -9,12 +9,14 @@ the config had before the speed work, so a speed-up is a ratio measured side by 
 machine in the same minute) and prints per run: frames/s (wall clock), ATE RMSE, tracking ms and
 iterations per frame, mapping ms per keyframe, each process's busy share of the wall clock (front-end:
 tracking + recording; back-end: mapping + loop closure), and the run file's KiB per frame with its
-share of the session's. Targets on 2 cores (issue 10): >= 2 frames/s at 320x240, >= 4 at 160x120.
+share of the session's, and the CPU seconds each process used (less sensitive to a busy machine than
+the wall clock; the back-end's is counted when its process ends). Targets on 2 cores (issue 10): >= 2 frames/s at 320x240, >= 4 at 160x120.
 Timings are wall-clock: on a shared machine read them with the load averages printed before and after.
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import sys
 import tempfile
 from pathlib import Path
@@ -35,6 +37,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 # the front-end waiting for every keyframe's map, every pixel in every mapping iteration)
 BASELINE = [
     "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.motion_prior=false",
+    "tracking.converge_window=1",
     "pipeline_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
 ]
 
@@ -45,6 +48,7 @@ def loadavg() -> str:
 
 def measure(session: Path, res: str, scale: float, frames: int | None, overrides: list[str]) -> dict:
     """One `gslog run` of the session and the figures read back from its run file."""
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "run.mcap"
         r = run(session, out, overrides=[f"input.scale={scale!r}", *overrides], frames=frames, progress=True)
@@ -54,6 +58,8 @@ def measure(session: Path, res: str, scale: float, frames: int | None, overrides
             timing: dict[str, list[float]] = {}
             for _, e in rr.events(R.TIMING_TOPIC):
                 timing.setdefault(e.stage, []).append(e.wall_ms)
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = [(b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime) for a, b in zip(cpu0, cpu1)]
     total = {k: sum(v) / 1e3 for k, v in timing.items()}
     return {
         "res": res, "frames": r.frames, "keyframes": r.keyframes, "fps": r.fps, "wall": r.wall_s,
@@ -64,6 +70,7 @@ def measure(session: Path, res: str, scale: float, frames: int | None, overrides
         "front": (total.get("tracking", 0) + r.stage_s["recording"]) / r.wall_s,
         "back": (total.get("mapping", 0) + total.get("loop", 0)) / r.wall_s,
         "kib": size / max(r.frames, 1) / 1024,
+        "cpu_front": cpu[0], "cpu_back": cpu[1],  # CPU seconds (the back-end's once its process ended)
     }
 
 
@@ -100,11 +107,12 @@ def main() -> None:
             rows.append(m)
     print(f"{'res':>8} {'config':>8} {'frames':>6} {'kf':>3} {'fps':>6} {'ATE mm':>7} {'track ms/f':>10} "
           f"{'iters/f':>7} {'map ms/kf':>9} {'front busy':>10} {'back busy':>9} {'KiB/frame':>9} "
-          f"{'of session':>10}  load after")
+          f"{'of session':>10} {'CPU s front/back':>16}  load after")
     for m in rows:
         print(f"{m['res']:>8} {m['config']:>8} {m['frames']:>6} {m['keyframes']:>3} {m['fps']:>6.2f} "
               f"{m['ate'] * 1e3:>7.2f} {m['track_ms']:>10.1f} {m['iters']:>7.1f} {m['map_ms']:>9.0f} "
-              f"{m['front']:>10.0%} {m['back']:>9.0%} {m['kib']:>9.1f} {m['kib'] / session_per_frame:>10.1%}  "
+              f"{m['front']:>10.0%} {m['back']:>9.0%} {m['kib']:>9.1f} {m['kib'] / session_per_frame:>10.1%} "
+              f"{m['cpu_front']:>8.0f}/{m['cpu_back']:<7.0f}  "
               f"{m['load']}")
     if not args.no_baseline:
         for res in dict.fromkeys(m["res"] for m in rows):

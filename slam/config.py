@@ -29,8 +29,9 @@ class TrackingConfig:
     max_iterations: int = 120  # n_iter: most steps at full resolution
     coarse_levels: int = 0  # coarse-to-fine: this many halved resolutions first (0: full resolution only)
     coarse_iterations: int = 30  # most steps at each coarse level
-    converge_threshold: float = 1e-4  # a level stops when ||tau|| < this after a step
-    motion_prior: bool = False  # start from the constant-velocity prediction instead of the last pose
+    converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
+    converge_window: int = 5  # steps averaged by that test
+    motion_prior: bool = True  # start from the constant-velocity prediction instead of the last pose
     lr_translation: float = 0.001
     lr_rotation: float = 0.0025
     lr_exposure: float = 0.01  # per-frame gain/offset
@@ -67,9 +68,9 @@ class SplatInitConfig:
 class MappingConfig:
     """Back-end optimisation, pruning and the active/inactive state update."""
 
-    first_iterations: int = 300  # on the first keyframe
+    first_iterations: int = 150  # on the first keyframe
     iterations: int = 15  # per keyframe message
-    pixel_fraction: float = 1.0  # share of a view's pixels (a seeded random window) each iteration's loss uses
+    pixel_fraction: float = 0.5  # share of a view's pixels (a seeded random window) each iteration's loss uses
     ssim_weight: float = 0.125  # colour loss (1-w)·L1 + w·(1-SSIM)
     depth_weight: float = 0.5  # w_d
     normal_weight: float = 0.02  # w_n
@@ -195,6 +196,8 @@ class Config:
             raise ValueError(f"config mode: {self.mode!r} is not 'deterministic' or 'realtime'")
         if self.threads < 1:
             raise ValueError("config threads: must be >= 1")
+        if self.tracking.converge_window < 1:
+            raise ValueError("config tracking.converge_window: must be >= 1")
         if self.sync_lag < 0:
             raise ValueError("config sync_lag: must be >= 0")
         if not 0 < self.mapping.pixel_fraction <= 1:

@@ -79,12 +79,15 @@ def depth_normals(points: np.ndarray, valid: np.ndarray, max_jump: float) -> tup
 
 
 def nearest_neighbour_distance(points: np.ndarray) -> np.ndarray:
-    """Distance of each point to its nearest other point (exact; a KD-tree, O(N log N))."""
+    """Distance of each point to its nearest other finite point (exact; a KD-tree, O(N log N)); NaN for a
+    non-finite point, inf for a point with no other."""
     p = np.asarray(points, dtype=np.float64)
-    if len(p) < 2:
-        return np.full(len(p), np.inf)
-    d, _ = cKDTree(p).query(p, k=2)
-    return d[:, 1]
+    ok = np.isfinite(p).all(axis=1)
+    out = np.where(ok, np.inf, np.nan)
+    if ok.sum() >= 2:
+        d, _ = cKDTree(p[ok]).query(p[ok], k=2)
+        out[ok] = d[:, 1]
+    return out
 
 
 def init_splats(

@@ -2,7 +2,8 @@
 
 Each step renders the active map at Exp(τ)·T_cw, takes the masked loss
 mean_p M_n·M_o·(|a·I_r + b − I| + λ_d |D_r − D|), steps AdamW, folds τ into the pose
-(T_cw ← Exp(τ)·T_cw) and resets τ to zero; it stops when ‖τ‖ < threshold or after n_iter steps.
+(T_cw ← Exp(τ)·T_cw) and resets τ to zero; it stops when the mean τ of the last few steps is below a
+threshold or after n_iter steps.
 A step that makes the loss, the pose or the exposure non-finite ends tracking unconverged at the
 pose with the lowest loss seen (the start pose at worst): no NaN/inf ever leaves this function.
 """
@@ -66,7 +67,8 @@ def track(
 
     Coarse to fine: up to ``cfg.coarse_iterations`` steps at each of ``cfg.coarse_levels`` halved
     resolutions, then up to ``max_iterations`` (default ``cfg.max_iterations``) at full resolution;
-    each level stops early once a step moves the pose less than ``cfg.converge_threshold``. The
+    each level stops early once the mean of its last ``cfg.converge_window`` steps moves the pose less
+    than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not). The
     optimiser (its moments) carries over from level to level. Splats get no gradient (pose-only backward).
     """
     dtype, device = splats.means.dtype, splats.means.device
@@ -90,7 +92,7 @@ def track(
         full = level == len(levels) - 1
         rays_l = rays if full else pixel_rays(K_l, device)
         n_pix = K_l.width * K_l.height
-        converged = False
+        converged, recent = False, []
         for _ in range(n_full if full else cfg.coarse_iterations):
             it += 1
             tau = torch.cat([rho, phi])
@@ -119,7 +121,8 @@ def track(
             exposure = expo.detach().cpu().numpy().astype(np.float64)
             if not (bool(torch.isfinite(T).all()) and np.isfinite(exposure).all()):
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
-            if float(step.norm()) < cfg.converge_threshold:
+            recent = (recent + [step])[-cfg.converge_window:]
+            if len(recent) == cfg.converge_window and float(torch.stack(recent).mean(0).norm()) < cfg.converge_threshold:
                 converged = True
                 break
     return TrackingResult(
