@@ -38,7 +38,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 BASELINE = [
     "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.motion_prior=false",
     "tracking.converge_window=1",
-    "pipeline_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
+    "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
 ]
 
 

@@ -331,8 +331,9 @@ def format_summary(r: RunResult) -> str:
         ate = f"{r.ate.rmse:.6f} m  ({len(r.ate.association)} poses, SE(3) Umeyama, evo association)"
     else:
         ate = f"n/a ({r.ate_unavailable})"
-    busy = sum(r.stage_s.values())
-    split = ", ".join(f"{k} {v:.1f} s ({100 * v / busy:.0f}%)" if busy > 0 else f"{k} {v:.1f} s"
+    # each stage's busy time and its share of the wall clock: tracking and recording run in this process,
+    # mapping in the back-end's at the same time, so the shares add up to more than 100 % when both work
+    split = ", ".join(f"{k} {v:.1f} s ({100 * v / r.wall_s:.0f}%)" if r.wall_s > 0 else f"{k} {v:.1f} s"
                       for k, v in r.stage_s.items())
     rows = [
         ("run", r.path + ("  (interrupted)" if r.interrupted else "")),
@@ -340,7 +341,7 @@ def format_summary(r: RunResult) -> str:
         ("keyframes", str(r.keyframes)),
         ("splats", f"{r.splats} ({r.active_splats} active)"),
         ("fps", f"{r.fps:.2f}  ({r.wall_s:.1f} s)"),
-        ("time split", split),
+        ("time split", split + " of the wall clock"),
         ("ATE RMSE", ate),
     ]
     return "\n".join(f"{k:<11} {v}" for k, v in rows)
