@@ -32,16 +32,20 @@ class TrackingResult:
     contribution: torch.Tensor  # (N,) per-splat contribution at the last rendered pose
 
 
+MIN_LEVEL_SIDE = 60  # pixels: the smallest side of a coarse tracking level (80x60 for a 160x120 input)
+
+
 def pyramid(K: Intrinsics, color: torch.Tensor, depth: torch.Tensor, levels: int) -> list[tuple[Intrinsics, torch.Tensor, torch.Tensor]]:
     """Up to ``levels`` 2×2-averaged copies of the frame below full resolution, coarsest first, then the frame.
 
     Colour is the block mean; depth the mean of the block's valid (> 0) depths, 0 where none is.
-    Halving stops at an odd or small (< 16 px) side, so every level's pixels tile the full image.
+    Halving stops at an odd side (so every level's pixels tile the full image) or before a side would
+    drop below ``MIN_LEVEL_SIDE`` (a coarser image no longer pins the pose down).
     """
     out = [(K, color, depth)]
     for _ in range(levels):
         k, c, d = out[0]
-        if k.width % 2 or k.height % 2 or min(k.width, k.height) < 32:
+        if k.width % 2 or k.height % 2 or min(k.width, k.height) < 2 * MIN_LEVEL_SIDE:
             break
         c2 = torch.nn.functional.avg_pool2d(c.permute(2, 0, 1)[None], 2)[0].permute(1, 2, 0).contiguous()
         valid = (d > 0).to(d.dtype)[None, None]
@@ -66,7 +70,8 @@ def track(
     """Refine ``T_cw`` (float64, 4×4) so the rendering of ``splats`` matches ``color`` (H,W,3 in [0,1]) and ``depth``.
 
     Coarse to fine: up to ``cfg.coarse_iterations`` steps at each of ``cfg.coarse_levels`` halved
-    resolutions, then up to ``max_iterations`` (default ``cfg.max_iterations``) at full resolution;
+    resolutions, then up to ``cfg.fine_iterations`` at full resolution (all of them there when the
+    image has no coarse level), ``max_iterations`` (default ``cfg.max_iterations``) steps at most in all;
     each level stops early once the mean of its last ``cfg.converge_window`` steps moves the pose less
     than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not). The
     optimiser (its moments) carries over from level to level. Splats get no gradient (pose-only backward).
@@ -83,7 +88,7 @@ def track(
     if cfg.exposure:
         groups.append({"params": [expo], "lr": cfg.lr_exposure})
     opt = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
-    n_full = cfg.max_iterations if max_iterations is None else max_iterations
+    n_max = cfg.max_iterations if max_iterations is None else max_iterations
     levels = pyramid(K, color, depth, cfg.coarse_levels)
     loss_value, converged, it = float("nan"), False, 0
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
@@ -93,7 +98,8 @@ def track(
         rays_l = rays if full else pixel_rays(K_l, device)
         n_pix = K_l.width * K_l.height
         converged, recent = False, []
-        for _ in range(n_full if full else cfg.coarse_iterations):
+        n_level = cfg.coarse_iterations if not full else cfg.fine_iterations if len(levels) > 1 else n_max
+        for _ in range(max(0, min(n_level, n_max - it))):
             it += 1
             tau = torch.cat([rho, phi])
             cam = Camera.from_intrinsics(K_l, T.to(dtype))
