@@ -9,8 +9,9 @@ Deterministic mode (default): the back-end answers keyframes in order, each answ
 map sync. After sending keyframe k the front-end waits for the answer to keyframe k − ``sync_lag``
 (for the first keyframe: its own), applies it and nothing newer, and tracks on; so the back-end maps
 keyframe k while the front-end tracks the next frames, and every frame is tracked against a map
-fixed by the input and config alone (docs/architecture.md, "Sync rule"). Realtime mode: frames are paced by their stamps, the back-end answers (and keeps refining)
-when it can, and frames that arrive while tracking lags behind the clock are dropped.
+fixed by the input and config alone (docs/architecture.md, "Sync rule"). Realtime mode: frames
+are paced by their stamps, the back-end answers (and keeps refining) when it can, and frames that
+arrive while tracking lags behind the clock are dropped.
 ``config.backend_process = False`` runs the same back-end code in the caller's process (it then
 works only when a message arrives, so realtime mode has no idle refinement there).
 """
