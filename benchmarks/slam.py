@@ -93,6 +93,9 @@ def main() -> None:
     session_per_frame = args.session.stat().st_size / session_frames / 1024
     print(f"session {args.session.name}: {k.width}x{k.height}, {session_frames} frames, "
           f"{session_per_frame:.1f} KiB/frame; /proc/loadavg {loadavg()}", flush=True)
+    print(f"{'res':>8} {'config':>8} {'frames':>6} {'kf':>3} {'fps':>6} {'ATE mm':>7} {'track ms/f':>10} "
+          f"{'iters/f':>7} {'map ms/kf':>9} {'front busy':>10} {'back busy':>9} {'KiB/frame':>9} "
+          f"{'of session':>10} {'CPU s front/back':>16}  load after", flush=True)
     rows = []
     for res in args.res.split(","):
         w, h = (int(x) for x in res.lower().split("x"))
@@ -102,22 +105,18 @@ def main() -> None:
         runs = [("defaults", args.overrides)] + ([] if args.no_baseline else [("baseline", BASELINE)])
         for name, overrides in runs:
             m = measure(args.session, res, scale, args.frames, overrides)
-            m["config"] = name
-            m["load"] = loadavg()
             rows.append(m)
-    print(f"{'res':>8} {'config':>8} {'frames':>6} {'kf':>3} {'fps':>6} {'ATE mm':>7} {'track ms/f':>10} "
-          f"{'iters/f':>7} {'map ms/kf':>9} {'front busy':>10} {'back busy':>9} {'KiB/frame':>9} "
-          f"{'of session':>10} {'CPU s front/back':>16}  load after")
-    for m in rows:
-        print(f"{m['res']:>8} {m['config']:>8} {m['frames']:>6} {m['keyframes']:>3} {m['fps']:>6.2f} "
-              f"{m['ate'] * 1e3:>7.2f} {m['track_ms']:>10.1f} {m['iters']:>7.1f} {m['map_ms']:>9.0f} "
-              f"{m['front']:>10.0%} {m['back']:>9.0%} {m['kib']:>9.1f} {m['kib'] / session_per_frame:>10.1%} "
-              f"{m['cpu_front']:>8.0f}/{m['cpu_back']:<7.0f}  "
-              f"{m['load']}")
+            print(f"{res:>8} {name:>8} {m['frames']:>6} {m['keyframes']:>3} {m['fps']:>6.2f} "
+                  f"{m['ate'] * 1e3:>7.2f} {m['track_ms']:>10.1f} {m['iters']:>7.1f} {m['map_ms']:>9.0f} "
+                  f"{m['front']:>10.0%} {m['back']:>9.0%} {m['kib']:>9.1f} {m['kib'] / session_per_frame:>10.1%} "
+                  f"{m['cpu_front']:>8.0f}/{m['cpu_back']:<7.0f}  {loadavg()}", flush=True)
+            m["config"] = name
     if not args.no_baseline:
         for res in dict.fromkeys(m["res"] for m in rows):
             new, old = (next(m for m in rows if m["res"] == res and m["config"] == c) for c in ("defaults", "baseline"))
-            print(f"{res}: {new['fps'] / old['fps']:.2f}x frames/s, ATE {new['ate'] / old['ate']:.2f}x of the baseline's")
+            cpu = (old["cpu_front"] + old["cpu_back"]) / (new["cpu_front"] + new["cpu_back"])
+            print(f"{res}: {new['fps'] / old['fps']:.2f}x frames/s, {cpu:.2f}x less CPU time, "
+                  f"ATE {new['ate'] / old['ate']:.2f}x the baseline's")
 
 
 if __name__ == "__main__":
