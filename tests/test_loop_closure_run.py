@@ -2,8 +2,8 @@
 
 The session is the synthetic "tour" (a 0.8 m circle looking ahead, 1.25 laps, 128x96). The odometry
 drifts honestly, through the tracker alone: started from the last pose (no motion prior), fewer
-tracking iterations (40 instead of 120) with a slower rotation step leave every frame's rotation a
-little short of converged, so the heading drifts
+tracking iterations (40 instead of 120, the one-step convergence test) with a slower rotation step
+leave every frame's rotation a little short of converged, so the heading drifts
 by tens of degrees over a lap (translation steps are large enough to keep up). Nothing edits poses.
 Three runs go side by side: loop closure on in this process (for the back-end's final map), the same
 through the CLI (determinism), and ``--set loop.enabled=false`` through the CLI (the baseline).
@@ -23,8 +23,9 @@ from gslog.diff import compare_streams, load_record
 from gslog.run_reader import open_run
 
 FRAMES, LAPS = 150, 1.25
-DRIFTING = ["threads=1", "tracking.motion_prior=false", "tracking.max_iterations=40", "tracking.lr_translation=0.003",
-            "tracking.lr_rotation=0.0018", "mapping.first_iterations=30", "mapping.iterations=5",
+DRIFTING = ["threads=1", "tracking.motion_prior=false", "tracking.converge_window=1", "tracking.max_iterations=40",
+            "tracking.lr_translation=0.003", "tracking.lr_rotation=0.0018", "mapping.first_iterations=30",
+            "mapping.iterations=5", "mapping.pixel_fraction=1.0",
             "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3",
             # 128x96 images: a lower FAST threshold finds enough ORB corners; the coarse map's depth
             # error after refinement is TUM-sized, so TUM's epsilon_t
