@@ -147,3 +147,20 @@ def test_non_finite_or_far_candidates_never_reach_the_voxel_hash(frame):
     for i, bad in enumerate([np.full((4, 4), np.nan), np.diag([1.0, 1.0, 1.0, 1.0]) + np.eye(4, k=3) * 1e6], 1):
         assert mapper.add_splats(Keyframe(i, i, i, c, d, color, depth, bad), 0.2) == 0
     assert len(mapper.map) == n_good and np.isfinite(mapper.map.world_means()).all()
+
+
+def test_nearest_neighbour_distance_is_exact():
+    """The KD-tree distances equal brute force; a duplicate has distance 0, a non-finite point NaN."""
+    from slam.splat_init import nearest_neighbour_distance
+
+    p = np.random.default_rng(0).normal(size=(500, 3))
+    p[7] = p[3]
+    p[11] = np.nan
+    d = nearest_neighbour_distance(p)
+    ok = np.isfinite(p).all(axis=1)
+    q = p[ok]
+    brute = np.sqrt(((q[:, None] - q[None]) ** 2).sum(-1))
+    np.fill_diagonal(brute, np.inf)
+    np.testing.assert_allclose(d[ok], brute.min(1), rtol=0, atol=1e-12)
+    assert d[3] == d[7] == 0 and np.isnan(d[11])
+    assert np.isinf(nearest_neighbour_distance(p[:1])).all()
