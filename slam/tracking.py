@@ -32,7 +32,9 @@ class TrackingResult:
     contribution: torch.Tensor  # (N,) per-splat contribution at the last rendered pose
 
 
-MIN_LEVEL_SIDE = 60  # pixels: the smallest side of a coarse tracking level (80x60 for a 160x120 input)
+# pixels: the smallest side of a coarse tracking level (160x120 for a 320x240 input; a 160x120 input
+# has none: tracking from 80x60 cost 1.2-1.5x the ATE on the sample session)
+MIN_LEVEL_SIDE = 120
 
 
 def pyramid(K: Intrinsics, color: torch.Tensor, depth: torch.Tensor, levels: int) -> list[tuple[Intrinsics, torch.Tensor, torch.Tensor]]:
