@@ -201,5 +201,6 @@ def test_trajectory_follows_applied_pose_graph_corrections(tmp_path):
     with open_run(path) as run:
         raw, final = run.trajectory(corrected=False), run.trajectory()
     np.testing.assert_allclose(raw.poses, [T[0], T[1], T[2], T[2]], atol=1e-12)
-    # frames anchored to keyframe 0 moved with it, once (the first result was not applied)
-    np.testing.assert_allclose(final.poses, [dT @ T[0], dT @ T[1], T[2], T[2]], atol=1e-12)
+    # frames anchored to keyframe 0 moved with it, once (the first result was not applied); keyframe 1 is
+    # newer than the graph (decided while the back-end worked, sync_lag > 0): its frames move with keyframe 0
+    np.testing.assert_allclose(final.poses, [dT @ T[0], dT @ T[1], dT @ T[2], dT @ T[2]], atol=1e-12)
