@@ -28,8 +28,13 @@ class InputConfig:
 class TrackingConfig:
     """Frame-to-map tracking (paper Sec. Tracking; lrs from the authors' code)."""
 
-    max_iterations: int = 120  # n_iter
-    converge_threshold: float = 1e-4  # stop when ||tau|| < this after a step
+    max_iterations: int = 120  # n_iter: most steps in all
+    coarse_levels: int = 1  # coarse-to-fine: this many halved resolutions first (0: full resolution only)
+    coarse_iterations: int = 40  # most steps at each coarse level
+    fine_iterations: int = 10  # most steps at full resolution after coarse levels
+    converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
+    converge_window: int = 5  # steps averaged by that test
+    motion_prior: bool = True  # start from the constant-velocity prediction instead of the last pose
     lr_translation: float = 0.001
     lr_rotation: float = 0.0025
     lr_exposure: float = 0.01  # per-frame gain/offset
@@ -66,8 +71,9 @@ class SplatInitConfig:
 class MappingConfig:
     """Back-end optimisation, pruning and the active/inactive state update."""
 
-    first_iterations: int = 300  # on the first keyframe
+    first_iterations: int = 150  # on the first keyframe
     iterations: int = 15  # per keyframe message
+    pixel_fraction: float = 0.5  # share of a view's pixels (a seeded random window) each iteration's loss uses
     ssim_weight: float = 0.125  # colour loss (1-w)·L1 + w·(1-SSIM)
     depth_weight: float = 0.5  # w_d
     normal_weight: float = 0.02  # w_n
@@ -142,6 +148,9 @@ class Config:
     render_backend: str = "auto"  # slam.render backend
     mode: str = "deterministic"  # or "realtime"
     backend_process: bool = True  # back-end in a spawned process; False: same process (tests)
+    # deterministic mode: frames after keyframe k are tracked against the map synced after keyframe
+    # k - sync_lag, so the back-end maps keyframe k while the front-end tracks on (0: wait for k's own map)
+    sync_lag: int = 1
     preset: str = "default"
     input: InputConfig = field(default_factory=InputConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
@@ -266,7 +275,10 @@ LIMITS: dict[str, Range | Choice] = {
     "render_backend": Choice(("auto", "reference", "cpu")),  # slam.render.BACKENDS
     "mode": Choice(("deterministic", "realtime")),  # "preset": the names of PRESETS, added below them
     "input.scale": Range(0, 4, low_open=True),  # past 4x the source resolution only allocates memory
+    "sync_lag": Range(0, 1000),
     "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE,
+    "tracking.coarse_levels": Range(0, 8), "tracking.coarse_iterations": STEPS, "tracking.fine_iterations": STEPS,
+    "tracking.converge_window": Range(1, 1000),
     "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
     "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION,
     "keyframes.covisibility": FRACTION, "keyframes.distance": NON_NEGATIVE, "keyframes.visibility": NON_NEGATIVE,
@@ -274,7 +286,7 @@ LIMITS: dict[str, Range | Choice] = {
     "splat_init.depth_min": NON_NEGATIVE, "splat_init.depth_max": POSITIVE,
     "splat_init.opacity": Range(0, 1, low_open=True, high_open=True),  # its logit is optimised
     "splat_init.max_depth_jump": POSITIVE, "splat_init.scale_factor": POSITIVE, "splat_init.min_scale": POSITIVE,
-    "mapping.first_iterations": STEPS, "mapping.iterations": STEPS, "mapping.ssim_weight": FRACTION,
+    "mapping.first_iterations": STEPS, "mapping.iterations": STEPS, "mapping.pixel_fraction": SHARE, "mapping.ssim_weight": FRACTION,
     "mapping.depth_weight": NON_NEGATIVE, "mapping.normal_weight": NON_NEGATIVE,
     "mapping.n_active": Range(0, 1000), "mapping.n_inactive": Range(0, 1000), "mapping.voxel_size": POSITIVE,
     "mapping.lr_means": RATE, "mapping.lr_colors": RATE, "mapping.lr_opacities": RATE, "mapping.lr_scales": RATE,
