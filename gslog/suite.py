@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -182,6 +183,7 @@ def _run_job(spec: dict, row: dict) -> dict:
                 rpe = metrics.rpe(est, gt, 1, "se3")
             except ValueError:
                 rpe = None
+        evals = _eval_columns(run_path, spec["session_path"])
     except InputError as e:
         return {**row, "error": str(e)}
     except Exception as e:
@@ -198,9 +200,21 @@ def _run_job(spec: dict, row: dict) -> dict:
         "loops_rejected": sum(1 for c in candidates if not c.accepted),
         "renderer": renderer_build(), "render_backend": render_backend, "threads": spec["threads"],
     })
+    row.update(evals)
     with atomic_output(result_path) as tmp:  # written last: its presence means the job is finished
         Path(tmp).write_text(dumps(row))
     return row
+
+
+EVAL_METRICS = ("psnr_keyframes_db", "ssim_keyframes", "depth_l1_keyframes_cm", "ply_mb", "peak_rss_mb_total")
+
+
+def _eval_columns(run_path: Path, session_path: str) -> dict:
+    """gslog eval's headline metrics of a finished job (renders at its keyframes; None where not computed)."""
+    from gslog.evaluation import evaluate_run, headline
+
+    h = headline(evaluate_run(run_path, session=session_path))
+    return {k: (h[k] if math.isfinite(h[k]) else None) for k in EVAL_METRICS}
 
 
 def finished(out: Path, key: str) -> dict | None:
@@ -404,7 +418,9 @@ COLUMNS = (  # header, row key, format
     ("session", "session", "{}"), ("config", "config", "{}"), ("ATE m", "ate_rmse_m", "{:.4f}"),
     ("RPE m", "rpe_trans_rmse_m", "{:.4f}"), ("RPE deg", "rpe_rot_rmse_deg", "{:.3f}"), ("fps", "fps", "{:.2f}"),
     ("keyframes", "keyframes", "{}"), ("loops +/-", None, None), ("splats", "splats", "{}"),
-    ("verdict", "verdict", "{}"),
+    ("PSNR dB", "psnr_keyframes_db", "{:.2f}"), ("SSIM", "ssim_keyframes", "{:.3f}"),
+    ("depth L1 cm", "depth_l1_keyframes_cm", "{:.2f}"), ("PLY MB", "ply_mb", "{:.2f}"),
+    ("peak MB", "peak_rss_mb_total", "{:.0f}"), ("verdict", "verdict", "{}"),
 )
 
 

@@ -83,13 +83,16 @@ def test_pool_runs_every_session_and_config(first, workspace):
         assert row["frames"] == 6 and row["keyframes"] >= 1 and row["splats"] > 0 and row["threads"] == 1
         assert row["ate_rmse_m"] > 0 and row["rpe_trans_rmse_m"] > 0 and row["fps"] > 0
         assert row["loops_accepted"] + row["loops_rejected"] >= 0
+        assert row["psnr_keyframes_db"] > 5 and 0 < row["ssim_keyframes"] <= 1  # gslog eval's columns
+        assert row["depth_l1_keyframes_cm"] >= 0 and row["ply_mb"] > 0 and row["peak_rss_mb_total"] > 0
         run = load_record(out / row["run"])  # a complete run file, as gslog run writes it
         assert run.kind == "run" and len(run.trajectory) == 6
         assert run.config["tracking"]["max_iterations"] == (10 if row["config"] == "base" else 4)
     assert len({row["key"] for row in table.values()}) == 2 * SESSIONS
     assert "s3       fewer" in r.stdout and "8 jobs: 8 new (8 run, 0 already finished" in r.stdout
     md = (out / "results.md").read_text()
-    assert "| session | config | ATE m |" in md and md.count("| new |") == 8
+    assert "| session | config | ATE m |" in md and "| PSNR dB | SSIM | depth L1 cm | PLY MB | peak MB |" in md
+    assert md.count("| new |") == 8
     assert not list((out / "jobs").glob("*.partial"))
 
 
