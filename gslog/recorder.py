@@ -30,14 +30,14 @@ def splat_array(s: SplatArrays) -> dict:
 
 
 def _header(stamp_ns: int) -> dict:
-    return M.header(stamp_ns, M.WORLD_FRAME)
+    return M.header(stamp_ns, R.MAP_FRAME)
 
 
 def _pose_estimate(e: PoseEstimate) -> list[tuple[str, dict]]:
     stats = {"header": _header(e.stamp_ns), "frame_index": e.frame_index, "iterations": e.iterations,
              "loss": R.optional(e.loss), "converged": bool(e.converged),
              "exposure_gain": float(e.exposure[0]), "exposure_offset": float(e.exposure[1])}
-    return [(R.POSE_TOPIC, M.pose_stamped(e.stamp_ns, M.WORLD_FRAME, e.T_wc)), (R.TRACKING_TOPIC, stats)]
+    return [(R.POSE_TOPIC, M.pose_stamped(e.stamp_ns, R.MAP_FRAME, e.T_wc)), (R.TRACKING_TOPIC, stats)]
 
 
 def _keyframe(e: KeyframeDecision) -> list[tuple[str, dict]]:
@@ -146,6 +146,16 @@ class RunRecorder:
     def ground_truth(self, stamp_ns: int, T_wc: np.ndarray) -> None:
         """The session's ground-truth pose of a frame, copied so the run file stands alone."""
         self._write(R.GROUND_TRUTH_TOPIC, stamp_ns, M.pose_stamped(stamp_ns, M.WORLD_FRAME, T_wc))
+
+    def final_estimate(self, stamps_ns: np.ndarray, poses: np.ndarray, map_in_world: np.ndarray) -> None:
+        """At the end: the corrected trajectory (one PoseStamped per tracked frame, at its stamp, so
+        evo reads it from the MCAP) and ``map_in_world`` as the static map->world transform, stamped
+        at the first frame so viewers that trust frame ids draw estimate and ground truth together."""
+        for t, T in zip(stamps_ns.tolist(), poses):
+            self._write(R.CORRECTED_TRAJECTORY_TOPIC, t, M.pose_stamped(t, R.MAP_FRAME, T))
+        if len(stamps_ns):
+            t0 = int(stamps_ns[0])
+            self._write(R.TF_STATIC_TOPIC, t0, M.tf_message(t0, M.WORLD_FRAME, R.MAP_FRAME, map_in_world))
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._w.add_metadata(name, data)

@@ -227,6 +227,9 @@ class RunResult:
             d["error"] = self.error
         if self.ate is not None:
             d["ate_rmse_m"] = repr(self.ate.rmse)
+        # what the /tf_static map->world transform is
+        d["map_to_world"] = ("the ATE's SE(3) Umeyama alignment of the corrected trajectory to the ground truth"
+                             if self.ate is not None else f"identity ({self.ate_unavailable or 'no ATE'})")
         return {k: str(v) for k, v in d.items()}
 
     def to_dict(self) -> dict:
@@ -307,16 +310,17 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
             finally:
                 result.wall_s = time.perf_counter() - t0
                 result.stage_s["recording"] = rec.seconds
-                result.ate, result.ate_unavailable = _ate(estimates, gt)
+                _, stamps, poses = corrected_trajectory(estimates)
+                result.ate, result.ate_unavailable = _ate(stamps, poses, gt)
+                rec.final_estimate(stamps, poses, np.eye(4) if result.ate is None else result.ate.alignment.matrix())
                 rec.add_metadata(R.SUMMARY_METADATA, result.summary_metadata())
     return result
 
 
-def _ate(events: list, gt: list) -> tuple[metrics.AteResult | None, str | None]:
+def _ate(stamps: np.ndarray, poses: np.ndarray, gt: list) -> tuple[metrics.AteResult | None, str | None]:
     """ATE of the final estimate (pose-graph corrections applied) against the ground truth."""
     if not gt:
         return None, "the session has no ground truth"
-    _, stamps, poses = corrected_trajectory(events)
     if not len(stamps):
         return None, "no frames were tracked"
     est = Trajectory(stamps, poses)

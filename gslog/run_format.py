@@ -25,7 +25,9 @@ from mcap_ros2._vendor.rosidl_adapter.parser import MessageSpecification, parse_
 from gslog import messages as M
 
 # --- topics ---------------------------------------------------------------------------------
-POSE_TOPIC = "/slam/pose"  # geometry_msgs/msg/PoseStamped, camera-to-world, every tracked frame
+POSE_TOPIC = "/slam/pose"  # geometry_msgs/msg/PoseStamped, camera-to-map, every tracked frame
+CORRECTED_TRAJECTORY_TOPIC = "/slam/trajectory_corrected"  # PoseStamped: the final estimate, written at the end
+TF_STATIC_TOPIC = "/tf_static"  # tf2_msgs/msg/TFMessage: map in world (the ATE's alignment), written at the end
 TRACKING_TOPIC = "/slam/tracking"
 KEYFRAME_TOPIC = "/slam/keyframe"
 MAP_DELTA_TOPIC = "/slam/map/delta"
@@ -36,6 +38,9 @@ POSE_GRAPH_TOPIC = "/slam/pose_graph"
 DROPPED_FRAME_TOPIC = "/slam/dropped_frame"
 TIMING_TOPIC = "/slam/timing"  # the only topic with wall-clock values
 GROUND_TRUTH_TOPIC = M.GROUND_TRUTH_TOPIC  # copied from the session, for diff and view
+
+# --- frame ids ------------------------------------------------------------------------------
+MAP_FRAME = "map"  # the SLAM's own frame (its first camera): every estimate and the map are in it
 
 # --- metadata records -----------------------------------------------------------------------
 FORMAT_VERSION = "2"  # 2: updated map rows coded against their prediction (gslog.map_codec); 1: plain rows
@@ -69,7 +74,7 @@ _POSE_DEPS = (("geometry_msgs/Pose", _POSE), ("geometry_msgs/Point", _POINT),
 _SPLAT_ARRAY = """\
 # N splats, one row each, sorted by id. Parameters are activated values.
 int64[] ids              # stable ids, assigned in creation order
-float32[] means          # N*3: centre x y z, world frame (m)
+float32[] means          # N*3: centre x y z, map frame (m)
 float32[] quats          # N*4: rotation w x y z (unit); the third axis is the splat normal
 float32[] scales         # N*2: extent along the two in-plane axes (m)
 float32[] colors         # N*3: RGB in [0, 1]
@@ -137,7 +142,7 @@ SplatUpdate updated
 int64[] activated_ids
 int64[] deactivated_ids
 int32[] correction_keyframes  # a loop correction: the keyframes it moved (their splats move with them)
-float64[] correction     # 16 per keyframe: row-major 4x4 world motion T_after * T_before^-1
+float64[] correction     # 16 per keyframe: row-major 4x4 map motion T_after * T_before^-1
 uint32 n_splats          # after the delta
 uint32 n_active
 uint32 iterations        # mapping iterations since the previous delta
@@ -173,7 +178,7 @@ geometry_msgs/Pose relative_pose   # pose of to_keyframe in from_keyframe's came
 float64[36] information            # row-major 6x6, GTSAM order (rotation, translation)
 """, (*_HEADER_DEPS, *_POSE_DEPS)),
     POSE_GRAPH_RESULT: ("""\
-# One pose-graph optimisation and the keyframe poses (camera-to-world) it corrected.
+# One pose-graph optimisation and the keyframe poses (camera-to-map) it corrected.
 std_msgs/Header header
 float64 error_before
 float64 error_after
@@ -199,6 +204,7 @@ float64 wall_ms
 
 SCHEMAS: dict[str, str] = {name: M.msgdef(main, *deps) for name, (main, deps) in _DEFS.items()}
 SCHEMAS[M.POSE_STAMPED] = M.SCHEMAS[M.POSE_STAMPED]
+SCHEMAS[M.TF_MESSAGE] = M.SCHEMAS[M.TF_MESSAGE]
 
 
 
@@ -229,6 +235,8 @@ TOPIC_SCHEMAS: dict[str, str] = {
     DROPPED_FRAME_TOPIC: DROPPED_FRAME,
     TIMING_TOPIC: TIMING,
     GROUND_TRUTH_TOPIC: M.POSE_STAMPED,
+    CORRECTED_TRAJECTORY_TOPIC: M.POSE_STAMPED,
+    TF_STATIC_TOPIC: M.TF_MESSAGE,
 }
 
 

@@ -1,0 +1,87 @@
+"""Runs and exports as the tools SLAM people already use read them: rosbags, evo, Open3D, plyfile."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gslog import messages as M
+from gslog import run_format as R
+from gslog.run_reader import open_run
+from gslog.trajectory import quat_xyzw_to_matrix
+from test_export import TINY
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    from gslog.record import SourceOptions, record
+    from gslog.replay import run
+
+    d = tmp_path_factory.mktemp("ecosystem")
+    record("synthetic", d / "s.mcap", opts=SourceOptions(frames=8, width=40, height=30), progress=False)
+    result = run(d / "s.mcap", d / "run.mcap", overrides=TINY, progress=False)
+    return d / "s.mcap", d / "run.mcap", result
+
+
+def _rosbags_messages(path: Path) -> dict[str, list]:
+    """topic -> decoded messages, read by rosbags from the schemas in the file."""
+    from rosbags.highlevel import AnyReader
+
+    out: dict[str, list] = {}
+    with AnyReader([path]) as reader:
+        for conn, _, raw in reader.messages():
+            out.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
+    return out
+
+
+def _matrix(translation, rotation) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = quat_xyzw_to_matrix([rotation.x, rotation.y, rotation.z, rotation.w])
+    T[:3, 3] = [translation.x, translation.y, translation.z]
+    return T
+
+
+def test_estimates_are_in_map_with_the_ate_alignment_to_world(tiny):
+    _, run_path, result = tiny
+    msgs = _rosbags_messages(run_path)
+    assert {m.header.frame_id for m in msgs[R.POSE_TOPIC]} == {R.MAP_FRAME}
+    assert {m.header.frame_id for m in msgs[R.MAP_DELTA_TOPIC]} == {R.MAP_FRAME}
+    assert {m.header.frame_id for m in msgs[R.GROUND_TRUTH_TOPIC]} == {M.WORLD_FRAME}
+    (tf,) = msgs[R.TF_STATIC_TOPIC]
+    (t,) = tf.transforms
+    assert (t.header.frame_id, t.child_frame_id) == (M.WORLD_FRAME, R.MAP_FRAME)
+    map_in_world = _matrix(t.transform.translation, t.transform.rotation)
+    np.testing.assert_allclose(map_in_world, result.ate.alignment.matrix(), atol=1e-9)
+    # the corrected trajectory moved by the transform lies on the ground truth as far as the ATE says
+    corrected = np.array([_matrix(m.pose.position, m.pose.orientation) for m in msgs[R.CORRECTED_TRAJECTORY_TOPIC]])
+    gt = np.array([_matrix(m.pose.position, m.pose.orientation) for m in msgs[R.GROUND_TRUTH_TOPIC]])
+    err = np.linalg.norm((map_in_world @ corrected)[:, :3, 3] - gt[:, :3, 3], axis=1)
+    assert np.sqrt(np.mean(err ** 2)) == pytest.approx(result.ate.rmse, rel=1e-9)
+    with open_run(run_path) as run:
+        assert "alignment" in run.metadata[R.SUMMARY_METADATA]["map_to_world"]
+
+
+def test_without_ground_truth_the_transform_is_identity_and_says_so():
+    from gslog.replay import RunResult
+
+    assert RunResult("x", ate_unavailable="the session has no ground truth").summary_metadata()["map_to_world"] \
+        == "identity (the session has no ground truth)"
+
+
+def test_evo_reads_the_corrected_trajectory_and_gives_the_runs_ate(tiny):
+    _, run_path, result = tiny
+    exe = Path(sys.executable).parent / "evo_ape"
+    if not exe.exists():
+        pytest.skip("evo is not installed (pip install evo)")
+    r = subprocess.run([exe, "mcap", run_path.name, R.GROUND_TRUTH_TOPIC, R.CORRECTED_TRAJECTORY_TOPIC, "-a"],
+                       cwd=run_path.parent, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rmse = float(next(line.split()[1] for line in r.stdout.splitlines() if line.strip().startswith("rmse")))
+    assert rmse == pytest.approx(result.ate.rmse, abs=1e-6)
+    with open_run(run_path) as run:
+        traj = run.trajectory()
+    msgs = _rosbags_messages(run_path)[R.CORRECTED_TRAJECTORY_TOPIC]
+    assert [M.stamp_ns(m.header.stamp) for m in msgs] == traj.stamps_ns.tolist()
