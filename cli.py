@@ -177,11 +177,15 @@ def _seconds_ns(text: str | None) -> int | None:
 @click.option("--time", "at", default=None,
               help="Sensor time in seconds (as in the TUM file) of the map to export (default: end of the run).")
 def export(run_file, ply, tum, at):
-    """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it)."""
+    """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it).
+
+    Given a session instead of a run: its ground truth as TUM (--tum, default SESSION.gt.tum)."""
     from gslog.export import export_run
 
     d = export_run(run_file, ply, tum, _seconds_ns(at))
-    click.echo(f"{d['ply']}: {d['splats']} splats\n{d['tum']}: {d['poses']} poses")
+    if "ply" in d:
+        click.echo(f"{d['ply']}: {d['splats']} splats")
+    click.echo(f"{d['tum']}: {d['poses']} poses")
 
 
 

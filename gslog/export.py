@@ -1,4 +1,5 @@
-"""`gslog export`: a run's map at a time as a Gaussian-splat PLY, and its trajectory as a TUM file.
+"""`gslog export`: a run's map at a time as a Gaussian-splat PLY, and its trajectory as a TUM file
+(given a session instead of a run: the session's ground truth as a TUM file).
 
 PLY: binary little-endian, one vertex per splat, float32 properties in the layout of the 3DGS /
 2DGS training code that splat viewers load: ``x y z`` (centre), ``nx ny nz`` (the splat normal,
@@ -16,8 +17,10 @@ import numpy as np
 
 from gslog.errors import InputError
 from gslog.outputs import atomic_output, check_outputs
+from gslog.mcap_io import McapReader
 from gslog.run_reader import open_run
-from gslog.trajectory import write_tum
+from gslog.session import SESSION_METADATA, open_session
+from gslog.trajectory import Trajectory, write_tum
 from slam.events import SplatArrays
 
 SH_C0 = 0.28209479177387814  # Y_0^0: colour = 0.5 + SH_C0 * f_dc
@@ -73,9 +76,16 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
                tum: str | os.PathLike | None = None, time_ns: int | None = None) -> dict:
     """Write the map at ``time_ns`` (None: the end) to ``ply`` and the trajectory up to it to ``tum``.
 
-    Defaults: ``RUN.ply`` and ``RUN.tum`` beside the run file. Returns what was written.
+    Defaults: ``RUN.ply`` and ``RUN.tum`` beside the run file. Returns what was written. A session
+    file instead of a run: its ground truth (:func:`export_ground_truth`).
     """
     run_path = Path(run_path)
+    with McapReader(run_path) as r:
+        is_session = SESSION_METADATA in r.metadata
+    if is_session:
+        if ply is not None:
+            raise InputError(run_path, "a session has no map to write as --ply (export a run of it)")
+        return export_ground_truth(run_path, tum, time_ns)
     stem = run_path.with_suffix("") if run_path.suffix == ".mcap" else run_path
     ply = Path(ply) if ply is not None else stem.with_name(stem.name + ".ply")
     tum = Path(tum) if tum is not None else stem.with_name(stem.name + ".tum")
@@ -94,3 +104,24 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
         with atomic_output(tum) as tum_partial:
             write_tum(tum_partial, traj)
     return {"ply": str(ply), "splats": n, "tum": str(tum), "poses": len(traj)}
+
+
+def export_ground_truth(session_path: str | os.PathLike, tum: str | os.PathLike | None = None,
+                        time_ns: int | None = None) -> dict:
+    """Write a session's ground truth (up to ``time_ns``) as a TUM file (default ``SESSION.gt.tum``),
+    the reference evo compares an exported run with."""
+    session_path = Path(session_path)
+    stem = session_path.with_suffix("") if session_path.suffix == ".mcap" else session_path
+    tum = Path(tum) if tum is not None else stem.with_name(stem.name + ".gt.tum")
+    check_outputs([tum], [session_path])
+    with open_session(session_path) as session:
+        if not session.has_ground_truth:
+            raise InputError(session_path, "the session has no ground truth to export")
+        gt = Trajectory(*session.ground_truth())
+    if time_ns is not None:
+        gt = gt.take(np.flatnonzero(gt.stamps_ns <= time_ns))
+        if not len(gt):
+            raise InputError(session_path, f"no ground truth at or before time {time_ns} ns")
+    with atomic_output(tum) as partial:
+        write_tum(partial, gt)
+    return {"tum": str(tum), "poses": len(gt)}

@@ -73,15 +73,41 @@ def test_without_ground_truth_the_transform_is_identity_and_says_so():
 
 def test_evo_reads_the_corrected_trajectory_and_gives_the_runs_ate(tiny):
     _, run_path, result = tiny
-    exe = Path(sys.executable).parent / "evo_ape"
-    if not exe.exists():
-        pytest.skip("evo is not installed (pip install evo)")
-    r = subprocess.run([exe, "mcap", run_path.name, R.GROUND_TRUTH_TOPIC, R.CORRECTED_TRAJECTORY_TOPIC, "-a"],
-                       cwd=run_path.parent, capture_output=True, text=True, timeout=120)
+    r = _evo("evo_ape", "mcap", run_path.name, R.GROUND_TRUTH_TOPIC, R.CORRECTED_TRAJECTORY_TOPIC, "-a",
+             cwd=run_path.parent)
     assert r.returncode == 0, r.stderr
-    rmse = float(next(line.split()[1] for line in r.stdout.splitlines() if line.strip().startswith("rmse")))
-    assert rmse == pytest.approx(result.ate.rmse, abs=1e-6)
+    assert _rmse(r.stdout) == pytest.approx(result.ate.rmse, abs=1e-6)
     with open_run(run_path) as run:
         traj = run.trajectory()
     msgs = _rosbags_messages(run_path)[R.CORRECTED_TRAJECTORY_TOPIC]
     assert [M.stamp_ns(m.header.stamp) for m in msgs] == traj.stamps_ns.tolist()
+
+
+def _evo(*args, cwd: Path) -> subprocess.CompletedProcess:
+    exe = Path(sys.executable).parent / args[0]
+    if not exe.exists():
+        pytest.skip("evo is not installed (pip install evo)")
+    return subprocess.run([exe, *args[1:]], cwd=cwd, capture_output=True, text=True, timeout=120)
+
+
+def _rmse(stdout: str) -> float:
+    return float(next(line.split()[1] for line in stdout.splitlines() if line.strip().startswith("rmse")))
+
+
+def test_export_of_a_session_writes_its_ground_truth_for_evo(tiny, tmp_path, gslog_cli):
+    session, run_path, result = tiny
+    r = gslog_cli("export", str(session), "--tum", str(tmp_path / "gt.tum"))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == f"{tmp_path / 'gt.tum'}: 8 poses"
+    r = gslog_cli("export", str(run_path), "--ply", str(tmp_path / "m.ply"), "--tum", str(tmp_path / "est.tum"))
+    assert r.returncode == 0, r.stderr
+    ape = _evo("evo_ape", "tum", "gt.tum", "est.tum", "-a", cwd=tmp_path)
+    assert ape.returncode == 0, ape.stderr
+    assert _rmse(ape.stdout) == pytest.approx(result.ate.rmse, abs=1e-6)
+
+
+def test_export_of_a_session_refuses_a_map(tiny, tmp_path, gslog_cli):
+    session, _, _ = tiny
+    r = gslog_cli("export", str(session), "--ply", str(tmp_path / "m.ply"))
+    assert r.returncode == 2 and "no map" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "m.ply").exists()
