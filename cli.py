@@ -176,15 +176,21 @@ def _seconds_ns(text: str | None) -> int | None:
 @click.option("--tum", type=click.Path(dir_okay=False), default=None, help="Trajectory TUM file to write (default RUN.tum).")
 @click.option("--time", "at", default=None,
               help="Sensor time in seconds (as in the TUM file) of the map to export (default: end of the run).")
-def export(run_file, ply, tum, at):
+@click.option("--sh-degree", type=click.IntRange(0, 3), default=0, show_default=True,
+              help="Spherical-harmonics degree of the PLY: >0 adds zero f_rest_* fields (INRIA 3DGS loader).")
+@click.option("--points", type=click.Path(dir_okay=False), default=None,
+              help="Also write the splat centres with colour as a point-cloud PLY (Open3D, CloudCompare, MeshLab).")
+def export(run_file, ply, tum, at, sh_degree, points):
     """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it).
 
     Given a session instead of a run: its ground truth as TUM (--tum, default SESSION.gt.tum)."""
     from gslog.export import export_run
 
-    d = export_run(run_file, ply, tum, _seconds_ns(at))
+    d = export_run(run_file, ply, tum, _seconds_ns(at), sh_degree=sh_degree, points=points)
     if "ply" in d:
         click.echo(f"{d['ply']}: {d['splats']} splats")
+    if "points" in d:
+        click.echo(f"{d['points']}: {d['splats']} points")
     click.echo(f"{d['tum']}: {d['poses']} poses")
 
 

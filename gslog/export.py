@@ -6,6 +6,10 @@ PLY: binary little-endian, one vertex per splat, float32 properties in the layou
 its third rotation axis), ``f_dc_0..2`` (degree-0 spherical harmonics: ``(rgb - 0.5) / C0``),
 ``opacity`` (logit), ``scale_0 scale_1`` (log of the in-plane extents, metres) and ``scale_2 =
 log(FLAT_SCALE)`` so 3D-Gaussian viewers draw a flat disk, ``rot_0..3`` (unit quaternion w x y z).
+``sh_degree`` > 0 adds the zero ``f_rest_*`` fields (3·((d+1)²−1), after ``f_dc``) that loaders
+built for that degree (INRIA's 3DGS) insist on; gslog's splats have only the view-independent colour.
+Points PLY: ``x y z`` float and ``red green blue`` uchar, the colour point cloud Open3D,
+CloudCompare and MeshLab read (they see no colour in the splat PLY).
 TUM: ``timestamp tx ty tz qx qy qz qw`` camera-to-world lines, as evo reads them.
 """
 from __future__ import annotations
@@ -38,10 +42,17 @@ def splat_normals(quats_wxyz: np.ndarray) -> np.ndarray:
     return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
 
 
-def ply_vertices(splats: SplatArrays) -> np.ndarray:
-    """The splats as a structured array with :data:`PLY_PROPERTIES` (float32)."""
+def ply_properties(sh_degree: int = 0) -> tuple[str, ...]:
+    """:data:`PLY_PROPERTIES` with the ``f_rest_*`` fields of ``sh_degree`` after ``f_dc_2``."""
+    rest = tuple(f"f_rest_{i}" for i in range(3 * (sh_degree + 1) ** 2 - 3))
+    i = PLY_PROPERTIES.index("f_dc_2") + 1
+    return PLY_PROPERTIES[:i] + rest + PLY_PROPERTIES[i:]
+
+
+def ply_vertices(splats: SplatArrays, sh_degree: int = 0) -> np.ndarray:
+    """The splats as a structured array with :func:`ply_properties` (float32; ``f_rest_*`` zero)."""
     n = len(splats)
-    v = np.zeros(n, dtype=[(p, "<f4") for p in PLY_PROPERTIES])
+    v = np.zeros(n, dtype=[(p, "<f4") for p in ply_properties(sh_degree)])
     q = splats.quats.astype(np.float64)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     normals = splat_normals(q)
@@ -61,20 +72,39 @@ def ply_vertices(splats: SplatArrays) -> np.ndarray:
     return v
 
 
-def write_ply(path: str | os.PathLike, splats: SplatArrays) -> int:
-    """Write ``splats`` as a 3DGS-layout binary PLY; returns the vertex count."""
-    v = ply_vertices(splats)
-    header = ["ply", "format binary_little_endian 1.0", "comment gslog 2D Gaussian splats (3DGS layout)",
-              f"element vertex {len(v)}"] + [f"property float {p}" for p in PLY_PROPERTIES] + ["end_header"]
+def _write_binary_ply(path: str | os.PathLike, comment: str, vertices: np.ndarray) -> int:
+    """One binary little-endian vertex element holding the fields of ``vertices`` (float32 / uint8)."""
+    kinds = {np.dtype("<f4"): "float", np.dtype("u1"): "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"comment {comment}", f"element vertex {len(vertices)}"] \
+        + [f"property {kinds[vertices.dtype[name]]} {name}" for name in vertices.dtype.names] + ["end_header"]
     with open(path, "wb") as f:
         f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(v.tobytes())
-    return len(v)
+        f.write(vertices.tobytes())
+    return len(vertices)
+
+
+def write_ply(path: str | os.PathLike, splats: SplatArrays, sh_degree: int = 0) -> int:
+    """Write ``splats`` as a 3DGS-layout binary PLY; returns the vertex count."""
+    return _write_binary_ply(path, "gslog 2D Gaussian splats (3DGS layout)", ply_vertices(splats, sh_degree))
+
+
+def write_points_ply(path: str | os.PathLike, splats: SplatArrays) -> int:
+    """Write the splat centres with their colours as a point-cloud PLY; returns the point count."""
+    v = np.zeros(len(splats), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"),
+                                     ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    for i, axis in enumerate("xyz"):
+        v[axis] = splats.means[:, i]
+    rgb = np.clip(np.rint(splats.colors.astype(np.float64) * 255), 0, 255).astype(np.uint8)
+    for i, channel in enumerate(("red", "green", "blue")):
+        v[channel] = rgb[:, i]
+    return _write_binary_ply(path, "gslog splat centres with colour", v)
 
 
 def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None,
-               tum: str | os.PathLike | None = None, time_ns: int | None = None) -> dict:
-    """Write the map at ``time_ns`` (None: the end) to ``ply`` and the trajectory up to it to ``tum``.
+               tum: str | os.PathLike | None = None, time_ns: int | None = None, *,
+               sh_degree: int = 0, points: str | os.PathLike | None = None) -> dict:
+    """Write the map at ``time_ns`` (None: the end) to ``ply`` and the trajectory up to it to ``tum``;
+    ``points``: also the splat centres with colour as a point-cloud PLY.
 
     Defaults: ``RUN.ply`` and ``RUN.tum`` beside the run file. Returns what was written. A session
     file instead of a run: its ground truth (:func:`export_ground_truth`).
@@ -83,13 +113,13 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
     with McapReader(run_path) as r:
         is_session = SESSION_METADATA in r.metadata
     if is_session:
-        if ply is not None:
-            raise InputError(run_path, "a session has no map to write as --ply (export a run of it)")
+        if ply is not None or points is not None:
+            raise InputError(run_path, "a session has no map to write as --ply or --points (export a run of it)")
         return export_ground_truth(run_path, tum, time_ns)
     stem = run_path.with_suffix("") if run_path.suffix == ".mcap" else run_path
     ply = Path(ply) if ply is not None else stem.with_name(stem.name + ".ply")
     tum = Path(tum) if tum is not None else stem.with_name(stem.name + ".tum")
-    check_outputs([ply, tum], [run_path])
+    check_outputs([ply, tum, points], [run_path])
     with open_run(run_path) as run:
         traj = run.trajectory()
         if time_ns is not None:
@@ -99,11 +129,15 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
         splats = run.map_at(time_ns)
     if len(traj) == 0:
         raise InputError(run_path, "the run has no tracked poses")
-    with atomic_output(ply) as ply_partial:  # both or neither; a failed write names its own file
-        n = write_ply(ply_partial, splats)
+    with atomic_output(ply) as ply_partial:  # all or none; a failed write names its own file
+        n = write_ply(ply_partial, splats, sh_degree)
         with atomic_output(tum) as tum_partial:
             write_tum(tum_partial, traj)
-    return {"ply": str(ply), "splats": n, "tum": str(tum), "poses": len(traj)}
+            if points is not None:
+                with atomic_output(points) as points_partial:
+                    write_points_ply(points_partial, splats)
+    out = {"ply": str(ply), "splats": n, "tum": str(tum), "poses": len(traj)}
+    return out if points is None else {**out, "points": str(points)}
 
 
 def export_ground_truth(session_path: str | os.PathLike, tum: str | os.PathLike | None = None,

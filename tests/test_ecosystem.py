@@ -111,3 +111,38 @@ def test_export_of_a_session_refuses_a_map(tiny, tmp_path, gslog_cli):
     r = gslog_cli("export", str(session), "--ply", str(tmp_path / "m.ply"))
     assert r.returncode == 2 and "no map" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "m.ply").exists()
+
+
+def test_sh_degree_3_ply_passes_the_inria_loader_check(tiny, tmp_path, gslog_cli):
+    from plyfile import PlyData
+
+    _, run_path, result = tiny
+    r = gslog_cli("export", str(run_path), "--ply", str(tmp_path / "m.ply"), "--tum", str(tmp_path / "t.tum"),
+                  "--sh-degree", "3")
+    assert r.returncode == 0, r.stderr
+    v = PlyData.read(str(tmp_path / "m.ply"))["vertex"]
+    # what INRIA's GaussianModel.load_ply does with max_sh_degree = 3
+    rest = sorted((p.name for p in v.properties if p.name.startswith("f_rest_")), key=lambda n: int(n.split("_")[-1]))
+    assert len(rest) == 3 * (3 + 1) ** 2 - 3
+    assert all(np.all(v[n] == 0) for n in rest)
+    names = [p.name for p in v.properties]
+    assert names.index("f_rest_0") == names.index("f_dc_2") + 1 and names[-1] == "rot_3"
+    np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), result.final_map.means)
+
+
+def test_points_ply_has_colours_open3d_reads(tiny, tmp_path, gslog_cli):
+    o3d = pytest.importorskip("open3d")
+    from plyfile import PlyData
+
+    _, run_path, result = tiny
+    pts = tmp_path / "cloud.ply"
+    r = gslog_cli("export", str(run_path), "--ply", str(tmp_path / "m.ply"), "--tum", str(tmp_path / "t.tum"),
+                  "--points", str(pts))
+    assert r.returncode == 0, r.stderr
+    assert f"{pts}: {len(result.final_map)} points" in r.stdout
+    cloud = o3d.io.read_point_cloud(str(pts))
+    assert cloud.has_colors()
+    np.testing.assert_allclose(np.asarray(cloud.points), result.final_map.means, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cloud.colors), result.final_map.colors, atol=0.5 / 255 + 1e-6)
+    v = PlyData.read(str(pts))["vertex"]
+    assert [(p.name, p.val_dtype) for p in v.properties][3:] == [("red", "u1"), ("green", "u1"), ("blue", "u1")]
