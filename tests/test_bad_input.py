@@ -309,3 +309,18 @@ def test_fuzzed_files_give_exit_2_or_the_right_data_never_a_traceback_or_a_hang(
             p.unlink()
     finally:
         signal.signal(signal.SIGALRM, previous)
+
+
+@pytest.mark.parametrize("size", range(1, 8))
+def test_files_shorter_than_the_magic_are_one_line_exit_2(tmp_path, gslog_cli, size):
+    """1-7 bytes (the start of the MCAP magic, or anything) once crashed the magic check (issue 12)."""
+    for name, data in (("magic", b"\x89MCAP0\r\n"[:size]), ("other", bytes(range(7, 7 + size)))):
+        p = tmp_path / f"{name}.mcap"
+        p.write_bytes(data)
+        for args in (("info", p), ("view", p, "--save", tmp_path / "v.rrd"), ("run", p, "-o", tmp_path / "r.mcap"),
+                     ("export", p), ("diff", p, p), ("recover", p, "-o", tmp_path / "f.mcap")):
+            r = gslog_cli(*args)
+            assert r.returncode == 2, (args, r.stderr)
+            assert len(r.stderr.strip().splitlines()) == 1 and str(p) in r.stderr, (args, r.stderr)
+        assert p.read_bytes() == data
+    assert not [q.name for q in tmp_path.iterdir() if q.suffix != ".mcap" or q.stem not in ("magic", "other")]
