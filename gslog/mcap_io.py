@@ -23,6 +23,8 @@ Writer (``McapWriter``)
   On any other exception the partial file is removed, unless ``keep_on_error=True`` (the run recorder
   keeps what it recorded), in which case the file is finished too.
 - Metadata records: the constructor's ``metadata`` (name -> {str: str}) and ``add_metadata``.
+- Channels carry what rosbag2 writes: ``offered_qos_profiles`` (YAML; reliable, volatile, or
+  transient-local for ``/tf_static``) and ``topic_type_hash`` (RIHS01 of the schema, by rosbags).
 
 Reader (``McapReader``)
     with McapReader(path) as r: r.metadata, r.topic_counts(), r.messages(topics=...)
@@ -31,7 +33,8 @@ Reader (``McapReader``)
 - A truncated file (a killed writer: no summary or footer, maybe a partial last record) is read
   from the start, keeping every complete chunk before the first cut or damaged record;
   ``r.truncated`` is then True. Chunks are re-read from disk as messages are iterated (in memory
-  all at once only when chunk time ranges overlap, which gslog's writers never produce).
+  all at once only when chunk time ranges overlap: a finished run's last chunk does, as it holds
+  what the run writes at the end, but a finished file is scanned only when its index is damaged).
 - ``recover(src, dst)`` rewrites a truncated (or any) file into a valid one (``gslog recover``).
 """
 from __future__ import annotations
@@ -45,6 +48,7 @@ import zlib
 from collections import Counter
 from contextlib import contextmanager
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
@@ -66,6 +70,29 @@ from gslog.messages import SCHEMAS as STANDARD_SCHEMAS
 from gslog.outputs import check_outputs, commit, partial_path, write_error, writes_in_place
 
 PROFILE = "ros2"
+LATCHED_TOPICS = ("/tf_static",)  # offered transient-local, as tf2's static broadcaster does
+_INFINITE = "\n    sec: 9223372036\n    nsec: 854775807"  # RMW_DURATION_INFINITE as rosbag2 writes it
+_QOS = ("- history: unknown\n  depth: 0\n  reliability: reliable\n  durability: {durability}\n"
+        f"  deadline:{_INFINITE}\n  lifespan:{_INFINITE}\n  liveliness: automatic\n"
+        f"  liveliness_lease_duration:{_INFINITE}\n  avoid_ros_namespace_conventions: false")
+
+
+@lru_cache(maxsize=None)
+def type_hash(name: str, text: str) -> str:
+    """The RIHS01 type-description hash of ros2msg ``text`` defining ``name`` (what ROS 2 Iron+ and
+    rosbag2 put in ``topic_type_hash``), computed by rosbags' public typestore."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.EMPTY)
+    store.register(get_types_from_msg(text, name))
+    return store.hash_rihs01(name)
+
+
+def channel_metadata(topic: str, schema_name: str, text: str) -> dict[str, str]:
+    """rosbag2's channel metadata: the offered QoS profile and the type hash."""
+    durability = "transient_local" if topic in LATCHED_TOPICS else "volatile"
+    return {"offered_qos_profiles": _QOS.format(durability=durability), "topic_type_hash": type_hash(schema_name, text)}
+
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 
@@ -183,7 +210,8 @@ class McapWriter:
             if schema_name not in STANDARD_SCHEMAS:
                 raise ValueError(f"schema {schema_name} is not registered")
             self.register_schema(schema_name, STANDARD_SCHEMAS[schema_name])
-        cid = self._w.register_channel(topic, MessageEncoding.CDR, self._schema_ids[schema_name])
+        cid = self._w.register_channel(topic, MessageEncoding.CDR, self._schema_ids[schema_name],
+                                       channel_metadata(topic, schema_name, self._texts[schema_name]))
         self._channels[topic] = (cid, schema_name)
         return cid
 

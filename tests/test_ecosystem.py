@@ -146,3 +146,31 @@ def test_points_ply_has_colours_open3d_reads(tiny, tmp_path, gslog_cli):
     np.testing.assert_allclose(np.asarray(cloud.colors), result.final_map.colors, atol=0.5 / 255 + 1e-6)
     v = PlyData.read(str(pts))["vertex"]
     assert [(p.name, p.val_dtype) for p in v.properties][3:] == [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+
+
+def test_channels_carry_rosbag2_qos_and_type_hashes(tiny):
+    """rosbags reads the offered QoS of every channel; the RIHS01 hash of each standard type is the
+    one ROS 2 Jazzy publishes, and gslog_msgs types get theirs from their definition."""
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import QosDurability, QosReliability
+    from rosbags.typesys import Stores, get_typestore
+
+    session, run_path, _ = tiny
+    jazzy = get_typestore(Stores.ROS2_JAZZY)
+    for path in (session, run_path):
+        with AnyReader([path]) as reader:
+            for conn in reader.connections:
+                (qos,) = conn.ext.offered_qos_profiles
+                assert qos.reliability == QosReliability.RELIABLE
+                assert qos.durability == (QosDurability.TRANSIENT_LOCAL if conn.topic == R.TF_STATIC_TOPIC
+                                          else QosDurability.VOLATILE)
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        for ch in summary.channels.values():
+            name = summary.schemas[ch.schema_id].name
+            h = ch.metadata["topic_type_hash"]
+            assert h.startswith("RIHS01_") and len(h) == 7 + 64
+            if name in jazzy.fielddefs:
+                assert h == jazzy.hash_rihs01(name), name
+    assert R.TF_STATIC_TOPIC in {ch.topic for ch in summary.channels.values()}
