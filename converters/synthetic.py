@@ -37,6 +37,7 @@ BOXES = [
 ]
 LIGHT = np.array([0.4, 0.2, 2.6])
 TRAJECTORIES = ("loop", "open", "tour")
+START_NS = 1_767_225_600 * 10**9  # frame 0 at 2026-01-01T00:00:00Z (fixed): bag tools show a real date, not 1970
 _NOISE_GRID = 64
 
 
@@ -234,7 +235,7 @@ class SyntheticSource:
         return color, t.reshape(k.height, k.width).astype(np.float32)
 
     def stamp_ns(self, i: int) -> int:
-        return int(round(i * 1e9 / self.fps))
+        return START_NS + int(round(i * 1e9 / self.fps))
 
     def frames(self) -> Iterator[SourceFrame]:
         for i, T in enumerate(self.poses):

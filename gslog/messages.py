@@ -53,6 +53,9 @@ COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+_POINT_FIELD = ("uint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\n"
+                "uint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count\n")
 
 SCHEMAS: dict[str, str] = {
     IMAGE: msgdef(
@@ -74,6 +77,12 @@ SCHEMAS: dict[str, str] = {
         ("geometry_msgs/Pose", _POSE),
         ("geometry_msgs/Point", _POINT),
         ("geometry_msgs/Quaternion", _QUATERNION),
+    ),
+    POINT_CLOUD2: msgdef(
+        "std_msgs/Header header\nuint32 height\nuint32 width\nPointField[] fields\nbool is_bigendian\n"
+        "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n",
+        *_HEADER_DEPS,
+        ("sensor_msgs/PointField", _POINT_FIELD),
     ),
     TF_MESSAGE: msgdef(
         "geometry_msgs/TransformStamped[] transforms\n",
@@ -219,3 +228,16 @@ def tf_message(stamp_ns_: int, parent: str, child: str, T: np.ndarray) -> dict:
             }
         ]
     }
+
+
+def point_cloud(stamp_ns_: int, frame_id: str, points: np.ndarray, colors: np.ndarray) -> dict:
+    """sensor_msgs/PointCloud2 of (N,3) points with (N,3) RGB colours in [0, 1]: float32 ``x y z``
+    and the colour packed as PCL's float32 ``rgb`` (0x00RRGGBB), which Foxglove, RViz and Rerun draw."""
+    n = len(points)
+    rgb = np.clip(np.rint(np.asarray(colors, np.float64) * 255), 0, 255).astype(np.uint32)
+    v = np.zeros(n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+    v["x"], v["y"], v["z"] = np.asarray(points, np.float32).T
+    v["rgb"] = (rgb[:, 0] << 16) | (rgb[:, 1] << 8) | rgb[:, 2]
+    fields = [{"name": name, "offset": 4 * i, "datatype": 7, "count": 1} for i, name in enumerate(("x", "y", "z", "rgb"))]
+    return {"header": header(stamp_ns_, frame_id), "height": 1, "width": n, "fields": fields, "is_bigendian": False,
+            "point_step": 16, "row_step": 16 * n, "data": np.frombuffer(v.tobytes(), np.uint8), "is_dense": True}

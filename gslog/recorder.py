@@ -37,7 +37,8 @@ def _pose_estimate(e: PoseEstimate) -> list[tuple[str, dict]]:
     stats = {"header": _header(e.stamp_ns), "frame_index": e.frame_index, "iterations": e.iterations,
              "loss": R.optional(e.loss), "converged": bool(e.converged),
              "exposure_gain": float(e.exposure[0]), "exposure_offset": float(e.exposure[1])}
-    return [(R.POSE_TOPIC, M.pose_stamped(e.stamp_ns, R.MAP_FRAME, e.T_wc)), (R.TRACKING_TOPIC, stats)]
+    return [(R.POSE_TOPIC, M.pose_stamped(e.stamp_ns, R.MAP_FRAME, e.T_wc)), (R.TRACKING_TOPIC, stats),
+            (R.TF_TOPIC, M.tf_message(e.stamp_ns, R.MAP_FRAME, R.CAMERA_FRAME, e.T_wc))]
 
 
 def _keyframe(e: KeyframeDecision) -> list[tuple[str, dict]]:
@@ -60,7 +61,8 @@ def map_delta_message(e: MapDelta, coder: MapCoder) -> dict:
 
 def _snapshot(e: MapSnapshot) -> list[tuple[str, dict]]:
     return [(R.MAP_SNAPSHOT_TOPIC, {"header": _header(e.stamp_ns), "sequence": e.sequence,
-                                    "splats": splat_array(e.splats)})]
+                                    "splats": splat_array(e.splats)}),
+            (R.MAP_POINTS_TOPIC, M.point_cloud(e.stamp_ns, R.MAP_FRAME, e.splats.means, e.splats.colors))]
 
 
 def _loop_candidate(e: LoopCandidate) -> list[tuple[str, dict]]:

@@ -28,6 +28,8 @@ from gslog import messages as M
 POSE_TOPIC = "/slam/pose"  # geometry_msgs/msg/PoseStamped, camera-to-map, every tracked frame
 CORRECTED_TRAJECTORY_TOPIC = "/slam/trajectory_corrected"  # PoseStamped: the final estimate, written at the end
 TF_STATIC_TOPIC = "/tf_static"  # tf2_msgs/msg/TFMessage: map in world (the ATE's alignment), written at the end
+TF_TOPIC = M.TF_TOPIC  # tf2_msgs/msg/TFMessage: the estimated camera in map, every tracked frame
+MAP_POINTS_TOPIC = "/slam/map/points"  # sensor_msgs/msg/PointCloud2: splat centres with colour, with each snapshot
 TRACKING_TOPIC = "/slam/tracking"
 KEYFRAME_TOPIC = "/slam/keyframe"
 MAP_DELTA_TOPIC = "/slam/map/delta"
@@ -41,6 +43,7 @@ GROUND_TRUTH_TOPIC = M.GROUND_TRUTH_TOPIC  # copied from the session, for diff a
 
 # --- frame ids ------------------------------------------------------------------------------
 MAP_FRAME = "map"  # the SLAM's own frame (its first camera): every estimate and the map are in it
+CAMERA_FRAME = "slam_camera"  # the estimated camera (child of map in /tf)
 
 # --- metadata records -----------------------------------------------------------------------
 FORMAT_VERSION = "2"  # 2: updated map rows coded against their prediction (gslog.map_codec); 1: plain rows
@@ -205,6 +208,7 @@ float64 wall_ms
 SCHEMAS: dict[str, str] = {name: M.msgdef(main, *deps) for name, (main, deps) in _DEFS.items()}
 SCHEMAS[M.POSE_STAMPED] = M.SCHEMAS[M.POSE_STAMPED]
 SCHEMAS[M.TF_MESSAGE] = M.SCHEMAS[M.TF_MESSAGE]
+SCHEMAS[M.POINT_CLOUD2] = M.SCHEMAS[M.POINT_CLOUD2]
 
 
 
@@ -237,6 +241,8 @@ TOPIC_SCHEMAS: dict[str, str] = {
     GROUND_TRUTH_TOPIC: M.POSE_STAMPED,
     CORRECTED_TRAJECTORY_TOPIC: M.POSE_STAMPED,
     TF_STATIC_TOPIC: M.TF_MESSAGE,
+    TF_TOPIC: M.TF_MESSAGE,
+    MAP_POINTS_TOPIC: M.POINT_CLOUD2,
 }
 
 

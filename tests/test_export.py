@@ -6,7 +6,7 @@ import pytest
 
 from gslog.export import FLAT_SCALE, SH_C0, export_run, write_ply
 from gslog.run_reader import open_run
-from gslog.trajectory import quat_xyzw_to_matrix, read_tum
+from gslog.trajectory import format_stamp, quat_xyzw_to_matrix, read_tum
 from slam.events import SplatArrays
 
 TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
@@ -86,7 +86,7 @@ def test_export_at_a_time_gives_the_map_and_poses_up_to_it(tiny_run, tmp_path, g
         final = run.map_at(None)
     assert 0 < len(expected) < len(final)
     r = gslog_cli("export", run_path, "--ply", tmp_path / "m.ply", "--tum", tmp_path / "t.tum",
-                  "--time", f"{t_mid / 1e9:.9f}")
+                  "--time", format_stamp(t_mid))  # exact: synthetic stamps are real dates
     assert r.returncode == 0, r.stderr
     assert f"{len(expected)} splats" in r.stdout and "4 poses" in r.stdout
     v, _ = read_ply(tmp_path / "m.ply")

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from converters.synthetic import look_at, open_synthetic
+from converters.synthetic import START_NS, look_at, open_synthetic
 from gslog.record import record
 from gslog.session import open_session
 
@@ -85,7 +85,9 @@ def test_frames_carry_exact_ground_truth_and_are_deterministic():
         noise = fa.depth - clean
         assert 0.005 < noise.std() < 0.015
         assert fa.depth.dtype == np.float32
-    assert [f.stamp_ns for f in a] == [0, 33_333_333, 66_666_667, 100_000_000]
+    # a fixed real date (2026-01-01T00:00:00Z), not 1970, then 30 fps
+    assert START_NS == 1_767_225_600 * 10**9
+    assert [f.stamp_ns - START_NS for f in a] == [0, 33_333_333, 66_666_667, 100_000_000]
 
 
 def test_texture_is_rich_enough_for_features():
