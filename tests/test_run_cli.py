@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from converters.synthetic import START_NS
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from gslog.replay import file_sha256, session_content_hash
@@ -119,7 +120,8 @@ def test_another_seed_gives_another_run(tiny_session, seed0, tmp_path, gslog_cli
     r = gslog_cli("run", tiny_session, "-o", tmp_path / "s1.mcap", "--no-progress", "--seed", "1", *sets())
     assert r.returncode == 0, r.stderr
     diff = compare_streams(_streams(seed0[0]), _streams(tmp_path / "s1.mcap"))
-    assert diff[R.MAP_DELTA_TOPIC]["first_difference"] == {"index": 0, "stamp_ns": 0}  # splat sampling differs
+    # splat sampling differs from the first frame on
+    assert diff[R.MAP_DELTA_TOPIC]["first_difference"] == {"index": 0, "stamp_ns": START_NS}
     assert diff[R.GROUND_TRUTH_TOPIC]["first_difference"] is None
 
 

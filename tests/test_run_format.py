@@ -82,7 +82,9 @@ def test_codec_writes_the_bytes_mcap_ros2_writes_and_reads_them_back(event):
         ref = generate_dynamic(schema, R.SCHEMAS[schema])[schema](data)  # mcap_ros2 reads it too
         mine = R.decode(schema, data)
         assert R.encode(schema, vars_deep(mine)) == data
-        assert vars_deep(mine)["header"]["stamp"]["sec"] == ref.header.stamp.sec
+        header = ref.header if hasattr(ref, "header") else ref.transforms[0].header  # /tf: a TFMessage
+        assert (vars_deep(mine).get("header") or vars_deep(mine)["transforms"][0]["header"])["stamp"]["sec"] \
+            == header.stamp.sec
 
 
 def _flat(value):
@@ -106,7 +108,7 @@ def vars_deep(ns):
 
 def test_absent_values_are_empty_sequences_not_nan():
     first = PoseEstimate(0, 0, np.eye(4), 0, math.nan, False, np.zeros(2))
-    (_, pose), (_, stats) = event_messages(first)
+    (_, pose), (_, stats), (_, tf) = event_messages(first)
     assert stats["loss"] == []
     rejected = all_events()[9]
     (_, cand), = event_messages(rejected)
@@ -153,7 +155,8 @@ def test_recorded_events_read_back_as_the_same_events(tmp_path):
     with open_run(path) as run:
         assert run.config == {"seed": 0, "tracking": {"max_iterations": 120}}
         back = [e for _, _, e in run.iter_events()]
-        assert set(run.topic_counts) - {R.POSE_TOPIC} <= set(EVENT_TOPICS)
+        # besides events: the pose, and the standard-schema copies for viewers (/tf, the map as points)
+        assert set(run.topic_counts) - {R.POSE_TOPIC, R.TF_TOPIC, R.MAP_POINTS_TOPIC} <= set(EVENT_TOPICS)
     # log-time order keeps the recording order of events that share a stamp
     assert [type(e) for e in back] == [type(e) for e in events]
     for a, b in zip(events, back):
