@@ -180,13 +180,19 @@ def _seconds_ns(text: str | None) -> int | None:
               help="Spherical-harmonics degree of the PLY: >0 adds zero f_rest_* fields (INRIA 3DGS loader).")
 @click.option("--points", type=click.Path(dir_okay=False), default=None,
               help="Also write the splat centres with colour as a point-cloud PLY (Open3D, CloudCompare, MeshLab).")
-def export(run_file, ply, tum, at, sh_degree, points):
+@click.option("--json", "as_json", is_flag=True, help="Print what was written as JSON.")
+def export(run_file, ply, tum, at, sh_degree, points, as_json):
     """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it).
 
     Given a session instead of a run: its ground truth as TUM (--tum, default SESSION.gt.tum)."""
     from gslog.export import export_run
 
     d = export_run(run_file, ply, tum, _seconds_ns(at), sh_degree=sh_degree, points=points)
+    if as_json:
+        from gslog.jsonout import dumps
+
+        click.echo(dumps(d))
+        return
     if "ply" in d:
         click.echo(f"{d['ply']}: {d['splats']} splats")
     if "points" in d:

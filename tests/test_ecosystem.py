@@ -106,6 +106,20 @@ def test_export_of_a_session_writes_its_ground_truth_for_evo(tiny, tmp_path, gsl
     assert _rmse(ape.stdout) == pytest.approx(result.ate.rmse, abs=1e-6)
 
 
+def test_export_json_says_what_was_written(tiny, tmp_path, gslog_cli):
+    import json
+
+    session, run_path, result = tiny
+    r = gslog_cli("export", str(run_path), "--ply", str(tmp_path / "m.ply"), "--tum", str(tmp_path / "t.tum"),
+                  "--points", str(tmp_path / "p.ply"), "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == {"ply": str(tmp_path / "m.ply"), "splats": len(result.final_map),
+                                    "tum": str(tmp_path / "t.tum"), "poses": result.frames,
+                                    "points": str(tmp_path / "p.ply")}
+    r = gslog_cli("export", str(session), "--tum", str(tmp_path / "gt.tum"), "--json")
+    assert json.loads(r.stdout) == {"tum": str(tmp_path / "gt.tum"), "poses": 8}
+
+
 def test_export_of_a_session_refuses_a_map(tiny, tmp_path, gslog_cli):
     session, _, _ = tiny
     r = gslog_cli("export", str(session), "--ply", str(tmp_path / "m.ply"))
