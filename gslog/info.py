@@ -1,9 +1,11 @@
 """`gslog info`: what an .mcap holds — for a session its frames, duration, resolution, intrinsics and
-ground truth; for any file its topics with schemas and counts, time range and metadata records."""
+ground truth; for any file (as ``ros2 bag info`` shows a bag) its storage, compression, message
+encoding, total messages, start and end as UTC dates, topics with schemas and counts, and metadata."""
 from __future__ import annotations
 
 import json
 import os
+from datetime import datetime, timezone
 from pathlib import Path
 
 from gslog.errors import InputError
@@ -25,8 +27,13 @@ def file_info(path: str | os.PathLike) -> dict:
             "size_bytes": path.stat().st_size,
             "profile": r.profile,
             "truncated": r.truncated,
+            "storage": "mcap",
+            **r.storage(),
+            "messages": sum(counts.values()),
             "start_ns": rng[0] if rng else None,
             "end_ns": rng[1] if rng else None,
+            "start": utc_date(rng[0]) if rng else None,
+            "end": utc_date(rng[1]) if rng else None,
             "topics": {t: {"schema": schemas.get(t, ""), "count": counts[t]} for t in sorted(counts)},
             "metadata": r.metadata,
         }
@@ -52,6 +59,12 @@ def file_info(path: str | os.PathLike) -> dict:
     return out
 
 
+def utc_date(stamp_ns: int) -> str:
+    """ISO 8601 UTC date of a stamp, to the nanosecond."""
+    whole, frac = divmod(int(stamp_ns), 1_000_000_000)
+    return datetime.fromtimestamp(whole, timezone.utc).strftime("%Y-%m-%dT%H:%M:%S") + f".{frac:09d}Z"
+
+
 def format_info(info: dict) -> str:
     """The human-readable form of ``file_info``."""
     lines = [f"{info['path']}  ({info['size_bytes'] / 1e6:.1f} MB, profile {info['profile'] or '-'}"
@@ -71,6 +84,12 @@ def format_info(info: dict) -> str:
     elif info["start_ns"] is not None:
         lines.append(f"time:         {info['start_ns']} .. {info['end_ns']} ns "
                      f"({(info['end_ns'] - info['start_ns']) / 1e9:.3f} s)")
+    compression = "unknown (truncated)" if info["compression"] is None else ", ".join(info["compression"]) or "-"
+    lines += [f"storage:      {info['storage']}, compression {compression}, "
+              f"encoding {', '.join(info['message_encodings']) or '-'}",
+              f"messages:     {info['messages']}"]
+    if info["start"] is not None:
+        lines += [f"start:        {info['start']}", f"end:          {info['end']}"]
     lines.append("topics:")
     width = max((len(t) for t in info["topics"]), default=0)
     for t, d in info["topics"].items():

@@ -433,6 +433,16 @@ class McapReader:
         for _ in self.raw_messages():
             pass
 
+    def storage(self) -> dict:
+        """What ``ros2 bag info`` reports of the storage: chunk compression(s) (None when the index
+        is unreadable: a truncated file) and the channels' message encodings."""
+        if self.truncated:
+            scan = self._scanned()
+            return {"compression": None, "message_encodings": sorted({c.message_encoding for c in scan.channels.values()})}
+        s = self._summary
+        return {"compression": sorted({c.compression or "none" for c in s.chunk_indexes}),
+                "message_encodings": sorted({c.message_encoding for c in s.channels.values()})}
+
     def time_range(self) -> tuple[int, int] | None:
         """(first, last) log time in ns, or None for a file without messages."""
         if self.truncated:

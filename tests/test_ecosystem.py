@@ -222,3 +222,22 @@ def test_viewers_without_gslog_msgs_get_the_map_as_points_and_the_camera_in_tf(t
     np.testing.assert_allclose(positions[-1], snapshots[-1][1].splats.means, atol=1e-6)
     assert (R.MAP_POINTS_TOPIC, "Points3D:rgb") in rows
     assert rows[(R.TF_TOPIC, "Transform3D:child_frame")][0] == [R.CAMERA_FRAME]
+
+
+def test_info_reports_like_ros2_bag_info(tiny, gslog_cli):
+    import json
+
+    from mcap.reader import make_reader
+
+    session, _, _ = tiny
+    r = gslog_cli("info", str(session), "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    with open(session, "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    assert d["storage"] == "mcap" and d["compression"] == ["zstd"] and d["message_encodings"] == ["cdr"]
+    assert d["messages"] == stats.message_count == sum(t["count"] for t in d["topics"].values())
+    assert d["start"] == "2026-01-01T00:00:00.000000000Z"  # synthetic sessions start at a real date
+    assert d["end"] == "2026-01-01T00:00:00.233333333Z"  # frame 7 at 30 fps
+    text = gslog_cli("info", str(session)).stdout
+    assert "compression zstd, encoding cdr" in text and f"messages:     {stats.message_count}" in text
