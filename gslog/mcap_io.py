@@ -62,10 +62,10 @@ from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType
 from mcap.writer import Writer as _RawWriter
 from mcap_ros2 import __version__ as _mcap_ros2_version
-from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 
 from gslog.errors import InputError
+from gslog.library_internals import finalize_chunk, serialize_dynamic
 from gslog.messages import SCHEMAS as STANDARD_SCHEMAS
 from gslog.outputs import check_outputs, commit, partial_path, write_error, writes_in_place
 
@@ -256,7 +256,7 @@ class McapWriter:
                 return
             if self._pending:
                 # mcap's Writer closes chunks only by size; close it now so the data is on disk.
-                self._w._Writer__finalize_chunk()
+                finalize_chunk(self._w)
                 self._pending = False
             self._stream.flush()
 

@@ -20,9 +20,9 @@ import re
 from functools import lru_cache
 from types import SimpleNamespace
 import numpy as np
-from mcap_ros2._vendor.rosidl_adapter.parser import MessageSpecification, parse_message_string
 
 from gslog import messages as M
+from gslog.library_internals import MessageSpecification, parse_message_string
 
 # --- topics ---------------------------------------------------------------------------------
 POSE_TOPIC = "/slam/pose"  # geometry_msgs/msg/PoseStamped, camera-to-map, every tracked frame
