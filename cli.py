@@ -193,16 +193,34 @@ def _seconds_ns(text: str | None) -> int | None:
               help="--mesh: TSDF voxel size (m).")
 @click.option("--session", "session_path", type=click.Path(), default=None,
               help="--mesh: the session (its cameras; default: the one the run names).")
-def export(run_file, ply, tum, at, mesh_path, voxel, session_path):
-    """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it), and optionally a mesh."""
+@click.option("--sh-degree", type=click.IntRange(0, 3), default=0, show_default=True,
+              help="Spherical-harmonics degree of the PLY: >0 adds zero f_rest_* fields (INRIA 3DGS loader).")
+@click.option("--points", type=click.Path(dir_okay=False), default=None,
+              help="Also write the splat centres with colour as a point-cloud PLY (Open3D, CloudCompare, MeshLab).")
+@click.option("--json", "as_json", is_flag=True, help="Print what was written as JSON.")
+def export(run_file, ply, tum, at, mesh_path, voxel, session_path, sh_degree, points, as_json):
+    """Write a run's map (PLY, 3DGS layout) and trajectory (TUM, as evo reads it), and optionally a mesh.
+
+    Given a session instead of a run: its ground truth as TUM (--tum, default SESSION.gt.tum)."""
     from gslog.export import export_run
 
-    d = export_run(run_file, ply, tum, _seconds_ns(at))
-    click.echo(f"{d['ply']}: {d['splats']} splats\n{d['tum']}: {d['poses']} poses")
+    d = export_run(run_file, ply, tum, _seconds_ns(at), sh_degree=sh_degree, points=points)
     if mesh_path is not None:
         from gslog.evaluation import export_mesh
 
-        m = export_mesh(run_file, mesh_path, session=session_path, time_ns=_seconds_ns(at), voxel=voxel)
+        d["mesh"] = export_mesh(run_file, mesh_path, session=session_path, time_ns=_seconds_ns(at), voxel=voxel)
+    if as_json:
+        from gslog.jsonout import dumps
+
+        click.echo(dumps(d))
+        return
+    if "ply" in d:
+        click.echo(f"{d['ply']}: {d['splats']} splats")
+    if "points" in d:
+        click.echo(f"{d['points']}: {d['splats']} points")
+    click.echo(f"{d['tum']}: {d['poses']} poses")
+    if mesh_path is not None:
+        m = d["mesh"]
         click.echo(f"{m['mesh']}: {m['vertices']} vertices, {m['triangles']} triangles "
                    f"(rendered depth of {m['keyframes']} keyframes, TSDF)")
 
