@@ -24,11 +24,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from gslog.jsonout import dumps
 from gslog import metrics
-from gslog.errors import InputError
+from gslog.errors import InputError, read_yaml_file
 from gslog.run_format import RESOURCES_METADATA
 from gslog.trajectory import Trajectory, format_stamp, read_tum
 from slam.events import KeyframeDecision, LoopCandidate, LoopEdge, SplatArrays
@@ -179,12 +178,7 @@ class Tolerances:
     @classmethod
     def from_yaml(cls, path) -> "Tolerances":
         path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputError(path, "no such file") from None
-        except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-            raise InputError(path, f"not a YAML tolerance file ({type(e).__name__})") from None
+        data = read_yaml_file(path, "tolerance file")
         if data is None:
             return cls()
         if not isinstance(data, dict):

@@ -17,7 +17,7 @@ from pathlib import Path
 import yaml
 
 from gslog.diff import Tolerances
-from gslog.errors import InputError
+from gslog.errors import InputError, read_yaml_file
 from slam.config import LIMITS
 
 TOP_KEYS = ("sessions", "configs", "tolerances", "baseline")
@@ -149,12 +149,7 @@ def _configs(raw, path: Path) -> list[ConfigSpec]:
 def load_suite(path: str | os.PathLike) -> Suite:
     """Read and check a suite file (see the module docstring)."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(path, "no such suite file") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-        raise InputError(path, f"not a YAML suite file ({type(e).__name__})") from None
+    data = read_yaml_file(path, "suite file", missing="no such suite file")
     data = _mapping(data, "top level", path, "a mapping with sessions and configs")
     _unknown(data, TOP_KEYS, "", path)
     for key in ("sessions", "configs"):
