@@ -44,12 +44,17 @@ def apply_env() -> None:
         os.environ.setdefault(key, value)
 
 
+def torch_threads(threads: int) -> int:
+    """torch's intra-op threads in a run of ``threads``: 1 in the portable profile."""
+    return threads if profile() == "native" else 1
+
+
 def configure_threads(threads: int) -> None:
     """torch at 1 intra-op thread (thread-count-independent results), the renderer's pool at ``threads``.
     GSLOG_PROFILE=native gives torch ``threads`` too."""
     import torch
 
-    torch.set_num_threads(threads if profile() == "native" else 1)
+    torch.set_num_threads(torch_threads(threads))
     from slam.render import build
 
     module = build.get()
@@ -72,7 +77,7 @@ def describe(threads: int, kernel: bool = True) -> dict[str, str]:
         "profile_kernel_arith": module.arith() if module is not None else "none",
         "profile_kernel_march": build.march(),
         "profile_torch_capability": torch.backends.cpu.get_cpu_capability(),
-        "profile_torch_threads": str(torch.get_num_threads()),
+        "profile_torch_threads": str(torch_threads(threads)),
         "profile_kernel_threads": str(threads),
         "profile_torch_version": torch.__version__,
         "profile_numpy_version": np.__version__,
