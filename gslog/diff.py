@@ -597,6 +597,8 @@ def compare_profiles(a: RunRecord, b: RunRecord) -> dict | None:
     ma, mb = (r.metadata.get(RUN_METADATA, {}) for r in (a, b))
     if "profile" not in ma and "profile" not in mb:
         return None
+    if "profile" not in ma or "profile" not in mb:  # a run made before runs recorded their profile
+        return {"differ": {}, "unrecorded": "A" if "profile" not in ma else "B", "identity_expected": False}
     differ, expected = compare(ma, mb)
     return {"differ": {k: [ma.get(k), mb.get(k)] for k in differ}, "identity_expected": expected}
 
@@ -764,7 +766,10 @@ def format_report(result: DiffResult) -> str:
                 for t, d in differing.items()]
     out += _eval_lines(r)
     pr = r.get("profile")
-    if pr is not None and result.violations:
+    if pr is not None and result.violations and "unrecorded" in pr:
+        out += ["", f"run {pr['unrecorded']} records no reproducibility profile (made by an older gslog): "
+                "bit-identical results are not to be expected"]
+    elif pr is not None and result.violations:
         keys = ", ".join(pr["differ"]) or "nothing"
         out += ["", f"reproducibility profiles differ in: {keys} — "
                 + ("the profiles alone give bit-identical results, so the difference is from the input, "

@@ -77,3 +77,22 @@ def test_profiles_that_change_results_are_named():
     assert repro.compare(base, dict(base, profile_kernel_march="x86-64")) == (["profile_kernel_march"], True)
     assert repro.compare(base, dict(base, profile_torch_capability="AVX512")) == (["profile_torch_capability"], False)
     assert repro.compare(base, dict(base, profile="native"))[1] is False
+
+
+@pytest.mark.skipif(not X86, reason="x86-64 -march targets")
+def test_diff_says_whether_the_profiles_explain_a_difference(machine_runs):
+    from dataclasses import replace
+
+    from gslog.diff import compare, format_report
+
+    a = load_record(machine_runs[MACHINES[0]])
+    meta = a.metadata[R.RUN_METADATA]
+    changed = dict(a.config, seed=a.config["seed"] + 1)  # any real difference
+    for key, value, expected in (("profile_kernel_march", "x86-64", True),
+                                 ("profile_torch_capability", "AVX512", False)):
+        b = replace(a, config=changed, metadata={**a.metadata, R.RUN_METADATA: dict(meta, **{key: value})})
+        result = compare(a, b)
+        assert result.violations and result.report["profile"]["identity_expected"] is expected
+        text = format_report(result)
+        assert f"reproducibility profiles differ in: {key} — " in text
+        assert ("the profiles alone give bit-identical results" in text) is expected
