@@ -96,3 +96,29 @@ def test_diff_says_whether_the_profiles_explain_a_difference(machine_runs):
         text = format_report(result)
         assert f"reproducibility profiles differ in: {key} — " in text
         assert ("the profiles alone give bit-identical results" in text) is expected
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not X86, reason="x86-64 -march targets")
+def test_loop_closing_tour_is_byte_identical_on_simulated_machines(tmp_path):
+    """The long variant: the drifting tour of test_loop_closure_run, whose loops are accepted and
+    move the poses, on every simulated machine (about 3 runs of 2-3 min)."""
+    from gslog.record import SourceOptions, record
+    from test_loop_closure_run import DRIFTING, FRAMES, LAPS
+
+    session = tmp_path / "tour.mcap"
+    record("synthetic", session, opts=SourceOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
+                                                    laps=LAPS), progress=False)
+    sets = [kv for kv in DRIFTING if not kv.startswith("threads=")]
+    runs = []
+    for march, threads in MACHINES:
+        out = tmp_path / f"{march}-{threads}.mcap"
+        args = [x for kv in sets + [f"threads={threads}"] for x in ("--set", kv)]
+        r = subprocess.run(_gslog_argv(["run", session, "-o", out, "--no-progress", *args]), cwd=REPO,
+                           env=_gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=3600)
+        assert r.returncode == 0, r.stderr
+        runs.append(out)
+    assert load_record(runs[0]).loop_edges, "the tour closes no loop: the test would prove less than it says"
+    for b in runs[1:]:
+        r = run_gslog("diff", runs[0], b, timeout=600)
+        assert r.returncode == 0, r.stdout + r.stderr
