@@ -4,6 +4,8 @@
 // order (per (splat, tile) partials, then per splat in tile order, then per fixed block of splats),
 // with no atomics, so identical inputs give bit-identical outputs and gradients whatever the
 // thread count. An AVX-512 or AVX2 path is chosen at compile time; a portable 16-float path builds anywhere.
+// Unless GSLOG_FUSED is defined, all three evaluate the same IEEE operations in the same order (no FMA,
+// true divisions, one exp and one ln of their own), so every -march gives the same bits (slam/repro.py).
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
