@@ -102,7 +102,7 @@ def test_diff_says_whether_the_profiles_explain_a_difference(machine_runs):
 @pytest.mark.skipif(not X86, reason="x86-64 -march targets")
 def test_loop_closing_tour_is_byte_identical_on_simulated_machines(tmp_path):
     """The long variant: the drifting tour of test_loop_closure_run, whose loops are accepted and
-    move the poses, on every simulated machine (about 3 runs of 2-3 min)."""
+    move the poses (7 accepted), on every simulated machine: 3 runs, 15 min on 2 busy cores."""
     from gslog.record import SourceOptions, record
     from test_loop_closure_run import DRIFTING, FRAMES, LAPS
 
