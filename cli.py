@@ -7,6 +7,10 @@ import sys
 # torch's OpenMP threads spin while idle and starve the renderer's own worker pool; set before torch loads.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from slam.repro import apply_env  # noqa: E402
+
+apply_env()  # the libraries' code paths, fixed before torch and numpy load (slam/repro.py)
+
 import click  # noqa: E402
 
 from gslog.errors import InputError  # noqa: E402

@@ -85,7 +85,8 @@ def main() -> None:
     args = ap.parse_args()
     if build.get() is None:
         raise SystemExit("the compiled renderer could not be built; nothing to compare")
-    print(f"threads {torch.get_num_threads()}, kernel {build.get().simd()}, load average {os.getloadavg()[0]:.2f}")
+    print(f"threads {torch.get_num_threads()}, kernel {build.get().simd()} {build.get().arith()} (GSLOG_PROFILE), "
+          f"load average {os.getloadavg()[0]:.2f}")
     head = ["res", "N", "pairs", "ref fwd", "ref f+b", "cpu fwd", "cpu f+b", "speed-up"] + list(PHASES) + ["glue"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))

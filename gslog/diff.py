@@ -442,8 +442,13 @@ def compare(a: RunRecord, b: RunRecord, tolerances: Tolerances | None = None,
     maps = compare_maps(a, b)
     if maps:
         report["map"] = maps
+    profile = compare_profiles(a, b)
+    if profile is not None:
+        report["profile"] = profile
     if a.config is not None and b.config is not None:
         report["config"] = dict_changes(a.config, b.config)
+        if profile is not None and profile["identity_expected"]:  # the thread count is the profile's to judge
+            report["config"]["changed"].pop("threads", None)
     report["metadata"] = dict_changes(*({k: v for k, v in r.metadata.items() if k != RESOURCES_METADATA}
                                         for r in (a, b)))  # wall-clock values: compared in "eval"
     if a.streams is not None and b.streams is not None:
@@ -574,6 +579,22 @@ def _first_divergence(report: dict, tol: Tolerances) -> dict | None:
         return None
     stamp, topic = min(events)
     return {"stamp_ns": int(stamp), "time": format_stamp(stamp), "topic": topic}
+
+
+def compare_profiles(a: RunRecord, b: RunRecord) -> dict | None:
+    """Which reproducibility-profile keys (slam/repro.py) differ, and whether identity is still expected."""
+    from gslog.run_format import RUN_METADATA
+    from slam.repro import compare
+
+    if a.kind != "run" or b.kind != "run":
+        return None
+    ma, mb = (r.metadata.get(RUN_METADATA, {}) for r in (a, b))
+    if "profile" not in ma and "profile" not in mb:
+        return None
+    if "profile" not in ma or "profile" not in mb:  # a run made before runs recorded their profile
+        return {"differ": {}, "unrecorded": "A" if "profile" not in ma else "B", "identity_expected": False}
+    differ, expected = compare(ma, mb)
+    return {"differ": {k: [ma.get(k), mb.get(k)] for k in differ}, "identity_expected": expected}
 
 
 def run_sessions(records: list[RunRecord], session=None) -> Path | None:
@@ -738,6 +759,16 @@ def format_report(result: DiffResult) -> str:
         out += [f"  {t}: A {d['a']}, B {d['b']} messages, first difference at #{d['first_difference']['index']}"
                 for t, d in differing.items()]
     out += _eval_lines(r)
+    pr = r.get("profile")
+    if pr is not None and result.violations and "unrecorded" in pr:
+        out += ["", f"run {pr['unrecorded']} records no reproducibility profile (made by an older gslog): "
+                "bit-identical results are not to be expected"]
+    elif pr is not None and result.violations:
+        keys = ", ".join(pr["differ"]) or "nothing"
+        out += ["", f"reproducibility profiles differ in: {keys} — "
+                + ("the profiles alone give bit-identical results, so the difference is from the input, "
+                   "the config or the code" if pr["identity_expected"]
+                   else "bit-identical results are not to be expected")]
     dv = r["divergence"]
     out.append("")
     if dv:

@@ -30,6 +30,7 @@ import numpy as np
 import yaml
 
 from gslog.jsonout import dumps
+from slam.repro import describe as describe_profile
 from gslog import metrics
 from gslog import run_format as R
 from gslog.errors import InputError
@@ -183,6 +184,7 @@ def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, 
         "mode": cfg.mode,
         "device": cfg.torch_device(),
         "render_backend": _render_backend(cfg),
+        **describe_profile(cfg.threads, kernel=_render_backend(cfg) == "cpu"),
     }
 
 

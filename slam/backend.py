@@ -19,6 +19,7 @@ from slam.events import MapDelta, MapSnapshot, PoseGraphResult, SplatArrays, Tim
 from slam.loop_closing import LoopCloser
 from slam.mapping import Keyframe, Mapper, frame_tensors
 from slam.parent_watch import exit_with_parent
+from slam.repro import configure_threads
 from slam.types import Intrinsics
 
 
@@ -47,8 +48,8 @@ class Reply:
 
 
 def configure_process(cfg: Config) -> None:
-    """Thread count and seeds; called in each process."""
-    torch.set_num_threads(cfg.threads)
+    """Thread counts (slam/repro.py) and seeds; called in each process."""
+    configure_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
 
 

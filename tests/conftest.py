@@ -9,6 +9,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as cli.py: idle OpenMP threads must not spin
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from slam.repro import apply_env  # noqa: E402
+
+apply_env()  # as cli.py: the reproducibility profile's library code paths, before torch loads
 
 import pytest  # noqa: E402
 

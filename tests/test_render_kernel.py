@@ -82,14 +82,13 @@ def test_gradients_of_some_outputs_only(names):
 
 def test_identical_inputs_give_bit_identical_results_whatever_the_thread_count():
     s, cam = SCENES["room"]
-    threads = torch.get_num_threads()
     results = []
     try:
-        for n in (threads, threads, 1):
-            torch.set_num_threads(n)
+        for n in (2, 2, 1, 3):  # the kernel pool's count, as a run sets it (slam/repro.py)
+            build.get().set_threads(n)
             results.append(_run(s, cam, "cpu", torch.float32))
     finally:
-        torch.set_num_threads(threads)
+        build.get().set_threads(0)
     (o0, g0) = results[0]
     for o, g in results[1:]:
         for n in OUTPUTS + ("contribution", "visible"):
@@ -129,7 +128,8 @@ def test_cpu_backend_rejects_float64():
 @pytest.mark.skipif(__import__("platform").machine() not in ("x86_64", "AMD64"), reason="x86-64 targets")
 @pytest.mark.parametrize("march,simd", [("x86-64", "portable"), ("x86-64-v3", "avx2")])
 def test_other_simd_paths_match_the_reference(tmp_path, march, simd):
-    """The AVX2 and the portable paths build and agree; slow: each is another compile."""
+    """The AVX2 and the portable paths build, agree with the reference and give the native path's
+    bits (the exact arithmetic, slam/repro.py); slow: each is another compile."""
     import subprocess
     import sys
 
@@ -148,6 +148,8 @@ def test_other_simd_paths_match_the_reference(tmp_path, march, simd):
     s, cam = SCENES["room"]
     ref, _ = _run(s, cam, "reference", torch.float64)
     assert _rel(out["color"], ref.color) < 1e-5 and _rel(out["depth"], ref.depth) < 1e-5
+    native = render(room_scene(3000, seed=0), room_camera(64, 48), backend="cpu")
+    assert torch.equal(out["color"], native.color) and torch.equal(out["depth"], native.depth)
 
 
 def test_an_edge_on_splat_gives_finite_gradients_like_the_reference():

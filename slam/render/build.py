@@ -4,7 +4,7 @@ The build is JIT through torch.utils.cpp_extension, cached under $GSLOG_CACHE or
 keyed by the source, flags, torch/Python versions, the C++ compiler and the CPU (it is compiled
 for this CPU with -march=native, so a shared home directory on another machine gets its own build).
 GSLOG_RENDER_MARCH overrides "native" (e.g. x86-64 for the portable path, x86-64-v3 for AVX2), for
-a build shared by different machines.
+a build shared by different machines. GSLOG_PROFILE=native builds the fused arithmetic (see arith()).
 
 One build per key, shared by any number of checkouts and venvs: the source is copied into the
 keyed folder and built from there (torch's build files hold the source path, so building from each
@@ -44,7 +44,7 @@ def cache_dir() -> Path:
 
 
 def _arch_flags() -> list[str]:
-    target = os.environ.get("GSLOG_RENDER_MARCH") or "native"
+    target = march()
     machine = platform.machine().lower()
     if machine in ("x86_64", "amd64"):
         return [f"-march={target}"]
@@ -72,9 +72,22 @@ def _compiler_signature() -> str:
     return f"{real} {st.st_size} {st.st_mtime_ns}"
 
 
+def arith() -> str:
+    """"exact" (unfused multiply-adds and true divisions: the same bits from every -march) in the
+    portable profile, "fused" (FMA, reciprocal estimates: faster, each ISA its own bits) with
+    GSLOG_PROFILE=native (slam/repro.py)."""
+    return "fused" if os.environ.get("GSLOG_PROFILE") == "native" else "exact"
+
+
+def march() -> str:
+    return os.environ.get("GSLOG_RENDER_MARCH") or "native"
+
+
 def _flags() -> list[str]:
-    # no FMA contraction: forward and backward must re-derive bit-identical α masks
-    return ["-O3", "-ffp-contract=off"] + _arch_flags()
+    # No FMA contraction and no fast-math anywhere: forward and backward must re-derive bit-identical
+    # α masks, and in the exact profile every -march must evaluate the same IEEE operations.
+    fused = ["-DGSLOG_FUSED"] if arith() == "fused" else []
+    return ["-O3", "-ffp-contract=off", "-fno-fast-math"] + fused + _arch_flags()
 
 
 def build_key(source_text: str, flags: list[str]) -> str:

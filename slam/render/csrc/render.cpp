@@ -4,6 +4,8 @@
 // order (per (splat, tile) partials, then per splat in tile order, then per fixed block of splats),
 // with no atomics, so identical inputs give bit-identical outputs and gradients whatever the
 // thread count. An AVX-512 or AVX2 path is chosen at compile time; a portable 16-float path builds anywhere.
+// Unless GSLOG_FUSED is defined, all three evaluate the same IEEE operations in the same order (no FMA,
+// true divisions, one exp and one ln of their own), so every -march gives the same bits (slam/repro.py).
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -49,7 +51,20 @@ static inline void vstore_m(float* p, MK m, VF a) { _mm512_mask_store_ps(p, m, a
 static inline VF operator+(VF a, VF b) { return {_mm512_add_ps(a.v, b.v)}; }
 static inline VF operator-(VF a, VF b) { return {_mm512_sub_ps(a.v, b.v)}; }
 static inline VF operator*(VF a, VF b) { return {_mm512_mul_ps(a.v, b.v)}; }
+#if defined(GSLOG_FUSED)
 static inline VF fma(VF a, VF b, VF c) { return {_mm512_fmadd_ps(a.v, b.v, c.v)}; }
+static inline VF rcp(VF a) {
+  __m512 r = _mm512_rcp14_ps(a.v);
+  return {_mm512_mul_ps(r, _mm512_fnmadd_ps(a.v, r, _mm512_set1_ps(2.0f)))};
+}
+#else
+static inline VF fma(VF a, VF b, VF c) { return {_mm512_add_ps(_mm512_mul_ps(a.v, b.v), c.v)}; }
+static inline VF rcp(VF a) { return {_mm512_div_ps(_mm512_set1_ps(1.0f), a.v)}; }
+#endif
+// 2^n for integral n in [-126, 127], through the exponent bits
+static inline VF pow2i(VF n) {
+  return {_mm512_castsi512_ps(_mm512_slli_epi32(_mm512_add_epi32(_mm512_cvtps_epi32(n.v), _mm512_set1_epi32(127)), 23))};
+}
 static inline VF vmin(VF a, VF b) { return {_mm512_min_ps(a.v, b.v)}; }
 static inline MK lt(VF a, VF b) { return _mm512_cmp_ps_mask(a.v, b.v, _CMP_LT_OQ); }
 static inline MK le(VF a, VF b) { return _mm512_cmp_ps_mask(a.v, b.v, _CMP_LE_OQ); }
@@ -58,26 +73,6 @@ static inline MK ne(VF a, VF b) { return _mm512_cmp_ps_mask(a.v, b.v, _CMP_NEQ_O
 static inline VF zm(MK m, VF a) { return {_mm512_maskz_mov_ps(m, a.v)}; }
 static inline VF sel(MK m, VF a, VF b) { return {_mm512_mask_blend_ps(m, b.v, a.v)}; }
 static inline float hsum(VF a) { return _mm512_reduce_add_ps(a.v); }
-static inline VF rcp(VF a) {
-  __m512 r = _mm512_rcp14_ps(a.v);
-  return {_mm512_mul_ps(r, _mm512_fnmadd_ps(a.v, r, _mm512_set1_ps(2.0f)))};
-}
-// exp for x <= 0 (Cephes expf polynomial, 2^n by scalef)
-static inline VF vexp(VF x) {
-  __m512 a = _mm512_max_ps(x.v, _mm512_set1_ps(-87.0f));
-  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(a, _mm512_set1_ps(1.44269504088896341f)),
-                                  _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), a);
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-  __m512 p = _mm512_set1_ps(1.9875691500e-4f);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.3981999507e-3f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(8.3334519073e-3f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(4.1665795894e-2f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.6666665459e-1f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(5.0000001201e-1f));
-  p = _mm512_fmadd_ps(p, _mm512_mul_ps(r, r), _mm512_add_ps(r, _mm512_set1_ps(1.0f)));
-  return {_mm512_scalef_ps(p, n)};
-}
 static inline VF lane_x() { return {_mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 0, 1, 2, 3, 4, 5, 6, 7)}; }
 static inline VF lane_y() { return {_mm512_setr_ps(0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1)}; }
 static inline VI viload(const int32_t* p) { return {_mm512_load_si512(p)}; }
@@ -113,7 +108,21 @@ static inline void vstore_m(float* p, MK m, VF a) {
 static inline VF operator+(VF a, VF b) { return GSLOG_2(_mm256_add_ps(a.lo, b.lo), _mm256_add_ps(a.hi, b.hi)); }
 static inline VF operator-(VF a, VF b) { return GSLOG_2(_mm256_sub_ps(a.lo, b.lo), _mm256_sub_ps(a.hi, b.hi)); }
 static inline VF operator*(VF a, VF b) { return GSLOG_2(_mm256_mul_ps(a.lo, b.lo), _mm256_mul_ps(a.hi, b.hi)); }
+#if defined(GSLOG_FUSED)
 static inline VF fma(VF a, VF b, VF c) { return GSLOG_2(_mm256_fmadd_ps(a.lo, b.lo, c.lo), _mm256_fmadd_ps(a.hi, b.hi, c.hi)); }
+static inline __m256 rcp8(__m256 a) {
+  const __m256 r = _mm256_rcp_ps(a);
+  return _mm256_mul_ps(r, _mm256_fnmadd_ps(a, r, _mm256_set1_ps(2.0f)));
+}
+static inline VF rcp(VF a) { return {rcp8(a.lo), rcp8(a.hi)}; }
+#else
+static inline VF fma(VF a, VF b, VF c) { return a * b + c; }
+static inline VF rcp(VF a) { const __m256 one = _mm256_set1_ps(1.0f); return GSLOG_2(_mm256_div_ps(one, a.lo), _mm256_div_ps(one, a.hi)); }
+#endif
+static inline __m256 pow2i8(__m256 n) {
+  return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23));
+}
+static inline VF pow2i(VF n) { return {pow2i8(n.lo), pow2i8(n.hi)}; }
 static inline VF vmin(VF a, VF b) { return GSLOG_2(_mm256_min_ps(a.lo, b.lo), _mm256_min_ps(a.hi, b.hi)); }
 static inline MK lt(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_LT_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_LT_OQ)}; }
 static inline MK le(VF a, VF b) { return {_mm256_cmp_ps(a.lo, b.lo, _CMP_LE_OQ), _mm256_cmp_ps(a.hi, b.hi, _CMP_LE_OQ)}; }
@@ -128,28 +137,6 @@ static inline float hsum(VF a) {
   h = _mm_add_ss(h, _mm_shuffle_ps(h, h, 1));
   return _mm_cvtss_f32(h);
 }
-static inline __m256 rcp8(__m256 a) {
-  const __m256 r = _mm256_rcp_ps(a);
-  return _mm256_mul_ps(r, _mm256_fnmadd_ps(a, r, _mm256_set1_ps(2.0f)));
-}
-static inline VF rcp(VF a) { return {rcp8(a.lo), rcp8(a.hi)}; }
-static inline __m256 exp8(__m256 x) {  // the AVX-512 path's polynomial; 2^n through the exponent bits
-  const __m256 a = _mm256_max_ps(x, _mm256_set1_ps(-87.0f));
-  const __m256 n = _mm256_round_ps(_mm256_mul_ps(a, _mm256_set1_ps(1.44269504088896341f)),
-                                   _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m256 r = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), a);
-  r = _mm256_fnmadd_ps(n, _mm256_set1_ps(-2.12194440e-4f), r);
-  __m256 p = _mm256_set1_ps(1.9875691500e-4f);
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.3981999507e-3f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(8.3334519073e-3f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(4.1665795894e-2f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(1.6666665459e-1f));
-  p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(5.0000001201e-1f));
-  p = _mm256_fmadd_ps(p, _mm256_mul_ps(r, r), _mm256_add_ps(r, _mm256_set1_ps(1.0f)));
-  const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
-  return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
-}
-static inline VF vexp(VF x) { return {exp8(x.lo), exp8(x.hi)}; }
 static inline VF lane_x() { const __m256 x = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7); return {x, x}; }
 static inline VF lane_y() { return {_mm256_setzero_ps(), _mm256_set1_ps(1.0f)}; }
 static inline VI viload(const int32_t* p) {
@@ -201,25 +188,11 @@ static inline float hsum(VF a) {  // pairwise, a fixed order
   return t[0];
 }
 static inline VF rcp(VF a) { VF r; GSLOG_LANES r.v[l] = 1.0f / a.v[l]; return r; }
-// exp for x <= 0, the same polynomial as the AVX-512 path, 2^n built in the exponent bits
-static inline VF vexp(VF x) {
+static inline VF pow2i(VF n) {
   VF r;
   GSLOG_LANES {
-    const float a = x.v[l] < -87.0f ? -87.0f : x.v[l];
-    const float n = -float(int32_t(0.5f - a * 1.44269504088896341f));  // round(a·log2 e), a <= 0, inline
-    float f = a - n * 0.693359375f;
-    f = f - n * -2.12194440e-4f;
-    float p = 1.9875691500e-4f;
-    p = p * f + 1.3981999507e-3f;
-    p = p * f + 8.3334519073e-3f;
-    p = p * f + 4.1665795894e-2f;
-    p = p * f + 1.6666665459e-1f;
-    p = p * f + 5.0000001201e-1f;
-    p = p * (f * f) + (f + 1.0f);
-    const int32_t bits = (int32_t(n) + 127) << 23;
-    float scale;
-    std::memcpy(&scale, &bits, sizeof(scale));
-    r.v[l] = p * scale;
+    const int32_t bits = (int32_t(n.v[l]) + 127) << 23;
+    std::memcpy(&r.v[l], &bits, sizeof(float));
   }
   return r;
 }
@@ -235,6 +208,37 @@ static inline MK block_mask(int xs, int xe, int ys, int ye) {
 }
 #undef GSLOG_LANES
 #endif
+
+// exp for x <= 0 (Cephes expf polynomial), written once over the vector helpers so that every path
+// evaluates the same operations: round to nearest even by adding and subtracting 1.5·2^23, 2^n
+// through the exponent bits (exact), the polynomial through fma() (unfused unless GSLOG_FUSED).
+static inline VF vexp(VF x) {
+  const VF a = sel(lt(x, vset(-87.0f)), vset(-87.0f), x);
+  const VF big = vset(12582912.0f);
+  const VF n = (a * vset(1.44269504088896341f) + big) - big;
+  VF r = fma(n, vset(-0.693359375f), a);
+  r = fma(n, vset(2.12194440e-4f), r);
+  VF p = vset(1.9875691500e-4f);
+  p = fma(p, r, vset(1.3981999507e-3f));
+  p = fma(p, r, vset(8.3334519073e-3f));
+  p = fma(p, r, vset(4.1665795894e-2f));
+  p = fma(p, r, vset(1.6666665459e-1f));
+  p = fma(p, r, vset(5.0000001201e-1f));
+  p = fma(p, r * r, r + vset(1.0f));
+  return p * pow2i(n);
+}
+
+// ln x for finite x > 0 from +, ·, / and the exact frexp only, so it is the same on every CPU
+// (libm's log has per-ISA variants chosen at run time): ln x = e·ln 2 + 2·atanh((m−1)/(m+1)).
+static inline double ln_fixed(double x) {
+  int e;
+  double m = std::frexp(x, &e);  // x = m·2^e, m in [0.5, 1)
+  if (m < 0.70710678118654752) { m *= 2.0; --e; }
+  const double s = (m - 1.0) / (m + 1.0), s2 = s * s;
+  double t = 1.0 / 23.0;
+  for (int k = 21; k >= 1; k -= 2) t = t * s2 + 1.0 / k;
+  return e * 0.69314718055994530942 + 2.0 * s * t;
+}
 
 // ---------------------------------------------------------------- small 3-vector helpers (double)
 struct V3 { double x, y, z; };
@@ -287,7 +291,7 @@ static inline void geometry(const Params& P, const float* mean, const float* qua
 
 // Frustum culling and the pixel box of the α ≥ 1/255 support; mirrors reference.support_box.
 static inline bool support_box(const Params& P, const Geo& g, double o, int32_t* box) {
-  const double lnv = std::log(255.0 * o);
+  const double lnv = ln_fixed(255.0 * o);
   const double Tw2 = g.r2.z;
   if (!(Tw2 > P.near) || !(lnv > 0)) return false;
   const double r3 = 2.0 * lnv;
@@ -423,6 +427,12 @@ static Pool& pool() {
   return *g_pool;
 }
 
+// The kernel's own thread count (set_threads), independent of torch's intra-op threads, which the
+// reproducible profile keeps at 1; 0 means torch's.
+int g_threads = 0;
+static int kernel_threads() { return g_threads > 0 ? g_threads : at::get_num_threads(); }
+void set_threads(int64_t n) { g_threads = int(n); }
+
 // Work over [0, n) in fixed blocks of BLOCK; the blocks, not the threads, fix the order of reductions.
 // Below PARALLEL_MIN items the work (< ~1 ms) runs on the caller alone: a helper preempted by another
 // process in the middle of a block would make the caller wait for it far longer than that.
@@ -431,14 +441,14 @@ template <class F>
 static void for_blocks(int64_t n, F&& f) {
   const int64_t nb = (n + BLOCK - 1) / BLOCK;
   const std::function<void(int64_t)> task = [&](int64_t b) { f(b, b * BLOCK, std::min(n, (b + 1) * BLOCK)); };
-  pool().run(nb, n < PARALLEL_MIN ? 1 : at::get_num_threads(), task);
+  pool().run(nb, n < PARALLEL_MIN ? 1 : kernel_threads(), task);
 }
 
 // Run f(tile) over tiles, biggest lists first.
 template <class F>
 static void for_tiles(const std::vector<int32_t>& order, F&& f) {
   const std::function<void(int64_t)> task = [&](int64_t i) { f(order[i]); };
-  pool().run(int64_t(order.size()), at::get_num_threads(), task);
+  pool().run(int64_t(order.size()), kernel_threads(), task);
 }
 
 // Wall time of the phases of the last forward and backward call, for benchmarks/render.py.
@@ -928,6 +938,12 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
 
 std::string simd() { return kSimd; }
 
+#if defined(GSLOG_FUSED)
+std::string arith() { return "fused"; }
+#else
+std::string arith() { return "exact"; }
+#endif
+
 std::vector<double> phase_ms() { return std::vector<double>(g_phase_ms, g_phase_ms + 5); }
 
 }  // namespace
@@ -936,5 +952,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
   m.def("simd", &simd, "the SIMD path compiled in");
+  m.def("arith", &arith, "exact (unfused, divisions: the same bits on every path) or fused (FMA, reciprocal estimates)");
+  m.def("set_threads", &set_threads, "threads of the kernel's own pool (0: torch's intra-op count)");
   m.def("phase_ms", &phase_ms, "ms of the last call's projection, binning, raster forward, raster backward, splat backward");
 }

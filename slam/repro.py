@@ -1,0 +1,99 @@
+"""The reproducibility profile: what makes a run bit-identical on every x86-64 CPU from AVX2 upward
+and at any thread count, and the record of it that a run carries (``profile_*`` in its metadata).
+
+Three parts (docs/architecture.md, "Reproducibility profile"):
+- the libraries' code paths, fixed before torch or numpy load (``apply_env``; a value already in the
+  environment wins): ATen's kernels at AVX2, MKL's conditional numerical reproducibility at AVX2
+  (strict), oneDNN at most AVX2, numpy's dispatch without its AVX-512 groups;
+- torch's intra-op threads at 1 (its reductions and the scalar tails of its vector loops split by
+  thread count), the compiled renderer's own pool at ``threads`` (its reductions run in fixed blocks);
+- the renderer's "exact" arithmetic (slam/render/build.py): no FMA, true divisions, one exp.
+
+This module must not import torch or numpy at top level: cli.py and tests/conftest.py call
+``apply_env`` before either loads.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+ENV = {
+    "ATEN_CPU_CAPABILITY": "avx2",
+    "MKL_CBWR": "AVX2,STRICT",
+    "ONEDNN_MAX_CPU_ISA": "AVX2",
+    "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
+}
+
+
+PROFILES = ("portable", "native")
+
+
+def profile() -> str:
+    """GSLOG_PROFILE: "portable" (default) or "native" (each CPU its fastest paths and its own bits)."""
+    return os.environ.get("GSLOG_PROFILE") or "portable"
+
+
+def apply_env() -> None:
+    """Fix the libraries' code paths (the portable profile); a bad GSLOG_PROFILE is one line, exit 2."""
+    if profile() not in PROFILES:
+        print(f"gslog: GSLOG_PROFILE must be portable or native, not {profile()!r}", file=sys.stderr)
+        sys.exit(2)
+    if profile() == "native":
+        return
+    for key, value in ENV.items():
+        os.environ.setdefault(key, value)
+
+
+def torch_threads(threads: int) -> int:
+    """torch's intra-op threads in a run of ``threads``: 1 in the portable profile."""
+    return threads if profile() == "native" else 1
+
+
+def configure_threads(threads: int) -> None:
+    """torch at 1 intra-op thread (thread-count-independent results), the renderer's pool at ``threads``.
+    GSLOG_PROFILE=native gives torch ``threads`` too."""
+    import torch
+
+    torch.set_num_threads(torch_threads(threads))
+    from slam.render import build
+
+    module = build.get()
+    if module is not None:
+        module.set_threads(threads)
+
+
+def describe(threads: int, kernel: bool = True) -> dict[str, str]:
+    """The profile as run metadata: what decides whether two runs can be bit-identical
+    (``kernel``: the run renders with the compiled kernel)."""
+    import numpy as np
+    import torch
+
+    from slam.render import build
+
+    module = build.get() if kernel else None
+    out = {
+        "profile": profile(),
+        "profile_kernel_simd": module.simd() if module is not None else "none",
+        "profile_kernel_arith": module.arith() if module is not None else "none",
+        "profile_kernel_march": build.march(),
+        "profile_torch_capability": torch.backends.cpu.get_cpu_capability(),
+        "profile_torch_threads": str(torch_threads(threads)),
+        "profile_kernel_threads": str(threads),
+        "profile_torch_version": torch.__version__,
+        "profile_numpy_version": np.__version__,
+    }
+    for key in ENV:
+        out[f"profile_env_{key}"] = os.environ.get(key, "")
+    return out
+
+
+# Profile keys whose difference does not change a portable run's results (the point of the profile).
+NEUTRAL = ("profile_kernel_simd", "profile_kernel_march", "profile_kernel_threads")
+
+
+def compare(a: dict[str, str], b: dict[str, str]) -> tuple[list[str], bool]:
+    """(profile keys that differ, whether the two runs are still expected to be bit-identical)."""
+    keys = sorted(k for k in set(a) | set(b) if k == "profile" or k.startswith("profile_"))
+    differ = [k for k in keys if a.get(k) != b.get(k)]
+    portable = a.get("profile") == b.get("profile") == "portable"
+    return differ, portable and all(k in NEUTRAL for k in differ)

@@ -1,0 +1,124 @@
+"""The portable reproducibility profile (slam/repro.py) simulated on this machine: the same tiny
+session run with the renderer built for native, x86-64-v3 (AVX2) and x86-64 (portable), at 1 and 2
+threads, gives byte-identical message payloads (every topic but timing) and `gslog diff` exit 0.
+
+ATen, MKL and oneDNN run at their AVX2 paths under the profile (apply_env), so every run here is
+also what an AVX2-only CPU computes. Each -march is its own kernel build, cached under $GSLOG_CACHE
+(~40 s once); the runs are 10 frames at 64x48 with short optimisations and loop closure on.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+
+import pytest
+from conftest import REPO, _gslog_argv, _gslog_env, run_gslog
+
+from gslog import run_format as R
+from gslog.diff import compare_streams, load_record
+from slam import repro
+
+FAST = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
+        "keyframes.distance=0.02", "record.snapshot_every=2", "loop.enabled=true"]
+X86 = platform.machine() in ("x86_64", "AMD64")
+MACHINES = [("native", 2), ("x86-64-v3", 1), ("x86-64", 2)]  # every march and both thread counts
+
+
+def _run(session, out, march, threads):
+    """`gslog run` as on a machine whose renderer was built for ``march``, at ``threads`` threads."""
+    sets = [x for kv in FAST + [f"threads={threads}"] for x in ("--set", kv)]
+    r = subprocess.run(_gslog_argv(["run", session, "-o", out, "--no-progress", *sets]), cwd=REPO,
+                       env=_gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def machine_runs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("repro")
+    session = d / "s.mcap"
+    r = run_gslog("record", "synthetic", "--frames", 10, "--width", 64, "--height", 48, "-o", session)
+    assert r.returncode == 0, r.stderr
+    return {(m, t): _run(session, d / f"{m}-{t}.mcap", m, t) for m, t in MACHINES}
+
+
+@pytest.mark.skipif(not X86, reason="x86-64 -march targets")
+@pytest.mark.parametrize("march,threads", MACHINES[1:])
+def test_runs_on_simulated_machines_are_byte_identical(machine_runs, march, threads):
+    a, b = machine_runs[MACHINES[0]], machine_runs[(march, threads)]
+    sa, sb = (load_record(p, with_streams=True).streams for p in (a, b))
+    assert R.TIMING_TOPIC not in sa and set(sa) == set(sb)
+    assert {R.POSE_TOPIC, R.KEYFRAME_TOPIC, R.MAP_DELTA_TOPIC} <= set(sa)
+    for topic, d in compare_streams(sa, sb).items():
+        assert d["first_difference"] is None, (topic, d)
+    r = run_gslog("diff", a, b, "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    profile = json.loads(r.stdout)["profile"]
+    assert profile["identity_expected"]
+    assert "profile_kernel_march" in profile["differ"] and ("profile_kernel_threads" in profile["differ"]) == (threads != 2)
+
+
+@pytest.mark.skipif(not X86, reason="x86-64 -march targets")
+def test_the_profile_is_recorded(machine_runs):
+    from gslog.run_reader import open_run
+
+    meta = open_run(machine_runs[("x86-64", 2)]).metadata[R.RUN_METADATA]
+    assert meta["profile"] == "portable" and meta["profile_kernel_arith"] == "exact"
+    assert meta["profile_kernel_march"] == "x86-64" and meta["profile_kernel_simd"] == "portable"
+    assert meta["profile_torch_threads"] == "1" and meta["profile_kernel_threads"] == "2"
+    assert meta["profile_torch_capability"] == "AVX2"
+    assert meta["profile_env_MKL_CBWR"] == repro.ENV["MKL_CBWR"]
+
+
+def test_profiles_that_change_results_are_named():
+    base = {"profile": "portable", "profile_kernel_march": "native", "profile_torch_threads": "1",
+            "profile_torch_capability": "AVX2"}
+    assert repro.compare(base, dict(base, profile_kernel_march="x86-64")) == (["profile_kernel_march"], True)
+    assert repro.compare(base, dict(base, profile_torch_capability="AVX512")) == (["profile_torch_capability"], False)
+    assert repro.compare(base, dict(base, profile="native"))[1] is False
+
+
+@pytest.mark.skipif(not X86, reason="x86-64 -march targets")
+def test_diff_says_whether_the_profiles_explain_a_difference(machine_runs):
+    from dataclasses import replace
+
+    from gslog.diff import compare, format_report
+
+    a = load_record(machine_runs[MACHINES[0]])
+    meta = a.metadata[R.RUN_METADATA]
+    changed = dict(a.config, seed=a.config["seed"] + 1)  # any real difference
+    for key, value, expected in (("profile_kernel_march", "x86-64", True),
+                                 ("profile_torch_capability", "AVX512", False)):
+        b = replace(a, config=changed, metadata={**a.metadata, R.RUN_METADATA: dict(meta, **{key: value})})
+        result = compare(a, b)
+        assert result.violations and result.report["profile"]["identity_expected"] is expected
+        text = format_report(result)
+        assert f"reproducibility profiles differ in: {key} — " in text
+        assert ("the profiles alone give bit-identical results" in text) is expected
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not X86, reason="x86-64 -march targets")
+def test_loop_closing_tour_is_byte_identical_on_simulated_machines(tmp_path):
+    """The long variant: the drifting tour of test_loop_closure_run, whose loops are accepted and
+    move the poses (7 accepted), on every simulated machine: 3 runs, 15 min on 2 busy cores."""
+    from gslog.record import SourceOptions, record
+    from test_loop_closure_run import DRIFTING, FRAMES, LAPS
+
+    session = tmp_path / "tour.mcap"
+    record("synthetic", session, opts=SourceOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
+                                                    laps=LAPS), progress=False)
+    sets = [kv for kv in DRIFTING if not kv.startswith("threads=")]
+    runs = []
+    for march, threads in MACHINES:
+        out = tmp_path / f"{march}-{threads}.mcap"
+        args = [x for kv in sets + [f"threads={threads}"] for x in ("--set", kv)]
+        r = subprocess.run(_gslog_argv(["run", session, "-o", out, "--no-progress", *args]), cwd=REPO,
+                           env=_gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=3600)
+        assert r.returncode == 0, r.stderr
+        runs.append(out)
+    assert load_record(runs[0]).loop_edges, "the tour closes no loop: the test would prove less than it says"
+    for b in runs[1:]:
+        r = run_gslog("diff", runs[0], b, timeout=600)
+        assert r.returncode == 0, r.stdout + r.stderr
