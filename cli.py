@@ -76,10 +76,11 @@ def _intrinsics_option(text: str | None):
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True)
 @click.option("--mesh", "mesh_path", type=click.Path(dir_okay=False), default=None,
               help="synthetic: also write the room's exact mesh (PLY), a reference for gslog eval --reference-mesh.")
+@click.option("--json", "as_json", is_flag=True, help="Print what was written as JSON.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def record(source, output, fmt, start, end, stride, scale, frames, duration, width, height, fps, seed, trajectory,
            laps, depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, mesh_path,
-           no_progress):
+           as_json, no_progress):
     """Convert SOURCE into a session .mcap.
 
     SOURCE: a TUM RGB-D / Replica / exported ScanNet folder, a ScanNet .sens, a RealSense .bag/.db3,
@@ -101,15 +102,21 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
     except KeyboardInterrupt:
         click.echo(f"gslog: interrupted; frames recorded so far are in {output}", err=True)
         raise
-    gt = f", ground truth for {result['ground_truth']}" if result["ground_truth"] else ", no ground truth"
-    if 0 < result["ground_truth"] < result["frames"]:
-        gt += f" ({result['frames'] - result['ground_truth']} frames without a valid pose)"
-    click.echo(f"{result['path']}: {result['frames']} frames{gt}")
     if mesh_path is not None:
         from converters.synthetic import room_mesh
         from gslog.mesh import triangle_mesh, write_mesh
 
         write_mesh(mesh_path, triangle_mesh(*room_mesh()))
+    if as_json:
+        from gslog.jsonout import dumps
+
+        click.echo(dumps({**result, "mesh": mesh_path}))
+        return
+    gt = f", ground truth for {result['ground_truth']}" if result["ground_truth"] else ", no ground truth"
+    if 0 < result["ground_truth"] < result["frames"]:
+        gt += f" ({result['frames'] - result['ground_truth']} frames without a valid pose)"
+    click.echo(f"{result['path']}: {result['frames']} frames{gt}")
+    if mesh_path is not None:
         click.echo(f"{mesh_path}: the room's exact mesh")
 
 
@@ -127,11 +134,17 @@ def info(file, as_json):
 @gslog.command()
 @click.argument("broken", type=click.Path())
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Valid .mcap to write.")
-def recover(broken, output):
+@click.option("--json", "as_json", is_flag=True, help="Print what was kept and dropped as JSON.")
+def recover(broken, output, as_json):
     """Rewrite a truncated .mcap (a killed recording or run) into a valid file."""
     from gslog.mcap_io import recover as recover_file
 
     r = recover_file(broken, output)
+    if as_json:
+        from gslog.jsonout import dumps
+
+        click.echo(dumps({"path": str(output), **r}))
+        return
     click.echo(f"{output}: kept {r['kept']} messages on {len(r['counts'])} topics; dropped "
                f"{r['damaged_chunks']} damaged chunk(s) and {r['cut_bytes']} cut-off bytes")
 
@@ -340,9 +353,15 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, session_path, to
 @gslog.command()
 @click.argument("file", type=click.Path())
 @click.option("--save", type=click.Path(dir_okay=False), default=None, help="Write the recording to this .rrd file.")
-@click.option("--spawn", is_flag=True, help="Open the Rerun viewer (the default when neither --save nor --serve is given).")
+@click.option("--spawn", is_flag=True,
+              help="Open the Rerun viewer (the default when none of --save, --serve, --connect, --stdout is given).")
 @click.option("--serve", is_flag=True,
               help="Serve a web viewer until Ctrl-C, on this machine only (127.0.0.1) unless --bind opens it wider.")
+@click.option("--connect", "connect", is_flag=False, flag_value="9876", default=None, metavar="[URL]",
+              help="Stream into a viewer that is already open: its gRPC URL (rerun+http://HOST:PORT/proxy) or port; "
+                   "alone: port 9876 on this machine, where `rerun` listens. Put FILE before a bare --connect.")
+@click.option("--stdout", "to_stdout", is_flag=True,
+              help="Write the recording to standard output, for a pipe: gslog view FILE --stdout | rerun -")
 @click.option("--session", "session_path", type=click.Path(), default=None,
               help="Run files: the session to take images from (default: the one the run names).")
 @click.option("--no-render", is_flag=True, help="Run files: do not render the map at keyframes.")
@@ -353,19 +372,33 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, session_path, to
 @click.option("--bind", metavar="ADDRESS", default="127.0.0.1", show_default=True,
               help="--serve: address the gRPC server and web viewer listen on; 0.0.0.0 serves the recording, "
                    "unauthenticated, to anyone on the network.")
+@click.option("--json", "as_json", is_flag=True, help="Print what was logged as JSON.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def view(file, save, spawn, serve, session_path, no_render, grpc_port, web_port, bind, no_progress):
+def view(file, save, spawn, serve, connect, to_stdout, session_path, no_render, grpc_port, web_port, bind, as_json,
+         no_progress):
     """Show a session or run .mcap in Rerun (colour, depth, trajectories, map, loops, decisions, plots)."""
-    from gslog.view import Output, view as view_file
+    from gslog.view import Output, connect_url, view as view_file
 
-    output = Output(save=save, spawn=spawn or not (save or serve), serve=serve, grpc_port=grpc_port,
-                    web_port=web_port, bind=bind)
+    if to_stdout and (save or spawn or serve or connect is not None):
+        raise click.UsageError("--stdout is the recording's only output; tee it or use --save for a file too")
+    if to_stdout and as_json:
+        raise click.UsageError("--stdout carries the recording; --json would corrupt it")
+    output = Output(save=save, spawn=spawn or not (save or serve or connect is not None or to_stdout), serve=serve,
+                    grpc_port=grpc_port, web_port=web_port, bind=bind,
+                    connect=None if connect is None else connect_url(connect), stdout=to_stdout)
     result = view_file(file, output, session=session_path, render_keyframes=not no_render,
                        progress=not no_progress,
-                       on_serve=lambda url: click.echo(f"serving the web viewer at {url} (Ctrl-C stops)"))
+                       on_serve=lambda url: click.echo(f"serving the web viewer at {url} (Ctrl-C stops)",
+                                                       err=as_json))
+    if as_json:
+        from gslog.jsonout import dumps
+
+        click.echo(dumps({**result, "rrd": None if save is None else str(save), "connect": output.connect}))
+        return
     if result.get("note"):
         click.echo(f"gslog: {file}: {result['note']}", err=True)
-    click.echo(f"{file}: {result['kind']}, {result['frames']} frames" + (f" -> {save}" if save else ""))
+    sent = f" -> {save}" if save else f" -> {output.connect}" if output.connect else ""
+    click.echo(f"{file}: {result['kind']}, {result['frames']} frames{sent}", err=to_stdout)
 
 
 # --- suites -------------------------------------------------------------------------------

@@ -58,7 +58,10 @@ from slam.events import (
 )
 from slam.types import Intrinsics
 
-APPLICATION_ID = "gslog"
+# One application id per layout: the viewer keeps the blueprint (and the user's edits of it) per
+# application id, so a session's layout and a run's never replace each other (docs: "Blueprints").
+SESSION_APPLICATION_ID = "gslog_session"
+RUN_APPLICATION_ID = "gslog_run"
 FRAME_TIMELINE = "frame"
 TIME_TIMELINE = "sensor_time"
 
@@ -90,7 +93,8 @@ SPLAT_THICKNESS = 0.02  # normal-axis std of a 2D splat drawn as a 3D Gaussian, 
 # --- sinks and blueprint --------------------------------------------------------------------
 @dataclass(frozen=True)
 class Output:
-    """Where a recording goes: an .rrd file, a spawned native viewer, and/or a served web viewer."""
+    """Where a recording goes: an .rrd file, a spawned native viewer, a served web viewer, a viewer
+    that is already open (``connect``: its gRPC URL), or standard output (an .rrd stream, alone)."""
 
     save: str | os.PathLike | None = None
     spawn: bool = False
@@ -98,6 +102,46 @@ class Output:
     grpc_port: int = 9876
     web_port: int = 9090
     bind: str = "127.0.0.1"  # --serve: the address the gRPC server and the web viewer listen on
+    connect: str | None = None
+    stdout: bool = False
+
+
+def connect_url(text: str) -> str:
+    """A viewer's gRPC URL from what ``--connect`` was given: a URL, or a port on this machine (as
+    ``rerun --connect`` takes it)."""
+    if text.isdigit() and 0 < int(text) < 65536:
+        return f"rerun+http://127.0.0.1:{int(text)}/proxy"
+    if not text.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+        raise InputError(text, "not a Rerun gRPC URL (rerun+http://HOST:PORT/proxy, rerun+https://..., rerun://...) "
+                               "or port")
+    return text
+
+
+def check_reachable(url: str) -> None:
+    """Fail now, in one line, when nothing listens at ``url`` (rerun-sdk would only say so when flushing,
+    after the whole file was logged into memory)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    try:
+        port = parts.port or (80 if parts.scheme == "rerun+http" else 443)
+    except ValueError:
+        raise InputError(url, "bad port") from None
+    if not parts.hostname:
+        raise InputError(url, "no host")
+    try:
+        socket.create_connection((parts.hostname, port), timeout=5).close()
+    except OSError as e:
+        raise InputError(url, f"no Rerun viewer answers ({e.strerror or e}); start one (`rerun`) or give its URL") \
+            from None
+
+
+def _check_stdout() -> None:
+    """rerun-sdk falls back to buffering in memory when standard output is a terminal; say so instead."""
+    if os.isatty(1):
+        raise InputError("--stdout", "standard output is a terminal; pipe it into a viewer, e.g. "
+                                     "`gslog view FILE --stdout | rerun -`")
 
 
 @contextmanager
@@ -110,12 +154,26 @@ def saving(output: Output) -> Iterator[Output]:
         yield dataclasses.replace(output, save=partial)
 
 
-def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple[rr.RecordingStream, str | None]:
-    """A recording stream writing to every sink ``output`` asks for; returns it and the served URL, if any."""
-    if output.save is None and not output.spawn and not output.serve:
-        raise ValueError("no output: give save, spawn or serve")
-    rec = rr.RecordingStream(APPLICATION_ID)
+def open_recording(output: Output, blueprint: rrb.Blueprint, name: str,
+                   application_id: str) -> tuple[rr.RecordingStream, str | None]:
+    """A recording stream writing to every sink ``output`` asks for; returns it and the served URL, if any.
+
+    ``blueprint`` goes as the application's default blueprint (Rerun's ``default_blueprint``, not
+    ``send_blueprint``'s active one): a viewer shows it unless the user has edited the layout of
+    ``application_id``, in which case their layout stays and "Reset to default blueprint" brings it back.
+    """
+    others = output.save is not None or output.spawn or output.serve or output.connect is not None
+    if not others and not output.stdout:
+        raise ValueError("no output: give save, spawn, serve, connect or stdout")
+    if output.stdout and others:
+        raise ValueError("stdout is the only sink when given")
+    rec = rr.RecordingStream(application_id)
     rec.set_log_time_enabled(False)
+    if output.stdout:
+        _check_stdout()
+        rec.stdout(default_blueprint=blueprint)
+        rec.send_recording_name(name)
+        return rec, None
     sinks, url = [], None
     if output.save is not None:
         if not Path(output.save).parent.is_dir():
@@ -130,14 +188,17 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple
         rr.spawn(port=output.grpc_port, connect=False, executable_path=str(bundled) if bundled.is_file() else None,
                  recording=rec)
         sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{output.grpc_port}/proxy"))
+    if output.connect is not None:
+        check_reachable(output.connect)
+        sinks.append(rr.GrpcSink(output.connect))
     if output.serve:
         server = rr.GrpcServerSink(bind_ip=output.bind, port=output.grpc_port + 1 if output.spawn else output.grpc_port)
         sinks.append(server)
         url = server.uri
     try:
         rec.set_sinks(*sinks, default_blueprint=blueprint)
-    except RuntimeError as e:  # e.g. the .rrd cannot be created, a port is taken
-        where = f"{output.bind}:{output.grpc_port}" if output.serve else f"port {output.grpc_port}"
+    except (RuntimeError, ValueError) as e:  # e.g. the .rrd cannot be created, a port is taken, the same viewer twice
+        where = f"{output.bind}:{output.grpc_port}" if output.serve else output.connect or f"port {output.grpc_port}"
         raise InputError(output.save or where, str(e).splitlines()[0]) from None
     rec.send_recording_name(name)
     if output.serve:
@@ -158,6 +219,16 @@ def local_url(url: str) -> str:
     return url.replace("://0.0.0.0:", "://127.0.0.1:").replace("://[::]:", "://[::1]:")
 
 
+def rerun_executable() -> str:
+    """The ``rerun`` executable that ships with the installed rerun-sdk (the viewer and its tools)."""
+    try:
+        import rerun_cli
+
+        return str(Path(rerun_cli.__file__).parent / "rerun")
+    except ImportError:
+        return str(Path(sys.executable).parent / "rerun")
+
+
 def serve_web_viewer(output: Output, grpc_url: str) -> None:
     """Host the web viewer on ``output.bind``:``output.web_port``, pointed at ``grpc_url``.
 
@@ -170,12 +241,7 @@ def serve_web_viewer(output: Output, grpc_url: str) -> None:
 
     from slam.parent_watch import set_pdeathsig
 
-    try:
-        import rerun_cli
-
-        exe = str(Path(rerun_cli.__file__).parent / "rerun")
-    except ImportError:
-        exe = str(Path(sys.executable).parent / "rerun")
+    exe = rerun_executable()
     host = local_host(output.bind)
     try:  # a port held by another program would answer the readiness check below
         with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
@@ -655,7 +721,7 @@ def _view_run(path: Path, output: Output, session, render_keyframes: bool, progr
                       unit="event")
         final_map = run.map_at()
         eye = map_eye(final_map.means, run.trajectory(corrected=False).poses)
-        rec, grpc_url = open_recording(output, run_blueprint(eye), path.name)
+        rec, grpc_url = open_recording(output, run_blueprint(eye), path.name, RUN_APPLICATION_ID)
         if session_path is None:
             summary = log_run(rec, events, ground_truth=gt, render_keyframes=render_keyframes)
         else:
@@ -703,13 +769,13 @@ def view(path, output: Output, *, session=None, render_keyframes: bool = True, p
             if session is not None:
                 raise InputError(session, "--session applies to run files; this is a session")
             with open_session(path) as s:
-                rec, grpc_url = open_recording(out, session_blueprint(), path.name)
+                rec, grpc_url = open_recording(out, session_blueprint(), path.name, SESSION_APPLICATION_ID)
                 summary = log_session(rec, s, progress=progress)
         try:
             rec.flush()
-        except RuntimeError as e:  # the spawned viewer never came up (e.g. no display)
-            raise InputError(f"rerun viewer on port {output.grpc_port}",
-                             f"not reachable ({str(e).splitlines()[0]}); use --save or --serve") from None
+        except RuntimeError as e:  # the spawned viewer never came up (e.g. no display), or the connected one went
+            where = output.connect or f"rerun viewer on port {output.grpc_port}"
+            raise InputError(where, f"not reachable ({str(e).splitlines()[0]}); use --save or --serve") from None
         if output.serve:
             serve_until_interrupted(web_viewer_url(output, grpc_url), on_serve)
         rec.disconnect()  # finishes the .rrd (footer) and stops a served recording

@@ -26,6 +26,7 @@ from gslog.view import (
 A_COLOR = (255, 140, 0)
 B_COLOR = (40, 150, 255)
 B_ALIGNED_COLOR = (150, 200, 255)
+DIFF_APPLICATION_ID = "gslog_diff"  # its own layout in the viewer (gslog.view: one application id per layout)
 DIFF_LOG = "log/diff"
 DIFF_PLOTS = "plots/diff"
 
@@ -119,7 +120,7 @@ def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
 def write_overlay(result: DiffResult, path: str | os.PathLike) -> dict:
     """Write the overlay of A and B to the .rrd ``path``."""
     with saving(Output(save=path)) as out:
-        rec, _ = open_recording(out, overlay_blueprint(), f"diff {result.a.path} {result.b.path}")
+        rec, _ = open_recording(out, overlay_blueprint(), f"diff {result.a.path} {result.b.path}", DIFF_APPLICATION_ID)
         counts = log_overlay(rec, result)
         rec.flush()
         rec.disconnect()

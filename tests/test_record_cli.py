@@ -41,6 +41,31 @@ def test_record_synthetic_and_info_json(tmp_path, gslog_cli):
     assert "frames:       6" in text and "ground truth: yes" in text and "resolution:   32x24" in text
 
 
+def test_record_and_recover_json(tmp_path, gslog_cli):
+    """--json prints what the text line says, as the other commands' --json do (gslog/jsonout.py)."""
+    from gslog.mcap_io import McapReader
+
+    out, mesh = tmp_path / "s.mcap", tmp_path / "room.ply"
+    r = gslog_cli("record", "synthetic", "-o", out, "--frames", 4, "--width", 320, "--height", 240, "--mesh", mesh,
+                  "--json", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == {"frames": 4, "ground_truth": 4, "path": str(out), "mesh": str(mesh)}
+    assert mesh.is_file()
+    cut = tmp_path / "cut.mcap"
+    data = out.read_bytes()
+    cut.write_bytes(data[:len(data) * 2 // 3])  # cut inside the data: the last record is incomplete
+    fixed = tmp_path / "fixed.mcap"
+    r = gslog_cli("recover", cut, "-o", fixed, "--json")
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout)
+    with McapReader(fixed) as f:
+        counts = f.topic_counts()
+    assert d["path"] == str(fixed) and d["counts"] == counts and d["kept"] == sum(counts.values()) > 0
+    assert d["damaged_chunks"] == 0 and d["cut_bytes"] > 0
+    text = gslog_cli("recover", cut, "-o", tmp_path / "again.mcap").stdout
+    assert f"kept {d['kept']} messages on {len(counts)} topics" in text and f"{d['cut_bytes']} cut-off bytes" in text
+
+
 def test_record_a_synthetic_tour_from_the_cli(tmp_path, gslog_cli):
     from converters.synthetic import trajectory
 

@@ -139,3 +139,4 @@ def test_embedded_sample_session_opens():
         assert s.metadata["source_format"] == "synthetic"
         f = next(s.frames())
         assert f.color.shape == (240, 320, 3) and f.depth.dtype == np.float32
+        assert f.stamp_ns == START_NS  # made by today's recorder (a stale sample starts in 1970)

@@ -1,11 +1,14 @@
 """gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows."""
 from __future__ import annotations
 
+import json
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
+import time
 import urllib.request
 from collections import defaultdict
 from pathlib import Path
@@ -33,7 +36,7 @@ KEYFRAME_AT = (0, 3, 6)
 def rrd_rows(path) -> dict[str, dict[str, int]]:
     """entity path -> component -> rows holding it (static rows under the key "static:<component>")."""
     out: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
-    for chunk in rc.RrdReader(path).store().stream():
+    for chunk in rc.RrdReader(path).stream():  # not .store(): `rerun --save` writes no footer
         rb = chunk.to_record_batch()
         for name in rb.schema.names:
             if ":" not in name or name.startswith("rerun.") or name in chunk.timeline_names:
@@ -168,7 +171,9 @@ def test_serve_hosts_a_web_viewer_until_ctrl_c(session_path):
                     "--web-port", web_port, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = p.stdout.readline()
-        assert f"http://127.0.0.1:{web_port}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy" in line
+        # the server's path: /proxy up to rerun-sdk 0.46, /relay from 0.47
+        assert re.search(rf"http://127\.0\.0\.1:{web_port}/\?url=rerun%2Bhttp%3A%2F%2F127\.0\.0\.1%3A{grpc_port}"
+                         r"%2F(proxy|relay)\b", line), line
         with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=10) as r:
             assert r.status == 200 and b"Rerun" in r.read()
         # both servers on this machine only, unless --bind says otherwise
@@ -180,6 +185,137 @@ def test_serve_hosts_a_web_viewer_until_ctrl_c(session_path):
             p.kill()
     assert p.returncode == 0, err
     assert f"session, {N_FRAMES} frames" in out
+
+
+# --- into a viewer that is already running: --connect, --stdout ------------------------------
+def _rerun(*args, **kw) -> subprocess.Popen:
+    """The ``rerun`` executable of the rerun-sdk under test, headless: ``rerun --save`` is the viewer's
+    own gRPC server (or stdin reader, with ``-``) writing what it receives to an .rrd."""
+    return subprocess.Popen([V.rerun_executable(), *map(str, args)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, **kw)
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)  # Ctrl-C: `rerun --save` finishes its file and exits
+    try:
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return err.decode(errors="replace")
+
+
+def _wait_listening(port: int, proc: subprocess.Popen, timeout_s: float = 30) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, _stop(proc)
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+            return
+        except OSError:
+            time.sleep(0.1)
+    raise AssertionError(f"rerun did not listen on port {port}: {_stop(proc)}")
+
+
+def _blueprint_activations(rrd) -> list[tuple[str, str, str]]:
+    """(application id, make_active, make_default) of each blueprint in ``rrd``, as `rerun rrd print` shows them."""
+    out = subprocess.run([V.rerun_executable(), "rrd", "print", str(rrd)], capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    return re.findall(r'BlueprintActivationCommand\(StoreId\(Blueprint, "([^"]+)", "[^"]*"\), '
+                      r"make_active: (\w+), make_default: (\w+)\)", out)
+
+
+@pytest.fixture(scope="module")
+def session_rrd(session_path, tmp_path_factory) -> Path:
+    rrd = tmp_path_factory.mktemp("saved") / "session.rrd"
+    V.view(session_path, V.Output(save=rrd), progress=False)
+    return rrd
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # `rerun --save` writes none
+def test_connect_streams_into_a_running_viewer(session_path, session_rrd, tmp_path, gslog_cli):
+    """A running `rerun` receives over gRPC the same recording as --save writes."""
+    port, got = _free_port(), tmp_path / "received.rrd"
+    viewer = _rerun("--save", got, "--port", port)
+    try:
+        _wait_listening(port, viewer)
+        r = gslog_cli("view", session_path, "--connect", port, "--no-progress")
+        assert r.returncode == 0, r.stderr
+        assert f"session, {N_FRAMES} frames -> rerun+http://127.0.0.1:{port}/proxy" in r.stdout
+    finally:
+        err = _stop(viewer)
+    assert got.is_file(), err
+    assert rrd_rows(got) == rrd_rows(session_rrd)
+    assert _blueprint_activations(got) == [(V.SESSION_APPLICATION_ID, "false", "true")]
+
+
+def test_connect_to_nothing_or_a_bad_url_is_one_line(session_path, gslog_cli, monkeypatch):
+    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"
+    r = gslog_cli("view", session_path, "--connect", url, "--no-progress")
+    assert r.returncode == 2 and f"{url}: no Rerun viewer answers" in r.stderr and "Traceback" not in r.stderr
+    r = gslog_cli("view", session_path, "--connect=http://127.0.0.1:9876", "--no-progress")
+    assert r.returncode == 2 and "not a Rerun gRPC URL" in r.stderr
+    r = gslog_cli("view", session_path, "--connect", 9876, "--stdout", "--no-progress")
+    assert r.returncode == 2 and "--stdout is the recording's only output" in r.stderr
+    # a bare --connect is the viewer that plain `rerun` starts on this machine
+    asked = []
+
+    def refuse(url):
+        asked.append(url)
+        raise V.InputError(url, "refused in this test")
+
+    monkeypatch.setattr(V, "check_reachable", refuse)  # port 9876 may be another program's here
+    r = gslog_cli("view", session_path, "--connect", "--no-progress")
+    assert r.returncode == 2 and asked == ["rerun+http://127.0.0.1:9876/proxy"], r.stderr
+
+
+def test_stdout_pipes_into_rerun(session_path, session_rrd, tmp_path):
+    """`gslog view FILE --stdout | rerun -`: the pipe carries the recording, the summary goes to stderr."""
+    got = tmp_path / "piped.rrd"
+    gslog = start_gslog("view", session_path, "--stdout", "--no-progress", stdout=subprocess.PIPE,
+                        stderr=subprocess.PIPE)
+    viewer = _rerun("--save", got, "-", stdin=gslog.stdout)
+    gslog.stdout.close()  # the viewer holds the read end now
+    try:
+        assert gslog.wait(timeout=120) == 0
+        viewer.wait(timeout=60)
+    finally:
+        err = _stop(viewer)
+        if gslog.poll() is None:
+            gslog.kill()
+    assert f"session, {N_FRAMES} frames" in gslog.stderr.read().decode()
+    assert viewer.returncode == 0 and got.is_file(), err
+    assert rrd_rows(got) == rrd_rows(session_rrd)
+
+
+def test_stdout_to_a_terminal_is_refused(session_path):
+    import pty
+
+    leader, follower = pty.openpty()
+    try:
+        p = start_gslog("view", session_path, "--stdout", "--no-progress", stdout=follower, stderr=subprocess.PIPE)
+        _, err = p.communicate(timeout=60)
+    finally:
+        os.close(follower)
+        os.close(leader)
+    assert p.returncode == 2 and "standard output is a terminal" in err.decode() and "rerun -" in err.decode()
+
+
+def test_view_json(session_path, tmp_path, gslog_cli):
+    rrd = tmp_path / "s.rrd"
+    r = gslog_cli("view", session_path, "--save", rrd, "--json", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout) == {"path": str(session_path), "kind": "session", "frames": N_FRAMES,
+                                    "ground_truth": N_FRAMES, "rrd": str(rrd), "connect": None}
+
+
+def test_each_layout_is_the_default_blueprint_of_its_own_application(session_rrd, run_rrd):
+    """The viewer keeps a user's edits of the layout per application id and shows them instead of a
+    default blueprint (Rerun's ``default_blueprint``; ``send_blueprint`` would make it active and
+    overwrite them): sessions and runs each have their own, so neither replaces the other."""
+    assert _blueprint_activations(session_rrd) == [(V.SESSION_APPLICATION_ID, "false", "true")]
+    assert _blueprint_activations(run_rrd[0]) == [(V.RUN_APPLICATION_ID, "false", "true")]
 
 
 # --- runs (events built here from the session's ground truth) -------------------------------
@@ -251,7 +387,7 @@ def run_rrd(session_path, tmp_path_factory):
         gt = Trajectory(*s.ground_truth())
     events = _run_events(frames, k)
     rrd = tmp_path_factory.mktemp("run") / "run.rrd"
-    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "run")
+    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "run", V.RUN_APPLICATION_ID)
     counts = V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
     rec.flush()
     rec.disconnect()
@@ -427,7 +563,7 @@ def test_run_view_draws_ground_truth_in_the_slam_world(session_path, tmp_path):
     est = [first_inv @ f.gt_pose for f in frames]  # exact tracking, in the first camera's frame
     events = [PoseEstimate(f.stamp_ns, f.index, T, 5, 0.1, True, np.zeros(2)) for f, T in zip(frames, est)]
     rrd = tmp_path / "anchored.rrd"
-    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "anchored")
+    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "anchored", V.RUN_APPLICATION_ID)
     V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
     rec.disconnect()
     strip = np.array(_column(rrd, "/world/trajectory/ground_truth", "LineStrips3D:strips")[0][1][0])
@@ -464,7 +600,7 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert shot.stat().st_size > 10_000 and "colourful pixels" in r.stdout
     empty = tmp_path / "empty.rrd"
-    rec, _ = V.open_recording(V.Output(save=empty), V.run_blueprint(), "empty")
+    rec, _ = V.open_recording(V.Output(save=empty), V.run_blueprint(), "empty", V.RUN_APPLICATION_ID)
     rec.flush()
     rec.disconnect()
     blank = subprocess.run([REPO / "scripts" / "screenshot", empty, tmp_path / "blank.png"], capture_output=True,
