@@ -32,6 +32,11 @@ Entities (the world frame is the file's world; the camera uses OpenCV axes, x ri
 
 Timelines: ``frame`` (sequence, the frame index) and ``sensor_time`` (timestamp, the frame's
 sensor time). Wall-clock log time is turned off.
+
+Sinks (:class:`Output`): an .rrd file, a spawned viewer, a served web viewer, a viewer already
+running (its gRPC URL) — any of them together — or standard output alone. The layout goes as the
+default blueprint of one application id per kind of recording (sessions, runs; diffs in
+gslog/view_diff.py), so a viewer keeps what the user changed in it (README, "Layouts").
 """
 from __future__ import annotations
 

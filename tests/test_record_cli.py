@@ -41,6 +41,24 @@ def test_record_synthetic_and_info_json(tmp_path, gslog_cli):
     assert "frames:       6" in text and "ground truth: yes" in text and "resolution:   32x24" in text
 
 
+def _completions(words: str) -> list[str]:
+    import subprocess
+
+    from conftest import start_gslog
+
+    p = start_gslog(env={"_GSLOG_COMPLETE": "bash_complete", "COMP_WORDS": words,
+                         "COMP_CWORD": str(len(words.split()) - 1)}, stdout=subprocess.PIPE, text=True)
+    out, _ = p.communicate(timeout=60)
+    assert p.returncode == 0
+    return out.split()
+
+
+def test_shell_completion_through_click():
+    """README's completion line: click completes gslog's commands and options."""
+    assert _completions("gslog rec") == ["plain,record", "plain,recover"]
+    assert "plain,--connect" in _completions("gslog view x.mcap --con")
+
+
 def test_record_and_recover_json(tmp_path, gslog_cli):
     """--json prints what the text line says, as the other commands' --json do (gslog/jsonout.py)."""
     from gslog.mcap_io import McapReader
