@@ -60,6 +60,9 @@ def test_diff_rerun_overlays_two_tum_trajectories(real_data, tmp_path, gslog_cli
     np.testing.assert_allclose(aligned, tb.positions @ m[:3, :3].T + m[:3, 3], atol=1e-5)
     assert np.linalg.norm(aligned - strip_b, axis=1).mean() > 0.005
     assert "/log/diff" not in rows  # within tolerance, no divergence: nothing to report
+    # its own layout in the viewer, beside the session's and the run's (gslog.view)
+    reader = rc.RrdReader(rrd)
+    assert [e.application_id for e in reader.recordings() + reader.blueprints()] == ["gslog_diff"] * 2
 
 
 def test_diff_rerun_beyond_tolerance_logs_divergence_keyframes_and_loops(tmp_path):

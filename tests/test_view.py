@@ -316,6 +316,8 @@ def test_each_layout_is_the_default_blueprint_of_its_own_application(session_rrd
     overwrite them): sessions and runs each have their own, so neither replaces the other."""
     assert _blueprint_activations(session_rrd) == [(V.SESSION_APPLICATION_ID, "false", "true")]
     assert _blueprint_activations(run_rrd[0]) == [(V.RUN_APPLICATION_ID, "false", "true")]
+    for rrd, app in ((session_rrd, V.SESSION_APPLICATION_ID), (run_rrd[0], V.RUN_APPLICATION_ID)):
+        assert [e.application_id for e in rc.RrdReader(rrd).recordings()] == [app]
 
 
 # --- runs (events built here from the session's ground truth) -------------------------------
