@@ -59,6 +59,13 @@ def test_shell_completion_through_click():
     assert "plain,--connect" in _completions("gslog view x.mcap --con")
 
 
+def test_every_command_has_json():
+    """Every command reports something; each prints it as JSON with --json (issue 12)."""
+    import cli
+
+    assert [name for name, c in cli.gslog.commands.items() if not any("--json" in p.opts for p in c.params)] == []
+
+
 def test_record_and_recover_json(tmp_path, gslog_cli):
     """--json prints what the text line says, as the other commands' --json do (gslog/jsonout.py)."""
     from gslog.mcap_io import McapReader
