@@ -362,6 +362,8 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, session_path, to
                    "alone: port 9876 on this machine, where `rerun` listens. Put FILE before a bare --connect.")
 @click.option("--stdout", "to_stdout", is_flag=True,
               help="Write the recording to standard output, for a pipe: gslog view FILE --stdout | rerun -")
+@click.option("--blueprint", "layout", type=click.Path(dir_okay=False), default=None,
+              help="Show the recording with this layout (.rbl, the viewer's Save blueprint…) instead of gslog's.")
 @click.option("--session", "session_path", type=click.Path(), default=None,
               help="Run files: the session to take images from (default: the one the run names).")
 @click.option("--no-render", is_flag=True, help="Run files: do not render the map at keyframes.")
@@ -374,8 +376,8 @@ def diff(a, b, align, assoc, max_diff, rpe_delta, ground_truth, session_path, to
                    "unauthenticated, to anyone on the network.")
 @click.option("--json", "as_json", is_flag=True, help="Print what was logged as JSON.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def view(file, save, spawn, serve, connect, to_stdout, session_path, no_render, grpc_port, web_port, bind, as_json,
-         no_progress):
+def view(file, save, spawn, serve, connect, to_stdout, layout, session_path, no_render, grpc_port, web_port, bind,
+         as_json, no_progress):
     """Show a session or run .mcap in Rerun (colour, depth, trajectories, map, loops, decisions, plots)."""
     from gslog.view import Output, connect_url, view as view_file
 
@@ -386,7 +388,7 @@ def view(file, save, spawn, serve, connect, to_stdout, session_path, no_render, 
     output = Output(save=save, spawn=spawn or not (save or serve or connect is not None or to_stdout), serve=serve,
                     grpc_port=grpc_port, web_port=web_port, bind=bind,
                     connect=None if connect is None else connect_url(connect), stdout=to_stdout)
-    result = view_file(file, output, session=session_path, render_keyframes=not no_render,
+    result = view_file(file, output, session=session_path, render_keyframes=not no_render, layout=layout,
                        progress=not no_progress,
                        on_serve=lambda url: click.echo(f"serving the web viewer at {url} (Ctrl-C stops)",
                                                        err=as_json))

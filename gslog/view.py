@@ -142,6 +142,24 @@ def check_reachable(url: str) -> None:
             from None
 
 
+def check_layout(path: str | os.PathLike) -> Path:
+    """``path`` if it is a blueprint file (.rbl: the viewer's "Save blueprint…", or
+    ``rerun.blueprint.Blueprint.save``) holding a layout and no recording."""
+    import rerun.chunk as rc
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(p, "no such file")
+    try:
+        reader = rc.RrdReader(p)
+        blueprints, recordings = reader.blueprints(), reader.recordings()
+    except (RuntimeError, ValueError) as e:
+        raise InputError(p, f"not a Rerun blueprint file ({str(e).splitlines()[0]})") from None
+    if recordings or not blueprints:
+        raise InputError(p, "holds no layout alone (a recording?): give an .rbl, as the viewer's Save blueprint… writes")
+    return p
+
+
 def _check_stdout() -> None:
     """rerun-sdk falls back to buffering in memory when standard output is a terminal; say so instead."""
     if os.isatty(1):
@@ -159,13 +177,14 @@ def saving(output: Output) -> Iterator[Output]:
         yield dataclasses.replace(output, save=partial)
 
 
-def open_recording(output: Output, blueprint: rrb.Blueprint, name: str,
-                   application_id: str) -> tuple[rr.RecordingStream, str | None]:
+def open_recording(output: Output, blueprint: rrb.Blueprint, name: str, application_id: str,
+                   layout: Path | None = None) -> tuple[rr.RecordingStream, str | None]:
     """A recording stream writing to every sink ``output`` asks for; returns it and the served URL, if any.
 
     ``blueprint`` goes as the application's default blueprint (Rerun's ``default_blueprint``, not
     ``send_blueprint``'s active one): a viewer shows it unless the user has edited the layout of
     ``application_id``, in which case their layout stays and "Reset to default blueprint" brings it back.
+    ``layout`` (an .rbl, :func:`check_layout`) replaces it: the user's own saved layout, made active.
     """
     others = output.save is not None or output.spawn or output.serve or output.connect is not None
     if not others and not output.stdout:
@@ -174,10 +193,11 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str,
         raise ValueError("stdout is the only sink when given")
     rec = rr.RecordingStream(application_id)
     rec.set_log_time_enabled(False)
+    default = blueprint if layout is None else None
     if output.stdout:
         _check_stdout()
-        rec.stdout(default_blueprint=blueprint)
-        rec.send_recording_name(name)
+        rec.stdout(default_blueprint=default)
+        _send_layout(rec, name, layout)
         return rec, None
     sinks, url = [], None
     if output.save is not None:
@@ -201,14 +221,20 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str,
         sinks.append(server)
         url = server.uri
     try:
-        rec.set_sinks(*sinks, default_blueprint=blueprint)
+        rec.set_sinks(*sinks, default_blueprint=default)
     except (RuntimeError, ValueError) as e:  # e.g. the .rrd cannot be created, a port is taken, the same viewer twice
         where = f"{output.bind}:{output.grpc_port}" if output.serve else output.connect or f"port {output.grpc_port}"
         raise InputError(output.save or where, str(e).splitlines()[0]) from None
-    rec.send_recording_name(name)
+    _send_layout(rec, name, layout)
     if output.serve:
         serve_web_viewer(output, local_url(url))
     return rec, url
+
+
+def _send_layout(rec: rr.RecordingStream, name: str, layout: Path | None) -> None:
+    rec.send_recording_name(name)
+    if layout is not None:  # rerun's loader re-tags the file's blueprint with the recording's application id
+        rec.log_file_from_path(layout)
 
 
 _WEB_VIEWERS: list = []  # the served web viewer processes, stopped by serve_until_interrupted
@@ -709,7 +735,7 @@ def _file_kind(path: Path) -> str:
     raise InputError(path, "MCAP file without gslog session or run metadata: gslog view shows gslog sessions and runs")
 
 
-def _view_run(path: Path, output: Output, session, render_keyframes: bool, progress: bool):
+def _view_run(path: Path, output: Output, session, render_keyframes: bool, progress: bool, layout: Path | None):
     from tqdm import tqdm
 
     from gslog.run_format import RUN_METADATA
@@ -726,7 +752,7 @@ def _view_run(path: Path, output: Output, session, render_keyframes: bool, progr
                       unit="event")
         final_map = run.map_at()
         eye = map_eye(final_map.means, run.trajectory(corrected=False).poses)
-        rec, grpc_url = open_recording(output, run_blueprint(eye), path.name, RUN_APPLICATION_ID)
+        rec, grpc_url = open_recording(output, run_blueprint(eye), path.name, RUN_APPLICATION_ID, layout)
         if session_path is None:
             summary = log_run(rec, events, ground_truth=gt, render_keyframes=render_keyframes)
         else:
@@ -756,25 +782,27 @@ def log_keyframe_psnr(rec: rr.RecordingStream, run_path: Path, session_path: Pat
 
 
 def view(path, output: Output, *, session=None, render_keyframes: bool = True, progress: bool = True,
-         on_serve: Callable[[str], None] | None = None) -> dict:
+         on_serve: Callable[[str], None] | None = None, layout=None) -> dict:
     """Log a session or run MCAP to the sinks of ``output``; returns counts of what was logged.
 
     ``session`` overrides the session a run names (runs only). With ``output.serve`` this returns
-    after Ctrl-C, having called ``on_serve(web viewer URL)`` once everything was logged.
+    after Ctrl-C, having called ``on_serve(web viewer URL)`` once everything was logged. ``layout``:
+    an .rbl to show the recording with instead of gslog's layout.
     """
     from gslog.session import open_session
 
     path = Path(path)
-    check_outputs([output.save], [path, session])
+    check_outputs([output.save], [path, session, layout])
+    layout = None if layout is None else check_layout(layout)
     with saving(output) as out:
         if _file_kind(path) == "run":
-            rec, grpc_url, summary = _view_run(path, out, session, render_keyframes, progress)
+            rec, grpc_url, summary = _view_run(path, out, session, render_keyframes, progress, layout)
             check_outputs([output.save], [summary["session"]])  # the session the run names
         else:
             if session is not None:
                 raise InputError(session, "--session applies to run files; this is a session")
             with open_session(path) as s:
-                rec, grpc_url = open_recording(out, session_blueprint(), path.name, SESSION_APPLICATION_ID)
+                rec, grpc_url = open_recording(out, session_blueprint(), path.name, SESSION_APPLICATION_ID, layout)
                 summary = log_session(rec, s, progress=progress)
         try:
             rec.flush()

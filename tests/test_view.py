@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
+import rerun.blueprint as rrb
 import rerun.chunk as rc
 
 from converters.synthetic import open_synthetic
@@ -318,6 +319,35 @@ def test_each_layout_is_the_default_blueprint_of_its_own_application(session_rrd
     assert _blueprint_activations(run_rrd[0]) == [(V.RUN_APPLICATION_ID, "false", "true")]
     for rrd, app in ((session_rrd, V.SESSION_APPLICATION_ID), (run_rrd[0], V.RUN_APPLICATION_ID)):
         assert [e.application_id for e in rc.RrdReader(rrd).recordings()] == [app]
+
+
+def _view_names(rrd) -> set[str]:
+    """The names of the views in the blueprints of ``rrd``."""
+    reader = rc.RrdReader(rrd)
+    names = set()
+    for entry in reader.blueprints():
+        for chunk in reader.stream(store=entry):
+            rb = chunk.to_record_batch()
+            for col in (c for c in rb.schema.names if c == "ViewBlueprint:display_name"):
+                names.update(n for row in rb.column(col).to_pylist() if row for n in row)
+    return names
+
+
+def test_a_saved_layout_replaces_gslogs(session_path, session_rrd, tmp_path, gslog_cli):
+    """--blueprint FILE.rbl: the user's layout (as the viewer's "Save blueprint…" writes it), made
+    active, instead of gslog's; the data are the same."""
+    layout, rrd = tmp_path / "mine.rbl", tmp_path / "mine.rrd"
+    rrb.Blueprint(rrb.Spatial3DView(origin=V.WORLD, name="my 3D view")).save(V.SESSION_APPLICATION_ID, layout)
+    r = gslog_cli("view", session_path, "--save", rrd, "--blueprint", layout, "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert _view_names(session_rrd) == {"3D", "colour", "depth"}  # gslog's layout
+    assert _view_names(rrd) == {"my 3D view"}
+    assert _blueprint_activations(rrd) == [(V.SESSION_APPLICATION_ID, "true", "true")]
+    assert rrd_rows(rrd) == rrd_rows(session_rrd)
+    for bad, words in ((session_rrd, "holds no layout alone"), (session_path, "not a Rerun blueprint file"),
+                       (tmp_path / "none.rbl", "no such file")):
+        r = gslog_cli("view", session_path, "--save", tmp_path / "x.rrd", "--blueprint", bad, "--no-progress")
+        assert r.returncode == 2 and f"{bad}: {words}" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 # --- runs (events built here from the session's ground truth) -------------------------------
