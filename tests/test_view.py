@@ -321,6 +321,46 @@ def test_each_layout_is_the_default_blueprint_of_its_own_application(session_rrd
         assert [e.application_id for e in rc.RrdReader(rrd).recordings()] == [app]
 
 
+def _viewer_settled(viewer, recordings: int, timeout_s: float = 90):
+    """The viewer's state once it holds ``recordings`` recordings and loads nothing more."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        state = viewer.get_state()
+        if not state.loading and len(state.recordings) >= recordings:
+            return state
+        assert time.monotonic() < deadline, f"the viewer has {len(state.recordings)} of {recordings} recordings"
+        time.sleep(0.2)
+
+
+def _layout_names(blueprint) -> dict[str, str]:
+    """view name -> its blueprint entity path, in a blueprint as ``rerun.Viewer.get_blueprint`` reads it."""
+    return {c["ViewBlueprint"]["display_name"]: path for path, c in blueprint.blueprint.items() if "ViewBlueprint" in c}
+
+
+def test_a_running_viewer_keeps_the_users_layout(session_path, run_file, gslog_cli, monkeypatch):
+    """In the real viewer (headless): a layout the user changed stays when the next recording of its
+    kind arrives (gslog's layout is only the default), and a run still gets the run layout."""
+    monkeypatch.setenv("RUST_LOG", "error")
+    port = _free_port()
+    viewer = rr.Viewer.spawn(headless=True, port=port, executable_path=V.rerun_executable())
+    try:
+        def show(path, recordings: int) -> dict[str, str]:
+            r = gslog_cli("view", path, "--connect", port, "--no-render", "--no-progress")
+            assert r.returncode == 0, r.stderr
+            state = _viewer_settled(viewer, recordings)
+            return _layout_names(viewer.get_blueprint(store_id=state.active_recording))
+
+        first = show(session_path, 1)
+        assert set(first) == {"3D", "colour", "depth"}
+        viewer.set_blueprint({first["colour"]: {"ViewBlueprint": {"display_name": "my colour"}}}, mode="partial",
+                             store_id=viewer.get_state().active_recording)  # the user renames a view
+        assert set(show(session_path, 2)) == {"3D", "my colour", "depth"}  # kept, not reset to gslog's
+        run_views = set(show(run_file, 3))
+        assert "decisions" in run_views and "my colour" not in run_views  # the session's layout stays the session's
+    finally:
+        viewer.quit()
+
+
 def _view_names(rrd) -> set[str]:
     """The names of the views in the blueprints of ``rrd``."""
     reader = rc.RrdReader(rrd)
