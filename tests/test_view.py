@@ -1,4 +1,5 @@
-"""gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows."""
+"""gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows; it
+streams into a running `rerun` (--connect, --stdout), whose layouts it leaves the user in charge of."""
 from __future__ import annotations
 
 import json
