@@ -1,20 +1,18 @@
-"""The private internals of ``mcap`` and ``mcap-ros2-support`` that gslog relies on, in one place.
+"""The private internals of ``mcap`` that gslog relies on, in one place.
 
-Neither library offers these publicly: closing the open chunk now (``mcap``'s Writer closes chunks
-only by size; gslog flushes twice a second so a killed recording keeps its data), a CDR encoder
-built from a ros2msg text, and the ros2msg parser the run codec reads its definitions with. An
-upgrade may rename them; tests/test_library_internals.py checks each one still does its job, and
-pyproject.toml pins the versions :data:`KNOWN_GOOD` names.
+``mcap``'s Writer closes chunks only by size and offers no public way to close the open chunk now;
+gslog needs it to flush twice a second so a killed recording keeps its data. An upgrade may rename
+it; tests/test_library_internals.py checks it still does its job, and pyproject.toml pins the
+version :data:`KNOWN_GOOD` names. Everything else goes through public APIs (CDR: rosbags'
+typestore in :mod:`gslog.cdr`; reading: ``mcap_ros2.decoder``).
 """
 from __future__ import annotations
 
 from mcap.writer import Writer
-from mcap_ros2._dynamic import serialize_dynamic
-from mcap_ros2._vendor.rosidl_adapter.parser import MessageSpecification, parse_message_string
 
-KNOWN_GOOD = {"mcap": "1.6", "mcap-ros2-support": "0.6"}  # the minor versions these were checked with
+KNOWN_GOOD = {"mcap": "1.6"}  # the minor version this was checked with
 
-__all__ = ["KNOWN_GOOD", "MessageSpecification", "finalize_chunk", "parse_message_string", "serialize_dynamic"]
+__all__ = ["KNOWN_GOOD", "finalize_chunk"]
 
 
 def finalize_chunk(writer: Writer) -> None:

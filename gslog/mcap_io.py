@@ -60,11 +60,11 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
 from mcap.writer import CompressionType
 from mcap.writer import Writer as _RawWriter
-from mcap_ros2 import __version__ as _mcap_ros2_version
 from mcap_ros2.decoder import DecoderFactory
 
 from gslog.errors import InputError
-from gslog.library_internals import finalize_chunk, serialize_dynamic
+from gslog import cdr
+from gslog.library_internals import finalize_chunk
 from gslog.messages import SCHEMAS as STANDARD_SCHEMAS
 from gslog.outputs import check_outputs, commit, partial_path, write_error, writes_in_place
 
@@ -102,20 +102,7 @@ def _library() -> str:
         gslog_version = version("gslog")
     except Exception:  # not installed: running from a source tree
         gslog_version = "0"
-    return f"gslog/{gslog_version} mcap-ros2-support/{_mcap_ros2_version}"
-
-
-def _plain(value: Any) -> Any:
-    """Message dict values the CDR encoder accepts: numpy arrays and scalars become bytes/lists/floats."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return value.tobytes() if value.dtype == np.uint8 else value.tolist()
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
+    return f"gslog/{gslog_version} rosbags/{version('rosbags')}"
 
 
 @contextmanager
@@ -158,7 +145,6 @@ class McapWriter:
         self._lock = threading.RLock()
         self._texts: dict[str, str] = {}
         self._schema_ids: dict[str, int] = {}
-        self._encoders: dict[str, Any] = {}
         self._channels: dict[str, tuple[int, str]] = {}
         self._pending = False  # messages in the open chunk not yet flushed to the OS
         self._closed = False
@@ -192,12 +178,9 @@ class McapWriter:
                 if self._texts[name] != text:
                     raise ValueError(f"schema {name} registered twice with different definitions")
                 return
-            encoders = serialize_dynamic(name, text)
-            if name not in encoders:
-                raise ValueError(f"schema text does not define {name}")
+            cdr.codec(name, text)  # a definition that does not parse fails here, not at the first write
             self._schema_ids[name] = self._w.register_schema(name, SchemaEncoding.ROS2, text.encode())
             self._texts[name] = text
-            self._encoders[name] = encoders[name]
 
     def _channel(self, topic: str, schema_name: str) -> int:
         known = self._channels.get(topic)
@@ -220,7 +203,7 @@ class McapWriter:
         """Encode ``msg`` (a dict following the schema) to CDR and add it at ``log_time_ns``."""
         with _sigint_held(), self._lock:
             self._channel(topic, schema_name)
-            data = self._encoders[schema_name](_plain(msg))
+            data = cdr.encode(schema_name, msg, self._texts[schema_name])
             self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
 
     def write_encoded(self, topic: str, schema_name: str, log_time_ns: int, data: bytes,

@@ -1,4 +1,4 @@
-"""The run file format: topics, the gslog_msgs ROS 2 message definitions, and their CDR encoding.
+"""The run file format: topics, metadata records and the gslog_msgs ROS 2 message definitions.
 
 A run .mcap (written by ``gslog run``) holds what the SLAM did, one topic per kind of event
 (docs/format.md, "Run files"). Poses use the standard geometry_msgs/msg/PoseStamped; everything
@@ -9,20 +9,14 @@ Values that do not exist for an event (the tracking loss of the first frame, the
 the first keyframe decision, loop scores of a stage not reached, the relative pose of a rejected
 candidate) are empty ``[<=1]`` sequences, never NaN: a NaN in a run file is always a bug.
 
-:func:`encode` / :func:`decode` are a numpy CDR codec for these definitions. It writes exactly the
-bytes mcap_ros2 writes (tests check this) but handles typed arrays as whole arrays, which keeps
-recording and map rebuilds fast for maps of many thousands of splats; decoded primitive arrays are
-numpy arrays.
+:func:`encode` / :func:`decode` bind these definitions to the CDR codec (:mod:`gslog.cdr`).
 """
 from __future__ import annotations
 
-import re
-from functools import lru_cache
-from types import SimpleNamespace
 import numpy as np
 
+from gslog import cdr
 from gslog import messages as M
-from gslog.library_internals import MessageSpecification, parse_message_string
 
 # --- topics ---------------------------------------------------------------------------------
 POSE_TOPIC = "/slam/pose"  # geometry_msgs/msg/PoseStamped, camera-to-map, every tracked frame
@@ -263,171 +257,13 @@ def pose(T: np.ndarray) -> dict:
     return M.pose_stamped(0, "", T)["pose"]
 
 
-# --- CDR codec ------------------------------------------------------------------------------
-_DTYPES = {
-    "bool": np.dtype("?"), "byte": np.dtype("u1"), "char": np.dtype("i1"), "uint8": np.dtype("u1"),
-    "int8": np.dtype("i1"), "int16": np.dtype("<i2"), "uint16": np.dtype("<u2"), "int32": np.dtype("<i4"),
-    "uint32": np.dtype("<u4"), "int64": np.dtype("<i8"), "uint64": np.dtype("<u8"),
-    "float32": np.dtype("<f4"), "float64": np.dtype("<f8"),
-}
-_U32 = np.dtype("<u4")
-_CDR_LE_HEADER = b"\x00\x01\x00\x00"
-
-
-@lru_cache(maxsize=None)
-def _specs(schema_name: str, text: str) -> dict[str, MessageSpecification]:
-    """Every definition in a concatenated ros2msg text, by "pkg/Type"."""
-    out = {}
-    current = schema_name
-    text = "\n".join(s for s in text.splitlines() if s.strip())
-    for part in re.split(r"^={3,}$", text, flags=re.MULTILINE):
-        part = part.strip()
-        m = re.match(r"^MSG:\s+(\S+)$", part, flags=re.MULTILINE)
-        if m:
-            current = m.group(1)
-            part = re.sub(r"^MSG:\s+(\S+)$", "", part, flags=re.MULTILINE)
-        pkg, name = current.split("/")[0], current.split("/")[-1]
-        out[f"{pkg}/{name}"] = parse_message_string(pkg, name, part)
-    return out
-
-
-def _short(schema_name: str) -> str:
-    parts = schema_name.split("/")
-    return f"{parts[0]}/{parts[-1]}"
-
-
-class _Writer:
-    def __init__(self):
-        self.buf = bytearray(_CDR_LE_HEADER)
-
-    def align(self, size: int) -> None:
-        pad = -(len(self.buf) - 4) % size
-        if pad:
-            self.buf += bytes(pad)
-
-    def scalar(self, dtype: np.dtype, value) -> None:
-        self.align(dtype.itemsize)
-        self.buf += np.array(value, dtype=dtype).tobytes()
-
-    def string(self, value: str) -> None:
-        data = value.encode("utf-8")
-        self.scalar(_U32, len(data) + 1)
-        self.buf += data + b"\0"
-
-    def array(self, dtype: np.dtype, values) -> None:
-        a = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
-        if a.size:
-            self.align(dtype.itemsize)
-            self.buf += a.tobytes()
-
-
-class _Reader:
-    def __init__(self, data: bytes):
-        self.data = memoryview(data)
-        self.off = 4
-
-    def align(self, size: int) -> None:
-        self.off += -(self.off - 4) % size
-
-    def scalar(self, dtype: np.dtype):
-        self.align(dtype.itemsize)
-        v = np.frombuffer(self.data, dtype, 1, self.off)[0]
-        self.off += dtype.itemsize
-        return v.item()
-
-    def string(self) -> str:
-        n = self.scalar(_U32)
-        s = bytes(self.data[self.off:self.off + max(n - 1, 0)]).decode("utf-8")
-        self.off += n
-        return s
-
-    def array(self, dtype: np.dtype, n: int) -> np.ndarray:
-        if n == 0:
-            return np.zeros(0, dtype)
-        self.align(dtype.itemsize)
-        a = np.frombuffer(self.data, dtype, n, self.off).copy()
-        self.off += n * dtype.itemsize
-        return a
-
-
-def _count(ftype, values_len: int, w: _Writer, name: str) -> None:
-    if ftype.is_fixed_size_array():
-        if values_len != ftype.array_size:
-            raise ValueError(f"field {name}: {values_len} values, the definition fixes {ftype.array_size}")
-        return
-    if ftype.is_upper_bound and values_len > ftype.array_size:
-        raise ValueError(f"field {name}: {values_len} values, at most {ftype.array_size} allowed")
-    w.scalar(_U32, values_len)
-
-
-def _encode(spec: MessageSpecification, specs, msg: dict, w: _Writer) -> None:
-    if not spec.fields:
-        w.scalar(_DTYPES["uint8"], 0)
-    for f in spec.fields:
-        t = f.type
-        if f.name not in msg:
-            raise ValueError(f"{spec.msg_name}: field {f.name} missing")
-        value = msg[f.name]
-        if t.is_primitive_type():
-            if t.is_array:
-                if t.type in ("string", "wstring"):
-                    _count(t, len(value), w, f.name)
-                    for s in value:
-                        w.string(s)
-                else:
-                    a = np.asarray(value, dtype=_DTYPES[t.type]).reshape(-1)
-                    _count(t, a.size, w, f.name)
-                    w.array(_DTYPES[t.type], a)
-            elif t.type == "string":
-                w.string(value)
-            else:
-                w.scalar(_DTYPES[t.type], value)
-        else:
-            nested = specs[f"{t.pkg_name}/{t.type}"]
-            if t.is_array:
-                _count(t, len(value), w, f.name)
-                for item in value:
-                    _encode(nested, specs, item, w)
-            else:
-                _encode(nested, specs, value, w)
-
-
-def _decode(spec: MessageSpecification, specs, r: _Reader) -> SimpleNamespace:
-    out = SimpleNamespace()
-    if not spec.fields:
-        r.scalar(_DTYPES["uint8"])
-    for f in spec.fields:
-        t = f.type
-        n = None
-        if t.is_array:
-            n = t.array_size if t.is_fixed_size_array() else r.scalar(_U32)
-        if t.is_primitive_type():
-            if t.type == "string":
-                value = [r.string() for _ in range(n)] if t.is_array else r.string()
-            elif t.is_array:
-                value = r.array(_DTYPES[t.type], n)
-            else:
-                value = r.scalar(_DTYPES[t.type])
-        else:
-            nested = specs[f"{t.pkg_name}/{t.type}"]
-            value = [_decode(nested, specs, r) for _ in range(n)] if t.is_array else _decode(nested, specs, r)
-        setattr(out, f.name, value)
-    return out
-
-
+# --- CDR ------------------------------------------------------------------------------------
 def encode(schema_name: str, msg: dict, text: str | None = None) -> bytes:
-    """CDR (little-endian) bytes of ``msg``; every field must be given. ``text``: the definition
+    """CDR bytes of ``msg`` (every field given) by :mod:`gslog.cdr`; ``text``: the definition
     (default: the run format's own, :data:`SCHEMAS`)."""
-    specs = _specs(schema_name, SCHEMAS[schema_name] if text is None else text)
-    w = _Writer()
-    _encode(specs[_short(schema_name)], specs, msg, w)
-    return bytes(w.buf)
+    return cdr.encode(schema_name, msg, SCHEMAS[schema_name] if text is None else text)
 
 
-def decode(schema_name: str, data: bytes, text: str | None = None) -> SimpleNamespace:
-    """The message in ``data``: attributes per field, primitive arrays as numpy arrays."""
-    specs = _specs(schema_name, SCHEMAS[schema_name] if text is None else text)
-    if bytes(data[:2]) != _CDR_LE_HEADER[:2]:
-        raise ValueError(f"{schema_name}: not little-endian CDR")
-    return _decode(specs[_short(schema_name)], specs, _Reader(data))
-
+def decode(schema_name: str, data: bytes, text: str | None = None):
+    """The message in ``data`` (attributes per field, primitive arrays as numpy arrays)."""
+    return cdr.decode(schema_name, data, SCHEMAS[schema_name] if text is None else text)

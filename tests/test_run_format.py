@@ -1,4 +1,5 @@
-"""The run format: the numpy CDR codec writes mcap_ros2's bytes, and every event survives recording."""
+"""The run format: the CDR codec (gslog.cdr, rosbags' typestore) writes mcap_ros2's bytes, and every event
+survives recording."""
 from __future__ import annotations
 
 import math
@@ -10,7 +11,7 @@ from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from gslog import messages as M
 from gslog import run_format as R
 from gslog.map_codec import MapCoder
-from gslog.mcap_io import McapReader, _plain
+from gslog.mcap_io import McapReader
 from gslog.recorder import RunRecorder, event_messages, splat_array
 from gslog.run_reader import EVENT_TOPICS, open_run
 from gslog.trajectory import quat_xyzw_to_matrix
@@ -88,14 +89,14 @@ def test_codec_writes_the_bytes_mcap_ros2_writes_and_reads_them_back(event):
 
 
 def _flat(value):
-    """mcap_ros2's input form: nested dicts, flat lists."""
+    """mcap_ros2's input form: nested dicts, flat lists (uint8 arrays as bytes), Python scalars."""
     if isinstance(value, dict):
         return {k: _flat(v) for k, v in value.items()}
     if isinstance(value, np.ndarray):
-        return _plain(value.reshape(-1))
-    if isinstance(value, list):
+        return value.tobytes() if value.dtype == np.uint8 else value.reshape(-1).tolist()
+    if isinstance(value, (list, tuple)):
         return [_flat(v) for v in value]
-    return _plain(value)
+    return value.item() if isinstance(value, np.generic) else value
 
 
 def vars_deep(ns):
