@@ -22,10 +22,10 @@ from pathlib import Path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 from gslog import messages as M  # noqa: E402
+from gslog import run_events as E  # noqa: E402
 from gslog import run_format as R  # noqa: E402
-from gslog.map_codec import MapCoder  # noqa: E402
 from gslog.mcap_io import McapWriter  # noqa: E402
-from gslog.recorder import RunRecorder, event_messages, splat_array  # noqa: E402
+from gslog.recorder import RunRecorder, event_messages  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
 from slam.events import MapDelta  # noqa: E402
 
@@ -48,20 +48,20 @@ def record_both(run_path: Path, out_dir: Path) -> dict[str, tuple[int, float]]:
         rec.record(events)
     sizes["2"] = (v2.stat().st_size, time.perf_counter() - t0)
     v1 = out_dir / "v1.mcap"
-    schemas = {**R.SCHEMAS, R.MAP_DELTA: R.map_delta_v1_schema()}
+    schemas = {**E.SCHEMAS, E.Delta.schema: E.map_delta_v1_schema()}
     t0 = time.perf_counter()
     with McapWriter(v1, {**meta, R.RUN_METADATA: {**meta[R.RUN_METADATA], "format_version": "1"}}, schemas=schemas,
                     flush_interval_s=0.5) as w:
         if gt is not None:
             for s, T in zip(gt.stamps_ns, gt.poses):
                 w.write(R.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, int(s), M.pose_stamped(int(s), M.WORLD_FRAME, T))
-        coder = MapCoder()
+        ctx = E.Context()
         for e in events:
-            for topic, msg in event_messages(e, coder):
+            for topic, msg in event_messages(e, ctx):
                 if isinstance(e, MapDelta):
-                    msg = R.map_delta_v1_message(msg, splat_array(e.updated))
-                schema = R.TOPIC_SCHEMAS[topic]
-                w.write_encoded(topic, schema, e.stamp_ns, R.encode(schema, msg, schemas[schema]))
+                    msg = E.map_delta_v1_message(msg, E.splat_array(e.updated))
+                schema = E.TOPIC_SCHEMAS[topic]
+                w.write_encoded(topic, schema, e.stamp_ns, E.encode(schema, msg, schemas[schema]))
     sizes["1"] = (v1.stat().st_size, time.perf_counter() - t0)
     with open_run(v1) as a, open_run(v2) as b:  # both rebuild the same map at every delta
         assert all(x.equals(y) for (_, _, x), (_, _, y) in zip(a.map_states(), b.map_states()))

@@ -19,81 +19,14 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 
 from gslog import messages as M
+from gslog import run_events as E
 from gslog import run_format as R
 from gslog.errors import InputError
-from gslog.map_codec import MapCoder, correction_from
 from gslog.mcap_io import McapReader, RawMessage
 from gslog.trajectory import Trajectory
-from slam.events import (
-    DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
-    PoseGraphResult, SplatArrays, Timing, apply_map_delta, corrected_trajectory,
-)
+from slam.events import MapDelta, SplatArrays, apply_map_delta, corrected_trajectory
 
-
-def splats_of(msg) -> SplatArrays:
-    """SplatArrays of a decoded gslog_msgs/SplatArray."""
-    return SplatArrays(ids=msg.ids, means=msg.means, quats=msg.quats, scales=msg.scales, colors=msg.colors,
-                       opacities=msg.opacities, active=msg.active, t_c=msg.t_c, d_c=msg.d_c, t_l=msg.t_l)
-
-
-def _tracking(m, pose: np.ndarray) -> PoseEstimate:
-    return PoseEstimate(M.stamp_ns(m.header.stamp), m.frame_index, pose, m.iterations, R.optional_value(m.loss),
-                        m.converged, np.array([m.exposure_gain, m.exposure_offset]))
-
-
-def _keyframe(m) -> KeyframeDecision:
-    return KeyframeDecision(M.stamp_ns(m.header.stamp), m.frame_index, m.is_keyframe, m.keyframe_id,
-                            R.optional_value(m.covisibility), R.optional_value(m.distance), m.reason)
-
-
-def _map_delta(m, coder: MapCoder) -> MapDelta:
-    """A decoded gslog_msgs/MapDelta; version 2 updated rows are decoded against ``coder``'s map
-    (every delta before this one, in order), version 1 rows are plain."""
-    plain = hasattr(m.updated, "ids")  # version 1: a SplatArray
-    d = MapDelta(
-        stamp_ns=M.stamp_ns(m.header.stamp), frame_index=m.frame_index, keyframe_id=m.keyframe_id,
-        sequence=m.sequence, synced=m.synced, reason=m.reason, added=splats_of(m.added),
-        removed_ids=m.removed_ids, updated=splats_of(m.updated) if plain else SplatArrays.empty(),
-        activated_ids=m.activated_ids, deactivated_ids=m.deactivated_ids, n_splats=m.n_splats, n_active=m.n_active,
-        iterations=m.iterations, loss=R.optional_value(m.loss))
-    if plain:
-        coder.state = apply_map_delta(coder.state, d)
-        return d
-    return coder.decode(d, m.updated, correction_from(m))
-
-
-def _snapshot(m) -> MapSnapshot:
-    return MapSnapshot(M.stamp_ns(m.header.stamp), m.sequence, splats_of(m.splats))
-
-
-def _loop_candidate(m) -> LoopCandidate:
-    rel = M.pose_matrix(m.relative_pose[0]) if m.relative_pose else np.full((4, 4), np.nan)
-    return LoopCandidate(M.stamp_ns(m.header.stamp), m.frame_index, m.keyframe_id, m.candidate_keyframe_id,
-                         m.trigger, R.optional_value(m.similarity), m.inliers, R.optional_value(m.overlap),
-                         R.optional_value(m.tracking_error), m.accepted, m.reason, rel)
-
-
-def _loop_edge(m) -> LoopEdge:
-    return LoopEdge(M.stamp_ns(m.header.stamp), m.from_keyframe, m.to_keyframe, M.pose_matrix(m.relative_pose),
-                    np.asarray(m.information, np.float64).reshape(6, 6))
-
-
-def _pose_graph(m) -> PoseGraphResult:
-    stack = lambda poses: np.array([M.pose_matrix(p) for p in poses]).reshape(-1, 4, 4)  # noqa: E731
-    return PoseGraphResult(M.stamp_ns(m.header.stamp), m.error_before, m.error_after, m.iterations,
-                           m.keyframe_ids.astype(np.int64), stack(m.poses_before), stack(m.poses_after), m.applied)
-
-
-_EVENTS = {
-    R.KEYFRAME_TOPIC: _keyframe,
-    R.MAP_SNAPSHOT_TOPIC: _snapshot,
-    R.LOOP_CANDIDATE_TOPIC: _loop_candidate,
-    R.LOOP_EDGE_TOPIC: _loop_edge,
-    R.POSE_GRAPH_TOPIC: _pose_graph,
-    R.DROPPED_FRAME_TOPIC: lambda m: DroppedFrame(M.stamp_ns(m.header.stamp), m.frame_index),
-    R.TIMING_TOPIC: lambda m: Timing(M.stamp_ns(m.header.stamp), m.frame_index, m.stage, m.wall_ms),
-}
-EVENT_TOPICS = (R.TRACKING_TOPIC, R.MAP_DELTA_TOPIC, *_EVENTS)  # the topics that decode to slam.events
+EVENT_TOPICS = tuple(E.BY_TOPIC)  # the topics that decode to slam.events
 
 
 def unflatten(flat: dict[str, str]) -> dict[str, Any]:
@@ -140,36 +73,29 @@ class RunReader:
     def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
         """``(topic, log_time_ns, msg)`` with the run format's codec (primitive arrays as numpy)."""
         for m in self.raw_messages(topics):
-            yield m.topic, m.log_time_ns, R.decode(m.schema.name, m.data, m.schema.data.decode())
+            yield m.topic, m.log_time_ns, E.decode(m.schema.name, m.data, m.schema.data.decode())
 
     def iter_events(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
         """``(topic, log_time_ns, event)`` as slam.events dataclasses, in log-time order (ties in
         file order). ``topics``: a subset of :data:`EVENT_TOPICS` (default: all of them).
 
-        A frame's PoseEstimate comes from its TRACKING_TOPIC message with the pose from POSE_TOPIC.
+        A frame's PoseEstimate comes from its TRACKING_TOPIC message with the pose from POSE_TOPIC
+        (a spec's ``needs``: :mod:`gslog.run_events`).
         """
         wanted = set(EVENT_TOPICS if topics is None else topics)
         unknown = wanted - set(EVENT_TOPICS)
         if unknown:
             raise ValueError(f"topics {sorted(unknown)} do not hold SLAM events")
-        read = wanted | ({R.POSE_TOPIC} if R.TRACKING_TOPIC in wanted else set())
-        poses: dict[int, np.ndarray] = {}
-        coder = MapCoder()
-        for topic, t, m in self.decoded(read):
-            if topic == R.POSE_TOPIC:
-                poses[M.stamp_ns(m.header.stamp)] = M.pose_matrix(m.pose)
-            elif topic == R.TRACKING_TOPIC:
-                stamp = M.stamp_ns(m.header.stamp)
-                if stamp not in poses:
-                    raise InputError(self.path, f"tracking stats at {stamp} ns without a pose on {R.POSE_TOPIC}")
-                yield topic, t, _tracking(m, poses.pop(stamp))
-            elif topic == R.MAP_DELTA_TOPIC:
-                try:
-                    yield topic, t, _map_delta(m, coder)
-                except ValueError as e:  # a delta that does not fit the map before it
-                    raise InputError(self.path, f"{R.MAP_DELTA_TOPIC}: {e}") from None
-            else:
-                yield topic, t, _EVENTS[topic](m)
+        needed = {t for topic in wanted for t in E.BY_TOPIC[topic].needs}
+        ctx = E.Context()
+        for topic, t, m in self.decoded(wanted | needed):
+            if topic not in wanted:  # a companion message, taken back by the event at its stamp
+                ctx.companions.setdefault(topic, {})[M.stamp_ns(m.header.stamp)] = m
+                continue
+            try:
+                yield topic, t, E.BY_TOPIC[topic].read(m, ctx)
+            except ValueError as e:  # a message that does not fit the ones before it
+                raise InputError(self.path, f"{topic}: {e}") from None
 
     def events(self, topic: str) -> list[tuple[int, Any]]:
         """``(log_time_ns, event)`` of one event topic, in log-time order."""
@@ -227,7 +153,8 @@ class RunReader:
             snapshot = m
         start_seq, state = -1, SplatArrays.empty()
         if snapshot is not None:
-            snap = _snapshot(R.decode(snapshot.schema.name, snapshot.data, snapshot.schema.data.decode()))
+            snap = E.BY_TOPIC[R.MAP_SNAPSHOT_TOPIC].read(
+                E.decode(snapshot.schema.name, snapshot.data, snapshot.schema.data.decode()), E.Context())
             start_seq, state = snap.sequence, snap.splats
         for t, d in self.map_deltas():
             if t <= end and d.sequence > start_seq:

@@ -6,10 +6,12 @@ import numpy as np
 import pytest
 
 from gslog import map_codec as C
+from gslog import run_events as E
 from gslog import run_format as R
 from gslog.errors import InputError
 from gslog.mcap_io import McapWriter
-from gslog.recorder import RunRecorder, event_messages, splat_array
+from gslog.recorder import RunRecorder, event_messages
+from gslog.run_events import map_delta_v1_message, map_delta_v1_schema, splat_array
 from gslog.run_reader import open_run
 from slam.events import MapDelta, PoseGraphResult, SplatArrays, apply_map_delta, diff_maps
 from tests.test_run_format import rigid, splats
@@ -83,7 +85,7 @@ def test_a_delta_that_does_not_fit_the_map_is_bad_input(tmp_path):
     later = _nudged(first)
     path = tmp_path / "run.mcap"
     with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}}) as rec:
-        rec._map.state = first  # coded against a map whose delta is not in the file (a lost message)
+        rec._ctx.coder.state = first  # coded against a map whose delta is not in the file (a lost message)
         rec.record([_delta(1, "keyframe", first, later)])
     with open_run(path) as run, pytest.raises(InputError, match="updates ids that are not in the map"):
         run.map_deltas()
@@ -95,11 +97,11 @@ def test_version_1_run_files_still_read(tmp_path):
     deltas = [_delta(0, "init", SplatArrays.empty(), old), _delta(1, "keyframe", old, new)]
     path = tmp_path / "v1.mcap"
     with McapWriter(path, {R.RUN_METADATA: {"format_version": "1"}},
-                    schemas={R.MAP_DELTA: R.map_delta_v1_schema()}) as w:
-        coder = C.MapCoder()
+                    schemas={E.Delta.schema: map_delta_v1_schema()}) as w:
+        ctx = E.Context()
         for d in deltas:
-            (topic, msg), = event_messages(d, coder)
-            w.write(topic, R.MAP_DELTA, d.stamp_ns, R.map_delta_v1_message(msg, splat_array(d.updated)))
+            (topic, msg), = event_messages(d, ctx)
+            w.write(topic, E.Delta.schema, d.stamp_ns, map_delta_v1_message(msg, splat_array(d.updated)))
     with open_run(path) as run:
         assert run.map_at().equals(apply_map_delta(old, deltas[1]))
 

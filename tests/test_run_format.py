@@ -9,10 +9,11 @@ import pytest
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 
 from gslog import messages as M
+from gslog import run_events as E
 from gslog import run_format as R
-from gslog.map_codec import MapCoder
 from gslog.mcap_io import McapReader
-from gslog.recorder import RunRecorder, event_messages, splat_array
+from gslog.recorder import RunRecorder, event_messages
+from gslog.run_events import splat_array
 from gslog.run_reader import EVENT_TOPICS, open_run
 from gslog.trajectory import quat_xyzw_to_matrix
 from slam.events import (
@@ -65,24 +66,24 @@ def all_events() -> list:
 
 
 def test_every_run_topic_has_a_schema_that_mcap_ros2_parses():
-    for topic, schema in R.TOPIC_SCHEMAS.items():
-        assert schema in R.SCHEMAS, topic
-        assert schema in serialize_dynamic(schema, R.SCHEMAS[schema])
-        assert schema in generate_dynamic(schema, R.SCHEMAS[schema])
+    for topic, schema in E.TOPIC_SCHEMAS.items():
+        assert schema in E.SCHEMAS, topic
+        assert schema in serialize_dynamic(schema, E.SCHEMAS[schema])
+        assert schema in generate_dynamic(schema, E.SCHEMAS[schema])
 
 
 @pytest.mark.parametrize("event", all_events(), ids=lambda e: type(e).__name__)
 def test_codec_writes_the_bytes_mcap_ros2_writes_and_reads_them_back(event):
-    coder = MapCoder()  # a map holding the rows a delta updates, with other values than the update's
+    ctx = E.Context()  # a map holding the rows a delta updates, with other values than the update's
     if isinstance(event, MapDelta) and len(event.updated):
-        coder.state = splats(len(event.updated), int(event.updated.ids[0]))
-    for topic, msg in event_messages(event, coder):
-        schema = R.TOPIC_SCHEMAS[topic]
-        data = R.encode(schema, msg)
-        assert data == serialize_dynamic(schema, R.SCHEMAS[schema])[schema](_flat(msg))
-        ref = generate_dynamic(schema, R.SCHEMAS[schema])[schema](data)  # mcap_ros2 reads it too
-        mine = R.decode(schema, data)
-        assert R.encode(schema, vars_deep(mine)) == data
+        ctx.coder.state = splats(len(event.updated), int(event.updated.ids[0]))
+    for topic, msg in event_messages(event, ctx):
+        schema = E.TOPIC_SCHEMAS[topic]
+        data = E.encode(schema, msg)
+        assert data == serialize_dynamic(schema, E.SCHEMAS[schema])[schema](_flat(msg))
+        ref = generate_dynamic(schema, E.SCHEMAS[schema])[schema](data)  # mcap_ros2 reads it too
+        mine = E.decode(schema, data)
+        assert E.encode(schema, vars_deep(mine)) == data
         header = ref.header if hasattr(ref, "header") else ref.transforms[0].header  # /tf: a TFMessage
         assert (vars_deep(mine).get("header") or vars_deep(mine)["transforms"][0]["header"])["stamp"]["sec"] \
             == header.stamp.sec
@@ -121,18 +122,18 @@ def test_codec_rejects_missing_fields_and_overlong_optionals():
     msg = event_messages(Timing(0, 0, "tracking", 1.0))[0][1]
     del msg["stage"]
     with pytest.raises(ValueError, match="stage"):
-        R.encode(R.TIMING, msg)
+        E.encode(E.Timings.schema, msg)
     stats = event_messages(PoseEstimate(0, 0, np.eye(4), 1, 0.5, True, np.zeros(2)))[1][1]
     stats["loss"] = [1.0, 2.0]
     with pytest.raises(ValueError, match="at most 1"):
-        R.encode(R.TRACKING_STATS, stats)
+        E.encode(E.Tracking.schema, stats)
 
 
 def test_splat_arrays_are_flat_typed_arrays():
     s = splats(4)
     d = splat_array(s)
     assert d["means"].shape == (12,) and d["quats"].shape == (16,) and d["active"].dtype == np.bool_
-    back = R.decode(R.MAP_SNAPSHOT, R.encode(R.MAP_SNAPSHOT, {"header": M.header(0, "world"), "sequence": 0,
+    back = E.decode(E.Snapshot.schema, E.encode(E.Snapshot.schema, {"header": M.header(0, "world"), "sequence": 0,
                                                                "splats": d}))
     assert back.splats.means.dtype == np.float32 and back.splats.ids.dtype == np.int64
 
@@ -171,7 +172,7 @@ def test_no_nan_reaches_the_file(tmp_path):
         rec.record(all_events())
     with McapReader(path) as r:
         for m in r.raw_messages():
-            assert not has_nan(R.decode(m.schema.name, m.data, m.schema.data.decode())), m.topic
+            assert not has_nan(E.decode(m.schema.name, m.data, m.schema.data.decode())), m.topic
 
 
 def has_nan(value) -> bool:

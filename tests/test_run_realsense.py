@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gslog import run_events as E
 from gslog import run_format as R
 from gslog.mcap_io import McapReader
 from gslog.replay import FramePreparer
@@ -82,7 +83,7 @@ def test_no_nan_anywhere_in_the_run_file(d435_run):
     with McapReader(run_path) as r:
         n = 0
         for m in r.raw_messages():
-            msg = R.decode(m.schema.name, m.data, m.schema.data.decode())
+            msg = E.decode(m.schema.name, m.data, m.schema.data.decode())
             assert not has_nan(msg), m.topic
             n += 1
         assert n > 0
