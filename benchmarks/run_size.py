@@ -1,5 +1,6 @@
-"""Run file size on the sample session: run KiB/frame, its share of the session, recorder time, and
-format 2 (gslog.map_codec) against format 1 (plain updated rows) for the same events.
+"""Run file size on the sample session: run KiB/frame, its share of the session, recorder time,
+format 2 (gslog.map_codec) against format 1 (plain updated rows) for the same events, and where
+format 2's bytes go.
 
     .venv/bin/python benchmarks/run_size.py                       # 160x120 and 320x240, 30 frames
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 160x120
@@ -8,6 +9,11 @@ format 2 (gslog.map_codec) against format 1 (plain updated rows) for the same ev
 Each run is replayed once (recorded in format 2 by gslog run); its events are then read back and
 recorded again both ways, so the two sizes and the two recorder times are for the same events.
 Timings are wall-clock: read them with the load average printed.
+
+"where" splits the format-2 file by what it carries, each part zstd-compressed on its own (so the
+shares are close to, not exactly, the file's): the updated rows of map deltas (bytes per updated
+row), the added rows (bytes per added row; every splat is added once, so this part alone is a
+floor for any lossless run of this map), snapshots with their point clouds, and everything else.
 """
 from __future__ import annotations
 
@@ -18,12 +24,15 @@ import tempfile
 import time
 from pathlib import Path
 
+import zstandard
+
 # keep this folder (benchmarks/slam.py shares its name with the slam package) off the import path
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 from gslog import messages as M  # noqa: E402
 from gslog import run_events as E  # noqa: E402
 from gslog import run_format as R  # noqa: E402
+from gslog.map_codec import RESIDUAL_FIELDS  # noqa: E402
 from gslog.mcap_io import McapWriter  # noqa: E402
 from gslog.recorder import RunRecorder, event_messages  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
@@ -68,6 +77,32 @@ def record_both(run_path: Path, out_dir: Path) -> dict[str, tuple[int, float]]:
     return sizes
 
 
+def breakdown(path: Path, frames: int, session_per_frame: float) -> str:
+    """What the run's bytes carry (module docstring, "where")."""
+    z = zstandard.ZstdCompressor()
+    parts = {"updated": [], "added": [], "snapshots": [], "rest": []}
+    rows = {"updated": 0, "added": 0}
+    with open_run(path) as run:
+        for m in run.raw_messages():
+            if m.topic == R.MAP_DELTA_TOPIC:
+                d = E.decode(m.schema.name, m.data, m.schema.data.decode())
+                parts["updated"] += [getattr(d.updated, f).tobytes() for f in ("id_steps", *RESIDUAL_FIELDS)]
+                parts["added"] += [getattr(d.added, f).tobytes() for f in E.SPLAT_FIELDS]
+                rows["updated"] += len(d.updated.id_steps)
+                rows["added"] += len(d.added.ids)
+            elif m.topic in (R.MAP_SNAPSHOT_TOPIC, R.MAP_POINTS_TOPIC):
+                parts["snapshots"].append(bytes(m.data))
+            else:
+                parts["rest"].append(bytes(m.data))
+    size = {k: len(z.compress(b"".join(v))) for k, v in parts.items()}
+    total = sum(size.values())
+    per_row = {k: size[k] / max(n, 1) for k, n in rows.items()}
+    return (f"{'':>12} where: updated rows {size['updated'] / total:.0%} ({rows['updated']} rows, "
+            f"{per_row['updated']:.1f} B/row), added rows {size['added'] / total:.0%} ({rows['added']} rows, "
+            f"{per_row['added']:.1f} B/row; alone {size['added'] / frames / session_per_frame:.1%} of the session), "
+            f"snapshots {size['snapshots'] / total:.0%}, the rest {size['rest'] / total:.0%}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--session", type=Path, default=SAMPLE)
@@ -107,6 +142,7 @@ def main() -> None:
             f1, f2 = b1 / frames, b2 / frames
             print(f"{name:>12} {frames:>6} {f1 / 1024:>12.1f} {f2 / 1024:>12.1f} {f2 / f1:>6.2f} "
                   f"{f1 / session_per_frame:>13.1%} {f2 / session_per_frame:>13.1%} {t1:>8.2f} {t2:>8.2f}", flush=True)
+            print(breakdown(d / "v2.mcap", frames, session_per_frame), flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
 
 
