@@ -135,7 +135,7 @@ class RecordConfig:
     """What the SLAM emits beyond the required events."""
 
     map_every_iteration: bool = False  # debug: a map delta after every mapping iteration
-    snapshot_every: int = 0  # a full map snapshot every this many map syncs (0: never; see docs/format.md)
+    snapshot_every: int = 10  # a full map snapshot (and its PointCloud2) every this many map syncs (0: never)
 
 
 @dataclass

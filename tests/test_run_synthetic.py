@@ -18,7 +18,6 @@ from gslog.run_reader import open_run
 
 TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
         "keyframes.distance=0.02", "record.snapshot_every=2"]
-SNAPSHOTS = ["record.snapshot_every=10"]  # the default config, recording snapshots (off by default) to rebuild from
 
 
 def _record(path, frames, width, height):
@@ -52,14 +51,14 @@ def full_run(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("full_run")
     session = _record(d / "s.mcap", 60, 160, 120)
-    return run(session, d / "a.mcap", overrides=SNAPSHOTS, progress=False), d / "a.mcap"
+    return run(session, d / "a.mcap", progress=False), d / "a.mcap"
 
 
 @pytest.fixture(scope="module")
 def full_runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("full_runs")
     session = _record(d / "s.mcap", 60, 160, 120)
-    return (*_two_runs(d, session, SNAPSHOTS, timeout=7200), session)
+    return (*_two_runs(d, session, [], timeout=7200), session)
 
 
 # --- checks shared by both sizes --------------------------------------------------------------
