@@ -14,7 +14,7 @@ apply_env()  # the libraries' code paths, fixed before torch and numpy load (sla
 import click  # noqa: E402
 
 from gslog.errors import InputError  # noqa: E402
-from converters.synthetic import TRAJECTORIES  # noqa: E402
+from converters.synthetic import NOISE_MODELS, TRAJECTORIES  # noqa: E402
 
 
 @click.group()
@@ -62,6 +62,8 @@ def _intrinsics_option(text: str | None):
               help="synthetic tour: times round the room (past 1 the walk goes on over mapped ground).")
 @click.option("--depth-noise", type=click.FloatRange(min=0), default=0.0, show_default=True,
               help="synthetic: Gaussian depth noise std (m).")
+@click.option("--noise", type=click.Choice(list(NOISE_MODELS)), default="none", show_default=True,
+              help="synthetic: sensor model; kinect: depth noise and quantisation, missing depth, exposure changes.")
 @click.option("--depth-mm", is_flag=True, help="synthetic: depth as uint16 millimetres (like a RealSense).")
 @click.option("--max-dt", type=click.FloatRange(min=0, min_open=True), default=0.02, show_default=True,
               help="TUM: rgb-depth association window (s).")
@@ -78,7 +80,7 @@ def _intrinsics_option(text: str | None):
               help="synthetic: also write the room's exact mesh (PLY), a reference for gslog eval --reference-mesh.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def record(source, output, fmt, start, end, stride, scale, frames, duration, width, height, fps, seed, trajectory,
-           laps, depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, mesh_path,
+           laps, depth_noise, noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, mesh_path,
            no_progress):
     """Convert SOURCE into a session .mcap.
 
@@ -92,7 +94,8 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
     vals = _intrinsics_option(intrinsics)
     cam = tuple(vals) if vals is not None else camera
     opts = SourceOptions(frames=frames, duration_s=duration, width=width, height=height, fps=fps, seed=seed,
-                         trajectory=trajectory, laps=laps, depth_noise=depth_noise, depth_mm=depth_mm, max_dt=max_dt,
+                         trajectory=trajectory, laps=laps, depth_noise=depth_noise, noise=noise, depth_mm=depth_mm,
+                         max_dt=max_dt,
                          camera=cam, depth_factor=depth_factor)
     try:
         result = record_session(source, output, fmt=fmt, opts=opts, start=start, end=end, stride=stride,

@@ -4,7 +4,8 @@ The room (6 x 6 x 2.8 m, z up) holds five boxes. Every face carries its own proc
 (multi-octave value noise mixed between two colours, times a soft checker / stripe / dot pattern),
 lit by one point light, so there are corners for ORB and smooth gradients for photometric
 tracking. Depth is the exact z-distance (float32 metres; or rounded to uint16 millimetres on request); optional
-Gaussian noise is seeded per frame. The camera (OpenCV axes, ~60 degree horizontal field of view) follows either
+Gaussian noise is seeded per frame; ``noise="kinect"`` makes frames look like a Kinect's instead
+(converters.kinect_noise: depth-dependent disparity noise, quantisation, missing depth, exposure). The camera (OpenCV axes, ~60 degree horizontal field of view) follows either
 - "loop": a closed ellipse with gentle yaw/pitch/roll; frame N would equal frame 0, so the last
   frames revisit the first (at 60 frames a step is <= 4 cm and <= 4 degrees), or
 - "open": a sweep across the room that never comes back to a place, or
@@ -37,6 +38,7 @@ BOXES = [
 ]
 LIGHT = np.array([0.4, 0.2, 2.6])
 TRAJECTORIES = ("loop", "open", "tour")
+NOISE_MODELS = ("none", "kinect")
 START_NS = 1_767_225_600 * 10**9  # frame 0 at 2026-01-01T00:00:00Z (fixed): bag tools show a real date, not 1970
 _NOISE_GRID = 64
 
@@ -222,10 +224,13 @@ class SyntheticSource:
 
     def __init__(self, frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0,
                  seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,
-                 laps: float = 1.0):
+                 laps: float = 1.0, noise: str = "none"):
         if frames < 1 or width < 8 or height < 8 or fps <= 0 or depth_noise < 0 or not laps > 0:
             raise ValueError("synthetic: frames >= 1, width/height >= 8, fps > 0, depth_noise >= 0, laps > 0")
+        if noise not in NOISE_MODELS:
+            raise ValueError(f"synthetic: noise must be one of {NOISE_MODELS}, not {noise!r}")
         self.n, self.fps, self.seed, self.depth_noise, self.depth_mm = frames, fps, seed, depth_noise, depth_mm
+        self.noise = noise
         self.poses = trajectory(trajectory_kind, frames, laps)
         self.intrinsics = default_intrinsics(width, height)
         self._room = _Room(seed)
@@ -233,6 +238,8 @@ class SyntheticSource:
                       trajectory=trajectory_kind, depth_noise=depth_noise, depth_mm=depth_mm)
         if trajectory_kind == "tour":
             params["laps"] = laps
+        if noise != "none":
+            params["noise"] = noise
         digest = hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()
         self.info = SourceInfo(
             source_format="synthetic",
@@ -272,6 +279,12 @@ class SyntheticSource:
     def frames(self) -> Iterator[SourceFrame]:
         for i, T in enumerate(self.poses):
             color, depth = self.render(T)
+            if self.noise == "kinect":
+                from converters.kinect_noise import kinect_frame
+
+                rays = self._rays_cam @ T[:3, :3].T
+                cos = -np.einsum("ij,ij->i", self.normals(T).reshape(-1, 3), rays) / np.linalg.norm(rays, axis=1)
+                color, depth = kinect_frame(color, depth, cos.reshape(depth.shape), np.random.default_rng([self.seed, i, 1]))
             if self.depth_noise > 0:
                 rng = np.random.default_rng([self.seed, i])
                 depth = np.maximum(depth + rng.normal(0, self.depth_noise, depth.shape).astype(np.float32), 0)
@@ -282,8 +295,8 @@ class SyntheticSource:
 
 def open_synthetic(frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0, seed: int = 0,
                    trajectory: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,
-                   laps: float = 1.0) -> SyntheticSource:
+                   laps: float = 1.0, noise: str = "none") -> SyntheticSource:
     """The synthetic source; ``trajectory`` "loop", "open" or "tour" (``laps`` times round), ``depth_noise``
     std in metres, ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact
-    float32 metres."""
-    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise, depth_mm, laps)
+    float32 metres; ``noise`` "kinect": a Kinect-like sensor (converters.kinect_noise)."""
+    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise, depth_mm, laps, noise)

@@ -44,6 +44,7 @@ class SourceOptions:
     trajectory: str = "loop"
     laps: float = 1.0  # synthetic "tour": times round the circle
     depth_noise: float = 0.0
+    noise: str = "none"  # synthetic: "kinect" for a Kinect-like sensor model
     depth_mm: bool = False  # synthetic: uint16 millimetre depth
     max_dt: float = 0.02  # TUM association window
     camera: str | Calibration | None = None  # TUM camera
@@ -82,7 +83,8 @@ def open_source(source: str, fmt: str | None = None, opts: SourceOptions | None 
         try:
             return open_synthetic(frames=opts.frames or 60, width=opts.width or 160, height=opts.height or 120,
                                   fps=opts.fps or 30.0, seed=opts.seed, trajectory=opts.trajectory,
-                                  depth_noise=opts.depth_noise, depth_mm=opts.depth_mm, laps=opts.laps)
+                                  depth_noise=opts.depth_noise, depth_mm=opts.depth_mm, laps=opts.laps,
+                                  noise=opts.noise)
         except ValueError as e:
             raise InputError("synthetic", str(e)) from None
     if source == "realsense":

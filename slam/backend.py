@@ -32,6 +32,7 @@ class KeyframeMessage:
     depth: np.ndarray  # (H,W) float32 metres
     T_wc: np.ndarray  # (4,4) float64 tracked pose
     answers_applied: int = 0  # keyframe answers the front-end had applied when it tracked this pose
+    loop_color: np.ndarray | None = None  # the session-resolution colour for loop features (None: color)
 
 
 @dataclass
@@ -94,7 +95,7 @@ class BackEnd:
         loop_events, corrected = [], False
         if self.loop is not None:
             t1 = time.perf_counter()
-            loop_events, corrected = self.loop.process(kf)
+            loop_events, corrected = self.loop.process(kf, msg.color if msg.loop_color is None else msg.loop_color)
             loop_events.append(Timing(msg.stamp_ns, msg.frame_index, "loop", (time.perf_counter() - t1) * 1e3))
         if corrected:
             self._corrections += [(msg.keyframe_id, e.poses_after[-1] @ np.linalg.inv(e.poses_before[-1]))

@@ -106,7 +106,12 @@ class LoopConfig:
     min_inliers: int = 30  # RANSAC inliers needed for a relocalization
     max_sigma_translation: float = 0.03  # metres: relocalized poses less certain than this are rejected ...
     max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
-    orb_fast_threshold: int = 20  # ORB corner threshold (lower finds more corners in small images)
+    orb_fast_threshold: int = 20  # ORB corner threshold to start from; halved (to 5) until ...
+    orb_min_keypoints: int = 1000  # ... this many corners are found (slam.loop.features.loop_features)
+    orb_working_width: int = 640  # loop features are computed on the session's colour resized to this width
+    candidate_distance: float = 1.0  # metres between camera centres a candidate may be, plus the pose graph's drift bound
+    max_refinement_translation: float = 0.05  # metres: tracking in the active map may move the relocalized
+    max_refinement_rotation_deg: float = 2.0  # candidate pose this far (the edge is the relocalized pose)
     min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older
     reactivation_keyframes: int = 5  # T
     pgo_max_iterations: int = 50
@@ -297,6 +302,9 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.overlap_depth": POSITIVE, "loop.overlap_ratio": FRACTION, "loop.tracking_error": POSITIVE,
     "loop.min_inliers": Range(3, 1_000_000), "loop.max_sigma_translation": POSITIVE,
     "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
+    "loop.orb_min_keypoints": Range(0, 100_000), "loop.orb_working_width": Range(32, 4096),
+    "loop.candidate_distance": NON_NEGATIVE, "loop.max_refinement_translation": POSITIVE,
+    "loop.max_refinement_rotation_deg": POSITIVE,
     "loop.min_keyframe_gap": COUNT, "loop.reactivation_keyframes": COUNT, "loop.pgo_max_iterations": STEPS,
     "loop.pgo_drift_translation": NON_NEGATIVE, "loop.pgo_drift_translation_per_m": NON_NEGATIVE,
     "loop.pgo_drift_rotation_deg": NON_NEGATIVE, "loop.pgo_drift_rotation_deg_per_m": NON_NEGATIVE,

@@ -1,17 +1,28 @@
 """Loop closure in the back-end: detection, verification, pose-graph optimisation, map correction.
 
 Run once per keyframe message, after the keyframe was integrated (so it is deterministic):
-1. Candidates: (a) the best appearance match (slam.loop retrieval) — rejected when its similarity
-   is below s_r; (b) the revisit trigger — the inactive map M_I rendered at the keyframe's pose
-   covers more than a_v of the image (opacity > revisit_opacity), and the candidate is the keyframe that most
-   visible inactive splats name as t_c.
+1. Candidates: (a) the best appearance match (slam.loop retrieval, on features of the session's own
+   colour image at a fixed working width, slam.loop.features.loop_features) among the keyframes
+   that are near enough (below) — rejected when its similarity is below s_r; (b) the revisit
+   trigger — the inactive map M_I rendered at the keyframe's pose covers more than a_v of the image
+   (opacity > revisit_opacity), and the candidate is the keyframe that most visible inactive splats
+   name as t_c.
+   Near enough: the two camera centres, as estimated now, are at most ``candidate_distance`` plus
+   the drift the pose graph allows over the keyframe path between them apart (its plausibility
+   bound, slam.pose_graph); a place farther away cannot be a revisit, whatever it looks like.
 2. Verification (paper Sec. Loop detection): metric RGB-D relocalization of the keyframe against
    the candidate (slam.loop.relocalize: RANSAC + overlap test); the candidate's image is then placed
    by tracking it in the active map from that pose, and accepted when the masked depth error e_t of
-   that tracking is below ε_t.
-3. The loop edge goes into the GTSAM pose graph (slam.pose_graph, whose consistency guard may still
-   reject it); every splat then moves with its anchor keyframe t_c, ΔT = T_new·T_old⁻¹, and
-   inactive splats seen in the next T keyframes with t_c newer than the candidate are reactivated.
+   that tracking is below ε_t and the tracking moved the candidate at most
+   ``max_refinement_translation`` / ``max_refinement_rotation_deg`` from the relocalized pose.
+3. The loop edge is the relocalized pose (RANSAC + Gauss–Newton on measured depth of both images),
+   not the tracked one: the active map the candidate is tracked in carries the very drift the loop
+   is to remove, and tracking in it pulls the candidate along (measured: 6-15 cm off against
+   ground truth, where the relocalized pose was within 2 cm). Tracking is the check that the
+   relocalized pose also fits the map. The edge goes into the GTSAM pose graph (slam.pose_graph,
+   whose consistency guard may still reject it); every splat then moves with its anchor keyframe
+   t_c, ΔT = T_new·T_old⁻¹, and inactive splats seen in the next T keyframes with t_c newer than
+   the candidate are reactivated.
 Every candidate becomes a LoopCandidate event with its scores and the reason of its verdict.
 """
 from __future__ import annotations
@@ -24,7 +35,8 @@ import torch
 
 from slam.config import Config
 from slam.events import LoopCandidate, LoopEdge, PoseGraphResult
-from slam.loop import OrbBowDetector, OrbParams, RelocalizationParams, RetrievalParams, extract_orb, relocalize
+from slam.loop import OrbBowDetector, OrbParams, RelocalizationParams, RetrievalParams, relocalize
+from slam.loop.features import LoopFeatureParams, loop_features
 from slam.losses import masked_depth_error, pixel_rays
 from slam.mapping import Keyframe, Mapper
 from slam.pose_graph import LoopConstraint, PoseGraph, PoseGraphParams
@@ -39,6 +51,7 @@ class LoopCloser:
         lc = cfg.loop
         self.cfg, self.mapper = cfg, mapper
         orb = OrbParams(fast_threshold=lc.orb_fast_threshold)
+        self.features = LoopFeatureParams(orb, working_width=lc.orb_working_width, min_keypoints=lc.orb_min_keypoints)
         self.detector = OrbBowDetector(RetrievalParams(orb=orb, exclude_recent=lc.min_keyframe_gap, seed=cfg.seed))
         self.graph = PoseGraph(PoseGraphParams(
             odometry_sigma_rotation_deg=lc.odometry_sigma_rotation_deg,
@@ -61,9 +74,13 @@ class LoopCloser:
 
     # --- per keyframe ----------------------------------------------------------------------
 
-    def process(self, kf: Keyframe) -> tuple[list, bool]:
-        """Loop closure for the just integrated keyframe ``kf``; returns (events, map corrected)."""
-        feats = extract_orb(kf.color_u8, self.reloc.orb)
+    def process(self, kf: Keyframe, loop_color: np.ndarray | None = None) -> tuple[list, bool]:
+        """Loop closure for the just integrated keyframe ``kf``; returns (events, map corrected).
+
+        ``loop_color``: the keyframe's colour at the session's resolution (default: ``kf.color_u8``).
+        """
+        color = kf.color_u8 if loop_color is None else loop_color
+        feats = loop_features(color, (self.mapper.K.width, self.mapper.K.height), self.features)
         self._add_to_graph(kf)
         candidates = self._candidates(kf, feats)
         self.detector.add_features(kf.keyframe_id, feats)
@@ -92,9 +109,9 @@ class LoopCloser:
         """[(keyframe id, trigger, similarity)], retrieval first, duplicates merged."""
         out: list[list] = []
         if len(self.detector):
-            best = self.detector.query_features(feats, top_k=1)
-            if best:
-                out.append([best[0].kf_id, "retrieval", float(best[0].similarity)])
+            best = next((c for c in self.detector.query_features(feats) if self._near(kf, c.kf_id)), None)
+            if best is not None:
+                out.append([best.kf_id, "retrieval", float(best.similarity)])
         revisit = self._revisit_candidate(kf)
         if revisit is not None:
             for c in out:
@@ -104,6 +121,13 @@ class LoopCloser:
             else:
                 out.append([revisit, "revisit", math.nan])
         return [tuple(c) for c in out]
+
+    def _near(self, kf: Keyframe, cand_id: int) -> bool:
+        """Whether the candidate's camera centre is close enough to the keyframe's to be a revisit
+        (module docstring, step 1)."""
+        max_t, _ = self.graph.drift_bound(cand_id, kf.keyframe_id)
+        gap = np.linalg.norm(self.graph.pose(kf.keyframe_id)[:3, 3] - self.graph.pose(cand_id)[:3, 3])
+        return bool(gap <= self.cfg.loop.candidate_distance + max_t)
 
     def _revisit_candidate(self, kf: Keyframe) -> int | None:
         m = self.mapper.map
@@ -118,9 +142,9 @@ class LoopCloser:
         seen = out.contribution.cpu().numpy() > self.cfg.keyframes.visibility
         owners = m.t_c[inactive][seen]
         owners = owners[owners <= kf.keyframe_id - self.cfg.loop.min_keyframe_gap]
-        if len(owners) == 0:
+        counts = Counter(k for k in owners.tolist() if self._near(kf, k))
+        if not counts:
             return None
-        counts = Counter(owners.tolist())
         return int(min(counts, key=lambda k: (-counts[k], k)))
 
     # --- verification ----------------------------------------------------------------------
@@ -156,14 +180,23 @@ class LoopCloser:
             out = render(splats, Camera.from_intrinsics(K, res.T_cw.to(torch.float32)), backend=self.cfg.render_backend)
         e_t = masked_depth_error(out.depth, cand.depth, out.opacity, out.normal, self._rays, self.cfg.tracking.opacity_mask)
         T_wc_cand_refined = torch.linalg.inv(res.T_cw).cpu().numpy()
-        T_cand_cur = np.linalg.inv(T_wc_cand_refined) @ kf.T_wc
+        T_cand_cur = r.T_candidate_current  # the loop edge (module docstring, step 3)
         eps = self.cfg.loop.tracking_error
-        if not np.all(np.isfinite(T_cand_cur)):
+        if not np.all(np.isfinite(T_wc_cand_refined)):
             return [self._verdict(kf, cand_id, trigger, similarity, "refined loop pose is not finite", r.n_inliers,
-                                  r.overlap, e_t, _NO_POSE)], False
+                                  r.overlap, e_t, T_cand_cur)], False
         if not e_t < eps:
             return [self._verdict(kf, cand_id, trigger, similarity, f"tracking error e_t {e_t:.4f} m not below "
                                   f"epsilon_t {eps} m", r.n_inliers, r.overlap, e_t, T_cand_cur)], False
+        moved = np.linalg.inv(T_wc_cand) @ T_wc_cand_refined
+        moved_t = float(np.linalg.norm(moved[:3, 3]))
+        moved_r = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(moved[:3, :3]) - 1) / 2))))
+        lc = self.cfg.loop
+        if moved_t > lc.max_refinement_translation or moved_r > lc.max_refinement_rotation_deg:
+            return [self._verdict(kf, cand_id, trigger, similarity, f"tracking in the active map moved the "
+                                  f"relocalized pose {moved_t:.3f} m / {moved_r:.2f} deg (limits "
+                                  f"{lc.max_refinement_translation} m / {lc.max_refinement_rotation_deg} deg)",
+                                  r.n_inliers, r.overlap, e_t, T_cand_cur)], False
         edge = LoopConstraint(cand_id, kf.keyframe_id, T_cand_cur)
         before = {k: self.graph.pose(k) for k in sorted(self.mapper.keyframes)}
         self.graph.add_loop(edge)

@@ -127,6 +127,13 @@ class PoseGraph:
     def pose(self, kf_id: int) -> np.ndarray:
         return self._poses[kf_id].copy()
 
+    def drift_bound(self, i: int, j: int) -> tuple[float, float]:
+        """(metres, degrees) odometry may have drifted over the keyframe path between i and j: the
+        plausibility bound a loop i-j is judged by (module docstring, guard 1)."""
+        p = self.params
+        path = self._path_length(i, j, self._poses)
+        return p.drift_translation + p.drift_translation_per_m * path, p.drift_rotation_deg + p.drift_rotation_deg_per_m * path
+
     def poses(self) -> dict[int, np.ndarray]:
         return {k: v.copy() for k, v in self._poses.items()}
 

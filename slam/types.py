@@ -40,6 +40,8 @@ class Frame:
     """One undistorted, depth-aligned RGB-D frame.
 
     color: HxWx3 uint8 RGB. depth: HxW float32 metres, 0 where invalid.
+    loop_color: the same view's colour at the session's own resolution (before ``input.scale``), which
+    loop features are computed on; None: ``color`` is that image.
     """
 
     index: int
@@ -47,3 +49,4 @@ class Frame:
     color: np.ndarray
     depth: np.ndarray
     intrinsics: Intrinsics
+    loop_color: np.ndarray | None = None

@@ -2,10 +2,18 @@
 
 ORB is OpenCV's, so it needs no learned weights; its output depends only on the image (no RNG,
 no dependence on OpenCV's thread count), which keeps loop detection deterministic.
+
+``loop_features`` is what the SLAM uses. It makes the features independent of the resolution the
+SLAM runs at: they are computed on the session's own colour image (before ``input.scale``), resized
+to a fixed working width (``LoopFeatureParams.working_width``, 640 px: a Kinect/RealSense frame), so a
+session run at ``--scale`` 0.25 or 1 sees the same corners; the FAST threshold adapts to the image's
+contrast, halving from ``fast_threshold`` until ``min_keypoints`` corners are found (or
+``min_fast_threshold`` is reached). The keypoints are then expressed in the SLAM image's pixels
+(where the depth is), their pyramid scales in SLAM pixels too.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -19,6 +27,16 @@ class OrbParams:
     scale_factor: float = 1.2
     n_levels: int = 8
     fast_threshold: int = 20
+
+
+@dataclass(frozen=True)
+class LoopFeatureParams:
+    """How the SLAM's loop features are made from a frame (module docstring)."""
+
+    orb: OrbParams = field(default_factory=OrbParams)
+    working_width: int = 640  # the colour image is resized to this width before ORB
+    min_keypoints: int = 1000  # the FAST threshold halves until this many corners are found ...
+    min_fast_threshold: int = 5  # ... or it reaches this
 
 
 @dataclass
@@ -57,3 +75,23 @@ def extract_orb(color: np.ndarray, params: OrbParams = OrbParams()) -> FrameFeat
         desc,
         params.scale_factor ** np.array([k.octave for k in kps], dtype=np.float64),
     )
+
+
+def loop_features(color: np.ndarray, size: tuple[int, int], params: LoopFeatureParams = LoopFeatureParams()
+                  ) -> FrameFeatures:
+    """ORB features of the colour image ``color`` (any resolution of the session's view) in the pixel
+    frame of a ``size`` = (width, height) image of the same view (the SLAM's input)."""
+    h, w = color.shape[:2]
+    work_w = params.working_width
+    work_h = max(int(round(h * work_w / w)), 1)
+    if (w, h) != (work_w, work_h):
+        color = cv2.resize(color, (work_w, work_h), interpolation=cv2.INTER_AREA if w > work_w else cv2.INTER_LINEAR)
+    threshold = params.orb.fast_threshold
+    while True:
+        feats = extract_orb(color, replace(params.orb, fast_threshold=threshold))
+        if len(feats) >= params.min_keypoints or threshold <= params.min_fast_threshold:
+            break
+        threshold = max(threshold // 2, params.min_fast_threshold)
+    sx, sy = size[0] / work_w, size[1] / work_h
+    uv = np.stack([(feats.keypoints[:, 0] + 0.5) * sx - 0.5, (feats.keypoints[:, 1] + 0.5) * sy - 0.5], axis=1)
+    return FrameFeatures(uv.reshape(-1, 2), feats.descriptors, feats.scales * max(sx, sy))

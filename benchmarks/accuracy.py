@@ -1,0 +1,149 @@
+"""Accuracy of `gslog run` with its default config on synthetic sequences, loop closure on and off.
+
+    .venv/bin/python benchmarks/accuracy.py                       # the whole set (hours on 2 cores)
+    .venv/bin/python benchmarks/accuracy.py --only tour1.25 --res 160x120 --noise none
+    .venv/bin/python benchmarks/accuracy.py --set loop.candidate_distance=0.5   # a changed default
+
+The set (``SEQUENCES``): the synthetic room's closed "loop", "tour"s of 1, 1.25 and 1.5 laps and the
+"open" path that never comes back, each noise-free and with the Kinect model (``--noise kinect``,
+converters.kinect_noise), at 160x120 and 320x240. Every sequence is recorded once and run twice with
+the default config (the "synthetic" preset): loop closure on and ``loop.enabled=false``.
+One row per run: ATE RMSE (cm) and rotation RMSE (deg) after SE(3) alignment, the keyframe count,
+loops accepted and rejected (LoopCandidate verdicts), false loops — accepted loops whose relative
+pose T_candidate_current is wrong by more than 5 cm or 2 deg against ground truth — the worst
+accepted loop's error, and frames/s (wall clock; read it with the load averages printed).
+A run with loop closure on is followed by the ratio of its ATE to the run without.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from gslog import metrics  # noqa: E402
+from gslog import run_format as R  # noqa: E402
+from gslog.record import SourceOptions, record  # noqa: E402
+from gslog.replay import run  # noqa: E402
+from gslog.run_reader import open_run  # noqa: E402
+
+FALSE_LOOP_TRANSLATION = 0.05  # metres
+FALSE_LOOP_ROTATION_DEG = 2.0
+
+
+@dataclass(frozen=True)
+class Sequence:
+    name: str
+    trajectory: str
+    frames: int
+    laps: float = 1.0
+
+    @property
+    def returns(self) -> bool:
+        """Whether the camera comes back to where it started (a loop should be accepted)."""
+        return self.trajectory != "open"
+
+
+SEQUENCES = [
+    Sequence("loop", "loop", 120),
+    Sequence("tour1", "tour", 160, 1.0),
+    Sequence("tour1.25", "tour", 200, 1.25),
+    Sequence("tour1.5", "tour", 240, 1.5),
+    Sequence("open", "open", 120),
+]
+RESOLUTIONS = ("160x120", "320x240")
+NOISES = ("none", "kinect")
+
+
+def loadavg() -> str:
+    return Path("/proc/loadavg").read_text().strip()
+
+
+def loop_errors(run_file: Path) -> list[tuple[object, float, float]]:
+    """(LoopCandidate, translation error m, rotation error deg) of every accepted loop against ground truth."""
+    with open_run(run_file) as r:
+        gt = r.ground_truth()
+        gt_at = dict(zip(gt.stamps_ns.tolist(), gt.poses))
+        kf_stamp = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
+        out = []
+        for _, c in r.events(R.LOOP_CANDIDATE_TOPIC):
+            if not c.accepted:
+                continue
+            true = np.linalg.inv(gt_at[kf_stamp[c.candidate_keyframe_id]]) @ gt_at[c.stamp_ns]
+            err = np.linalg.inv(true) @ c.relative_pose
+            angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(err[:3, :3]) - 1) / 2))))
+            out.append((c, float(np.linalg.norm(err[:3, 3])), angle))
+        return out
+
+
+def measure(session: Path, overrides: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "run.mcap"
+        t0 = time.perf_counter()
+        result = run(session, out, overrides=overrides, progress=False)
+        wall = time.perf_counter() - t0
+        loops = loop_errors(out)
+        with open_run(out) as r:
+            a = metrics.ate(r.trajectory(), r.ground_truth())
+            verdicts = [c for _, c in r.events(R.LOOP_CANDIDATE_TOPIC)]
+            keyframes = sum(1 for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe)
+            frames = len(r.trajectory())
+    false = [x for x in loops if x[1] > FALSE_LOOP_TRANSLATION or x[2] > FALSE_LOOP_ROTATION_DEG]
+    worst = max(loops, key=lambda x: x[1], default=None)
+    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, keyframes=keyframes,
+                accepted=len(loops), rejected=len(verdicts) - len(loops), false=len(false),
+                worst=f"{100 * worst[1]:.1f}cm/{worst[2]:.2f}d" if worst else "-", fps=frames / wall,
+                splats=result.splats)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", nargs="*", default=None, help="sequence names (default: all)")
+    ap.add_argument("--res", nargs="*", default=list(RESOLUTIONS))
+    ap.add_argument("--noise", nargs="*", default=list(NOISES), choices=NOISES)
+    ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override (key=value)")
+    ap.add_argument("--no-off", action="store_true", help="only the runs with loop closure on")
+    args = ap.parse_args()
+    seqs = [s for s in SEQUENCES if args.only is None or s.name in args.only]
+    print(f"load average before: {loadavg()}")
+    print(f"overrides: {args.overrides or 'none (defaults)'}")
+    head = f"{'sequence':<10} {'res':<8} {'noise':<7} {'loops':<5} {'ATE cm':>7} {'rot deg':>7} {'kf':>4} " \
+           f"{'acc':>4} {'rej':>4} {'false':>5} {'worst loop':>14} {'fps':>6} {'on/off':>7}"
+    print(head)
+    print("-" * len(head))
+    totals = dict(false=0, missed=[])
+    with tempfile.TemporaryDirectory() as d:
+        for res in args.res:
+            w, h = (int(x) for x in res.split("x"))
+            for noise in args.noise:
+                for s in seqs:
+                    session = Path(d) / f"{s.name}_{res}_{noise}.mcap"
+                    record("synthetic", session, opts=SourceOptions(frames=s.frames, width=w, height=h,
+                                                                    trajectory=s.trajectory, laps=s.laps,
+                                                                    noise=noise), progress=False)
+                    on = measure(session, args.overrides)
+                    off = None if args.no_off else measure(session, args.overrides + ["loop.enabled=false"])
+                    for label, m in (("on", on), ("off", off)):
+                        if m is None:
+                            continue
+                        ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if label == "on" and off else ""
+                        print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:7.2f} {m['rot_deg']:7.2f} "
+                              f"{m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} {m['false']:5d} "
+                              f"{m['worst']:>14} {m['fps']:6.2f} {ratio:>7}", flush=True)
+                    totals["false"] += on["false"]
+                    if s.returns and on["accepted"] == 0:
+                        totals["missed"].append(f"{s.name}/{res}/{noise}")
+    print(f"false loops in all: {totals['false']}; returning sequences without an accepted loop: "
+          f"{', '.join(totals['missed']) or 'none'}")
+    print(f"load average after: {loadavg()}")
+
+
+if __name__ == "__main__":
+    main()
