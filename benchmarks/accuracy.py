@@ -125,9 +125,10 @@ def main() -> None:
             for noise in args.noise:
                 for s in seqs:
                     session = Path(d) / f"{s.name}_{res}_{noise}.mcap"
+                    sensor = {} if noise == "none" else {"noise": noise}
                     record("synthetic", session, opts=SourceOptions(frames=s.frames, width=w, height=h,
                                                                     trajectory=s.trajectory, laps=s.laps,
-                                                                    noise=noise), progress=False)
+                                                                    **sensor), progress=False)
                     on = measure(session, args.overrides)
                     off = None if args.no_off else measure(session, args.overrides + ["loop.enabled=false"])
                     for label, m in (("on", on), ("off", off)):

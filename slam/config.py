@@ -97,6 +97,7 @@ class LoopConfig:
     """Loop detection, relocalization, pose graph and map correction (paper Sec. Loop, Correction)."""
 
     enabled: bool = True
+    retrieval: bool = True  # appearance retrieval proposes candidates (False: the revisit trigger alone)
     similarity_threshold: float = 0.025  # s_r
     revisit_area: float = 0.5  # a_v: share of the image the inactive map covers ...
     revisit_opacity: float = 0.5  # ... counting pixels whose inactive-map opacity exceeds this

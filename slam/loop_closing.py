@@ -108,7 +108,7 @@ class LoopCloser:
     def _candidates(self, kf: Keyframe, feats) -> list[tuple[int, str, float]]:
         """[(keyframe id, trigger, similarity)], retrieval first, duplicates merged."""
         out: list[list] = []
-        if len(self.detector):
+        if self.cfg.loop.retrieval and len(self.detector):
             best = next((c for c in self.detector.query_features(feats) if self._near(kf, c.kf_id)), None)
             if best is not None:
                 out.append([best.kf_id, "retrieval", float(best.similarity)])
@@ -142,7 +142,8 @@ class LoopCloser:
         seen = out.contribution.cpu().numpy() > self.cfg.keyframes.visibility
         owners = m.t_c[inactive][seen]
         owners = owners[owners <= kf.keyframe_id - self.cfg.loop.min_keyframe_gap]
-        counts = Counter(k for k in owners.tolist() if self._near(kf, k))
+        counts = Counter(owners.tolist())
+        counts = {k: n for k, n in counts.items() if self._near(kf, k)}
         if not counts:
             return None
         return int(min(counts, key=lambda k: (-counts[k], k)))

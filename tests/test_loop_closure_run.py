@@ -1,16 +1,18 @@
-"""Loop closure end to end: a drifting synthetic walk round the room, run with and without loop closure.
+"""Loop closure end to end, with the default loop settings: a drifting synthetic walk round the room.
 
 The session is the synthetic "tour" (a 0.8 m circle looking ahead, 1.25 laps, 128x96). The odometry
 drifts honestly, through the tracker alone: started from the last pose (no motion prior), fewer
 tracking iterations (40 instead of 120, the one-step convergence test) with a slower rotation step
 leave every frame's rotation a little short of converged, so the heading drifts
-by tens of degrees over a lap (translation steps are large enough to keep up). Nothing edits poses.
-Three runs go side by side: loop closure on in this process (for the back-end's final map), the same
-through the CLI (determinism), and ``--set loop.enabled=false`` through the CLI (the baseline).
-About 5-6.5 minutes on 2 cores.
+by tens of degrees over a lap (translation steps are large enough to keep up). Nothing edits poses,
+and nothing in ``loop.*`` is changed: the loop has to be found and verified by the defaults.
+Runs side by side: loop closure on in this process (for the back-end's final map), the same
+through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline), and
+the revisit trigger alone (``loop.retrieval=false``).
 """
 from __future__ import annotations
 
+import math
 import subprocess
 
 import numpy as np
@@ -26,13 +28,10 @@ FRAMES, LAPS = 150, 1.25
 DRIFTING = ["threads=1", "tracking.motion_prior=false", "tracking.converge_window=1", "tracking.max_iterations=40",
             "tracking.lr_translation=0.003", "tracking.lr_rotation=0.0018", "mapping.first_iterations=30",
             "mapping.iterations=5", "mapping.pixel_fraction=1.0",
-            # lock-step syncs: tracked against the one-keyframe-older map (sync_lag=1) the walk drifts
-            # less (0.21 m), and loop closure, still at 0.12 m, no longer halves it
+            # lock-step syncs: tracked against the one-keyframe-older map (sync_lag=1) the walk drifts less
             "sync_lag=0",
-            "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3",
-            # 128x96 images: a lower FAST threshold finds enough ORB corners; the coarse map's depth
-            # error after refinement is TUM-sized, so TUM's epsilon_t
-            "loop.orb_fast_threshold=10", "loop.tracking_error=0.045"]
+            "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3"]
+REVISIT_ONLY = ["loop.retrieval=false"]
 
 
 def _gslog(*args) -> subprocess.Popen:
@@ -49,36 +48,56 @@ def tour_runs(tmp_path_factory):
     record("synthetic", session, opts=SourceOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
                                                     laps=LAPS), progress=False)
     sets = [x for kv in DRIFTING for x in ("--set", kv)]
-    cli_on = _gslog("run", session, "-o", d / "on_cli.mcap", "--no-progress", *sets)
-    cli_off = _gslog("run", session, "-o", d / "off.mcap", "--no-progress", *sets, "--set", "loop.enabled=false")
+    cli = {name: _gslog("run", session, "-o", d / f"{name}.mcap", "--no-progress", *sets,
+                        *[x for kv in extra for x in ("--set", kv)])
+           for name, extra in (("on_cli", []), ("off", ["loop.enabled=false"]), ("revisit", REVISIT_ONLY))}
     result = run(session, d / "on.mcap", overrides=DRIFTING, progress=False)
-    for p in (cli_on, cli_off):
+    for p in cli.values():
         _, err = p.communicate(timeout=3600)
         assert p.returncode == 0, err
-    return result, d / "on.mcap", d / "on_cli.mcap", d / "off.mcap"
+    return result, d
 
 
-def _keyframe_frames(run) -> dict[int, int]:
-    return {k.keyframe_id: k.frame_index for _, k in run.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
+def _keyframes(run) -> dict[int, tuple[int, int]]:
+    """keyframe id -> (frame index, stamp)."""
+    return {k.keyframe_id: (k.frame_index, k.stamp_ns) for _, k in run.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
+
+
+def _loop_error(run, candidate) -> tuple[float, float]:
+    """(m, deg) between an accepted loop's relative pose and the ground truth's."""
+    gt = run.ground_truth()
+    at = dict(zip(gt.stamps_ns.tolist(), gt.poses))
+    true = np.linalg.inv(at[_keyframes(run)[candidate.candidate_keyframe_id][1]]) @ at[candidate.stamp_ns]
+    e = np.linalg.inv(true) @ candidate.relative_pose
+    return float(np.linalg.norm(e[:3, 3])), math.degrees(math.acos(min(1.0, (np.trace(e[:3, :3]) - 1) / 2)))
+
+
+def _accepted_at_the_revisit(run) -> list:
+    """Accepted loops, each asserted to be a true one: late in the first lap back to its beginning,
+    with a relative pose within 5 cm / 2 deg of the ground truth's."""
+    per_lap = FRAMES / LAPS
+    kf = _keyframes(run)
+    accepted = [c for _, c in run.events(R.LOOP_CANDIDATE_TOPIC) if c.accepted]
+    assert accepted, "no loop was accepted"
+    first = accepted[0]
+    assert kf[first.keyframe_id][0] >= 0.8 * per_lap
+    assert kf[first.candidate_keyframe_id][0] <= 0.2 * per_lap
+    for c in accepted:
+        t, r = _loop_error(run, c)
+        assert t <= 0.05 and r <= 2.0, f"false loop {c.candidate_keyframe_id}->{c.keyframe_id}: {t:.3f} m {r:.2f} deg"
+    return accepted
 
 
 def test_the_loop_is_closed_at_the_revisit_and_halves_the_error(tour_runs):
-    _, on, _, off = tour_runs
-    per_lap = FRAMES / LAPS
-    with open_run(on) as run:
-        kf_frame = _keyframe_frames(run)
-        accepted = [c for _, c in run.events(R.LOOP_CANDIDATE_TOPIC) if c.accepted]
-        assert accepted, "no loop was accepted"
-        first = accepted[0]
-        # detected where the walk comes back: late in the first lap, to a keyframe of its beginning
-        assert kf_frame[first.keyframe_id] >= 0.8 * per_lap
-        assert kf_frame[first.candidate_keyframe_id] <= 0.2 * per_lap
+    _, d = tour_runs
+    with open_run(d / "on.mcap") as run:
+        first = _accepted_at_the_revisit(run)[0]
         edges = [e for _, e in run.events(R.LOOP_EDGE_TOPIC)]
         assert (edges[0].from_keyframe, edges[0].to_keyframe) == (first.candidate_keyframe_id, first.keyframe_id)
         applied = [g for _, g in run.events(R.POSE_GRAPH_TOPIC) if g.applied]
         assert applied and applied[0].error_after < applied[0].error_before
         ate_on = metrics.ate(run.trajectory(), run.ground_truth()).rmse
-    with open_run(off) as run:
+    with open_run(d / "off.mcap") as run:
         assert not run.events(R.LOOP_CANDIDATE_TOPIC) and not run.events(R.POSE_GRAPH_TOPIC)
         ate_off = metrics.ate(run.trajectory(), run.ground_truth()).rmse
     print(f"ATE with loop closure {ate_on:.4f} m, without {ate_off:.4f} m ({ate_on / ate_off:.2f})")
@@ -86,15 +105,26 @@ def test_the_loop_is_closed_at_the_revisit_and_halves_the_error(tour_runs):
     assert ate_on <= 0.5 * ate_off
 
 
+def test_the_revisit_trigger_alone_closes_the_loop(tour_runs):
+    _, d = tour_runs
+    with open_run(d / "revisit.mcap") as run:
+        candidates = [c for _, c in run.events(R.LOOP_CANDIDATE_TOPIC)]
+        assert candidates and all(c.trigger == "revisit" for c in candidates)
+        accepted = _accepted_at_the_revisit(run)
+        assert all(math.isnan(c.similarity) for c in accepted)
+        # the revisited place's splats were inactive: the trigger renders the inactive map only
+        assert [g for _, g in run.events(R.POSE_GRAPH_TOPIC) if g.applied]
+
+
 def test_the_map_rebuilt_after_the_loop_is_the_back_ends_corrected_map(tour_runs):
-    result, on, _, _ = tour_runs
-    with open_run(on) as run:
+    result, d = tour_runs
+    with open_run(d / "on.mcap") as run:
         assert run.map_at().equals(result.final_map)
-        loop_syncs = [(t, d) for t, d in run.map_deltas() if d.reason == "loop"]
+        loop_syncs = [(t, s) for t, s in run.map_deltas() if s.reason == "loop"]
         assert loop_syncs, "a loop correction is recorded as a map sync"
         graph = [g for _, g in run.events(R.POSE_GRAPH_TOPIC) if g.applied][0]
         t_loop, d_loop = loop_syncs[0]
-        states = {d.sequence: s for _, d, s in run.map_states()}
+        states = {s.sequence: m for _, s, m in run.map_states()}
         before, after = states[d_loop.sequence - 1], states[d_loop.sequence]
     # every splat moved rigidly with its anchor keyframe: p' = dT[t_c] p
     dT = {int(k): a @ np.linalg.inv(b) for k, b, a in zip(graph.keyframe_ids, graph.poses_before, graph.poses_after)}
@@ -106,8 +136,8 @@ def test_the_map_rebuilt_after_the_loop_is_the_back_ends_corrected_map(tour_runs
 
 
 def test_runs_with_loop_closure_are_deterministic(tour_runs):
-    _, on, on_cli, _ = tour_runs
-    sa, sb = (load_record(p, with_streams=True).streams for p in (on, on_cli))
+    _, d = tour_runs
+    sa, sb = (load_record(p, with_streams=True).streams for p in (d / "on.mcap", d / "on_cli.mcap"))
     assert R.LOOP_CANDIDATE_TOPIC in sa and R.POSE_GRAPH_TOPIC in sa
-    for topic, d in compare_streams(sa, sb).items():
-        assert d["first_difference"] is None, (topic, d)
+    for topic, diff in compare_streams(sa, sb).items():
+        assert diff["first_difference"] is None, (topic, diff)

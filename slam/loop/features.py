@@ -9,7 +9,9 @@ to a fixed working width (``LoopFeatureParams.working_width``, 640 px: a Kinect/
 session run at ``--scale`` 0.25 or 1 sees the same corners; the FAST threshold adapts to the image's
 contrast, halving from ``fast_threshold`` until ``min_keypoints`` corners are found (or
 ``min_fast_threshold`` is reached). The keypoints are then expressed in the SLAM image's pixels
-(where the depth is), their pyramid scales in SLAM pixels too.
+(where the depth is), their pyramid scales (localisation uncertainty) in SLAM pixels too, but never
+below one: a keypoint is lifted to 3D with the depth of its SLAM pixel, so its 3D point is not
+known more finely than that pixel, however sharp the corner in the larger image.
 """
 from __future__ import annotations
 
@@ -94,4 +96,4 @@ def loop_features(color: np.ndarray, size: tuple[int, int], params: LoopFeatureP
         threshold = max(threshold // 2, params.min_fast_threshold)
     sx, sy = size[0] / work_w, size[1] / work_h
     uv = np.stack([(feats.keypoints[:, 0] + 0.5) * sx - 0.5, (feats.keypoints[:, 1] + 0.5) * sy - 0.5], axis=1)
-    return FrameFeatures(uv.reshape(-1, 2), feats.descriptors, feats.scales * max(sx, sy))
+    return FrameFeatures(uv.reshape(-1, 2), feats.descriptors, np.maximum(feats.scales * max(sx, sy), 1.0))
