@@ -105,7 +105,7 @@ class LoopConfig:
     overlap_ratio: float = 0.5  # delta_o
     tracking_error: float = 0.045  # epsilon_t metres, per dataset
     min_inliers: int = 30  # RANSAC inliers needed for a relocalization
-    max_sigma_translation: float = 0.03  # metres: relocalized poses less certain than this are rejected ...
+    max_sigma_translation: float = 0.0075  # metres: relocalized poses less certain than this are rejected ...
     max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
     orb_fast_threshold: int = 20  # ORB corner threshold to start from; halved (to 5) until ...
     orb_min_keypoints: int = 1000  # ... this many corners are found (slam.loop.features.loop_features)
@@ -113,7 +113,8 @@ class LoopConfig:
     candidate_distance: float = 1.0  # metres between camera centres a candidate may be, plus the pose graph's drift bound
     max_refinement_translation: float = 0.05  # metres: tracking in the active map may move the relocalized
     max_refinement_rotation_deg: float = 2.0  # candidate pose this far (the edge is the relocalized pose)
-    min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older
+    min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older ...
+    min_loop_path: float = 1.0  # ... and this many metres of keyframe path back (nearer is odometry's neighbourhood)
     reactivation_keyframes: int = 5  # T
     pgo_max_iterations: int = 50
     # wrong-loop guard (slam.pose_graph): a loop may disagree with the estimate by as much as odometry
@@ -304,7 +305,7 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.min_inliers": Range(3, 1_000_000), "loop.max_sigma_translation": POSITIVE,
     "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
     "loop.orb_min_keypoints": Range(0, 100_000), "loop.orb_working_width": Range(32, 4096),
-    "loop.candidate_distance": NON_NEGATIVE, "loop.max_refinement_translation": POSITIVE,
+    "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE, "loop.max_refinement_translation": POSITIVE,
     "loop.max_refinement_rotation_deg": POSITIVE,
     "loop.min_keyframe_gap": COUNT, "loop.reactivation_keyframes": COUNT, "loop.pgo_max_iterations": STEPS,
     "loop.pgo_drift_translation": NON_NEGATIVE, "loop.pgo_drift_translation_per_m": NON_NEGATIVE,
@@ -323,7 +324,8 @@ ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) wi
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "replica": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
-    "synthetic": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
+    # the synthetic room may carry Kinect-like noise (--noise kinect), so epsilon_t stays at the default
+    "synthetic": {"tracking": {"depth_weight": 10.0}},
     "tum": {
         "tracking": {"depth_weight": 1.0, "lr_rotation": 0.003, "lr_translation": 0.0015},
         "loop": {"tracking_error": 0.045},

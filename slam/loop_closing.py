@@ -10,6 +10,9 @@ Run once per keyframe message, after the keyframe was integrated (so it is deter
    Near enough: the two camera centres, as estimated now, are at most ``candidate_distance`` plus
    the drift the pose graph allows over the keyframe path between them apart (its plausibility
    bound, slam.pose_graph); a place farther away cannot be a revisit, whatever it looks like.
+   And far enough back: at least ``min_loop_path`` metres of keyframe path lie between them (over
+   a shorter path odometry has not drifted enough for a loop to correct, and a loop's own error
+   would be the larger one).
 2. Verification (paper Sec. Loop detection): metric RGB-D relocalization of the keyframe against
    the candidate (slam.loop.relocalize: RANSAC + overlap test); the candidate's image is then placed
    by tracking it in the active map from that pose, and accepted when the masked depth error e_t of
@@ -123,8 +126,11 @@ class LoopCloser:
         return [tuple(c) for c in out]
 
     def _near(self, kf: Keyframe, cand_id: int) -> bool:
-        """Whether the candidate's camera centre is close enough to the keyframe's to be a revisit
-        (module docstring, step 1)."""
+        """Whether the candidate's camera centre is close enough to the keyframe's to be a revisit, and
+        its keyframe path long enough to be a loop (module docstring, step 1)."""
+        path = self.graph.path_length(cand_id, kf.keyframe_id)
+        if path < self.cfg.loop.min_loop_path:
+            return False
         max_t, _ = self.graph.drift_bound(cand_id, kf.keyframe_id)
         gap = np.linalg.norm(self.graph.pose(kf.keyframe_id)[:3, 3] - self.graph.pose(cand_id)[:3, 3])
         return bool(gap <= self.cfg.loop.candidate_distance + max_t)

@@ -127,6 +127,10 @@ class PoseGraph:
     def pose(self, kf_id: int) -> np.ndarray:
         return self._poses[kf_id].copy()
 
+    def path_length(self, i: int, j: int) -> float:
+        """Metres of keyframe path between keyframes i and j (current estimates)."""
+        return self._path_length(i, j, self._poses)
+
     def drift_bound(self, i: int, j: int) -> tuple[float, float]:
         """(metres, degrees) odometry may have drifted over the keyframe path between i and j: the
         plausibility bound a loop i-j is judged by (module docstring, guard 1)."""

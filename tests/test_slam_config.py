@@ -16,7 +16,7 @@ def test_paper_defaults():
 
 
 @pytest.mark.parametrize("fmt,lam,eps", [("replica", 10.0, 0.005), ("tum", 1.0, 0.045), ("scannet", 5.0, 0.045),
-                                         ("synthetic", 10.0, 0.005), ("realsense", 1.0, 0.045)])
+                                         ("synthetic", 10.0, 0.045), ("realsense", 1.0, 0.045)])
 def test_presets_set_the_per_dataset_values(fmt, lam, eps):
     c = load_config(fmt)
     assert c.preset == fmt and c.tracking.depth_weight == lam and c.loop.tracking_error == eps
