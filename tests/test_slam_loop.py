@@ -104,7 +104,8 @@ def _open_run(backend_process: bool):
     cfg = load_config("synthetic", overrides=[
         "threads=1", f"backend_process={str(backend_process).lower()}", "tracking.max_iterations=20",
         "mapping.first_iterations=20", "mapping.iterations=3", "splat_init.sample_fraction=0.2",
-        "keyframes.covisibility=0.95"])
+        "keyframes.covisibility=0.95",
+        "loop.min_loop_path=0"])  # 16 frames of the open path are about a metre: let every older keyframe be a candidate
     events = []
     with SlamPipeline(cfg, src.intrinsics) as slam:
         for i, sf in zip(range(16), src.frames()):
@@ -149,8 +150,14 @@ def test_revisit_trigger_names_the_keyframe_most_inactive_splats_point_to():
         sel = owner == k
         mapper.map.add(means[sel], np.tile([1.0, 0, 0, 0], (sel.sum(), 1)), np.full((sel.sum(), 2), 0.05),
                        np.full((sel.sum(), 3), 0.5), np.full(sel.sum(), 0.99), k, np.ones(sel.sum()))
+    cfg.loop.min_loop_path = 0.0  # every keyframe at the same pose: no path between them
     closer = LoopCloser(cfg, mapper)
+    for k in range(8):
+        closer.graph.add_keyframe(k, mapper.keyframes[k].T_wc)
     assert closer._revisit_candidate(mapper.keyframes[7]) is None  # all active: nothing to revisit
     mapper.map.active[:] = False
     assert closer._revisit_candidate(mapper.keyframes[7]) == 1
+    cfg.loop.min_loop_path = 1.0
+    assert closer._revisit_candidate(mapper.keyframes[7]) is None  # no path walked: not a loop
+    cfg.loop.min_loop_path = 0.0
     assert closer._revisit_candidate(mapper.keyframes[5]) is None  # keyframes 1 and 2 are too recent for 5
