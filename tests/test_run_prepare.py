@@ -61,6 +61,8 @@ def test_scale_resizes_frames_and_intrinsics():
     assert f.color.shape == (60, 80, 3) and f.depth.shape == (60, 80) and f.depth.dtype == np.float32
     assert f.intrinsics == k.scaled(0.5) == prep.intrinsics
     assert np.isin(f.depth, sf.depth).all()  # no depth invented between surfaces
+    np.testing.assert_array_equal(f.loop_color, sf.color)  # loop features see the session's own resolution
+    assert FramePreparer(Calibration(k))(sf).loop_color is None  # unscaled: the colour itself
 
 
 def test_unsupported_distortion_model_is_bad_input():
