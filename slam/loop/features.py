@@ -8,9 +8,12 @@ SLAM runs at: they are computed on the session's own colour image (before ``inpu
 to a fixed working width (``LoopFeatureParams.working_width``, 640 px: a Kinect/RealSense frame), so a
 session run at ``--scale`` 0.25 or 1 sees the same corners; the FAST threshold adapts to the image's
 contrast, halving from ``fast_threshold`` until ``min_keypoints`` corners are found (or
-``min_fast_threshold`` is reached). The keypoints are then expressed in the SLAM image's pixels
-(where the depth is), their pyramid scales (localisation uncertainty) in SLAM pixels too, but never
-below one: a keypoint is lifted to 3D with the depth of its SLAM pixel, so its 3D point is not
+``min_fast_threshold`` is reached: a faint image gets a low threshold, a contrasty one keeps the
+first). A fixed working width also keeps the retrieval score's scale: the selective match kernel
+is normalised by both images' self-similarity, and with the same image size the images bring
+about the same number of descriptors, so s_r means the same whatever the SLAM's resolution.
+The keypoints are then expressed in the SLAM image's pixels (where the depth is), their pyramid
+scales (localisation uncertainty) in SLAM pixels too, but never below one: a keypoint is lifted to 3D with the depth of its SLAM pixel, so its 3D point is not
 known more finely than that pixel, however sharp the corner in the larger image.
 """
 from __future__ import annotations
@@ -38,7 +41,7 @@ class LoopFeatureParams:
     orb: OrbParams = field(default_factory=OrbParams)
     working_width: int = 640  # the colour image is resized to this width before ORB
     min_keypoints: int = 1000  # the FAST threshold halves until this many corners are found ...
-    min_fast_threshold: int = 5  # ... or it reaches this
+    min_fast_threshold: int = 1  # ... or it reaches this
 
 
 @dataclass

@@ -1,0 +1,50 @@
+"""Loop features independent of the SLAM's resolution (slam.loop.features.loop_features)."""
+from __future__ import annotations
+
+import numpy as np
+
+from converters.synthetic import SyntheticSource
+from slam.loop import OrbBowDetector, RetrievalParams
+from slam.loop.features import LoopFeatureParams, loop_features
+
+REVISIT, PLACES = 118, range(0, 60, 6)  # a 1.25-lap tour of 150 frames: frame 120 is frame 0 again
+
+
+def _frames(width: int, height: int, which) -> dict:
+    src = SyntheticSource(frames=150, width=width, height=height, trajectory_kind="tour", laps=1.25)
+    return {i: src.render(src.poses[i])[0] for i in which}
+
+
+def test_a_scaled_session_sees_the_same_corners_in_its_own_pixels():
+    full = _frames(640, 480, [0])[0]
+    f1 = loop_features(full, (640, 480))
+    f4 = loop_features(full, (160, 120))  # the same session run at --scale 0.25
+    assert len(f1) >= LoopFeatureParams().min_keypoints
+    assert np.array_equal(f1.descriptors, f4.descriptors)
+    np.testing.assert_allclose(f4.keypoints, (f1.keypoints + 0.5) * 0.25 - 0.5)
+    assert f4.keypoints.min() >= -0.5 and f4.keypoints[:, 0].max() < 160 and f4.keypoints[:, 1].max() < 120
+    assert f4.scales.min() >= 1.0  # never finer than the SLAM pixel whose depth lifts it
+
+
+def test_the_corner_threshold_adapts_to_contrast():
+    img = _frames(320, 240, [0])[0]
+    faint = (128 + (img.astype(np.int16) - 128) // 4).astype(np.uint8)  # a quarter of the contrast
+    params = LoopFeatureParams()
+    assert len(loop_features(faint, (320, 240), params)) >= params.min_keypoints
+    fixed = LoopFeatureParams(min_keypoints=0)  # the first threshold only
+    assert len(loop_features(faint, (320, 240), fixed)) < params.min_keypoints
+
+
+def test_similarity_means_the_same_at_every_image_size():
+    best = {}
+    for w, h in ((160, 120), (320, 240), (640, 480)):
+        imgs = _frames(w, h, [*PLACES, REVISIT])
+        det = OrbBowDetector(RetrievalParams(exclude_recent=0))
+        for i in PLACES:
+            det.add_features(i, loop_features(imgs[i], (w, h)))
+        ranked = det.query_features(loop_features(imgs[REVISIT], (w, h)))
+        assert ranked[0].kf_id == 0, (w, ranked[:3])
+        best[w] = (ranked[0].similarity, ranked[-1].similarity)
+    top = [b[0] for b in best.values()]
+    assert max(top) / min(top) < 1.5, best
+    assert all(b[0] > 3 * b[1] for b in best.values()), best  # far from the places across the room
