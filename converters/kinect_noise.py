@@ -68,6 +68,6 @@ def kinect_frame(color: np.ndarray, depth: np.ndarray, cos_incidence: np.ndarray
 
 def _shadow(depth: np.ndarray) -> np.ndarray:
     """Pixels on the far side of a depth discontinuity, within the shadow band of the nearer edge."""
-    radius = max(1, int(round(SHADOW_PX_AT_640 * depth.shape[1] / 640)))
+    radius = max(1, round(SHADOW_PX_AT_640 * depth.shape[1] / 640))
     nearest = cv2.erode(depth.astype(np.float32), np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
     return depth - nearest > SHADOW_JUMP * depth

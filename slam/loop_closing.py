@@ -38,7 +38,13 @@ import torch
 
 from slam.config import Config
 from slam.events import LoopCandidate, LoopEdge, PoseGraphResult
-from slam.loop import OrbBowDetector, OrbParams, RelocalizationParams, RetrievalParams, relocalize
+from slam.loop import (
+    OrbBowDetector,
+    OrbParams,
+    RelocalizationParams,
+    RetrievalParams,
+    relocalize,
+)
 from slam.loop.features import LoopFeatureParams, loop_features
 from slam.losses import masked_depth_error, pixel_rays
 from slam.mapping import Keyframe, Mapper

@@ -8,7 +8,9 @@ by tens of degrees over a lap (translation steps are large enough to keep up). N
 and nothing in ``loop.*`` is changed: the loop has to be found and verified by the defaults.
 Runs side by side: loop closure on in this process (for the back-end's final map), the same
 through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline), and
-the revisit trigger alone (``loop.retrieval=false``).
+the revisit trigger alone (``loop.retrieval=false``). Measured: ATE 0.111 m with loop closure,
+0.259 m without (0.43); the revisit trigger alone 0.122 m; 45 minutes for the four runs on 2 cores
+shared at load average ~20 (a run alone at load ~10: 21 minutes).
 """
 from __future__ import annotations
 

@@ -88,7 +88,7 @@ def loop_features(color: np.ndarray, size: tuple[int, int], params: LoopFeatureP
     frame of a ``size`` = (width, height) image of the same view (the SLAM's input)."""
     h, w = color.shape[:2]
     work_w = params.working_width
-    work_h = max(int(round(h * work_w / w)), 1)
+    work_h = max(round(h * work_w / w), 1)
     if (w, h) != (work_w, work_h):
         color = cv2.resize(color, (work_w, work_h), interpolation=cv2.INTER_AREA if w > work_w else cv2.INTER_LINEAR)
     threshold = params.orb.fast_threshold
