@@ -85,7 +85,7 @@ def record(source, output, fmt, start, end, stride, scale, frames, duration, wid
     SOURCE: a TUM RGB-D / Replica / exported ScanNet folder, a ScanNet .sens, a RealSense .bag/.db3,
     'realsense' (live camera; Ctrl-C stops) or 'synthetic' (built-in textured room).
     """
-    from gslog.record import SourceOptions, record as record_session
+    from converters.record import SourceOptions, record as record_session
 
     if mesh_path is not None and source != "synthetic":
         raise click.BadParameter("only the synthetic source has an exact mesh", param_hint="--mesh")

@@ -25,7 +25,7 @@ import yaml
 # keep this script's folder off the import path (benchmarks/slam.py shares its name with a package)
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-from gslog.record import SourceOptions, record  # noqa: E402
+from converters.record import SourceOptions, record  # noqa: E402
 from gslog.replay import run  # noqa: E402
 from gslog.suite import PoolExecutor, run_suite  # noqa: E402
 from gslog.suite_file import load_suite  # noqa: E402

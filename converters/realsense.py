@@ -25,7 +25,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from gslog.errors import InputError
 from slam.types import Intrinsics
 

@@ -18,7 +18,7 @@ from typing import Iterator
 
 import numpy as np
 
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_color, read_depth_png
 from gslog.errors import InputError
 from slam.types import Intrinsics
@@ -60,7 +60,7 @@ def read_traj(path: Path) -> np.ndarray:
 
 
 class ReplicaSource:
-    """converters.base.Source over a NICE-SLAM Replica sequence folder."""
+    """gslog.source_types.Source over a NICE-SLAM Replica sequence folder."""
 
     def __init__(self, folder, fps: float = 30.0):
         self.folder = Path(folder)

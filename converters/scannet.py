@@ -24,7 +24,7 @@ from typing import BinaryIO, Iterator
 import cv2
 import numpy as np
 
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_depth_png
 from gslog.errors import InputError
 from slam.types import Intrinsics

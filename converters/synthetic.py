@@ -22,7 +22,7 @@ from typing import Iterator
 
 import numpy as np
 
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from slam.types import Intrinsics
 
 ROOM_LO = np.array([-3.0, -3.0, 0.0])
@@ -218,7 +218,7 @@ def default_intrinsics(width: int, height: int, hfov_deg: float = 60.0) -> Intri
 
 
 class SyntheticSource:
-    """converters.base.Source of the synthetic room; frames are rendered on demand."""
+    """gslog.source_types.Source of the synthetic room; frames are rendered on demand."""
 
     def __init__(self, frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0,
                  seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,

@@ -12,7 +12,7 @@
   them and count them in ``invalid_poses``; ``gslog record`` says how many frames have no pose.)
 - Camera: fr1 / fr2 / fr3 intrinsics and distortion (TUM's published calibration) chosen from the
   ``freiburgN`` in the folder name, or ``camera=`` a name ("fr1", "fr2", "fr3", "ros"), a
-  converters.base.Calibration, or values (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) for the image size. Depth: uint16 PNG, metres = raw / depth_factor (5000).
+  gslog.source_types.Calibration, or values (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) for the image size. Depth: uint16 PNG, metres = raw / depth_factor (5000).
 """
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ from typing import Iterator
 
 import numpy as np
 
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_color, read_depth_png
 from gslog.errors import InputError
 from gslog.trajectory import quat_xyzw_to_matrix
@@ -181,7 +181,7 @@ def _camera(folder: Path, camera, size: tuple[int, int]) -> tuple[Calibration, s
 
 
 class TumSource:
-    """converters.base.Source over a TUM RGB-D sequence folder; see the module docstring."""
+    """gslog.source_types.Source over a TUM RGB-D sequence folder; see the module docstring."""
 
     def __init__(self, folder, max_dt: float = 0.02, camera=None, depth_factor: float = DEPTH_FACTOR):
         self.folder = Path(folder)

@@ -615,7 +615,7 @@ class _Scan:
                 return True
             return False
 
-        for offset, record, end in _records(path):
+        for offset, record, _end in _records(path):
             complete = isinstance(record, (DataEnd, Footer))
             if isinstance(record, Chunk):
                 try:

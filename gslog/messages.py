@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from gslog.source_types import Calibration
 from gslog.trajectory import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from slam.types import Intrinsics
 
 # --- topics ---------------------------------------------------------------------------------
 COLOR_TOPIC = "/camera/color/image_raw"
@@ -163,7 +165,7 @@ def compressed_image(stamp_ns_: int, frame_id: str, data: bytes, fmt: str) -> di
 
 
 def camera_info(stamp_ns_: int, frame_id: str, calibration) -> dict:
-    """sensor_msgs/CameraInfo from a converters.base.Calibration (rectified P = K | 0)."""
+    """sensor_msgs/CameraInfo from a gslog.source_types.Calibration (rectified P = K | 0)."""
     k = calibration.intrinsics
     return {
         "header": header(stamp_ns_, frame_id),
@@ -181,10 +183,7 @@ def camera_info(stamp_ns_: int, frame_id: str, calibration) -> dict:
 
 
 def calibration_from_camera_info(msg):
-    """converters.base.Calibration from a decoded sensor_msgs/CameraInfo."""
-    from converters.base import Calibration
-    from slam.types import Intrinsics
-
+    """gslog.source_types.Calibration from a decoded sensor_msgs/CameraInfo."""
     k = list(msg.k)
     intr = Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=int(msg.width), height=int(msg.height))
     return Calibration(intr, msg.distortion_model, tuple(float(x) for x in msg.d))

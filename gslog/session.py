@@ -1,4 +1,4 @@
-"""Session files: writing a converters.base.Source to one .mcap, and reading it back as RGB-D frames.
+"""Session files: writing a gslog.source_types.Source to one .mcap, and reading it back as RGB-D frames.
 
 Writing: ``write_session(source, out_path, color_format=None)`` writes, per frame and at the frame's
 sensor time (log time = header stamp, ns):
@@ -36,7 +36,7 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from converters.base import Calibration, Source, SourceInfo
+from gslog.source_types import Calibration, Source, SourceInfo
 from gslog import messages as M
 from gslog.errors import InputError
 from gslog.mcap_io import McapReader, McapWriter

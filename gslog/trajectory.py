@@ -114,13 +114,13 @@ def matrix_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
             part = [(m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
                     (m[:, 1, 0] - m[:, 0, 1]) / s, 0.25 * s]
         else:
-            i, j, l = case, (case + 1) % 3, (case + 2) % 3
-            s = 2.0 * np.sqrt(1.0 + m[:, i, i] - m[:, j, j] - m[:, l, l])
+            i, j, n = case, (case + 1) % 3, (case + 2) % 3
+            s = 2.0 * np.sqrt(1.0 + m[:, i, i] - m[:, j, j] - m[:, n, n])
             part = [None] * 4
             part[i] = 0.25 * s
             part[j] = (m[:, j, i] + m[:, i, j]) / s
-            part[l] = (m[:, l, i] + m[:, i, l]) / s
-            part[3] = (m[:, l, j] - m[:, j, l]) / s
+            part[n] = (m[:, n, i] + m[:, i, n]) / s
+            part[3] = (m[:, n, j] - m[:, j, n]) / s
         q[k == case] = np.stack(part, axis=1)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0

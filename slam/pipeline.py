@@ -68,7 +68,7 @@ class _ProcessLink:
                 if not block:
                     return None
                 if not self._proc.is_alive():
-                    raise RuntimeError(f"SLAM back-end process exited with code {self._proc.exitcode}")
+                    raise RuntimeError(f"SLAM back-end process exited with code {self._proc.exitcode}") from None
 
     def close(self) -> None:
         if self._proc.is_alive():

@@ -66,7 +66,7 @@ def _tum_folder(root: Path, frames: int = 4, bad_gt_line: str | None = None) -> 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """Two tiny sessions of different trajectories and a run of each (module-wide, read-only)."""
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("bad_input")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cli
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from gslog.diff import (IDENTICAL, MapSizes, RunRecord, Settings, Tolerances, chamfer_distance, compare,
                         diff_files, format_report)
 from gslog.errors import InputError

@@ -17,7 +17,7 @@ from test_export import TINY
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("ecosystem")

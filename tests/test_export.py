@@ -55,7 +55,7 @@ def test_ply_holds_3dgs_parameters_of_2d_splats(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("export")

@@ -41,7 +41,7 @@ def _gslog(*args) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def tour_runs(tmp_path_factory):
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("tour")

@@ -45,7 +45,7 @@ def _square(seed=0):
     return truth, odometry, chained
 
 
-def _graph(odometry, chained, loops, params=PoseGraphParams()):
+def _graph(odometry, chained, loops, params=PoseGraphParams()):  # noqa: B008  (frozen dataclass, never mutated)
     g = PoseGraph(params)
     for k, T in enumerate(chained):
         g.add_keyframe(k, T)

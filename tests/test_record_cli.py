@@ -10,7 +10,7 @@ import pytest
 from _images import color_image, depth_image, write_color, write_depth
 from converters.synthetic import open_synthetic
 from gslog.errors import InputError
-from gslog.record import SelectedSource, open_source
+from converters.record import SelectedSource, open_source
 from gslog.session import open_session
 
 

@@ -9,7 +9,7 @@ import pytest
 from _images import color_image, depth_image, read_back_color, write_color, write_depth
 from converters.replica import DEFAULT_CAMERA, open_replica
 from gslog.errors import InputError
-from gslog.record import SourceOptions, record
+from converters.record import SourceOptions, record
 from gslog.session import open_session
 
 W, H, N = 24, 16, 5

@@ -21,7 +21,7 @@ def sets(*extra: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def tiny_session(tmp_path_factory):
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
 
     path = tmp_path_factory.mktemp("run_cli") / "s.mcap"
     record("synthetic", path, opts=SourceOptions(frames=6, width=40, height=30), progress=False)
@@ -74,7 +74,7 @@ def test_session_content_hash_is_of_the_messages_not_the_file_bytes(tiny_session
     assert session_content_hash(rewritten) == session_content_hash(tiny_session)
     assert file_sha256(rewritten) != file_sha256(tiny_session)
     other = tmp_path / "other.mcap"
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
 
     record("synthetic", other, opts=SourceOptions(frames=6, width=40, height=30, seed=1), progress=False)
     assert session_content_hash(other) != session_content_hash(tiny_session)

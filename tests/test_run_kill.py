@@ -21,7 +21,7 @@ PROGRESS = re.compile(r"(\d+)/(\d+) \[")
 
 def _start_run(tmp_path, frames: int = 400):
     """A `gslog run` subprocess and the (monotonic time, frames done) pairs its progress bar shows."""
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
 
     session = tmp_path / "s.mcap"
     record("synthetic", session, opts=SourceOptions(frames=frames, width=32, height=24), progress=False)
@@ -131,7 +131,7 @@ def test_ctrl_c_finishes_the_file_with_what_was_recorded(tmp_path):
 
 def _sigkill_run_with_back_end(tmp_path, delay_s: float) -> float:
     """SIGKILL a `gslog run` whose back-end process is up ``delay_s`` s; seconds until every child was gone."""
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
 
     session = tmp_path / "s.mcap"
     if not session.exists():

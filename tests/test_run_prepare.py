@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from converters.base import Calibration
+from gslog.source_types import Calibration
 from gslog.errors import InputError
 from gslog.replay import FramePreparer, flatten_config, resolve_config
 from gslog.run_reader import unflatten

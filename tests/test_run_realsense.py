@@ -22,7 +22,7 @@ def d435_run(tmp_path_factory):
     if not (SHARED_REAL / BAG).is_file():
         pytest.skip(f"real test data not present at {SHARED_REAL / BAG}")
     pytest.importorskip("converters.realsense")
-    from gslog.record import record
+    from converters.record import record
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("d435")

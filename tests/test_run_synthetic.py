@@ -21,7 +21,7 @@ TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_ite
 
 
 def _record(path, frames, width, height):
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
 
     record("synthetic", path, opts=SourceOptions(frames=frames, width=width, height=height), progress=False)
     return path

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.synthetic import open_synthetic
 from gslog import messages as M
 from gslog.errors import InputError

@@ -54,7 +54,7 @@ def rows(folder: Path) -> dict[tuple[str, str], dict]:
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
     """Four synthetic sessions (different seeds) beside a suite file."""
-    from gslog.record import SourceOptions, record
+    from converters.record import SourceOptions, record
 
     root = tmp_path_factory.mktemp("suite")
     (root / "sessions").mkdir()

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from converters.synthetic import START_NS, look_at, open_synthetic
-from gslog.record import record
+from converters.record import record
 from gslog.session import open_session
 
 
@@ -101,7 +101,7 @@ def test_texture_is_rich_enough_for_features():
 
 def test_synthetic_session_round_trip(tmp_path):
     out = tmp_path / "syn.mcap"
-    from gslog.record import SourceOptions
+    from converters.record import SourceOptions
 
     record("synthetic", out, opts=SourceOptions(frames=5, width=32, height=24, depth_noise=0.005, seed=1),
            progress=False)

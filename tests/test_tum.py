@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from _images import color_image, depth_image, write_color, write_depth
-from converters.base import Calibration
+from gslog.source_types import Calibration
 from converters.tum import CAMERAS, associate, open_tum, read_file_list
 from gslog.errors import InputError
-from gslog.record import SourceOptions, record
+from converters.record import SourceOptions, record
 from gslog.session import depth_to_metres, open_session
 from slam.types import Intrinsics
 

@@ -93,7 +93,7 @@ def room_scene(n: int, seed: int = 0, dtype=torch.float32) -> Splats:
     areas = torch.tensor([float(ea.norm() * eb.norm()) for _, ea, eb, _ in faces], dtype=torch.float64)
     face = torch.multinomial(areas / areas.sum(), n, replacement=True, generator=g)
     st = torch.rand((n, 2), generator=g, dtype=torch.float64)
-    O = torch.stack([f[0] for f in faces])[face]
+    O = torch.stack([f[0] for f in faces])[face]  # noqa: E741  (the triangles' origins, as EA and EB are their edges)
     EA = torch.stack([f[1] for f in faces])[face]
     EB = torch.stack([f[2] for f in faces])[face]
     N = torch.stack([f[3] for f in faces])[face]

@@ -1,4 +1,4 @@
-"""What every source yields: calibration, frames and ground truth, before the format layer writes them."""
+"""What every source yields (calibration, frames, ground truth): the contract between converters/ and the format layer that writes it."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field

@@ -23,7 +23,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from converters.base import Calibration, Source, SourceFrame
+from gslog.source_types import Calibration, Source, SourceFrame
 from gslog.errors import InputError
 from gslog.outputs import check_outputs
 
@@ -74,7 +74,7 @@ def detect_folder_format(folder: Path) -> str:
 
 
 def open_source(source: str, fmt: str | None = None, opts: SourceOptions | None = None) -> Source:
-    """The converters.base.Source named by SOURCE (see the module docstring)."""
+    """The gslog.source_types.Source named by SOURCE (see the module docstring)."""
     opts = opts or SourceOptions()
     if source == "synthetic":
         from converters.synthetic import open_synthetic
