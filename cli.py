@@ -14,7 +14,7 @@ apply_env()  # the libraries' code paths, fixed before torch and numpy load (sla
 import click  # noqa: E402
 
 from gslog.errors import InputError  # noqa: E402
-from converters.synthetic import TRAJECTORIES  # noqa: E402
+from converters.registry import folder_formats  # noqa: E402
 
 
 @click.group()
@@ -24,78 +24,45 @@ def gslog() -> None:
 
 
 # --- data in: record / info / recover -------------------------------------------------------
-def _intrinsics_option(text: str | None):
-    """--intrinsics "fx,fy,cx,cy[,k1,k2,p1,p2,k3]" -> (values) or None."""
-    if text is None:
-        return None
-    try:
-        vals = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise click.BadParameter("numbers separated by commas", param_hint="--intrinsics") from None
-    if len(vals) not in (4, 9):
-        raise click.BadParameter("fx,fy,cx,cy or fx,fy,cx,cy,k1,k2,p1,p2,k3", param_hint="--intrinsics")
-    return vals
+def _source_flags(f):
+    """Every source's options as flags (converters/registry.py): --frames, --width, --max-dt, ..."""
+    from converters.registry import command_line_flags
+
+    for name, dest, text, kwargs in reversed(command_line_flags()):
+        f = click.option(name, dest, default=None, help=text, **kwargs)(f)
+    return f
 
 
 @gslog.command()
 @click.argument("source")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Session file to write (.mcap).")
-@click.option("--format", "fmt", type=click.Choice(["tum", "replica", "scannet"]), default=None,
+@click.option("--format", "fmt", type=click.Choice(list(folder_formats())), default=None,
               help="Dataset folder format (detected when left out).")
 @click.option("--start", type=click.IntRange(min=0), default=0, show_default=True, help="First source frame.")
 @click.option("--end", type=click.IntRange(min=1), default=None, help="Stop before this source frame.")
 @click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True, help="Keep every N-th frame.")
 @click.option("--scale", type=click.FloatRange(min=0, max=4, min_open=True), default=1.0, show_default=True,
               help="Resolution scale, at most 4 (intrinsics scaled to match).")
-@click.option("--frames", type=click.IntRange(min=1), default=None,
-              help="synthetic: frame count (60); realsense: stop after N; datasets: at most N.")
-@click.option("--duration", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="realsense live: stop after this many seconds.")
-@click.option("--width", type=click.IntRange(min=8), default=None, help="synthetic (160) / realsense (640) width.")
-@click.option("--height", type=click.IntRange(min=8), default=None, help="synthetic (120) / realsense (480) height.")
-@click.option("--fps", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Frame rate: synthetic, Replica (30), realsense live (30).")
-@click.option("--seed", type=int, default=0, show_default=True, help="synthetic: texture and noise seed.")
-@click.option("--trajectory", type=click.Choice(list(TRAJECTORIES)), default="loop", show_default=True,
-              help="synthetic: small closed loop, never-revisiting path, or a walk round the room back to the start.")
-@click.option("--laps", type=click.FloatRange(min=0, min_open=True), default=1.0, show_default=True,
-              help="synthetic tour: times round the room (past 1 the walk goes on over mapped ground).")
-@click.option("--depth-noise", type=click.FloatRange(min=0), default=0.0, show_default=True,
-              help="synthetic: Gaussian depth noise std (m).")
-@click.option("--depth-mm", is_flag=True, help="synthetic: depth as uint16 millimetres (like a RealSense).")
-@click.option("--max-dt", type=click.FloatRange(min=0, min_open=True), default=0.02, show_default=True,
-              help="TUM: rgb-depth association window (s).")
-@click.option("--camera", type=click.Choice(["fr1", "fr2", "fr3", "ros"]), default=None,
-              help="TUM: camera calibration (default from the folder name).")
-@click.option("--intrinsics", default=None,
-              help="TUM: calibration 'fx,fy,cx,cy[,k1,k2,p1,p2,k3]' (size from the images).")
-@click.option("--depth-factor", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="TUM: raw depth units per metre (5000).")
+@_source_flags
 @click.option("--color", "color", type=click.Choice(["raw", "jpeg", "png"]), default="raw", show_default=True,
               help="Colour as raw rgb8 Image or CompressedImage.")
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=95, show_default=True)
 @click.option("--mesh", "mesh_path", type=click.Path(dir_okay=False), default=None,
               help="synthetic: also write the room's exact mesh (PLY), a reference for gslog eval --reference-mesh.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def record(source, output, fmt, start, end, stride, scale, frames, duration, width, height, fps, seed, trajectory,
-           laps, depth_noise, depth_mm, max_dt, camera, intrinsics, depth_factor, color, jpeg_quality, mesh_path,
-           no_progress):
+def record(source, output, fmt, start, end, stride, scale, color, jpeg_quality, mesh_path, no_progress,
+           **source_options):
     """Convert SOURCE into a session .mcap.
 
     SOURCE: a TUM RGB-D / Replica / exported ScanNet folder, a ScanNet .sens, a RealSense .bag/.db3,
     'realsense' (live camera; Ctrl-C stops) or 'synthetic' (built-in textured room).
     """
-    from converters.record import SourceOptions, record as record_session
+    from converters.record import record as record_session
 
     if mesh_path is not None and source != "synthetic":
         raise click.BadParameter("only the synthetic source has an exact mesh", param_hint="--mesh")
-    vals = _intrinsics_option(intrinsics)
-    cam = tuple(vals) if vals is not None else camera
-    opts = SourceOptions(frames=frames, duration_s=duration, width=width, height=height, fps=fps, seed=seed,
-                         trajectory=trajectory, laps=laps, depth_noise=depth_noise, depth_mm=depth_mm, max_dt=max_dt,
-                         camera=cam, depth_factor=depth_factor)
     try:
-        result = record_session(source, output, fmt=fmt, opts=opts, start=start, end=end, stride=stride,
+        result = record_session(source, output, fmt=fmt, options=source_options, start=start, end=end, stride=stride,
                                 scale=scale, color_format=None if color == "raw" else color,
                                 jpeg_quality=jpeg_quality, progress=not no_progress)
     except KeyboardInterrupt:

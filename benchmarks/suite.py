@@ -25,7 +25,8 @@ import yaml
 # keep this script's folder off the import path (benchmarks/slam.py shares its name with a package)
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-from converters.record import SourceOptions, record  # noqa: E402
+from converters.record import record  # noqa: E402
+from converters.synthetic import SyntheticOptions  # noqa: E402
 from gslog.replay import run  # noqa: E402
 from gslog.suite import PoolExecutor, run_suite  # noqa: E402
 from gslog.suite_file import load_suite  # noqa: E402
@@ -59,7 +60,7 @@ def main() -> None:
         (root / "sessions").mkdir()
         for i in range(args.sessions):
             record("synthetic", root / "sessions" / f"s{i}.mcap", progress=False,
-                   opts=SourceOptions(frames=args.frames, width=w, height=h, seed=i))
+                   options=SyntheticOptions(frames=args.frames, width=w, height=h, seed=i))
         suite_path = root / "suite.yaml"
         suite_path.write_text(yaml.safe_dump({"sessions": ["sessions/*.mcap"],
                                               "configs": {n: {"set": c} for n, c in CONFIGS.items()}}))

@@ -19,14 +19,17 @@ from __future__ import annotations
 
 import hashlib
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import click
 import cv2
 import numpy as np
 
-from gslog.source_types import Calibration, SourceFrame, SourceInfo
+from converters.registry import SourceFormat, SourceOptions, flag
 from gslog.errors import InputError
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from slam.types import Intrinsics
 
 LIVE = "realsense"
@@ -36,17 +39,15 @@ WAIT_MS = 200
 STALL_S = 10.0  # playback that neither yields a frame nor stops for this long is reported, not waited on
 LIVE_TIMEOUT_MS = 5000
 _HASH_CHUNK = 8 << 20
+LIBUSB_HINT = "needs pyrealsense2 and the system library libusb-1.0 (Debian package libusb-1.0-0)"
 
 
-def _rs():
-    """pyrealsense2, or a one-line InputError naming what is missing (libusb-1.0 is the usual culprit)."""
+def _rs(what):
+    """pyrealsense2, or a one-line InputError about ``what`` naming the libraries it needs."""
     try:
         import pyrealsense2 as rs
-    except ImportError as e:
-        if "libusb" in str(e):
-            raise InputError("pyrealsense2", "needs the system library libusb-1.0 "
-                                             "(Debian/Ubuntu: apt-get install libusb-1.0-0)") from None
-        raise InputError("pyrealsense2", f"cannot be imported ({e}); install it with pip install pyrealsense2") from None
+    except (ImportError, OSError) as e:  # OSError: the wheel is there, libusb-1.0.so.0 is not
+        raise InputError(what, f"RealSense input {LIBUSB_HINT} ({_one_line(e)})") from None
     return rs
 
 
@@ -210,7 +211,7 @@ class RecordingSource:
         kind = {".bag": "realsense-bag", ".db3": "realsense-db3"}.get(self.path.suffix.lower())
         if kind is None:
             raise InputError(self.path, "not a RealSense recording (.bag or .db3)")
-        self.rs = rs = _rs()
+        self.rs = rs = _rs(self.path)
         device = _load(rs, self.path)
         depth_sensor, depth_profile = _find_stream(rs, device, rs.stream.depth, self.path)
         _, color_profile = _find_stream(rs, device, rs.stream.color, self.path)
@@ -261,11 +262,6 @@ class RecordingSource:
                 p.close()
 
 
-def open_recording(path: str | Path) -> RecordingSource:
-    """A ``.bag`` or ``.db3`` RealSense recording as a source; unreadable files raise InputError."""
-    return RecordingSource(path)
-
-
 def _device_name(rs, device) -> str:
     parts = [device.get_info(i) for i in (rs.camera_info.name, rs.camera_info.serial_number)
              if device.supports(i)]
@@ -275,8 +271,9 @@ def _device_name(rs, device) -> str:
 class LiveSource:
     """A connected camera, streaming depth (z16) and colour (rgb8) through a pipeline until it is told to stop."""
 
-    def __init__(self, frames: int | None, duration_s: float | None, width: int, height: int, fps: int):
-        self.rs = rs = _rs()
+    def __init__(self, frames: int | None, duration_s: float | None, width: int = 640, height: int = 480,
+                 fps: float = 30):
+        self.rs = rs = _rs(LIVE)
         context = rs.context()
         if len(context.query_devices()) == 0:
             raise InputError(LIVE, "no RealSense camera connected")
@@ -333,7 +330,21 @@ class LiveSource:
             self.pipeline.stop()
 
 
-def open_live(frames: int | None, duration_s: float | None, width: int = 640, height: int = 480,
-              fps: int = 30) -> LiveSource:
-    """Live capture; stops after ``frames`` or ``duration_s`` or on Ctrl-C, leaving the writer a valid file."""
-    return LiveSource(frames, duration_s, width, height, fps)
+@dataclass(frozen=True)
+class LiveOptions(SourceOptions):
+    """Live capture: stops after ``frames`` or ``duration_s`` or on Ctrl-C, leaving the writer a valid file."""
+
+    frames: int | None = flag(None, "--frames", "live camera: stop after N", type=click.IntRange(min=1))
+    duration_s: float | None = flag(None, "--duration", "live camera: stop after this many seconds",
+                                    type=click.FloatRange(min=0, min_open=True))
+    width: int = flag(640, "--width", "live camera: width (640)", type=click.IntRange(min=8))
+    height: int = flag(480, "--height", "live camera: height (480)", type=click.IntRange(min=8))
+    fps: float = flag(30, "--fps", "live camera: frame rate (30)", type=click.FloatRange(min=0, min_open=True))
+
+
+FORMATS = (
+    SourceFormat("realsense", "a live RealSense camera", "name", lambda s: s == LIVE,
+                 lambda _, o: LiveSource(o.frames, o.duration_s, o.width, o.height, o.fps), LiveOptions),
+    SourceFormat("realsense-recording", ".bag, .db3", "file", lambda s: Path(s).suffix.lower() in (".bag", ".db3"),
+                 lambda path, _: RecordingSource(path)),
+)

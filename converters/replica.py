@@ -13,14 +13,17 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import click
 import numpy as np
 
-from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_color, read_depth_png
+from converters.registry import SourceFormat, SourceOptions, flag
 from gslog.errors import InputError
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from slam.types import Intrinsics
 
 DEPTH_SCALE = 6553.5
@@ -119,10 +122,14 @@ class ReplicaSource:
             yield SourceFrame(int(round(i * 1e9 / self.fps)), color, depth, pose)
 
 
-def open_replica(folder, fps: float = 30.0) -> ReplicaSource:
-    """A NICE-SLAM-layout Replica sequence folder as a Source; frame i at i / fps s."""
-    return ReplicaSource(folder, fps)
+def is_replica_folder(folder: str | Path) -> bool:
+    return (Path(folder) / "traj.txt").is_file() and (Path(folder) / "results").is_dir()
 
 
-def is_replica_folder(folder: Path) -> bool:
-    return (folder / "traj.txt").is_file() and (folder / "results").is_dir()
+@dataclass(frozen=True)
+class ReplicaOptions(SourceOptions):
+    fps: float = flag(30.0, "--fps", "Replica: frame rate (30)", type=click.FloatRange(min=0, min_open=True))
+
+
+FORMATS = (SourceFormat("replica", "Replica (NICE-SLAM)", "folder", is_replica_folder,
+                        lambda folder, o: ReplicaSource(folder, o.fps), ReplicaOptions),)

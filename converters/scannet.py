@@ -26,6 +26,7 @@ import numpy as np
 
 from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_depth_png
+from converters.registry import SourceFormat
 from gslog.errors import InputError
 from slam.types import Intrinsics
 
@@ -239,11 +240,6 @@ class SensSource:
                                   depth=self._depth(depth, i), gt_pose=_valid_pose(fr.camera_to_world))
 
 
-def open_sens(path: str | Path, fps: float = DEFAULT_FPS) -> SensSource:
-    """A ScanNet ``.sens`` file as a source; bad or truncated files raise InputError before any frame."""
-    return SensSource(path, fps)
-
-
 # --- exported folder ---------------------------------------------------------------------------
 
 
@@ -332,6 +328,12 @@ class ExportedSource:
                               depth=depth, gt_pose=pose)
 
 
-def open_exported(folder: str | Path, fps: float = DEFAULT_FPS) -> ExportedSource:
-    """An exported ScanNet folder as a source; missing files and bad matrices raise InputError when opened."""
-    return ExportedSource(folder, fps)
+def is_exported_folder(folder: str | Path) -> bool:
+    return all((Path(folder) / d).is_dir() for d in ("color", "depth", "pose", "intrinsic"))
+
+
+FORMATS = (
+    SourceFormat("scannet-sens", ".sens", "file", lambda s: Path(s).suffix.lower() == ".sens",
+                 lambda path, _: SensSource(path)),
+    SourceFormat("scannet", "exported ScanNet", "folder", is_exported_folder, lambda folder, _: ExportedSource(folder)),
+)

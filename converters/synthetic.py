@@ -18,10 +18,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from dataclasses import dataclass
 from typing import Iterator
 
+import click
 import numpy as np
 
+from converters.registry import SourceFormat, SourceOptions, flag
+from gslog.errors import InputError
 from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from slam.types import Intrinsics
 
@@ -224,7 +228,9 @@ class SyntheticSource:
                  seed: int = 0, trajectory_kind: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,
                  laps: float = 1.0):
         if frames < 1 or width < 8 or height < 8 or fps <= 0 or depth_noise < 0 or not laps > 0:
-            raise ValueError("synthetic: frames >= 1, width/height >= 8, fps > 0, depth_noise >= 0, laps > 0")
+            raise InputError("synthetic", "frames >= 1, width/height >= 8, fps > 0, depth_noise >= 0, laps > 0")
+        if trajectory_kind not in TRAJECTORIES:
+            raise InputError("synthetic", f"trajectory must be one of {TRAJECTORIES}, not {trajectory_kind!r}")
         self.n, self.fps, self.seed, self.depth_noise, self.depth_mm = frames, fps, seed, depth_noise, depth_mm
         self.poses = trajectory(trajectory_kind, frames, laps)
         self.intrinsics = default_intrinsics(width, height)
@@ -280,10 +286,28 @@ class SyntheticSource:
             yield SourceFrame(self.stamp_ns(i), color, depth, T.copy())
 
 
-def open_synthetic(frames: int = 60, width: int = 160, height: int = 120, fps: float = 30.0, seed: int = 0,
-                   trajectory: str = "loop", depth_noise: float = 0.0, depth_mm: bool = False,
-                   laps: float = 1.0) -> SyntheticSource:
-    """The synthetic source; ``trajectory`` "loop", "open" or "tour" (``laps`` times round), ``depth_noise``
-    std in metres, ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact
-    float32 metres."""
-    return SyntheticSource(frames, width, height, fps, seed, trajectory, depth_noise, depth_mm, laps)
+@dataclass(frozen=True)
+class SyntheticOptions(SourceOptions):
+    """``trajectory`` "loop", "open" or "tour" (``laps`` times round), ``depth_noise`` std in metres,
+    ``depth_mm``: depth as uint16 millimetres (rounded, like a RealSense) instead of exact float32 metres."""
+
+    frames: int = flag(60, "--frames", "synthetic: frame count (60)", type=click.IntRange(min=1))
+    width: int = flag(160, "--width", "synthetic: width (160)", type=click.IntRange(min=8))
+    height: int = flag(120, "--height", "synthetic: height (120)", type=click.IntRange(min=8))
+    fps: float = flag(30.0, "--fps", "synthetic: frame rate (30)", type=click.FloatRange(min=0, min_open=True))
+    seed: int = flag(0, "--seed", "synthetic: texture and noise seed (0)", type=int)
+    trajectory: str = flag("loop", "--trajectory", "synthetic: small closed loop (the default), never-revisiting "
+                           "path, or a walk round the room back to the start", type=click.Choice(list(TRAJECTORIES)))
+    laps: float = flag(1.0, "--laps", "synthetic tour: times round the room (1; past 1 the walk goes on over "
+                       "mapped ground)", type=click.FloatRange(min=0, min_open=True))
+    depth_noise: float = flag(0.0, "--depth-noise", "synthetic: Gaussian depth noise std (m, 0)",
+                              type=click.FloatRange(min=0))
+    depth_mm: bool = flag(False, "--depth-mm", "synthetic: depth as uint16 millimetres (like a RealSense)",
+                          is_flag=True)
+
+
+FORMATS = (SourceFormat(
+    "synthetic", "the synthetic room", "name", lambda s: s == "synthetic",
+    lambda _, o: SyntheticSource(o.frames, o.width, o.height, o.fps, o.seed, o.trajectory, o.depth_noise, o.depth_mm,
+                                 o.laps),
+    SyntheticOptions),)

@@ -18,15 +18,18 @@ from __future__ import annotations
 
 import hashlib
 import re
+from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Iterator
 
+import click
 import numpy as np
 
-from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_color, read_depth_png
+from converters.registry import SourceFormat, SourceOptions, flag
 from gslog.errors import InputError
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from gslog.trajectory import quat_xyzw_to_matrix
 from slam.types import Intrinsics
 
@@ -232,10 +235,41 @@ class TumSource:
             yield SourceFrame(stamp_to_ns(rgb_stamp), color, depth, gt)
 
 
-def open_tum(folder, max_dt: float = 0.02, camera=None, depth_factor: float = DEPTH_FACTOR) -> TumSource:
-    """A TUM RGB-D sequence folder as a Source (``camera``: None = from the name, a name, or a Calibration)."""
-    return TumSource(folder, max_dt, camera, depth_factor)
+def is_tum_folder(folder: str | Path) -> bool:
+    return (Path(folder) / "rgb.txt").is_file() and (Path(folder) / "depth.txt").is_file()
 
 
-def is_tum_folder(folder: Path) -> bool:
-    return (folder / "rgb.txt").is_file() and (folder / "depth.txt").is_file()
+def _intrinsics_values(ctx, param, text: str | None) -> tuple[float, ...] | None:
+    """--intrinsics "fx,fy,cx,cy[,k1,k2,p1,p2,k3]" -> the values, or None."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise click.BadParameter("numbers separated by commas", param_hint="--intrinsics") from None
+    if len(values) not in (4, 9):
+        raise click.BadParameter("fx,fy,cx,cy or fx,fy,cx,cy,k1,k2,p1,p2,k3", param_hint="--intrinsics")
+    return values
+
+
+@dataclass(frozen=True)
+class TumOptions(SourceOptions):
+    """``camera``: None (from the folder name), a name, a Calibration or values; ``intrinsics`` wins over it."""
+
+    max_dt: float = flag(0.02, "--max-dt", "TUM: rgb-depth association window (s, 0.02)",
+                         type=click.FloatRange(min=0, min_open=True))
+    camera: str | Calibration | tuple[float, ...] | None = flag(
+        None, "--camera", "TUM: camera calibration (default from the folder name)",
+        type=click.Choice(["fr1", "fr2", "fr3", "ros"]))
+    intrinsics: tuple[float, ...] | None = flag(
+        None, "--intrinsics", "TUM: calibration 'fx,fy,cx,cy[,k1,k2,p1,p2,k3]' (size from the images)",
+        callback=_intrinsics_values)
+    depth_factor: float = flag(DEPTH_FACTOR, "--depth-factor", "TUM: raw depth units per metre (5000)",
+                               type=click.FloatRange(min=0, min_open=True))
+
+
+FORMATS = (SourceFormat(
+    "tum", "TUM RGB-D", "folder", is_tum_folder,
+    lambda folder, o: TumSource(folder, o.max_dt, o.intrinsics if o.intrinsics is not None else o.camera,
+                                o.depth_factor),
+    TumOptions),)

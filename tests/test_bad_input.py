@@ -66,14 +66,15 @@ def _tum_folder(root: Path, frames: int = 4, bad_gt_line: str | None = None) -> 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """Two tiny sessions of different trajectories and a run of each (module-wide, read-only)."""
-    from converters.record import SourceOptions, record
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("bad_input")
     out = {}
     for name, trajectory in (("loop", "loop"), ("tour", "tour")):
         s = d / f"{name}.mcap"
-        record("synthetic", s, opts=SourceOptions(frames=N, width=W, height=H, trajectory=trajectory), progress=False)
+        record("synthetic", s, options=SyntheticOptions(frames=N, width=W, height=H, trajectory=trajectory), progress=False)
         r = d / f"{name}-run.mcap"
         run(s, r, overrides=TINY, progress=False)
         out[name], out[f"{name}_run"] = s, r

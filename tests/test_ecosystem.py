@@ -17,11 +17,12 @@ from test_export import TINY
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    from converters.record import SourceOptions, record
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("ecosystem")
-    record("synthetic", d / "s.mcap", opts=SourceOptions(frames=8, width=40, height=30), progress=False)
+    record("synthetic", d / "s.mcap", options=SyntheticOptions(frames=8, width=40, height=30), progress=False)
     result = run(d / "s.mcap", d / "run.mcap", overrides=TINY, progress=False)
     return d / "s.mcap", d / "run.mcap", result
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from converters.synthetic import look_at, open_synthetic, room_mesh
+from converters.synthetic import look_at, SyntheticSource, room_mesh
 from gslog import image_metrics
 from gslog import run_format as R
 from gslog.evaluation import evaluate_run, headline
@@ -141,7 +141,7 @@ def wall_source():
     and tilted up to 8°: every pixel on one plane, none at a grazing angle or on a silhouette (where
     the renderer's screen-space low-pass filter blends neighbours' centre depths), so the geometry
     alone predicts the depth error."""
-    src = open_synthetic(frames=FRAMES, width=W, height=H)
+    src = SyntheticSource(frames=FRAMES, width=W, height=H)
     yaw = np.radians([0.0, 12.0, -6.0, 6.0])
     pitch = np.radians([0.0, 8.0, -4.0, 0.0])
     pos = np.array([[-1.0, -1.0, 1.4], [-1.1, -0.8, 1.45], [-1.0, -0.9, 1.45], [-1.0, -1.1, 1.4]])

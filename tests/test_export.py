@@ -55,11 +55,12 @@ def test_ply_holds_3dgs_parameters_of_2d_splats(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    from converters.record import SourceOptions, record
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("export")
-    record("synthetic", d / "s.mcap", opts=SourceOptions(frames=8, width=40, height=30), progress=False)
+    record("synthetic", d / "s.mcap", options=SyntheticOptions(frames=8, width=40, height=30), progress=False)
     result = run(d / "s.mcap", d / "run.mcap", overrides=TINY, progress=False)
     return d / "run.mcap", result
 

@@ -6,7 +6,7 @@ import shutil
 import numpy as np
 import pytest
 
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from gslog.errors import InputError
 from gslog.recorder import RunRecorder
 from gslog.replay import run_metadata
@@ -23,7 +23,7 @@ def _make(folder, frames=4, seed=0):
     (folder / "data").mkdir(parents=True)
     (folder / "runs").mkdir()
     session = folder / "data" / "s.mcap"
-    write_session(open_synthetic(frames=frames, width=32, height=24, seed=seed), session)
+    write_session(SyntheticSource(frames=frames, width=32, height=24, seed=seed), session)
     run = folder / "runs" / "r.mcap"
     with open_session(session) as s:
         meta, frames_ = s.metadata, list(s.frames())

@@ -41,12 +41,13 @@ def _gslog(*args) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def tour_runs(tmp_path_factory):
-    from converters.record import SourceOptions, record
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("tour")
     session = d / "tour.mcap"
-    record("synthetic", session, opts=SourceOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
+    record("synthetic", session, options=SyntheticOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
                                                     laps=LAPS), progress=False)
     sets = [x for kv in DRIFTING for x in ("--set", kv)]
     cli_on = _gslog("run", session, "-o", d / "on_cli.mcap", "--no-progress", *sets)

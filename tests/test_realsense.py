@@ -16,7 +16,7 @@ import pytest
 from _realsense_ref import (DB3_COLOR, DB3_DEPTH, DB3_DEPTH_UNIT, DB3_ROTATION, DB3_TRANSLATION, Camera, agreement,
                             align_depth_to_color, quaternion_matrix, read_bag, write_db3)
 from conftest import SHARED_REAL
-from converters.realsense import open_live, open_recording
+from converters.realsense import LiveSource, RecordingSource
 from gslog.errors import InputError
 
 BAG = SHARED_REAL / "librealsense_bag" / "single_depth_color_640x480.bag"
@@ -36,7 +36,7 @@ def _camera(info) -> Camera:
 
 
 def test_real_bag_frames_depth_and_intrinsics(bag_messages):
-    src = open_recording(BAG)
+    src = RecordingSource(BAG)
     info = src.info
     assert info.source_format == "realsense-bag" and info.sequence == "single_depth_color_640x480"
     assert info.input_hash == "sha256:" + hashlib.sha256(BAG.read_bytes()).hexdigest()
@@ -82,24 +82,24 @@ def test_truncated_bag_is_one_line_input_error(tmp_path, fraction):
     cut = tmp_path / "cut.bag"
     cut.write_bytes(data[: int(len(data) * fraction)])
     with pytest.raises(InputError) as e:
-        list(open_recording(cut).frames())
+        list(RecordingSource(cut).frames())
     assert e.value.path == str(cut)
     assert "truncated or corrupt" in e.value.problem and "\n" not in str(e.value)
 
 
 def test_not_a_recording(tmp_path):
     with pytest.raises(InputError, match="no such file"):
-        open_recording(tmp_path / "missing.bag")
+        RecordingSource(tmp_path / "missing.bag")
     other = tmp_path / "x.mp4"
     shutil.copy(BAG, other)
     with pytest.raises(InputError, match="not a RealSense recording"):
-        open_recording(other)
+        RecordingSource(other)
 
 
 def test_db3_recording(tmp_path):
     path = tmp_path / "rec.db3"
     written = write_db3(path, n=5)
-    src = open_recording(path)
+    src = RecordingSource(path)
     info = src.info
     assert info.source_format == "realsense-db3" and info.sequence == "rec"
     assert np.float32(info.depth_scale) == np.float32(DB3_DEPTH_UNIT)
@@ -120,7 +120,7 @@ def test_db3_recording(tmp_path):
         assert agreement(ref, f.depth) > 0.85
         assert np.isin(np.unique(f.depth[f.depth > 0]), depth).all()
     # playing twice gives the same frames (pairing does not depend on thread timing)
-    again = list(open_recording(path).frames())
+    again = list(RecordingSource(path).frames())
     assert all(np.array_equal(a.depth, b.depth) and a.stamp_ns == b.stamp_ns for a, b in zip(frames, again))
 
 
@@ -130,7 +130,7 @@ def test_live_without_camera():
     if len(rs.context().query_devices()):
         pytest.skip("a RealSense camera is connected")
     with pytest.raises(InputError) as e:
-        open_live(frames=3, duration_s=None)
+        LiveSource(frames=3, duration_s=None)
     assert (e.value.path, e.value.problem) == ("realsense", "no RealSense camera connected")
 
 
@@ -144,7 +144,7 @@ def test_missing_libusb_is_named(monkeypatch):
 
     monkeypatch.setattr(builtins, "__import__", no_libusb)
     with pytest.raises(InputError) as e:
-        open_recording(BAG)
+        RecordingSource(BAG)
     assert "libusb-1.0" in e.value.problem and "libusb-1.0-0" in e.value.problem
 
 
@@ -172,7 +172,7 @@ def test_record_bag_end_to_end(tmp_path, gslog_cli, bag_messages):
     out = tmp_path / "bag.mcap"
     r = gslog_cli("record", BAG, "-o", out, "--no-progress")
     assert r.returncode == 0, r.stderr
-    frames, s = _recorded(out, open_recording(BAG))
+    frames, s = _recorded(out, RecordingSource(BAG))
     assert len(frames) == 1 and frames[0].depth.shape == (480, 640) and s.metadata["depth_encoding"] == "16UC1"
     (_, color_msg), = bag_messages[f"{COLOR}/image/data"]
     assert np.array_equal(frames[0].color, np.frombuffer(color_msg.data, np.uint8).reshape(480, 640, 3))
@@ -187,7 +187,7 @@ def test_record_db3_end_to_end(tmp_path, gslog_cli):
     out = tmp_path / "db3.mcap"
     r = gslog_cli("record", rec, "-o", out, "--no-progress")
     assert r.returncode == 0, r.stderr
-    frames, s = _recorded(out, open_recording(rec))
+    frames, s = _recorded(out, RecordingSource(rec))
     assert len(frames) == 3 and s.metadata["depth_encoding"] == "32FC1"  # 0.5 mm units are stored in metres
 
 

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from _images import color_image, depth_image, write_color, write_depth
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from gslog.errors import InputError
-from converters.record import SelectedSource, open_source
+from converters.record import SelectedSource
+from converters.registry import open_source
 from gslog.session import open_session
 
 
@@ -60,7 +61,7 @@ def test_frame_range_stride_scale(tmp_path, gslog_cli):
     r = gslog_cli("record", "synthetic", "-o", out, "--frames", 12, "--width", 32, "--height", 24,
                   "--start", 2, "--end", 11, "--stride", 3, "--scale", 0.5, "--color", "png", "--no-progress")
     assert r.returncode == 0, r.stderr
-    src = open_synthetic(12, 32, 24)
+    src = SyntheticSource(12, 32, 24)
     with open_session(out) as s:
         k = s.calibration.intrinsics
         assert (k.width, k.height) == (16, 12)
@@ -77,7 +78,7 @@ def test_frame_range_stride_scale(tmp_path, gslog_cli):
 
 
 def test_selected_source_counts():
-    src = open_synthetic(10, 16, 12)
+    src = SyntheticSource(10, 16, 12)
     assert SelectedSource(src, 1, None, 2).info.frame_count == 5
     assert SelectedSource(src, 0, 4, 1).info.frame_count == 4
     assert SelectedSource(src, 0, None, 1, max_frames=3).info.frame_count == 3

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from conftest import partial_of, start_gslog
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from gslog.mcap_io import McapReader
 from gslog.session import open_session
 
@@ -49,7 +49,7 @@ def _run_until(out, seconds):
 
 
 def _check_frames(session_path, n):
-    src = open_synthetic(100000, 40, 30)
+    src = SyntheticSource(100000, 40, 30)
     with open_session(session_path) as s:
         assert s.frame_count >= n
         frames = list(s.frames())

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from _images import color_image, depth_image, read_back_color, write_color, write_depth
-from converters.replica import DEFAULT_CAMERA, open_replica
+from converters.replica import DEFAULT_CAMERA, ReplicaOptions, ReplicaSource
 from gslog.errors import InputError
-from converters.record import SourceOptions, record
+from converters.record import record
 from gslog.session import open_session
 
 W, H, N = 24, 16, 5
@@ -42,7 +42,7 @@ def _replica(tmp_path, cam_params=True, n=N):
 def test_replica_round_trip(tmp_path):
     seq = _replica(tmp_path)
     out = tmp_path / "room0.mcap"
-    assert record(str(seq), out, opts=SourceOptions(fps=10.0), progress=False)["frames"] == N
+    assert record(str(seq), out, options=ReplicaOptions(fps=10.0), progress=False)["frames"] == N
     with open_session(out) as s:
         k = s.calibration.intrinsics
         assert (k.fx, k.fy, k.cx, k.cy, k.width, k.height) == (20.0, 21.0, 11.5, 7.5, W, H)
@@ -62,31 +62,31 @@ def test_replica_round_trip(tmp_path):
 def test_defaults_without_cam_params(tmp_path):
     seq = _replica(tmp_path, cam_params=False)
     with pytest.raises(InputError, match=f"image is {W}x{H}, camera is 1200x680"):
-        open_replica(seq)
+        ReplicaSource(seq)
     assert DEFAULT_CAMERA["fx"] == 600.0 and DEFAULT_CAMERA["scale"] == 6553.5
 
 
 def test_bad_inputs(tmp_path):
     seq = _replica(tmp_path)
     with pytest.raises(InputError, match="no such folder"):
-        open_replica(tmp_path / "missing")
+        ReplicaSource(tmp_path / "missing")
     lines = (seq / "traj.txt").read_text().splitlines()
     (seq / "traj.txt").write_text("\n".join(lines[:-1]) + "\n")
     with pytest.raises(InputError, match="4 poses for 5 frames"):
-        open_replica(seq)
+        ReplicaSource(seq)
     (seq / "traj.txt").write_text("\n".join(lines[:-1] + ["1 2 3"]) + "\n")
     with pytest.raises(InputError, match="line 5: 3 values"):
-        open_replica(seq)
+        ReplicaSource(seq)
     (seq / "traj.txt").write_text("\n".join(lines) + "\n")
     (seq / "results" / "depth000002.png").unlink()
     with pytest.raises(InputError, match="depth000002.png: missing depth image"):
-        open_replica(seq)
+        ReplicaSource(seq)
     write_depth(seq / "results" / "depth000002.png", depth_image(2, W, H + 2))
     with pytest.raises(InputError, match=f"depth is {W}x{H + 2}, colour {W}x{H}"):
-        list(open_replica(seq).frames())
+        list(ReplicaSource(seq).frames())
     (seq.parent / "cam_params.json").write_text("{}")
     with pytest.raises(InputError, match="cam_params.json"):
-        open_replica(seq)
+        ReplicaSource(seq)
 
 
 def test_non_finite_pose_is_left_out_of_ground_truth(tmp_path):

@@ -103,11 +103,12 @@ def test_diff_says_whether_the_profiles_explain_a_difference(machine_runs):
 def test_loop_closing_tour_is_byte_identical_on_simulated_machines(tmp_path):
     """The long variant: the drifting tour of test_loop_closure_run, whose loops are accepted and
     move the poses (7 accepted), on every simulated machine: 3 runs, 15 min on 2 busy cores."""
-    from converters.record import SourceOptions, record
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
     from test_loop_closure_run import DRIFTING, FRAMES, LAPS
 
     session = tmp_path / "tour.mcap"
-    record("synthetic", session, opts=SourceOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
+    record("synthetic", session, options=SyntheticOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
                                                     laps=LAPS), progress=False)
     sets = [kv for kv in DRIFTING if not kv.startswith("threads=")]
     runs = []

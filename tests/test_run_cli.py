@@ -21,10 +21,12 @@ def sets(*extra: str) -> list[str]:
 
 @pytest.fixture(scope="module")
 def tiny_session(tmp_path_factory):
-    from converters.record import SourceOptions, record
+    from converters.record import record
+
+    from converters.synthetic import SyntheticOptions
 
     path = tmp_path_factory.mktemp("run_cli") / "s.mcap"
-    record("synthetic", path, opts=SourceOptions(frames=6, width=40, height=30), progress=False)
+    record("synthetic", path, options=SyntheticOptions(frames=6, width=40, height=30), progress=False)
     return path
 
 
@@ -74,9 +76,11 @@ def test_session_content_hash_is_of_the_messages_not_the_file_bytes(tiny_session
     assert session_content_hash(rewritten) == session_content_hash(tiny_session)
     assert file_sha256(rewritten) != file_sha256(tiny_session)
     other = tmp_path / "other.mcap"
-    from converters.record import SourceOptions, record
+    from converters.record import record
 
-    record("synthetic", other, opts=SourceOptions(frames=6, width=40, height=30, seed=1), progress=False)
+    from converters.synthetic import SyntheticOptions
+
+    record("synthetic", other, options=SyntheticOptions(frames=6, width=40, height=30, seed=1), progress=False)
     assert session_content_hash(other) != session_content_hash(tiny_session)
 
 

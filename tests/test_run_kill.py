@@ -21,10 +21,12 @@ PROGRESS = re.compile(r"(\d+)/(\d+) \[")
 
 def _start_run(tmp_path, frames: int = 400):
     """A `gslog run` subprocess and the (monotonic time, frames done) pairs its progress bar shows."""
-    from converters.record import SourceOptions, record
+    from converters.record import record
+
+    from converters.synthetic import SyntheticOptions
 
     session = tmp_path / "s.mcap"
-    record("synthetic", session, opts=SourceOptions(frames=frames, width=32, height=24), progress=False)
+    record("synthetic", session, options=SyntheticOptions(frames=frames, width=32, height=24), progress=False)
     out = tmp_path / "run.mcap"
     sets = [x for kv in TINY for x in ("--set", kv)]
     proc = start_gslog("run", session, "-o", out, *sets, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
@@ -131,11 +133,13 @@ def test_ctrl_c_finishes_the_file_with_what_was_recorded(tmp_path):
 
 def _sigkill_run_with_back_end(tmp_path, delay_s: float) -> float:
     """SIGKILL a `gslog run` whose back-end process is up ``delay_s`` s; seconds until every child was gone."""
-    from converters.record import SourceOptions, record
+    from converters.record import record
+
+    from converters.synthetic import SyntheticOptions
 
     session = tmp_path / "s.mcap"
     if not session.exists():
-        record("synthetic", session, opts=SourceOptions(frames=200, width=32, height=24), progress=False)
+        record("synthetic", session, options=SyntheticOptions(frames=200, width=32, height=24), progress=False)
     sets = [x for kv in TINY[:3] for x in ("--set", kv)]  # the back-end in its own process (the default)
     proc = start_gslog("run", session, "-o", tmp_path / f"run{delay_s}.mcap", *sets, "--no-progress",
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -21,9 +21,11 @@ TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_ite
 
 
 def _record(path, frames, width, height):
-    from converters.record import SourceOptions, record
+    from converters.record import record
 
-    record("synthetic", path, opts=SourceOptions(frames=frames, width=width, height=height), progress=False)
+    from converters.synthetic import SyntheticOptions
+
+    record("synthetic", path, options=SyntheticOptions(frames=frames, width=width, height=height), progress=False)
     return path
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from _scannet_data import INTRINSIC_DEPTH, jpeg_bytes, make_scene, write_exported, write_sens
-from converters.scannet import open_exported, open_sens
+from converters.scannet import ExportedSource, SensSource
 from gslog.errors import InputError
 
 
@@ -42,7 +42,7 @@ def _text(v):  # the export writes '%f'
 def test_sens_frames_poses_intrinsics_and_invalid_pose(tmp_path):
     scene = make_scene(n=4, invalid=(1,))
     path = write_sens(tmp_path / "scene0000_00.sens", scene)
-    src = open_sens(path)
+    src = SensSource(path)
     info = src.info
     assert info.source_format == "scannet-sens" and info.sequence == "scene0000_00"
     assert info.frame_count == 4 and info.depth_scale == 0.001
@@ -68,7 +68,7 @@ def test_sens_frames_poses_intrinsics_and_invalid_pose(tmp_path):
 
 def test_sens_native_resolution_colour_exact_and_sens_timestamps(tmp_path):
     scene = make_scene(n=3, depth_size=(32, 24), color_size=(32, 24), invalid=(), timestamps=True)
-    src = open_sens(write_sens(tmp_path / "s.sens", scene, depth_shift=4000.0))
+    src = SensSource(write_sens(tmp_path / "s.sens", scene, depth_shift=4000.0))
     assert src.info.depth_scale == 1 / 4000.0
     assert "color_resized_from" not in src.info.extra
     assert src.info.extra["invalid_poses"] == "0"
@@ -87,7 +87,7 @@ def test_truncated_sens_is_one_line_input_error(tmp_path, cut):
     path = tmp_path / "cut.sens"
     path.write_bytes(full[:cut])
     with pytest.raises(InputError) as e:
-        open_sens(path)
+        SensSource(path)
     assert e.value.path == str(path)
     assert "truncated" in e.value.problem and "\n" not in str(e.value)
 
@@ -95,11 +95,11 @@ def test_truncated_sens_is_one_line_input_error(tmp_path, cut):
 def test_bad_sens_files(tmp_path):
     scene = make_scene(n=2)
     with pytest.raises(InputError, match="version 4"):
-        open_sens(write_sens(tmp_path / "v3.sens", scene, version=3))
+        SensSource(write_sens(tmp_path / "v3.sens", scene, version=3))
     with pytest.raises(InputError, match="no such file"):
-        open_sens(tmp_path / "missing.sens")
+        SensSource(tmp_path / "missing.sens")
     # a corrupt zlib depth payload is caught when that frame is decoded, after the good frames
-    frames = open_sens(write_sens(tmp_path / "bad.sens", scene, corrupt_depth_frame=1)).frames()
+    frames = SensSource(write_sens(tmp_path / "bad.sens", scene, corrupt_depth_frame=1)).frames()
     assert np.array_equal(next(frames).depth, scene.depths[0])
     with pytest.raises(InputError, match="frame 1 cannot be decompressed"):
         next(frames)
@@ -108,7 +108,7 @@ def test_bad_sens_files(tmp_path):
 def test_exported_folder(tmp_path):
     scene = make_scene(n=4, invalid=(2,))
     folder = write_exported(tmp_path / "scene0001_00", scene, numbers=[0, 10, 20, 30])
-    src = open_exported(folder)
+    src = ExportedSource(folder)
     info = src.info
     assert info.source_format == "scannet-exported" and info.sequence == "scene0001_00"
     assert info.frame_count == 4 and info.depth_scale == 0.001
@@ -128,12 +128,12 @@ def test_exported_folder(tmp_path):
             np.testing.assert_allclose(f.gt_pose, scene.poses[i], atol=5e-7)
     # the hash covers the content: changing one pose changes it
     (folder / "pose" / "10.txt").write_text((folder / "pose" / "10.txt").read_text().replace("1.000000", "0.999999", 1))
-    assert open_exported(folder).info.input_hash != info.input_hash
+    assert ExportedSource(folder).info.input_hash != info.input_hash
 
 
 def test_exported_native_resolution_colour_exact(tmp_path):
     scene = make_scene(n=2, color_size=(32, 24), invalid=())
-    src = open_exported(write_exported(tmp_path / "e", scene))
+    src = ExportedSource(write_exported(tmp_path / "e", scene))
     for f, color in zip(src.frames(), scene.colors):
         assert np.array_equal(f.color, _decoded(color))
 
@@ -143,27 +143,27 @@ def test_bad_exported_folders(tmp_path):
     folder = write_exported(tmp_path / "e", scene)
     (folder / "pose" / "1.txt").unlink()
     with pytest.raises(InputError, match="has no pose") as e:
-        open_exported(folder)
+        ExportedSource(folder)
     assert e.value.path.endswith("1.txt")
 
     folder = write_exported(tmp_path / "f", scene)
     (folder / "color" / "2.jpg").write_bytes(b"not a jpeg")
-    src = open_exported(folder)
+    src = ExportedSource(folder)
     with pytest.raises(InputError, match="cannot be decoded"):
         list(src.frames())
 
     folder = write_exported(tmp_path / "g", scene)
     cv2.imwrite(str(folder / "depth" / "0.png"), np.zeros((24, 32), np.uint8))
     with pytest.raises(InputError, match="16-bit"):
-        open_exported(folder)
+        ExportedSource(folder)
 
     folder = write_exported(tmp_path / "h", scene)
     cv2.imwrite(str(folder / "depth" / "2.png"), np.zeros((12, 16), np.uint16))
     with pytest.raises(InputError, match="first frame"):
-        list(open_exported(folder).frames())
+        list(ExportedSource(folder).frames())
 
     with pytest.raises(InputError, match="not an exported ScanNet folder"):
-        open_exported(tmp_path)
+        ExportedSource(tmp_path)
 
 
 # --- end to end: `gslog record` -> session .mcap -> gslog.session reader ------------------------
@@ -200,7 +200,7 @@ def test_record_sens_end_to_end(tmp_path, gslog_cli):
     out = tmp_path / "s.mcap"
     r = gslog_cli("record", sens, "-o", out, "--no-progress")
     assert r.returncode == 0, r.stderr
-    _check_session(out, open_sens(sens), scene, invalid=[1])
+    _check_session(out, SensSource(sens), scene, invalid=[1])
 
 
 def test_record_exported_end_to_end(tmp_path, gslog_cli):
@@ -209,7 +209,7 @@ def test_record_exported_end_to_end(tmp_path, gslog_cli):
     out = tmp_path / "e.mcap"
     r = gslog_cli("record", folder, "-o", out, "--no-progress")
     assert r.returncode == 0, r.stderr
-    _check_session(out, open_exported(folder), scene, invalid=[0])
+    _check_session(out, ExportedSource(folder), scene, invalid=[0])
 
 
 def test_record_truncated_sens_fails_cleanly(tmp_path, gslog_cli):

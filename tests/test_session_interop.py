@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from gslog.source_types import Calibration, SourceFrame, SourceInfo
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from gslog import messages as M
 from gslog.errors import InputError
 from gslog.mcap_io import McapReader
@@ -28,7 +28,7 @@ NODE_CACHE = Path(os.environ.get("GSLOG_NODE_CACHE", Path.home() / ".cache" / "g
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("interop") / "syn.mcap"
-    write_session(open_synthetic(6, 32, 24), out)
+    write_session(SyntheticSource(6, 32, 24), out)
     return out
 
 
@@ -120,7 +120,7 @@ def test_rerun_reads_archetypes(session, tmp_path):
                        timeout=120)
     assert r.returncode == 0, r.stderr
     rows = _rrd_archetype_rows(rrd)
-    src = open_synthetic(6, 32, 24)
+    src = SyntheticSource(6, 32, 24)
     frames = list(src.frames())
     k = src.intrinsics
     color = rows[(M.COLOR_TOPIC, "Image:buffer")]
@@ -142,7 +142,7 @@ def test_rerun_reads_archetypes(session, tmp_path):
 
 def test_rerun_reads_compressed_colour(tmp_path):
     out, rrd = tmp_path / "jpeg.mcap", tmp_path / "jpeg.rrd"
-    write_session(open_synthetic(3, 32, 24), out, color_format="jpeg")
+    write_session(SyntheticSource(3, 32, 24), out, color_format="jpeg")
     r = subprocess.run([_rerun_exe(), "mcap", "convert", out, "-o", rrd], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     blobs = _rrd_archetype_rows(rrd)[(M.COLOR_COMPRESSED_TOPIC, "EncodedImage:blob")]
@@ -165,7 +165,7 @@ def _node_modules() -> Path:
 def test_mcap_core_under_node_counts_the_same(session, tmp_path):
     modules = _node_modules()
     jpeg = tmp_path / "jpeg.mcap"
-    write_session(open_synthetic(3, 16, 12), jpeg, color_format="jpeg")
+    write_session(SyntheticSource(3, 16, 12), jpeg, color_format="jpeg")
     for path in (session, jpeg):
         r = subprocess.run(["node", REPO / "tests" / "node" / "count_topics.cjs", path], capture_output=True,
                            text=True, timeout=120, env=dict(os.environ, NODE_PATH=str(modules)))
@@ -181,7 +181,7 @@ def test_same_input_same_messages(tmp_path):
     """Sessions are deterministic message for message (chunk boundaries may follow wall time)."""
     paths = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
     for p in paths:
-        write_session(open_synthetic(4, 16, 12, seed=2, depth_noise=0.01), p)
+        write_session(SyntheticSource(4, 16, 12, seed=2, depth_noise=0.01), p)
     streams = []
     for p in paths:
         with McapReader(p) as r:

@@ -95,12 +95,12 @@ def test_reactivation_after_a_loop_needs_a_newer_anchor():
 
 
 def _open_run(backend_process: bool):
-    from converters.synthetic import open_synthetic
+    from converters.synthetic import SyntheticSource
     from slam.config import load_config
     from slam.pipeline import SlamPipeline
     from slam.types import Frame
 
-    src = open_synthetic(frames=30, width=96, height=72, trajectory="open")
+    src = SyntheticSource(frames=30, width=96, height=72, trajectory_kind="open")
     cfg = load_config("synthetic", overrides=[
         "threads=1", f"backend_process={str(backend_process).lower()}", "tracking.max_iterations=20",
         "mapping.first_iterations=20", "mapping.iterations=3", "splat_init.sample_fraction=0.2",

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from slam.config import Config
 from slam.events import MapDelta, SplatArrays, apply_map_delta, diff_maps
 from slam.gaussian_map import GaussianMap
@@ -17,7 +17,7 @@ from slam.voxel_hash import VoxelHash
 
 @pytest.fixture(scope="module")
 def frame():
-    src = open_synthetic(frames=60, width=64, height=48)
+    src = SyntheticSource(frames=60, width=64, height=48)
     sf = next(iter(src.frames()))
     return src.intrinsics, sf.color, sf.depth, sf.gt_pose
 

@@ -6,7 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from slam.config import load_config
 from slam.events import (DroppedFrame, KeyframeDecision, MapDelta, MapSnapshot, PoseEstimate, SplatArrays, Timing,
                          apply_map_delta)
@@ -15,7 +15,7 @@ from slam.types import Frame
 
 
 def _frames(n, total=60, width=48, height=36, **kw):
-    src = open_synthetic(frames=total, width=width, height=height, **kw)
+    src = SyntheticSource(frames=total, width=width, height=height, **kw)
     out = []
     for i, sf in zip(range(n), src.frames()):
         out.append((Frame(i, sf.stamp_ns, sf.color, sf.depth, src.intrinsics), sf.gt_pose))

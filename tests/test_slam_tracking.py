@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from slam.config import Config
 from slam.gaussian_map import GaussianMap
 from slam.keyframes import KeyframeSelector, covisibility
@@ -21,7 +21,7 @@ BACKEND = "auto"  # the compiled kernel where it is built, else the reference
 
 def _scene(width=48, height=36):
     """Splats lifted from every valid pixel of a synthetic frame, and that frame's rendering of them."""
-    src = open_synthetic(frames=60, width=width, height=height)
+    src = SyntheticSource(frames=60, width=width, height=height)
     sf = next(iter(src.frames()))
     K = src.intrinsics
     cfg = Config()

@@ -54,12 +54,14 @@ def rows(folder: Path) -> dict[tuple[str, str], dict]:
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
     """Four synthetic sessions (different seeds) beside a suite file."""
-    from converters.record import SourceOptions, record
+    from converters.record import record
+
+    from converters.synthetic import SyntheticOptions
 
     root = tmp_path_factory.mktemp("suite")
     (root / "sessions").mkdir()
     for i in range(SESSIONS):
-        record("synthetic", root / "sessions" / f"s{i}.mcap", opts=SourceOptions(frames=8, width=40, height=30, seed=i),
+        record("synthetic", root / "sessions" / f"s{i}.mcap", options=SyntheticOptions(frames=8, width=40, height=30, seed=i),
                progress=False)
     write_suite(root / "suite.yaml", suite_configs())
     return root

@@ -7,7 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from converters.synthetic import START_NS, look_at, open_synthetic
+from converters.synthetic import START_NS, SyntheticSource, look_at
+from gslog.errors import InputError
 from converters.record import record
 from gslog.session import open_session
 
@@ -19,7 +20,7 @@ def _step(P, i, j):
 
 
 def test_depth_is_exact_distance_to_a_wall():
-    s = open_synthetic(1, 40, 30)
+    s = SyntheticSource(1, 40, 30)
     # from the room's centre looking at the -y wall (y = -3): every wall pixel is 3 m deep
     color, depth = s.render(look_at([0.0, 0.0, 1.4], [0.0, -1.0, 0.0]))
     wall = np.abs(depth - 3.0) < 1e-4
@@ -46,14 +47,14 @@ def test_tour_goes_round_the_room_and_back_laps_times():
     # the start's view is left behind: for half of the lap the camera looks away from it (> 90 degrees)
     assert (forward @ forward[0] < 0).mean() >= 0.45
     assert np.linalg.norm(centre[60] - centre[0]) == pytest.approx(1.6, abs=1e-6)  # the far side of the circle
-    s = open_synthetic(10, 32, 24, trajectory="tour", laps=2.0)
-    assert s.info.extra["laps"] == "2.0" and "laps" not in open_synthetic(2, 32, 24).info.extra
-    with pytest.raises(ValueError, match="laps"):
-        open_synthetic(10, 32, 24, trajectory="tour", laps=0)
+    s = SyntheticSource(10, 32, 24, trajectory_kind="tour", laps=2.0)
+    assert s.info.extra["laps"] == "2.0" and "laps" not in SyntheticSource(2, 32, 24).info.extra
+    with pytest.raises(InputError, match="laps"):
+        SyntheticSource(10, 32, 24, trajectory_kind="tour", laps=0)
 
 
 def test_loop_trajectory_steps_and_closure():
-    s = open_synthetic(60, 32, 24)
+    s = SyntheticSource(60, 32, 24)
     P = s.poses
     steps = [_step(P, i, (i + 1) % 60) for i in range(60)]  # includes last -> first
     assert max(t for t, _ in steps) <= 0.04 and max(r for _, r in steps) <= 4.0
@@ -64,7 +65,7 @@ def test_loop_trajectory_steps_and_closure():
 
 
 def test_open_trajectory_never_revisits():
-    P = open_synthetic(60, 32, 24, trajectory="open").poses
+    P = SyntheticSource(60, 32, 24, trajectory_kind="open").poses
     steps = [_step(P, i, i + 1) for i in range(59)]
     assert max(t for t, _ in steps) <= 0.04 and max(r for _, r in steps) <= 4.0
     for i in range(60):
@@ -73,10 +74,10 @@ def test_open_trajectory_never_revisits():
 
 
 def test_frames_carry_exact_ground_truth_and_are_deterministic():
-    a = list(open_synthetic(4, 32, 24, seed=3, depth_noise=0.01).frames())
-    b = list(open_synthetic(4, 32, 24, seed=3, depth_noise=0.01).frames())
-    c = list(open_synthetic(4, 32, 24, seed=4).frames())
-    s = open_synthetic(4, 32, 24, seed=3)
+    a = list(SyntheticSource(4, 32, 24, seed=3, depth_noise=0.01).frames())
+    b = list(SyntheticSource(4, 32, 24, seed=3, depth_noise=0.01).frames())
+    c = list(SyntheticSource(4, 32, 24, seed=4).frames())
+    s = SyntheticSource(4, 32, 24, seed=3)
     for fa, fb, fc, T in zip(a, b, c, s.poses):
         assert fa.color.tobytes() == fb.color.tobytes() and fa.depth.tobytes() == fb.depth.tobytes()
         assert fa.color.tobytes() != fc.color.tobytes()
@@ -91,7 +92,7 @@ def test_frames_carry_exact_ground_truth_and_are_deterministic():
 
 
 def test_texture_is_rich_enough_for_features():
-    f = next(open_synthetic(1, 160, 120).frames())
+    f = next(SyntheticSource(1, 160, 120).frames())
     gray = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
     assert len(cv2.ORB_create(500).detect(gray)) >= 80
     assert len(np.unique(f.color.reshape(-1, 3), axis=0)) > 2000  # many colours, not flat faces
@@ -101,11 +102,11 @@ def test_texture_is_rich_enough_for_features():
 
 def test_synthetic_session_round_trip(tmp_path):
     out = tmp_path / "syn.mcap"
-    from converters.record import SourceOptions
+    from converters.synthetic import SyntheticOptions
 
-    record("synthetic", out, opts=SourceOptions(frames=5, width=32, height=24, depth_noise=0.005, seed=1),
+    record("synthetic", out, options=SyntheticOptions(frames=5, width=32, height=24, depth_noise=0.005, seed=1),
            progress=False)
-    src = open_synthetic(5, 32, 24, seed=1, depth_noise=0.005)
+    src = SyntheticSource(5, 32, 24, seed=1, depth_noise=0.005)
     with open_session(out) as s:
         assert s.frame_count == 5 and s.has_ground_truth
         assert s.calibration.intrinsics == src.intrinsics
@@ -116,15 +117,15 @@ def test_synthetic_session_round_trip(tmp_path):
 
 
 def test_bad_arguments():
-    with pytest.raises(ValueError):
-        open_synthetic(0)
-    with pytest.raises(ValueError, match="trajectory"):
-        open_synthetic(trajectory="spiral")
+    with pytest.raises(InputError):
+        SyntheticSource(0)
+    with pytest.raises(InputError, match="trajectory"):
+        SyntheticSource(trajectory_kind="spiral")
 
 
 def test_millimetre_depth_option():
-    exact = next(open_synthetic(2, 32, 24).frames())
-    s = open_synthetic(2, 32, 24, depth_mm=True)
+    exact = next(SyntheticSource(2, 32, 24).frames())
+    s = SyntheticSource(2, 32, 24, depth_mm=True)
     mm = next(s.frames())
     assert s.info.depth_scale == 0.001 and mm.depth.dtype == np.uint16
     np.testing.assert_array_equal(mm.depth, np.round(exact.depth * 1000).astype(np.uint16))

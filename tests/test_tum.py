@@ -9,9 +9,9 @@ import pytest
 
 from _images import color_image, depth_image, write_color, write_depth
 from gslog.source_types import Calibration
-from converters.tum import CAMERAS, associate, open_tum, read_file_list
+from converters.tum import CAMERAS, TumOptions, TumSource, associate, read_file_list
 from gslog.errors import InputError
-from converters.record import SourceOptions, record
+from converters.record import record
 from gslog.session import depth_to_metres, open_session
 from slam.types import Intrinsics
 
@@ -39,7 +39,7 @@ def _tum_folder(real_data, tmp_path, name="rgbd_dataset_freiburg1_xyz", width=W,
 
 def test_fr1_xyz_pairs_equal_orbslam2_association(real_data, tmp_path):
     folder = _tum_folder(real_data, tmp_path)
-    src = open_tum(folder, camera=SMALL)
+    src = TumSource(folder, camera=SMALL)
     ref = [tuple(line.split()) for line in
            (real_data / "orbslam2_tum_associations/associations/fr1_xyz.txt").read_text().splitlines() if line.strip()]
     assert len(src.pairs) == 792
@@ -49,9 +49,9 @@ def test_fr1_xyz_pairs_equal_orbslam2_association(real_data, tmp_path):
 def test_fr1_xyz_session_round_trip(real_data, tmp_path):
     folder = _tum_folder(real_data, tmp_path)
     out = tmp_path / "fr1_xyz.mcap"
-    result = record(str(folder), out, opts=SourceOptions(camera=SMALL), progress=False)
+    result = record(str(folder), out, options=TumOptions(camera=SMALL), progress=False)
     assert result["frames"] == 792
-    src = open_tum(folder, camera=SMALL)
+    src = TumSource(folder, camera=SMALL)
     gt_rows = read_file_list(folder / "groundtruth.txt")
     gt_t = np.array([float(k) for k in gt_rows])
     with open_session(out) as s:
@@ -84,37 +84,37 @@ def test_association_matches_associate_py_rules():
 
 def test_camera_from_sequence_name_and_override(real_data, tmp_path):
     folder = _tum_folder(real_data, tmp_path, "rgbd_dataset_freiburg2_test", 640, 480, limit=3)
-    assert open_tum(folder).info.calibration == CAMERAS["fr2"]
-    assert open_tum(folder, camera="fr3").info.calibration == CAMERAS["fr3"]
-    custom = open_tum(folder, camera=(500, 501, 320, 240)).info.calibration.intrinsics
+    assert TumSource(folder).info.calibration == CAMERAS["fr2"]
+    assert TumSource(folder, camera="fr3").info.calibration == CAMERAS["fr3"]
+    custom = TumSource(folder, camera=(500, 501, 320, 240)).info.calibration.intrinsics
     assert (custom.fx, custom.fy, custom.width, custom.height) == (500, 501, 640, 480)
     with pytest.raises(InputError, match="unknown TUM camera"):
-        open_tum(folder, camera="fr9")
+        TumSource(folder, camera="fr9")
     small = _tum_folder(real_data, tmp_path, limit=3)
     with pytest.raises(InputError, match="image is 8x6, camera fr1 is 640x480"):
-        open_tum(small)
+        TumSource(small)
 
 
 def test_bad_inputs(real_data, tmp_path):
     folder = _tum_folder(real_data, tmp_path)
     first_rgb = folder / read_file_list(folder / "rgb.txt")[next(iter(read_file_list(folder / "rgb.txt")))][0]
     with pytest.raises(InputError, match="no such folder"):
-        open_tum(tmp_path / "nope")
+        TumSource(tmp_path / "nope")
     (folder / "depth.txt").rename(folder / "depth.bak")
     with pytest.raises(InputError, match="depth.txt: missing"):
-        open_tum(folder, camera=SMALL)
+        TumSource(folder, camera=SMALL)
     (folder / "depth.bak").rename(folder / "depth.txt")
     first_rgb.unlink()
     with pytest.raises(InputError, match=f"{first_rgb.name}: missing image"):
-        open_tum(folder, camera=SMALL)
+        TumSource(folder, camera=SMALL)
     write_color(first_rgb, color_image(0, W, H))
-    pairs = open_tum(folder, camera=SMALL).pairs
+    pairs = TumSource(folder, camera=SMALL).pairs
     (folder / pairs[3][3]).write_bytes(b"\x89PNG garbage")
     with pytest.raises(InputError, match=f"{Path(pairs[3][3]).name}: not a readable image"):
-        list(open_tum(folder, camera=SMALL).frames())
+        list(TumSource(folder, camera=SMALL).frames())
     write_depth(folder / pairs[3][3], depth_image(0, W + 1, H))
     with pytest.raises(InputError, match="depth is 9x6, colour 8x6"):
-        list(open_tum(folder, camera=SMALL).frames())
+        list(TumSource(folder, camera=SMALL).frames())
     write_color(folder / pairs[3][3], color_image(0, W, H))
     with pytest.raises(InputError, match="16-bit"):
-        list(open_tum(folder, camera=SMALL).frames())
+        list(TumSource(folder, camera=SMALL).frames())

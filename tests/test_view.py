@@ -15,7 +15,7 @@ import pytest
 import rerun as rr
 import rerun.chunk as rc
 
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from gslog import view as V
 from gslog.session import open_session, write_session
 from gslog.trajectory import Trajectory, matrix_to_quat_xyzw
@@ -50,7 +50,7 @@ def rrd_timelines(path) -> set[str]:
 @pytest.fixture(scope="module")
 def session_path(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("view") / "session.mcap"
-    write_session(open_synthetic(frames=N_FRAMES, width=W, height=H), path)
+    write_session(SyntheticSource(frames=N_FRAMES, width=W, height=H), path)
     return path
 
 
@@ -251,7 +251,7 @@ def run_rrd(session_path, tmp_path_factory):
         gt = Trajectory(*s.ground_truth())
     events = _run_events(frames, k)
     rrd = tmp_path_factory.mktemp("run") / "run.rrd"
-    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "run")
+    rec, _ = V.RecordingSource(V.Output(save=rrd), V.run_blueprint(), "run")
     counts = V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
     rec.flush()
     rec.disconnect()
@@ -352,7 +352,7 @@ def test_run_file_without_its_session(run_file, session_path, tmp_path, gslog_cl
     assert r.returncode == 0, r.stderr
     assert rrd_rows(with_session)["/world/camera/color"]["Image:buffer"] == N_FRAMES
     other = tmp_path / "other.mcap"
-    write_session(open_synthetic(frames=2, width=W, height=H, seed=1), other)
+    write_session(SyntheticSource(frames=2, width=W, height=H, seed=1), other)
     r = gslog_cli("view", moved, "--session", other, "--save", tmp_path / "x.rrd")
     assert r.returncode == 2 and "other.mcap: not the session run run.mcap was made from" in r.stderr
     r = gslog_cli("view", session_path, "--session", other, "--save", tmp_path / "x.rrd")
@@ -427,7 +427,7 @@ def test_run_view_draws_ground_truth_in_the_slam_world(session_path, tmp_path):
     est = [first_inv @ f.gt_pose for f in frames]  # exact tracking, in the first camera's frame
     events = [PoseEstimate(f.stamp_ns, f.index, T, 5, 0.1, True, np.zeros(2)) for f, T in zip(frames, est)]
     rrd = tmp_path / "anchored.rrd"
-    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "anchored")
+    rec, _ = V.RecordingSource(V.Output(save=rrd), V.run_blueprint(), "anchored")
     V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
     rec.disconnect()
     strip = np.array(_column(rrd, "/world/trajectory/ground_truth", "LineStrips3D:strips")[0][1][0])
@@ -464,7 +464,7 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert shot.stat().st_size > 10_000 and "colourful pixels" in r.stdout
     empty = tmp_path / "empty.rrd"
-    rec, _ = V.open_recording(V.Output(save=empty), V.run_blueprint(), "empty")
+    rec, _ = V.RecordingSource(V.Output(save=empty), V.run_blueprint(), "empty")
     rec.flush()
     rec.disconnect()
     blank = subprocess.run([REPO / "scripts" / "screenshot", empty, tmp_path / "blank.png"], capture_output=True,
@@ -479,7 +479,7 @@ def test_view_of_a_real_gslog_run(tmp_path, gslog_cli):
     from gslog.run_reader import open_run
 
     session = tmp_path / "tiny.mcap"
-    write_session(open_synthetic(frames=6, width=64, height=48), session)
+    write_session(SyntheticSource(frames=6, width=64, height=48), session)
     run = tmp_path / "tiny_run.mcap"
     r = gslog_cli("run", session, "-o", run, "--no-progress", "--set", "mapping.first_iterations=30",
                   "--set", "mapping.iterations=5", "--set", "tracking.max_iterations=20")
