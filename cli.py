@@ -13,12 +13,13 @@ apply_env()  # the libraries' code paths, fixed before torch and numpy load (sla
 
 import click  # noqa: E402
 
+from gslog import __version__  # noqa: E402
 from gslog.errors import InputError  # noqa: E402
 from converters.registry import folder_formats  # noqa: E402
 
 
 @click.group()
-@click.version_option(package_name="gslog")
+@click.version_option(__version__, prog_name="gslog")
 def gslog() -> None:
     """Record RGB-D sessions, replay them through 2DGS-SLAM, inspect and diff the runs."""
 
@@ -139,17 +140,14 @@ def run(session, output, config_path, overrides, scale, seed, realtime, frames, 
 
 
 def _seconds_ns(text: str | None) -> int | None:
-    from decimal import Decimal, InvalidOperation
+    from gslog.trajectory import seconds_to_ns
 
     if text is None:
         return None
     try:
-        value = Decimal(text)
-        if not value.is_finite():
-            raise InvalidOperation
-    except InvalidOperation:
+        return seconds_to_ns(text)
+    except ValueError:
         raise click.BadParameter("a time in seconds, e.g. 1305031102.175304", param_hint="--time") from None
-    return int((value * 1_000_000_000).to_integral_value())
 
 
 @gslog.command()

@@ -17,7 +17,6 @@ the playback status turning "stopped" while the queue stays empty; no wait is un
 """
 from __future__ import annotations
 
-import hashlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 
 from converters.registry import SourceFormat, SourceOptions, flag
 from gslog.errors import InputError
+from gslog.hashing import file_sha256
 from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from slam.types import Intrinsics
 
@@ -38,7 +38,6 @@ QUEUE_HIGH, QUEUE_LOW = 16, 4  # frames a playback reader may run ahead before i
 WAIT_MS = 200
 STALL_S = 10.0  # playback that neither yields a frame nor stops for this long is reported, not waited on
 LIVE_TIMEOUT_MS = 5000
-_HASH_CHUNK = 8 << 20
 LIBUSB_HINT = "needs pyrealsense2 and the system library libusb-1.0 (Debian package libusb-1.0-0)"
 
 
@@ -122,14 +121,6 @@ def _nearest_depth(colors: Iterator, depths: Iterator) -> Iterator[tuple]:
         if not candidates:
             return
         yield min(candidates, key=lambda d: (abs(d.get_timestamp() - t), d.get_timestamp())), c
-
-
-def _sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return "sha256:" + digest.hexdigest()
 
 
 class _StreamPlayback:
@@ -221,7 +212,7 @@ class RecordingSource:
             sequence=self.path.stem,
             calibration=calibration,
             depth_scale=_depth_scale(depth_sensor),
-            input_hash=_sha256_file(self.path),
+            input_hash=file_sha256(self.path),
             extra={
                 "device": _device_name(rs, device),
                 "depth_stream": f"{depth_profile.as_video_stream_profile().width()}x"

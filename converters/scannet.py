@@ -28,6 +28,7 @@ from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_depth_png
 from converters.registry import SourceFormat
 from gslog.errors import InputError
+from gslog.hashing import file_sha256, update_with_file
 from slam.types import Intrinsics
 
 SENS_VERSION = 4
@@ -38,15 +39,6 @@ DEPTH_CODECS = {0: "raw_ushort", 1: "zlib_ushort"}
 # Little-endian, as sensorData.h writes it on x86: version, then the sensor name's uint64 length.
 _HEADER_AFTER_NAME = struct.Struct("<16f16f16f16fiiIIIIfQ")
 _FRAME_HEADER = struct.Struct("<16fQQQQ")
-_HASH_CHUNK = 8 << 20
-
-
-def _sha256_file(path: Path, digest=None) -> "hashlib._Hash":
-    digest = digest or hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return digest
 
 
 def _frame_ranges(indices: list[int]) -> str:
@@ -137,7 +129,7 @@ class SensSource:
             sequence=self.path.stem,
             calibration=_depth_calibration(self.intrinsic_depth, self.depth_width, self.depth_height),
             depth_scale=1.0 / self.depth_shift,
-            input_hash="sha256:" + _sha256_file(self.path).hexdigest(),
+            input_hash=file_sha256(self.path),
             frame_count=len(self._frames),
             extra={
                 "sensor": self.sensor_name,
@@ -307,7 +299,7 @@ class ExportedSource:
         intrinsics = sorted(p for p in (self.folder / "intrinsic").glob("*.txt"))
         for p in intrinsics + [p for files in self._files for p in files]:
             digest.update(p.relative_to(self.folder).as_posix().encode() + b"\0")
-            _sha256_file(p, digest)
+            update_with_file(digest, p)
         return "sha256:" + digest.hexdigest()
 
     @staticmethod

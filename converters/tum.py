@@ -19,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import re
 from dataclasses import dataclass
-from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Iterator
 
@@ -29,8 +28,9 @@ import numpy as np
 from converters.images import read_color, read_depth_png
 from converters.registry import SourceFormat, SourceOptions, flag
 from gslog.errors import InputError
+from gslog.metrics import tum_associate
 from gslog.source_types import Calibration, SourceFrame, SourceInfo
-from gslog.trajectory import quat_xyzw_to_matrix
+from gslog.trajectory import quat_xyzw_to_matrix, seconds_to_ns
 from slam.types import Intrinsics
 
 DEPTH_FACTOR = 5000.0
@@ -65,44 +65,10 @@ def read_file_list(path: Path) -> dict[str, list[str]]:
     return out
 
 
-def associate(first: list[str], second: list[str], max_dt: float = 0.02, offset: float = 0.0) -> list[tuple[str, str]]:
+def associate(first: list[str], second: list[str], max_dt: float = 0.02) -> list[tuple[str, str]]:
     """TUM associate.py's greedy one-to-one matching of two stamp lists (strings); sorted by ``first``."""
-    a = np.array([float(x) for x in first])
-    b = np.array([float(x) for x in second])
-    order_b = np.argsort(b, kind="stable")
-    bs = b[order_b] + offset
-    cand_d, cand_i, cand_j = [], [], []
-    for i, t in enumerate(a):
-        lo = np.searchsorted(bs, t - max_dt, side="left")
-        hi = np.searchsorted(bs, t + max_dt, side="right")
-        for k in range(lo, hi):
-            d = abs(t - bs[k])
-            if d < max_dt:
-                cand_d.append(d)
-                cand_i.append(i)
-                cand_j.append(order_b[k])
-    if not cand_d:
-        return []
-    cand_d, cand_i, cand_j = np.array(cand_d), np.array(cand_i), np.array(cand_j)
-    # associate.py sorts (diff, a, b) tuples: by difference, then by the stamps' values
-    order = np.lexsort((b[cand_j], a[cand_i], cand_d))
-    used_a, used_b, matches = set(), set(), []
-    for k in order:
-        i, j = cand_i[k], cand_j[k]
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            matches.append((i, j))
-    matches.sort(key=lambda ij: (a[ij[0]], b[ij[1]]))
-    return [(first[i], second[j]) for i, j in matches]
-
-
-def stamp_to_ns(stamp: str) -> int:
-    """Exact integer nanoseconds of a decimal seconds string."""
-    try:
-        return int(Decimal(stamp) * 1_000_000_000)
-    except InvalidOperation:
-        raise ValueError(f"not a time stamp: {stamp!r}") from None
+    i, j = tum_associate(np.array([float(x) for x in first]), np.array([float(x) for x in second]), max_dt)
+    return [(first[a], second[b]) for a, b in zip(i.tolist(), j.tolist())]
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
@@ -232,7 +198,7 @@ class TumSource:
             if depth.shape != color.shape[:2]:
                 raise InputError(self.folder / dp, f"depth is {depth.shape[1]}x{depth.shape[0]}, colour {color.shape[1]}x{color.shape[0]}")
             gt = self.ground_truth.at(float(rgb_stamp)) if self.ground_truth else None
-            yield SourceFrame(stamp_to_ns(rgb_stamp), color, depth, gt)
+            yield SourceFrame(seconds_to_ns(rgb_stamp), color, depth, gt)
 
 
 def is_tum_folder(folder: str | Path) -> bool:

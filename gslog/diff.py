@@ -30,6 +30,7 @@ from gslog import metrics
 from gslog.errors import InputError, read_yaml_file
 from gslog.run_format import RESOURCES_METADATA
 from gslog.trajectory import Trajectory, format_stamp, read_tum
+from slam.config import dotted
 from slam.events import KeyframeDecision, LoopCandidate, LoopEdge, SplatArrays
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -126,16 +127,12 @@ def load_record(path, with_streams: bool = False) -> RunRecord:
     path = Path(path)
     if not _is_mcap(path):
         return RunRecord(str(path), "tum", read_tum(path))
-    from gslog.mcap_io import McapReader
-    from gslog.session import SESSION_METADATA
+    from gslog.file_kind import RUN, SESSION, mcap_kind
 
-    from gslog.run_format import RUN_METADATA
-
-    with McapReader(path) as r:
-        names = set(r.metadata)
-    if RUN_METADATA in names:
+    kind = mcap_kind(path)
+    if kind == RUN:
         return _load_run(path, with_streams)
-    if SESSION_METADATA in names:
+    if kind == SESSION:
         return _load_session(path, with_streams)
     raise InputError(path, "MCAP file without gslog session metadata: gslog diff reads sessions, "
                            "run files and TUM trajectory files")
@@ -221,20 +218,9 @@ IDENTICAL = Tolerances(max_trans=1e-9, max_rot=1e-9, same_keyframes=True, same_l
 
 
 # --- comparisons ----------------------------------------------------------------------------
-def _flatten(d: dict, prefix: str = "") -> dict[str, Any]:
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
-
 def dict_changes(a: dict, b: dict) -> dict:
     """Dotted keys whose values differ: {"changed": {k: [a, b]}, "only_a": {...}, "only_b": {...}}."""
-    fa, fb = _flatten(a), _flatten(b)
+    fa, fb = dotted(a, keep_empty=True), dotted(b, keep_empty=True)
     return {
         "changed": {k: [fa[k], fb[k]] for k in sorted(fa.keys() & fb.keys()) if fa[k] != fb[k]},
         "only_a": {k: fa[k] for k in sorted(fa.keys() - fb.keys())},

@@ -21,9 +21,9 @@ import numpy as np
 
 from gslog.errors import InputError
 from gslog.outputs import atomic_output, check_outputs
-from gslog.mcap_io import McapReader
+from gslog.file_kind import SESSION, mcap_kind
 from gslog.run_reader import open_run
-from gslog.session import SESSION_METADATA, open_session
+from gslog.session import open_session
 from gslog.trajectory import Trajectory, write_tum
 from slam.events import SplatArrays
 
@@ -110,9 +110,7 @@ def export_run(run_path: str | os.PathLike, ply: str | os.PathLike | None = None
     file instead of a run: its ground truth (:func:`export_ground_truth`).
     """
     run_path = Path(run_path)
-    with McapReader(run_path) as r:
-        is_session = SESSION_METADATA in r.metadata
-    if is_session:
+    if mcap_kind(run_path) == SESSION:
         if ply is not None or points is not None:
             raise InputError(run_path, "a session has no map to write as --ply or --points (export a run of it)")
         return export_ground_truth(run_path, tum, time_ns)

@@ -96,13 +96,9 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none"
 
 
 def _library() -> str:
-    from importlib.metadata import version
+    from gslog import __version__
 
-    try:
-        gslog_version = version("gslog")
-    except Exception:  # not installed: running from a source tree
-        gslog_version = "0"
-    return f"gslog/{gslog_version} mcap-ros2-support/{_mcap_ros2_version}"
+    return f"gslog/{__version__} mcap-ros2-support/{_mcap_ros2_version}"
 
 
 def _plain(value: Any) -> Any:

@@ -100,15 +100,16 @@ def associate(reference: Trajectory, estimate: Trajectory, method: str = "evo",
         idx_long = idx_long[keep]
         ref_idx, est_idx = (idx_short, idx_long) if est_longer else (idx_long, idx_short)
     else:
-        ref_idx, est_idx = _tum_greedy(t_ref, t_est, max_diff)
+        ref_idx, est_idx = tum_associate(t_ref, t_est, max_diff)
     if ref_idx.size == 0:
         raise ValueError(f"no matching stamps within {max_diff} s ({method} association)")
     return Association(ref_idx.astype(np.int64), est_idx.astype(np.int64), method, max_diff)
 
 
-def _tum_greedy(t_ref: np.ndarray, t_est: np.ndarray, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
+def tum_associate(t_ref: np.ndarray, t_est: np.ndarray, max_diff: float) -> tuple[np.ndarray, np.ndarray]:
     """TUM associate.py: all pairs with ``|a - b| < max_diff`` sorted by (|a-b|, a, b), taken greedily
-    when both stamps are still free; the result sorted by (a, b)."""
+    when both stamps are still free; the result (index arrays) sorted by (a, b). Stamps in seconds.
+    The one implementation: trajectories here, rgb/depth pairing in converters/tum.py."""
     order = np.argsort(t_est, kind="stable")
     srt = t_est[order]
     lo = np.searchsorted(srt, t_ref - 2 * max_diff, side="left")

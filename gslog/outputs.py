@@ -50,6 +50,15 @@ def _folder_files(folder: Path) -> set[tuple[int, int]]:
     return ids
 
 
+def check_output_path(path: str | os.PathLike) -> None:
+    """InputError unless ``path`` can be a new or replaced file: not a folder, in a folder that exists."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(path, "output is a folder; give a file name")
+    if not path.parent.is_dir():
+        raise InputError(path, "output folder does not exist")
+
+
 def check_outputs(outputs: Iterable[str | os.PathLike | None], inputs: Iterable[str | os.PathLike | None]) -> None:
     """Refuse outputs that are folders, lie in no folder, or would overwrite an input or each other
     (see the module docstring).
@@ -59,10 +68,7 @@ def check_outputs(outputs: Iterable[str | os.PathLike | None], inputs: Iterable[
     outs = [Path(p) for p in outputs if p is not None]
     ins = [Path(p) for p in inputs if p is not None]
     for out in outs:  # before any work is done, not when the output is opened at the end
-        if out.is_dir():
-            raise InputError(out, "output is a folder; give a file name")
-        if not out.parent.is_dir():
-            raise InputError(out, "output folder does not exist")
+        check_output_path(out)
     seen: dict[Path, Path] = {}
     for out in outs:
         resolved = out.resolve()
@@ -110,10 +116,7 @@ def partial_path(path: str | os.PathLike) -> Path:
     """A new, empty temporary file beside ``path`` (``NAME.<random>.partial``); InputError if it cannot be made."""
     path = Path(path)
     folder = path.parent
-    if path.is_dir():
-        raise InputError(path, "output is a folder; give a file name")
-    if not folder.is_dir():
-        raise InputError(path, "output folder does not exist")
+    check_output_path(path)
     try:
         fd, name = tempfile.mkstemp(prefix=path.name + ".", suffix=PARTIAL_SUFFIX, dir=folder)
     except OSError as e:

@@ -31,14 +31,15 @@ import yaml
 
 from gslog.jsonout import dumps
 from slam.repro import describe as describe_profile
-from gslog import metrics
+from gslog import __version__, metrics
 from gslog import run_format as R
 from gslog.errors import InputError
+from gslog.hashing import file_sha256
 from gslog.outputs import check_outputs
 from gslog.recorder import RunRecorder
 from gslog.session import SESSION_METADATA, SessionFrame, open_session
 from gslog.trajectory import Trajectory
-from slam.config import PRESETS, Config, load_config
+from slam.config import PRESETS, Config, dotted, load_config
 from slam.events import (
     DroppedFrame, KeyframeDecision, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays, Timing, corrected_trajectory,
 )
@@ -78,15 +79,9 @@ def resolve_config(source_format: str | None, config_path: str | os.PathLike | N
     return cfg
 
 
-def flatten_config(values: dict, prefix: str = "") -> dict[str, str]:
+def flatten_config(values: dict) -> dict[str, str]:
     """Dotted keys → JSON values: the ``gslog.config`` metadata record."""
-    out: dict[str, str] = {}
-    for k, v in values.items():
-        if isinstance(v, dict):
-            out.update(flatten_config(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = json.dumps(v)
-    return out
+    return {k: json.dumps(v) for k, v in dotted(values).items()}
 
 
 # --- frames ---------------------------------------------------------------------------------
@@ -122,15 +117,6 @@ class FramePreparer:
 
 
 # --- provenance -----------------------------------------------------------------------------
-def file_sha256(path: Path) -> str:
-    """sha256 of a file's bytes: which session file a run was made from."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return "sha256:" + h.hexdigest()
-
-
 def session_content_hash(path: Path) -> str:
     """sha256 of a session's messages (topic, log time, payload) in log-time order.
 
@@ -145,15 +131,6 @@ def session_content_hash(path: Path) -> str:
             h.update(m.topic.encode() + b"\0" + m.log_time_ns.to_bytes(8, "little", signed=True)
                      + len(m.data).to_bytes(8, "little") + m.data)
     return "sha256:" + h.hexdigest()
-
-
-def _version(package: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(package)
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, frames: int | None,
@@ -175,7 +152,7 @@ def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, 
         "source_format": session_meta.get("source_format", ""),
         "sequence": session_meta.get("sequence", ""),
         "frame_limit": "" if frames is None else str(frames),
-        "gslog_version": _version("gslog"),
+        "gslog_version": __version__,
         "torch_version": torch.__version__,
         "numpy_version": np.__version__,
         "python_version": platform.python_version(),

@@ -37,6 +37,7 @@ import cv2
 import numpy as np
 
 from gslog.source_types import Calibration, Source, SourceInfo
+from gslog import __version__
 from gslog import messages as M
 from gslog.errors import InputError
 from gslog.mcap_io import McapReader, McapWriter
@@ -69,13 +70,7 @@ def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
 
 
 def _converter_version(info: SourceInfo) -> str:
-    from importlib.metadata import version
-
-    try:
-        v = version("gslog")
-    except Exception:
-        v = "0"
-    return f"gslog {v} converters.{info.source_format}"
+    return f"gslog {__version__} converters.{info.source_format}"
 
 
 def _check_frame(info: SourceInfo, i: int, color, depth, color_format) -> None:

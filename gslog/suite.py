@@ -34,6 +34,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from gslog import __version__
 from gslog.errors import InputError
 from gslog.jsonout import dumps, plain
 from gslog.outputs import PARTIAL_SUFFIX, atomic_output
@@ -68,12 +69,6 @@ class Job:
                 "threads": self.threads, "key": self.key, "out": str(out)}
 
 
-def _version() -> str:
-    from gslog.replay import _version as package_version
-
-    return package_version("gslog")
-
-
 def renderer_build() -> str:
     """The renderer build a job's key names: the compiled kernel's keyed module name."""
     from slam.render.build import module_name
@@ -86,7 +81,7 @@ def plan(suite: Suite) -> list[Job]:
     from gslog.replay import resolve_config, session_content_hash
     from gslog.session import open_session
 
-    common = {"gslog_version": _version(), "renderer": renderer_build()}
+    common = {"gslog_version": __version__, "renderer": renderer_build()}
     jobs = []
     for s in suite.sessions:
         content, source_format, problem = None, None, None
@@ -476,7 +471,7 @@ def format_markdown(result: SuiteResult, suite: Suite) -> str:
 
 
 def results_dict(result: SuiteResult, suite: Suite) -> dict:
-    return {"suite": str(suite.path), "gslog_version": _version(),
+    return {"suite": str(suite.path), "gslog_version": __version__,
             "baseline": None if suite.baseline is None else str(suite.baseline),
             "tolerances": suite.tolerances.given(), "counts": result.counts(), "ran": result.ran,
             "skipped": result.skipped, "exit_code": result.exit_code, "jobs": plain(result.rows)}

@@ -130,11 +130,15 @@ def matrix_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
 _FIELD_SPLIT = re.compile(r"[\s,]+")
 
 
-def _stamp_ns(text: str) -> int:
-    """Decimal seconds text → nanoseconds, exactly (rounded half-even below 1 ns)."""
-    value = Decimal(text)
+def seconds_to_ns(text: str) -> int:
+    """Decimal seconds text → integer nanoseconds, exactly (rounded half-even below 1 ns); ValueError
+    when it is not a finite number. The one conversion of a written time (TUM files, --time)."""
+    try:
+        value = Decimal(text)
+    except InvalidOperation:
+        raise ValueError(f"not a time in seconds: {text!r}") from None
     if not value.is_finite():
-        raise InvalidOperation(text)
+        raise ValueError(f"not a time in seconds: {text!r}")
     return int((value * NS_PER_S).to_integral_value())
 
 
@@ -157,9 +161,9 @@ def read_tum(path) -> Trajectory:
         if len(fields) != 8:
             raise InputError(path, f"line {lineno}: expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
         try:
-            stamps.append(_stamp_ns(fields[0]))
+            stamps.append(seconds_to_ns(fields[0]))
             row = [float(f) for f in fields[1:]]
-        except (InvalidOperation, ValueError):
+        except ValueError:
             raise InputError(path, f"line {lineno}: not a number in {line!r}") from None
         if not all(np.isfinite(row)):
             raise InputError(path, f"line {lineno}: non-finite value in {line!r}")

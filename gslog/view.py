@@ -50,7 +50,7 @@ import rerun.blueprint as rrb
 
 from gslog import metrics
 from gslog.errors import InputError
-from gslog.outputs import atomic_output, check_outputs
+from gslog.outputs import atomic_output, check_output_path, check_outputs
 from gslog.trajectory import Trajectory
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult,
@@ -118,8 +118,7 @@ def open_recording(output: Output, blueprint: rrb.Blueprint, name: str) -> tuple
     rec.set_log_time_enabled(False)
     sinks, url = [], None
     if output.save is not None:
-        if not Path(output.save).parent.is_dir():
-            raise InputError(output.save, "output folder does not exist")
+        check_output_path(output.save)
         sinks.append(rr.FileSink(str(output.save)))
     if output.spawn:
         if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -625,17 +624,13 @@ def serve_until_interrupted(url: str, on_serve: Callable[[str], None] | None) ->
 
 
 def _file_kind(path: Path) -> str:
-    from gslog.mcap_io import McapReader
-    from gslog.run_format import RUN_METADATA
-    from gslog.session import SESSION_METADATA
+    from gslog.file_kind import mcap_kind
 
-    with McapReader(path) as r:
-        names = set(r.metadata)
-    if SESSION_METADATA in names:
-        return "session"
-    if RUN_METADATA in names:
-        return "run"
-    raise InputError(path, "MCAP file without gslog session or run metadata: gslog view shows gslog sessions and runs")
+    kind = mcap_kind(path)
+    if kind is None:
+        raise InputError(path, "MCAP file without gslog session or run metadata: gslog view shows gslog sessions "
+                               "and runs")
+    return kind
 
 
 def _view_run(path: Path, output: Output, session, render_keyframes: bool, progress: bool):

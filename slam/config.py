@@ -189,14 +189,14 @@ class Config:
 
     def update(self, values: dict[str, Any]) -> "Config":
         """Apply a nested mapping (as read from YAML)."""
-        for key, value in _flatten(values):
+        for key, value in dotted(values).items():
             _set(self, key, value)
         self.validate()
         return self
 
     def validate(self) -> None:
         """Every value against :data:`LIMITS` (numbers finite, in range; strings one of their choices)."""
-        for key, value in _flatten(self.to_dict()):
+        for key, value in dotted(self.to_dict()).items():
             if isinstance(value, float) and not math.isfinite(value):
                 raise ValueError(f"config {key}: must be a finite number, got {value!r}")
             limit = LIMITS.get(key)
@@ -350,14 +350,16 @@ def load_config(
     return cfg
 
 
-def _flatten(values: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
-    out: list[tuple[str, Any]] = []
+def dotted(values: dict[str, Any], keep_empty: bool = False, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings → {"a.b.c": leaf}, in order; an empty mapping is a leaf only with ``keep_empty``.
+    The one flattening of config keys (``--set`` keys, the run's ``gslog.config`` record, diffs)."""
+    out: dict[str, Any] = {}
     for k, v in values.items():
         key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.extend(_flatten(v, key + "."))
+        if isinstance(v, dict) and (v or not keep_empty):
+            out.update(dotted(v, keep_empty, key + "."))
         else:
-            out.append((key, v))
+            out[key] = v
     return out
 
 

@@ -40,18 +40,7 @@ class LoopCloser:
         self.cfg, self.mapper = cfg, mapper
         orb = OrbParams(fast_threshold=lc.orb_fast_threshold)
         self.detector = OrbBowDetector(RetrievalParams(orb=orb, exclude_recent=lc.min_keyframe_gap, seed=cfg.seed))
-        self.graph = PoseGraph(PoseGraphParams(
-            odometry_sigma_rotation_deg=lc.odometry_sigma_rotation_deg,
-            odometry_sigma_translation=lc.odometry_sigma_translation,
-            loop_sigma_rotation_deg=lc.loop_sigma_rotation_deg,
-            loop_sigma_translation=lc.loop_sigma_translation,
-            max_iterations=lc.pgo_max_iterations,
-            drift_translation=lc.pgo_drift_translation,
-            drift_translation_per_m=lc.pgo_drift_translation_per_m,
-            drift_rotation_deg=lc.pgo_drift_rotation_deg,
-            drift_rotation_deg_per_m=lc.pgo_drift_rotation_deg_per_m,
-            consistency_ratio=lc.pgo_consistency_ratio,
-        ))
+        self.graph = PoseGraph(PoseGraphParams.from_config(lc))
         self.reloc = RelocalizationParams(orb=orb, overlap_depth=lc.overlap_depth, overlap_ratio=lc.overlap_ratio,
                                           min_inliers=lc.min_inliers, seed=cfg.seed,
                                           max_sigma_translation=lc.max_sigma_translation,

@@ -27,28 +27,41 @@ A rejected loop stays rejected; the result reports every loop's verdict and resi
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import gtsam
 import numpy as np
 
+from slam.config import LoopConfig
+
+
+def _loop_config(name: str):
+    """A field that is LoopConfig's ``name`` (its default, and its value in ``from_config``)."""
+    return field(default=getattr(LoopConfig, name), metadata={"loop_config": name})
+
 
 @dataclass(frozen=True)
 class PoseGraphParams:
-    """Noise, optimiser and guard settings (noise and iterations: the authors' defaults)."""
+    """Noise, optimiser and guard settings; those set in the config are LoopConfig's (defaults there)."""
 
     prior_sigma: float = 1e-9  # on every axis of the first vertex
-    odometry_sigma_rotation_deg: float = 0.03
-    odometry_sigma_translation: float = 0.01
-    loop_sigma_rotation_deg: float = 0.03
-    loop_sigma_translation: float = 0.01
-    max_iterations: int = 50
-    drift_translation: float = 0.3  # metres a loop may disagree with the estimate, plus ...
-    drift_translation_per_m: float = 0.1  # ... this share of the path length between its keyframes
-    drift_rotation_deg: float = 10.0
-    drift_rotation_deg_per_m: float = 5.0
-    consistency_ratio: float = 10.0  # loop chi2 / mean odometry chi2 of its cycle
+    odometry_sigma_rotation_deg: float = _loop_config("odometry_sigma_rotation_deg")
+    odometry_sigma_translation: float = _loop_config("odometry_sigma_translation")
+    loop_sigma_rotation_deg: float = _loop_config("loop_sigma_rotation_deg")
+    loop_sigma_translation: float = _loop_config("loop_sigma_translation")
+    max_iterations: int = _loop_config("pgo_max_iterations")
+    # metres a loop may disagree with the estimate, plus a share of the path length between its keyframes
+    drift_translation: float = _loop_config("pgo_drift_translation")
+    drift_translation_per_m: float = _loop_config("pgo_drift_translation_per_m")
+    drift_rotation_deg: float = _loop_config("pgo_drift_rotation_deg")
+    drift_rotation_deg_per_m: float = _loop_config("pgo_drift_rotation_deg_per_m")
+    consistency_ratio: float = _loop_config("pgo_consistency_ratio")  # loop chi2 / mean odometry chi2 of its cycle
     consistency_floor_chi2: float = 25.0  # a loop below this chi2 is always consistent
+
+    @classmethod
+    def from_config(cls, loop: LoopConfig) -> PoseGraphParams:
+        return cls(**{f.name: getattr(loop, f.metadata["loop_config"]) for f in fields(cls)
+                      if "loop_config" in f.metadata})
 
 
 @dataclass(frozen=True)

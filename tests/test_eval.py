@@ -15,7 +15,8 @@ from gslog import image_metrics
 from gslog import run_format as R
 from gslog.evaluation import evaluate_run, headline
 from gslog.recorder import RunRecorder
-from gslog.replay import file_sha256, flatten_config
+from gslog.hashing import file_sha256
+from gslog.replay import flatten_config
 from gslog.session import write_session
 from gslog.trajectory import matrix_to_quat_xyzw
 from slam.config import load_config

@@ -8,7 +8,8 @@ import pytest
 from converters.synthetic import START_NS
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
-from gslog.replay import file_sha256, session_content_hash
+from gslog.hashing import file_sha256
+from gslog.replay import session_content_hash
 from gslog.run_reader import open_run
 
 TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",

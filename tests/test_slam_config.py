@@ -83,10 +83,10 @@ def test_values_out_of_range_are_rejected_at_resolve_time(bad, match):
 
 
 def test_every_limit_names_a_config_key_and_the_defaults_and_presets_pass():
-    from slam.config import LIMITS, PRESETS, _flatten
+    from slam.config import LIMITS, PRESETS, dotted
     from slam.render.api import BACKENDS
 
-    keys = {k for k, _ in _flatten(Config().to_dict())}
+    keys = set(dotted(Config().to_dict()))
     assert set(LIMITS) <= keys
     assert LIMITS["render_backend"].values == BACKENDS and LIMITS["preset"].values == tuple(PRESETS)
     for name in PRESETS:

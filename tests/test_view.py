@@ -306,7 +306,7 @@ def test_run_view_entities_and_rows(run_rrd):
 def run_file(session_path, run_rrd) -> Path:
     """The events of ``run_rrd`` recorded into a run .mcap beside the session, with its ground truth."""
     from gslog.recorder import RunRecorder
-    from gslog.replay import file_sha256
+    from gslog.hashing import file_sha256
     from gslog.run_format import FORMAT_VERSION, RUN_METADATA
 
     _, _, frames, events = run_rrd

@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from slam.geometry import rotmat_to_quat
+
 from .types import Camera, Splats
 
 
@@ -39,26 +41,6 @@ def quats_from_normals(normals: torch.Tensor, generator: torch.Generator) -> tor
     tv = torch.linalg.cross(n, tu)
     R = torch.stack([tu, tv, n], dim=-1)
     return rotmat_to_quat(R)
-
-
-def rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices (N,3,3) → unit wxyz quaternions (Shepperd's method, branch per row)."""
-    m = R
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cands = torch.stack([
-        torch.stack([1 + tr, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
-        torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0],
-                     m[:, 0, 2] + m[:, 2, 0]], -1),
-        torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                     m[:, 1, 2] + m[:, 2, 1]], -1),
-        torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1],
-                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
-    ], 1)  # (N,4 candidates,4)
-    diag = torch.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], -1)
-    best = diag.argmax(-1)
-    q = cands[torch.arange(R.shape[0]), best]
-    q = q / q.norm(dim=-1, keepdim=True)
-    return q * torch.where(q[:, :1] < 0, -1.0, 1.0)
 
 
 def _room_boxes():
