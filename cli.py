@@ -224,32 +224,15 @@ def evaluate(run_file, session_path, at, every, reference_mesh, mesh_path, voxel
 
 
 # --- inspect: diff / view -----------------------------------------------------------------
-_DIFF_LIMITS = (
-    ("--max-trans", float, "per-frame translation of B from A (m)"),
-    ("--max-rot", float, "per-frame rotation of B from A (deg)"),
-    ("--max-ate", float, "ATE RMSE of B w.r.t. A (m)"),
-    ("--max-ate-gt", float, "ATE RMSE of B w.r.t. ground truth (m)"),
-    ("--max-ate-gt-increase", float, "ATE RMSE w.r.t. ground truth, B minus A (m)"),
-    ("--max-rpe-trans", float, "RPE RMSE of B w.r.t. A, translation (m)"),
-    ("--max-rpe-rot", float, "RPE RMSE of B w.r.t. A, rotation (deg)"),
-    ("--max-map-chamfer", float, "chamfer distance of the final splat centres (m)"),
-    ("--max-splat-count-diff", int, "splat count difference at a common map sync"),
-    ("--max-psnr-drop", float, "keyframe PSNR, A minus B (dB; renders: gslog eval)"),
-    ("--max-ssim-drop", float, "keyframe SSIM, A minus B (renders)"),
-    ("--max-depth-l1-increase", float, "keyframe depth L1, B minus A (cm; renders)"),
-    ("--max-map-mb-increase", float, "map PLY size, B minus A (MB)"),
-    ("--max-fps-drop", float, "frames/s of the run, A minus B"),
-    ("--max-peak-memory-increase", float, "peak resident memory, gslog + back-end, B minus A (MB)"),
-    ("--max-f1-drop", float, "mesh F1 at 1 cm, A minus B (needs --reference-mesh)"),
-)
-_DIFF_REQUIRE = ("--same-keyframes", "--same-loops", "--same-config", "--identical-streams")
-
-
 def _diff_options(f):
-    for name, kind, text in reversed(_DIFF_LIMITS):
-        f = click.option(name, type=kind, default=None, help=f"Tolerance: {text}.")(f)
-    for name in reversed(_DIFF_REQUIRE):
-        f = click.option(name, is_flag=True, default=None, help=f"Tolerance: require {name[2:].replace('-', ' ')}.")(f)
+    """A flag per tolerance (gslog.diff.Tolerances): --max-ate 0.01, --same-keyframes, ..."""
+    from gslog.diff import Tolerances
+
+    for name, kind, text in reversed(Tolerances.flags()):
+        if kind is bool:
+            f = click.option(name, is_flag=True, default=None, help=f"Tolerance: require {text}.")(f)
+        else:
+            f = click.option(name, type=kind, default=None, help=f"Tolerance: {text}.")(f)
     return f
 
 

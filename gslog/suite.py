@@ -381,7 +381,7 @@ def _baseline_rows(baseline: Path | None) -> dict[tuple[str, str], dict]:
 
 def verdict(row: dict, out: Path, suite: Suite, baseline: dict[tuple[str, str], dict]) -> dict:
     """``verdict`` (and for a regression ``divergence`` and ``violations``) of one job's row."""
-    from gslog.diff import diff_files, violation_text
+    from gslog.diff import diff_files
 
     if row.get("error"):
         return {"verdict": "failed"}
@@ -395,16 +395,16 @@ def verdict(row: dict, out: Path, suite: Suite, baseline: dict[tuple[str, str], 
         return {"verdict": "failed", "error": f"diff with the baseline: {e}"}
     if d.within_tolerance:
         return {"verdict": "within"}
-    texts = [violation_text(v) for v in d.violations]
-    gt = d.report.get("ground_truth", {})
+    texts = [v.text() for v in d.violations]
+    gt = d.sections.get("ground_truth", {})
     ate_a, ate_b = gt.get("ate_a", {}).get("translation_m"), gt.get("ate_b", {}).get("translation_m")
     absolute = {"finite", "max_ate_gt"}  # beyond these B is not better whatever the baseline did
-    if ate_a and ate_b and ate_b["rmse"] < ate_a["rmse"] and not absolute & {v["check"] for v in d.violations}:
+    if ate_a and ate_b and ate_b["rmse"] < ate_a["rmse"] and not absolute & {v.check for v in d.violations}:
         return {"verdict": "improved", "violations": texts}
-    div = d.report.get("divergence")
-    if div is not None:
+    div = None
+    if d.divergence is not None:
         stamps = d.b.trajectory.stamps_ns
-        div = {**div, "frame": int(np.searchsorted(stamps, div["stamp_ns"]))}
+        div = {**d.divergence.to_dict(), "frame": int(np.searchsorted(stamps, d.divergence.stamp_ns))}
     return {"verdict": "regressed", "violations": texts, "divergence": div}
 
 

@@ -18,7 +18,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from gslog import metrics
-from gslog.diff import DiffResult, RunRecord, violation_text
+from gslog.diff import DiffResult, RunRecord
 from gslog.view import (
     FRAME_TIMELINE, GT_COLOR, LOOP_COLOR, Output, log_world, open_recording, saving, set_frame_time, transform,
 )
@@ -81,7 +81,7 @@ def gt_in_world_of(gt, traj) -> np.ndarray:
 def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
     """Log both records of ``result``; returns the counts of what was drawn."""
     a, b = result.a, result.b
-    s = result.report["settings"]
+    s = result.settings
     log_world(rec, a.trajectory.poses)
     _log_record(rec, "a", a, A_COLOR)
     _log_record(rec, "b", b, B_COLOR)
@@ -96,7 +96,7 @@ def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
         rec.log("world/ground_truth/trajectory", rr.LineStrips3D([gt_in_world_of(gt, a.trajectory)[:, :3, 3]],
                                                                  colors=[GT_COLOR], radii=[0.003],
                                                                  labels=["ground truth"]), static=True)
-    pd = metrics.pose_differences(a.trajectory, b.trajectory, s["assoc"], s["max_diff_s"])
+    pd = metrics.pose_differences(a.trajectory, b.trajectory, s.assoc, s.max_diff_s)
     for k, (ia, ib) in enumerate(zip(pd.association.ref_idx.tolist(), pd.association.est_idx.tolist())):
         set_frame_time(rec, a.trajectory.stamps_ns[ia], ia)
         rec.log("world/a/camera", transform(a.trajectory.poses[ia]))
@@ -104,15 +104,15 @@ def log_overlay(rec: rr.RecordingStream, result: DiffResult) -> dict:
         rec.log(f"{DIFF_PLOTS}/translation_m", rr.Scalars(float(pd.translation_m[k])))
         rec.log(f"{DIFF_PLOTS}/rotation_deg", rr.Scalars(float(pd.rotation_deg[k])))
     frame_of = {int(t): i for i, t in enumerate(a.trajectory.stamps_ns.tolist())}
-    dv = result.report["divergence"]
+    dv = result.divergence
     if dv is not None:
-        set_frame_time(rec, dv["stamp_ns"], frame_of.get(dv["stamp_ns"]))
-        rec.log(DIFF_LOG, rr.TextLog(f"first divergence at t={dv['time']} s on {dv['topic']}", level="WARN"))
+        set_frame_time(rec, dv.stamp_ns, frame_of.get(dv.stamp_ns))
+        rec.log(DIFF_LOG, rr.TextLog(f"first divergence at t={dv.time} s on {dv.topic}", level="WARN"))
     if result.violations:
         t_end = int(a.trajectory.stamps_ns[-1])
         set_frame_time(rec, t_end, len(a.trajectory) - 1)
         for v in result.violations:
-            rec.log(DIFF_LOG, rr.TextLog(f"beyond tolerance: {violation_text(v)}", level="ERROR"))
+            rec.log(DIFF_LOG, rr.TextLog(f"beyond tolerance: {v.text()}", level="ERROR"))
     return {"matched": len(pd.association), "aligned": aligned, "violations": len(result.violations)}
 
 

@@ -143,8 +143,8 @@ def test_a_non_finite_quantity_fails_the_diff(files):
     b = RunRecord("b.tum", "tum", Trajectory(gt.stamps_ns, poses))
     result = compare(a, b, Tolerances(max_trans=10.0, max_rot=10.0))  # NaN > 10 is False: passed before
     assert not result.within_tolerance
-    assert result.violations[0]["check"] == "finite"
-    assert "poses.translation_m.rmse" in result.violations[0]["not_finite"]
+    assert result.violations[0].check == "finite"
+    assert "poses.translation_m.rmse" in result.violations[0].detail["not_finite"]
     assert "not finite: poses.translation_m" in format_report(result)
 
 

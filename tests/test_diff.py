@@ -86,16 +86,16 @@ def test_exported_tum_round_trip_is_identical(tmp_path):
     est = read_tum(EVO / "freiburg1_xyz-rgbdslam.txt")
     write_tum(tmp_path / "copy.txt", est)
     r = diff_files(EVO / "freiburg1_xyz-rgbdslam.txt", tmp_path / "copy.txt")
-    assert r.within_tolerance and r.report["poses"]["translation_m"]["max"] == 0.0
+    assert r.within_tolerance and r.sections["poses"]["translation_m"]["max"] == 0.0
 
 
 def test_ground_truth_option_gives_each_ate():
     r = diff_files(ORB, ORB, Tolerances(max_ate_gt=0.0082, max_ate_gt_increase=0.0), ground_truth=GT)
-    g = r.report["ground_truth"]
+    g = r.sections["ground_truth"]
     assert f"{g['ate_a']['translation_m']['rmse']:.6f}" == f"{g['ate_b']['translation_m']['rmse']:.6f}" == "0.008119"
     assert r.within_tolerance
     r = diff_files(ORB, ORB, Tolerances(max_ate_gt=0.008), ground_truth=GT)
-    assert [v["check"] for v in r.violations] == ["max_ate_gt"]
+    assert [v.check for v in r.violations] == ["max_ate_gt"]
 
 
 # --- sessions -------------------------------------------------------------------------------
@@ -129,8 +129,8 @@ def test_session_inputs(tmp_path, monkeypatch, capsys):
     write_session(_TinySource(pose_kick_frame=3), tmp_path / "kick.mcap")
     write_session(_TinySource(depth_change_frame=2), tmp_path / "depth.mcap")
     r = diff_files(base, tmp_path / "same.mcap")
-    assert r.within_tolerance and r.report["divergence"] is None
-    assert all(d["first_difference"] is None for d in r.report["streams"].values())
+    assert r.within_tolerance and r.divergence is None
+    assert all(d["first_difference"] is None for d in r.sections["streams"].values())
     # a session against a TUM file of its ground truth
     gt = r.a.trajectory
     write_tum(tmp_path / "gt.txt", gt)
@@ -139,16 +139,16 @@ def test_session_inputs(tmp_path, monkeypatch, capsys):
     # ground truth moved from frame 3 on: first divergence at frame 3's stamp
     r = diff_files(base, tmp_path / "kick.mcap")
     assert not r.within_tolerance
-    fo = r.report["poses"]["first_over_tolerance"]
+    fo = r.sections["poses"]["first_over_tolerance"]
     assert fo["frame"] == 3 and np.isclose(fo["translation_m"], 0.01)
-    assert r.report["divergence"]["stamp_ns"] == int(gt.stamps_ns[3])
-    assert r.report["divergence"]["topic"] in ("pose", "/ground_truth/pose", "/tf")
+    assert r.divergence.stamp_ns == int(gt.stamps_ns[3])
+    assert r.divergence.topic in ("pose", "/ground_truth/pose", "/tf")
     # same poses, one depth pixel changed at frame 2: the depth topic diverges there, poses do not
     r = diff_files(base, tmp_path / "depth.mcap")
-    assert r.report["poses"]["first_over_tolerance"] is None
-    assert r.report["divergence"] == {"stamp_ns": int(gt.stamps_ns[2]), "time": "1.066666666",
+    assert r.sections["poses"]["first_over_tolerance"] is None
+    assert r.to_dict()["divergence"] == {"stamp_ns": int(gt.stamps_ns[2]), "time": "1.066666666",
                                       "topic": "/camera/aligned_depth_to_color/image_raw"}
-    assert [v["check"] for v in r.violations] == ["identical_streams"]
+    assert [v.check for v in r.violations] == ["identical_streams"]
     assert "first divergence: t=1.066666666 s on /camera/aligned_depth_to_color/image_raw" in format_report(r)
     # the pose tolerance alone accepts it
     assert diff_files(base, tmp_path / "depth.mcap", Tolerances(max_trans=0.0, max_rot=1e-9)).within_tolerance
@@ -198,8 +198,8 @@ def test_run_record_comparisons():
     same = compare(a, _record("b.mcap", traj, keyframes=a.keyframes, loop_candidates=a.loop_candidates,
                                 loop_edges=a.loop_edges, map_sizes=a.map_sizes, final_map=a.final_map,
                                 config={"tracking": {"iterations": 120, "lr": 0.01}, "seed": 0}))
-    assert same.within_tolerance and same.report["divergence"] is None
-    assert same.report["map"]["final"]["identical"] and same.report["map"]["final"]["chamfer_m"] == 0.0
+    assert same.within_tolerance and same.divergence is None
+    assert same.sections["map"]["final"]["identical"] and same.sections["map"]["final"]["chamfer_m"] == 0.0
 
     kfs = [_kf(int(t), i, i % 3 == 0 or i == 4) for i, t in enumerate(stamps)]
     b = _record("b.mcap", traj, keyframes=kfs,
@@ -208,20 +208,20 @@ def test_run_record_comparisons():
                 final_map=_splats(np.full((4, 3), 0.1)),
                 config={"tracking": {"iterations": 60, "lr": 0.01}, "seed": 0, "new": True})
     r = compare(a, b)
-    rep = r.report
+    rep = r.sections
     assert rep["keyframes"]["only_b"] == [400] and rep["keyframes"]["first_difference_ns"] == 400
     assert rep["loops"]["edges_removed"] == [[2, 0]] and rep["loops"]["first_difference_ns"] == 600
     assert rep["config"]["changed"] == {"tracking.iterations": [120, 60]} and rep["config"]["only_b"] == {"new": True}
     assert np.isclose(rep["map"]["final"]["chamfer_m"], np.sqrt(3) * 0.1)
     assert rep["map"]["sizes"]["max_count_diff"] == 2
-    assert {v["check"] for v in r.violations} == {"same_keyframes", "same_loops", "same_config"}
-    assert rep["divergence"]["topic"] == "keyframes" and rep["divergence"]["stamp_ns"] == 400
+    assert {v.check for v in r.violations} == {"same_keyframes", "same_loops", "same_config"}
+    assert r.divergence.topic == "keyframes" and r.divergence.stamp_ns == 400
     text = format_report(r)
     assert "tracking.iterations: 120 -> 60" in text and "only in B 1" in text
     # tolerances as numbers instead of identity
     r = compare(a, b, Tolerances(max_map_chamfer=0.1, max_splat_count_diff=1))
-    assert [v["check"] for v in r.violations] == ["max_map_chamfer", "max_splat_count_diff"]
-    assert r.report["divergence"] == {"stamp_ns": 300, "time": "0.0000003", "topic": "map"}
+    assert [v.check for v in r.violations] == ["max_map_chamfer", "max_splat_count_diff"]
+    assert r.to_dict()["divergence"] == {"stamp_ns": 300, "time": "0.0000003", "topic": "map"}
     assert compare(a, b, Tolerances(max_map_chamfer=0.2, max_splat_count_diff=2)).within_tolerance
 
 
@@ -229,7 +229,7 @@ def test_unavailable_metric_is_reported_or_bad_input():
     stamps = np.arange(2, dtype=np.int64)
     traj = Trajectory(stamps, np.tile(np.eye(4), (2, 1, 1)))  # a static camera: nothing to align
     r = compare(_record("a", traj), _record("b", traj))
-    assert r.within_tolerance and "unavailable" in r.report["ate_b_wrt_a"]
+    assert r.within_tolerance and "unavailable" in r.sections["ate_b_wrt_a"]
     with pytest.raises(InputError, match="max_ate needs"):
         compare(_record("a", traj), _record("b", traj), Tolerances(max_ate=1.0))
 

@@ -92,7 +92,7 @@ def test_diff_says_whether_the_profiles_explain_a_difference(machine_runs):
                                  ("profile_torch_capability", "AVX512", False)):
         b = replace(a, config=changed, metadata={**a.metadata, R.RUN_METADATA: dict(meta, **{key: value})})
         result = compare(a, b)
-        assert result.violations and result.report["profile"]["identity_expected"] is expected
+        assert result.violations and result.sections["profile"]["identity_expected"] is expected
         text = format_report(result)
         assert f"reproducibility profiles differ in: {key} — " in text
         assert ("the profiles alone give bit-identical results" in text) is expected
