@@ -1,9 +1,8 @@
-"""Shared test fixtures: where the real third-party data lies, and how to run the CLI."""
+"""Shared test fixtures: the real third-party data, the CLI run in this process, the tiny session and run.
+Helpers that are not fixtures are in helpers.py."""
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,20 +14,7 @@ from slam.repro import apply_env  # noqa: E402
 apply_env()  # as cli.py: the reproducibility profile's library code paths, before torch loads
 
 import pytest  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _shared_real() -> Path:
-    """The real third-party test data: $GSLOG_SHARED_DATA, else ../shared beside the checkout, else /work/shared."""
-    for root in (os.environ.get("GSLOG_SHARED_DATA"), REPO.parent / "shared" / "data" / "real",
-                 "/work/shared/data/real"):
-        if root and Path(root).is_dir():
-            return Path(root)
-    return REPO.parent / "shared" / "data" / "real"
-
-
-SHARED_REAL = _shared_real()
+from helpers import IN_PROCESS, SHARED_REAL, TINY, TINY_FRAMES, TINY_HEIGHT, TINY_WIDTH  # noqa: E402
 
 
 @pytest.fixture
@@ -39,37 +25,25 @@ def real_data():
     return SHARED_REAL
 
 
-def _gslog_argv(args) -> list[str]:
-    return [sys.executable, "-m", "cli", *map(str, args)]
+@pytest.fixture(scope="session")
+def tiny_session(tmp_path_factory) -> Path:
+    """A synthetic session of TINY_FRAMES frames at TINY_WIDTH x TINY_HEIGHT, recorded once per test run."""
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
+
+    path = tmp_path_factory.mktemp("tiny") / "s.mcap"
+    record("synthetic", path, options=SyntheticOptions(frames=TINY_FRAMES, width=TINY_WIDTH, height=TINY_HEIGHT),
+           progress=False)
+    return path
 
 
-def _gslog_env(**extra: str) -> dict[str, str]:
-    return dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), **extra)
+@pytest.fixture(scope="session")
+def tiny_run(tiny_session):
+    """(run file, RunResult) of tiny_session under the TINY config, back-end in process; made once."""
+    from gslog.replay import run
 
-
-def _default_sigint() -> None:
-    """A shell that starts the tests in the background (nohup, ``&``) hands SIG_IGN down, and Python
-    keeps an ignored SIGINT ignored: children a test interrupts get the default back."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
-def run_gslog(*args, timeout=120, **kw) -> subprocess.CompletedProcess:
-    """Run the `gslog` command (this checkout's cli.py) and capture its output."""
-    return subprocess.run(_gslog_argv(args), cwd=kw.pop("cwd", REPO), env=_gslog_env(),
-                          capture_output=True, text=True, timeout=timeout, **kw)
-
-
-def start_gslog(*args, env: dict[str, str] | None = None, **popen_kw) -> subprocess.Popen:
-    """Start the `gslog` command as a child the test can Ctrl-C (SIGINT) or kill."""
-    return subprocess.Popen(_gslog_argv(args), cwd=REPO, env=_gslog_env(**(env or {})),
-                            preexec_fn=_default_sigint, **popen_kw)
-
-
-def partial_of(out: Path) -> Path:
-    """The one ``NAME.<random>.partial`` file a SIGKILLed command left beside its output ``out``."""
-    found = sorted(out.parent.glob(out.name + ".*.partial"))
-    assert len(found) == 1, f"expected one partial file of {out.name}, found {found}"
-    return found[0]
+    out = tiny_session.with_name("run.mcap")
+    return out, run(tiny_session, out, overrides=[*TINY, IN_PROCESS], progress=False)
 
 
 @dataclass

@@ -14,17 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _images import color_image, depth_image, write_color, write_depth
+from helpers import IN_PROCESS, TINY_QUICK, set_flags, color_image, depth_image, write_color, write_depth
 from gslog.errors import InputError
 
-TINY = ["mapping.first_iterations=10", "mapping.iterations=2", "tracking.max_iterations=5",
-        "backend_process=false", "keyframes.distance=0.02", "record.snapshot_every=2"]
+TINY = [*TINY_QUICK, IN_PROCESS]
 W, H, N = 32, 24, 6
 K = ("--intrinsics", "30,30,15.5,11.5")  # for the small TUM images
 
 
 def _sets(*extra: str) -> list[str]:
-    return [a for kv in [*TINY, *extra] for a in ("--set", kv)]
+    return set_flags([*TINY, *extra])
 
 
 def _hashes(folder: Path) -> dict[str, str]:

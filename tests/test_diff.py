@@ -16,7 +16,7 @@ from gslog.session import write_session
 from gslog.trajectory import Trajectory, read_tum, write_tum
 from slam.events import KeyframeDecision, LoopCandidate, LoopEdge, SplatArrays
 from slam.types import Intrinsics
-from conftest import SHARED_REAL
+from helpers import SHARED_REAL
 
 EVO = SHARED_REAL / "evo_tum_trajectories"
 GT, ORB = EVO / "fr2_desk_groundtruth.txt", EVO / "fr2_desk_ORB.txt"

@@ -12,19 +12,13 @@ from gslog import messages as M
 from gslog import run_format as R
 from gslog.run_reader import open_run
 from gslog.trajectory import quat_xyzw_to_matrix
-from test_export import TINY
+from helpers import rerun_exe, rrd_archetype_rows
 
 
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    from converters.record import record
-    from converters.synthetic import SyntheticOptions
-    from gslog.replay import run
-
-    d = tmp_path_factory.mktemp("ecosystem")
-    record("synthetic", d / "s.mcap", options=SyntheticOptions(frames=8, width=40, height=30), progress=False)
-    result = run(d / "s.mcap", d / "run.mcap", overrides=TINY, progress=False)
-    return d / "s.mcap", d / "run.mcap", result
+@pytest.fixture
+def tiny(tiny_session, tiny_run):
+    """(session, run file, RunResult): the shared tiny session and run (conftest.py)."""
+    return tiny_session, *tiny_run
 
 
 def _rosbags_messages(path: Path) -> dict[str, list]:
@@ -192,8 +186,6 @@ def test_channels_carry_rosbag2_qos_and_type_hashes(tiny):
 
 
 def test_viewers_without_gslog_msgs_get_the_map_as_points_and_the_camera_in_tf(tiny, tmp_path):
-    from test_session_interop import _rerun_exe, _rrd_archetype_rows
-
     _, run_path, _ = tiny
     msgs = _rosbags_messages(run_path)
     with open_run(run_path) as run:
@@ -214,10 +206,10 @@ def test_viewers_without_gslog_msgs_get_the_map_as_points_and_the_camera_in_tf(t
     # Rerun's own MCAP loader turns the cloud into points (the packed colour stays a field, rgb) and
     # the transforms into frames
     rrd = tmp_path / "run.rrd"
-    r = subprocess.run([_rerun_exe(), "mcap", "convert", run_path, "-o", rrd], capture_output=True, text=True,
+    r = subprocess.run([rerun_exe(), "mcap", "convert", run_path, "-o", rrd], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
-    rows = _rrd_archetype_rows(rrd)
+    rows = rrd_archetype_rows(rrd)
     positions = rows[(R.MAP_POINTS_TOPIC, "Points3D:positions")]
     assert len(positions) == len(clouds)
     np.testing.assert_allclose(positions[-1], snapshots[-1][1].splats.means, atol=1e-6)

@@ -2,16 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from gslog.export import FLAT_SCALE, SH_C0, export_run, write_ply
 from gslog.run_reader import open_run
 from gslog.trajectory import format_stamp, quat_xyzw_to_matrix, read_tum
 from slam.events import SplatArrays
-
-TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
-        "backend_process=false", "keyframes.distance=0.02", "record.snapshot_every=2"]
-
 
 def read_ply(path):
     """A minimal independent PLY reader: header lines, then the binary vertex records."""
@@ -51,18 +46,6 @@ def test_ply_holds_3dgs_parameters_of_2d_splats(tmp_path):
         w, x, y, z = unit[i]
         np.testing.assert_allclose([v["nx"][i], v["ny"][i], v["nz"][i]],
                                    quat_xyzw_to_matrix([x, y, z, w])[:, 2], atol=1e-6)
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    from converters.record import record
-    from converters.synthetic import SyntheticOptions
-    from gslog.replay import run
-
-    d = tmp_path_factory.mktemp("export")
-    record("synthetic", d / "s.mcap", options=SyntheticOptions(frames=8, width=40, height=30), progress=False)
-    result = run(d / "s.mcap", d / "run.mcap", overrides=TINY, progress=False)
-    return d / "run.mcap", result
 
 
 def test_export_writes_the_final_map_and_the_trajectory(tiny_run, tmp_path):

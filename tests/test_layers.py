@@ -1,4 +1,5 @@
-"""The layers of docs/architecture.md: cli -> converters -> gslog -> slam, imports pointing down only."""
+"""The layers of docs/architecture.md (cli -> converters -> gslog -> slam, imports pointing down only),
+and the tests' own: fixtures in conftest.py, shared code in helpers.py."""
 from __future__ import annotations
 
 import ast
@@ -29,4 +30,19 @@ def test_nothing_imports_the_cli():
                     [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else []
                 if any(n == "cli" or n.startswith("cli.") for n in names):
                     offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert not offenders
+
+
+def test_test_modules_share_code_through_helpers_only():
+    """Fixtures live in conftest.py (pytest hands them over), shared code in helpers.py: no test module
+    imports conftest or another test module."""
+    offenders = []
+    for path in sorted((ROOT / "tests").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            for name in names:
+                last = name.split(".")[-1]
+                if last == "conftest" or last.startswith("test_"):
+                    offenders.append(f"{path.name}:{node.lineno} imports {name}")
     assert not offenders

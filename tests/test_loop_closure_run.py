@@ -15,24 +15,14 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import start_gslog
+from helpers import start_gslog
 
 from gslog import metrics
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from gslog.run_reader import open_run
+from helpers import DRIFTING, FRAMES, LAPS
 
-FRAMES, LAPS = 150, 1.25
-DRIFTING = ["threads=1", "tracking.motion_prior=false", "tracking.converge_window=1", "tracking.max_iterations=40",
-            "tracking.lr_translation=0.003", "tracking.lr_rotation=0.0018", "mapping.first_iterations=30",
-            "mapping.iterations=5", "mapping.pixel_fraction=1.0",
-            # lock-step syncs: tracked against the one-keyframe-older map (sync_lag=1) the walk drifts
-            # less (0.21 m), and loop closure, still at 0.12 m, no longer halves it
-            "sync_lag=0",
-            "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3",
-            # 128x96 images: a lower FAST threshold finds enough ORB corners; the coarse map's depth
-            # error after refinement is TUM-sized, so TUM's epsilon_t
-            "loop.orb_fast_threshold=10", "loop.tracking_error=0.045"]
 
 
 def _gslog(*args) -> subprocess.Popen:

@@ -12,7 +12,7 @@ from gslog.mcap_io import McapWriter
 from gslog.recorder import RunRecorder, event_messages, splat_array
 from gslog.run_reader import open_run
 from slam.events import MapDelta, PoseGraphResult, SplatArrays, apply_map_delta, diff_maps
-from tests.test_run_format import rigid, splats
+from helpers import rigid, splats
 
 RNG = np.random.default_rng(11)
 

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from gslog.errors import InputError
 from gslog.metrics import associate, ate, fit_alignment, pose_differences, rpe, umeyama
 from gslog.trajectory import Trajectory, matrix_to_quat_xyzw, seconds, quat_xyzw_to_matrix, read_tum, write_tum
-from conftest import SHARED_REAL
+from helpers import SHARED_REAL
 
 EVO = SHARED_REAL / "evo_tum_trajectories"
 

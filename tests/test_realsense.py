@@ -15,7 +15,7 @@ import pytest
 
 from _realsense_ref import (DB3_COLOR, DB3_DEPTH, DB3_DEPTH_UNIT, DB3_ROTATION, DB3_TRANSLATION, Camera, agreement,
                             align_depth_to_color, quaternion_matrix, read_bag, write_db3)
-from conftest import SHARED_REAL
+from helpers import SHARED_REAL
 from converters.realsense import LiveSource, RecordingSource
 from gslog.errors import InputError
 

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from _images import color_image, depth_image, write_color, write_depth
+from helpers import color_image, depth_image, write_color, write_depth
 from converters.synthetic import SyntheticSource
 from gslog.errors import InputError
 from converters.record import SelectedSource
@@ -16,7 +16,7 @@ from gslog.session import open_session
 
 
 def test_console_script_runs(tmp_path):
-    from conftest import run_gslog
+    from helpers import run_gslog
 
     out = tmp_path / "s.mcap"
     r = run_gslog("record", "synthetic", "-o", out, "--frames", 2, "--width", 16, "--height", 12)

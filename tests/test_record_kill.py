@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from conftest import partial_of, start_gslog
+from helpers import partial_of, start_gslog
 from converters.synthetic import SyntheticSource
 from gslog.mcap_io import McapReader
 from gslog.session import open_session

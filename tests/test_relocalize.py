@@ -9,7 +9,7 @@ import pytest
 
 from slam.loop import RelocalizationParams, extract_orb, overlap_scores, relocalize
 from slam.types import Intrinsics
-from conftest import SHARED_REAL
+from helpers import SHARED_REAL
 
 KINECT = Intrinsics(518.0, 519.0, 325.5, 253.5, 640, 480)
 REAL = SHARED_REAL

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from conftest import REPO
+from helpers import REPO
 from slam.render import build
 
 pytestmark = pytest.mark.skipif(build.get() is None, reason="no C++ toolchain: the compiled renderer cannot be built")

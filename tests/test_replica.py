@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from _images import color_image, depth_image, read_back_color, write_color, write_depth
+from helpers import color_image, depth_image, read_back_color, write_color, write_depth
 from converters.replica import DEFAULT_CAMERA, ReplicaOptions, ReplicaSource
 from gslog.errors import InputError
 from converters.record import record

@@ -13,7 +13,7 @@ import platform
 import subprocess
 
 import pytest
-from conftest import REPO, _gslog_argv, _gslog_env, run_gslog
+from helpers import REPO, gslog_argv, gslog_env, run_gslog
 
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
@@ -28,8 +28,8 @@ MACHINES = [("native", 2), ("x86-64-v3", 1), ("x86-64", 2)]  # every march and b
 def _run(session, out, march, threads):
     """`gslog run` as on a machine whose renderer was built for ``march``, at ``threads`` threads."""
     sets = [x for kv in FAST + [f"threads={threads}"] for x in ("--set", kv)]
-    r = subprocess.run(_gslog_argv(["run", session, "-o", out, "--no-progress", *sets]), cwd=REPO,
-                       env=_gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=900)
+    r = subprocess.run(gslog_argv(["run", session, "-o", out, "--no-progress", *sets]), cwd=REPO,
+                       env=gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     return out
 
@@ -105,7 +105,7 @@ def test_loop_closing_tour_is_byte_identical_on_simulated_machines(tmp_path):
     move the poses (7 accepted), on every simulated machine: 3 runs, 15 min on 2 busy cores."""
     from converters.record import record
     from converters.synthetic import SyntheticOptions
-    from test_loop_closure_run import DRIFTING, FRAMES, LAPS
+    from helpers import DRIFTING, FRAMES, LAPS
 
     session = tmp_path / "tour.mcap"
     record("synthetic", session, options=SyntheticOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
@@ -115,8 +115,8 @@ def test_loop_closing_tour_is_byte_identical_on_simulated_machines(tmp_path):
     for march, threads in MACHINES:
         out = tmp_path / f"{march}-{threads}.mcap"
         args = [x for kv in sets + [f"threads={threads}"] for x in ("--set", kv)]
-        r = subprocess.run(_gslog_argv(["run", session, "-o", out, "--no-progress", *args]), cwd=REPO,
-                           env=_gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=3600)
+        r = subprocess.run(gslog_argv(["run", session, "-o", out, "--no-progress", *args]), cwd=REPO,
+                           env=gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=3600)
         assert r.returncode == 0, r.stderr
         runs.append(out)
     assert load_record(runs[0]).loop_edges, "the tour closes no loop: the test would prove less than it says"

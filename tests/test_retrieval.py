@@ -8,7 +8,7 @@ import pytest
 
 from slam.loop import RetrievalCandidate, LoopDetector, OrbBowDetector, RetrievalParams, extract_orb
 from slam.types import Intrinsics
-from conftest import SHARED_REAL
+from helpers import SHARED_REAL
 
 REAL = SHARED_REAL / "slambook2_rgbd"
 KINECT = Intrinsics(518.0, 519.0, 325.5, 253.5, 640, 480)

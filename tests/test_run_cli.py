@@ -11,32 +11,13 @@ from gslog.diff import compare_streams, load_record
 from gslog.hashing import file_sha256
 from gslog.replay import session_content_hash
 from gslog.run_reader import open_run
+from helpers import IN_PROCESS, TINY, TINY_FRAMES, set_flags
 
-TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
-        "backend_process=false", "keyframes.distance=0.02"]
+TINY_IN_PROCESS = [*TINY, IN_PROCESS]  # the config of conftest's tiny_run
 
 
 def sets(*extra: str) -> list[str]:
-    return [a for kv in [*TINY, *extra] for a in ("--set", kv)]
-
-
-@pytest.fixture(scope="module")
-def tiny_session(tmp_path_factory):
-    from converters.record import record
-
-    from converters.synthetic import SyntheticOptions
-
-    path = tmp_path_factory.mktemp("run_cli") / "s.mcap"
-    record("synthetic", path, options=SyntheticOptions(frames=6, width=40, height=30), progress=False)
-    return path
-
-
-@pytest.fixture(scope="module")
-def seed0(tiny_session):
-    from gslog.replay import run
-
-    out = tiny_session.with_name("seed0.mcap")
-    return out, run(tiny_session, out, overrides=TINY, progress=False)
+    return set_flags([*TINY_IN_PROCESS, *extra])
 
 
 def test_bad_input_is_one_line_and_exit_2(tiny_session, tmp_path, gslog_cli, real_data):
@@ -59,8 +40,8 @@ def test_bad_input_is_one_line_and_exit_2(tiny_session, tmp_path, gslog_cli, rea
     assert not out.exists()
 
 
-def test_a_run_file_is_not_a_session(seed0, tmp_path, gslog_cli):
-    r = gslog_cli("run", seed0[0], "-o", tmp_path / "r.mcap")
+def test_a_run_file_is_not_a_session(tiny_run, tmp_path, gslog_cli):
+    r = gslog_cli("run", tiny_run[0], "-o", tmp_path / "r.mcap")
     assert r.returncode == 2 and "not a session" in r.stderr
 
 
@@ -81,12 +62,12 @@ def test_session_content_hash_is_of_the_messages_not_the_file_bytes(tiny_session
 
     from converters.synthetic import SyntheticOptions
 
-    record("synthetic", other, options=SyntheticOptions(frames=6, width=40, height=30, seed=1), progress=False)
+    record("synthetic", other, options=SyntheticOptions(frames=TINY_FRAMES, width=40, height=30, seed=1), progress=False)
     assert session_content_hash(other) != session_content_hash(tiny_session)
 
 
-def test_run_records_provenance_config_and_summary(tiny_session, seed0):
-    path, result = seed0
+def test_run_records_provenance_config_and_summary(tiny_session, tiny_run):
+    path, result = tiny_run
     with open_run(path) as run:
         meta = run.metadata[R.RUN_METADATA]
         assert meta["session_hash"] == file_sha256(tiny_session)
@@ -97,12 +78,12 @@ def test_run_records_provenance_config_and_summary(tiny_session, seed0):
         assert run.config["preset"] == "synthetic" and run.config["tracking"]["max_iterations"] == 10
         assert run.config["tracking"]["depth_weight"] == 10.0  # the synthetic preset
         summary = run.metadata[R.SUMMARY_METADATA]
-        assert summary["frames"] == "6" and summary["interrupted"] == "false"
+        assert summary["frames"] == str(TINY_FRAMES) and summary["interrupted"] == "false"
         assert int(summary["splats"]) == len(result.final_map) == len(run.map_at())
-        assert run.topic_counts[R.POSE_TOPIC] == run.topic_counts[R.GROUND_TRUTH_TOPIC] == 6
+        assert run.topic_counts[R.POSE_TOPIC] == run.topic_counts[R.GROUND_TRUTH_TOPIC] == TINY_FRAMES
         # a recording-cost timing message per frame, besides tracking and mapping
         stages = [e.stage for _, e in run.events(R.TIMING_TOPIC)]
-        assert stages.count("recording") == 6 and stages.count("tracking") == 6 and "mapping" in stages
+        assert stages.count("recording") == TINY_FRAMES and stages.count("tracking") == TINY_FRAMES and "mapping" in stages
     assert result.ate is not None and result.ate.rmse == float(summary["ate_rmse_m"])
 
 
@@ -121,23 +102,23 @@ def _streams(path):
     return load_record(path, with_streams=True).streams
 
 
-def test_another_seed_gives_another_run(tiny_session, seed0, tmp_path, gslog_cli):
+def test_another_seed_gives_another_run(tiny_session, tiny_run, tmp_path, gslog_cli):
     r = gslog_cli("run", tiny_session, "-o", tmp_path / "s1.mcap", "--no-progress", "--seed", "1", *sets())
     assert r.returncode == 0, r.stderr
-    diff = compare_streams(_streams(seed0[0]), _streams(tmp_path / "s1.mcap"))
+    diff = compare_streams(_streams(tiny_run[0]), _streams(tmp_path / "s1.mcap"))
     # splat sampling differs from the first frame on
     assert diff[R.MAP_DELTA_TOPIC]["first_difference"] == {"index": 0, "stamp_ns": START_NS}
     assert diff[R.GROUND_TRUTH_TOPIC]["first_difference"] is None
 
 
-def test_back_end_in_its_own_process_gives_the_same_messages(tiny_session, seed0, tmp_path):
+def test_back_end_in_its_own_process_gives_the_same_messages(tiny_session, tiny_run, tmp_path):
     from gslog.replay import run
 
     out = tmp_path / "proc.mcap"
-    result = run(tiny_session, out, overrides=[*TINY, "backend_process=true"], progress=False)
-    diff = compare_streams(_streams(seed0[0]), _streams(out))
+    result = run(tiny_session, out, overrides=[*TINY_IN_PROCESS, "backend_process=true"], progress=False)
+    diff = compare_streams(_streams(tiny_run[0]), _streams(out))
     assert all(d["first_difference"] is None for d in diff.values()), diff
-    assert result.final_map.equals(seed0[1].final_map)
+    assert result.final_map.equals(tiny_run[1].final_map)
 
 
 def test_realtime_mode_records_every_frame_as_tracked_or_dropped(tiny_session, tmp_path, gslog_cli):
@@ -147,7 +128,7 @@ def test_realtime_mode_records_every_frame_as_tracked_or_dropped(tiny_session, t
         assert run.config["mode"] == "realtime"
         tracked = run.topic_counts.get(R.POSE_TOPIC, 0)
         dropped = run.topic_counts.get(R.DROPPED_FRAME_TOPIC, 0)
-        assert tracked + dropped == 6 and tracked >= 1
+        assert tracked + dropped == TINY_FRAMES and tracked >= 1
         assert json.loads(r.stdout)["dropped_frames"] == dropped
 
 
@@ -166,7 +147,7 @@ def test_a_failing_slam_leaves_the_frames_so_far_and_why(tiny_session, tmp_path,
     monkeypatch.setattr(SlamPipeline, "process", failing)
     out = tmp_path / "failed.mcap"
     with pytest.raises(RuntimeError):
-        run(tiny_session, out, overrides=TINY, progress=False)
+        run(tiny_session, out, overrides=TINY_IN_PROCESS, progress=False)
     with open_run(out) as r:
         assert not r.truncated
         summary = r.metadata[R.SUMMARY_METADATA]

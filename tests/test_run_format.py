@@ -13,30 +13,13 @@ from gslog.map_codec import MapCoder
 from gslog.mcap_io import McapReader, _plain
 from gslog.recorder import RunRecorder, event_messages, splat_array
 from gslog.run_reader import EVENT_TOPICS, open_run
-from gslog.trajectory import quat_xyzw_to_matrix
+from helpers import has_nan, rigid, splats
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
     PoseGraphResult, SplatArrays, Timing,
 )
 
 RNG = np.random.default_rng(7)
-
-
-def rigid(rng) -> np.ndarray:
-    q = rng.normal(size=4)
-    T = np.eye(4)
-    T[:3, :3] = quat_xyzw_to_matrix(q)
-    T[:3, 3] = rng.normal(size=3)
-    return T
-
-
-def splats(n: int, first_id: int = 0) -> SplatArrays:
-    q = RNG.normal(size=(n, 4))
-    return SplatArrays(ids=np.arange(first_id, first_id + n), means=RNG.normal(size=(n, 3)),
-                       quats=q / np.linalg.norm(q, axis=1, keepdims=True), scales=RNG.uniform(0.001, 0.05, (n, 2)),
-                       colors=RNG.uniform(size=(n, 3)), opacities=RNG.uniform(0.01, 0.99, n),
-                       active=RNG.uniform(size=n) > 0.3, t_c=RNG.integers(0, 9, n), d_c=RNG.uniform(0, 3, n),
-                       t_l=RNG.integers(0, 9, n))
 
 
 def all_events() -> list:
@@ -171,18 +154,6 @@ def test_no_nan_reaches_the_file(tmp_path):
     with McapReader(path) as r:
         for m in r.raw_messages():
             assert not has_nan(R.decode(m.schema.name, m.data, m.schema.data.decode())), m.topic
-
-
-def has_nan(value) -> bool:
-    if isinstance(value, np.ndarray):
-        return value.dtype.kind == "f" and bool(np.isnan(value).any())
-    if isinstance(value, float):
-        return math.isnan(value)
-    if isinstance(value, list):
-        return any(has_nan(v) for v in value)
-    if hasattr(value, "__dict__"):
-        return any(has_nan(v) for v in vars(value).values())
-    return False
 
 
 def test_a_file_without_run_metadata_is_not_a_run(tmp_path, real_data):

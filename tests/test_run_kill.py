@@ -9,13 +9,12 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import partial_of, start_gslog
+from helpers import IN_PROCESS, QUICK_ITERATIONS, partial_of, set_flags, start_gslog
 
 from gslog import run_format as R
 from gslog.run_reader import open_run
 
-TINY = ["mapping.first_iterations=10", "mapping.iterations=2", "tracking.max_iterations=5",
-        "backend_process=false", "record.snapshot_every=2"]
+TINY = [*QUICK_ITERATIONS, IN_PROCESS, "record.snapshot_every=2"]
 PROGRESS = re.compile(r"(\d+)/(\d+) \[")
 
 
@@ -28,7 +27,7 @@ def _start_run(tmp_path, frames: int = 400):
     session = tmp_path / "s.mcap"
     record("synthetic", session, options=SyntheticOptions(frames=frames, width=32, height=24), progress=False)
     out = tmp_path / "run.mcap"
-    sets = [x for kv in TINY for x in ("--set", kv)]
+    sets = set_flags(TINY)
     proc = start_gslog("run", session, "-o", out, *sets, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL)
     seen: list[tuple[float, int]] = []
     tail: list[bytes] = [b""]
@@ -140,7 +139,7 @@ def _sigkill_run_with_back_end(tmp_path, delay_s: float) -> float:
     session = tmp_path / "s.mcap"
     if not session.exists():
         record("synthetic", session, options=SyntheticOptions(frames=200, width=32, height=24), progress=False)
-    sets = [x for kv in TINY[:3] for x in ("--set", kv)]  # the back-end in its own process (the default)
+    sets = set_flags(QUICK_ITERATIONS)  # the back-end in its own process (the default)
     proc = start_gslog("run", session, "-o", tmp_path / f"run{delay_s}.mcap", *sets, "--no-progress",
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

@@ -9,7 +9,7 @@ from gslog.mcap_io import McapReader
 from gslog.replay import FramePreparer
 from gslog.run_reader import open_run
 from gslog.session import open_session
-from test_run_format import has_nan
+from helpers import has_nan
 
 BAG = "librealsense_bag/single_depth_color_640x480.bag"
 SCALE = 0.25  # 160x120: the run stays a few seconds on CPU
@@ -17,7 +17,7 @@ SCALE = 0.25  # 160x120: the run stays a few seconds on CPU
 
 @pytest.fixture(scope="module")
 def d435_run(tmp_path_factory):
-    from conftest import SHARED_REAL
+    from helpers import SHARED_REAL
 
     if not (SHARED_REAL / BAG).is_file():
         pytest.skip(f"real test data not present at {SHARED_REAL / BAG}")

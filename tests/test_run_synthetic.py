@@ -10,15 +10,11 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_gslog
+from helpers import TINY, run_gslog
 
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from gslog.run_reader import open_run
-
-TINY = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
-        "keyframes.distance=0.02", "record.snapshot_every=2"]
-
 
 def _record(path, frames, width, height):
     from converters.record import record
@@ -41,9 +37,8 @@ def _two_runs(d, session, overrides, timeout):
 
 
 @pytest.fixture(scope="module")
-def tiny_runs(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tiny_runs")
-    return _two_runs(d, _record(d / "s.mcap", 8, 40, 30), TINY, timeout=600)
+def tiny_runs(tmp_path_factory, tiny_session):
+    return _two_runs(tmp_path_factory.mktemp("tiny_runs"), tiny_session, TINY, timeout=600)
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 
@@ -19,9 +18,9 @@ from gslog import messages as M
 from gslog.errors import InputError
 from gslog.mcap_io import McapReader
 from gslog.session import open_session, write_session
+from helpers import REPO, rerun_exe, rrd_archetype_rows
 from slam.types import Intrinsics
 
-REPO = Path(__file__).resolve().parents[1]
 NODE_CACHE = Path(os.environ.get("GSLOG_NODE_CACHE", Path.home() / ".cache" / "gslog-tests" / "node"))
 
 
@@ -94,32 +93,12 @@ def test_not_a_session(tmp_path):
         open_session(p)
 
 
-def _rerun_exe() -> Path:
-    exe = Path(sys.executable).parent / "rerun"
-    if not exe.exists():
-        pytest.fail(f"the rerun CLI that ships with rerun-sdk is missing at {exe}")
-    return exe
-
-
-def _rrd_archetype_rows(rrd: Path) -> dict[tuple[str, str], list]:
-    """(entity, archetype field) -> list of rows, over every chunk of the recording."""
-    import rerun.chunk as rc
-
-    rows: dict[tuple[str, str], list] = {}
-    for chunk in rc.RrdReader(str(rrd)).stream():
-        batch = chunk.to_record_batch()
-        for name in batch.schema.names:
-            if ":" in name and not name.startswith(("Mcap", "rerun.")):
-                rows.setdefault((chunk.entity_path, name), []).extend(batch.column(name).to_pylist())
-    return rows
-
-
 def test_rerun_reads_archetypes(session, tmp_path):
     rrd = tmp_path / "syn.rrd"
-    r = subprocess.run([_rerun_exe(), "mcap", "convert", session, "-o", rrd], capture_output=True, text=True,
+    r = subprocess.run([rerun_exe(), "mcap", "convert", session, "-o", rrd], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
-    rows = _rrd_archetype_rows(rrd)
+    rows = rrd_archetype_rows(rrd)
     src = SyntheticSource(6, 32, 24)
     frames = list(src.frames())
     k = src.intrinsics
@@ -143,9 +122,9 @@ def test_rerun_reads_archetypes(session, tmp_path):
 def test_rerun_reads_compressed_colour(tmp_path):
     out, rrd = tmp_path / "jpeg.mcap", tmp_path / "jpeg.rrd"
     write_session(SyntheticSource(3, 32, 24), out, color_format="jpeg")
-    r = subprocess.run([_rerun_exe(), "mcap", "convert", out, "-o", rrd], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([rerun_exe(), "mcap", "convert", out, "-o", rrd], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    blobs = _rrd_archetype_rows(rrd)[(M.COLOR_COMPRESSED_TOPIC, "EncodedImage:blob")]
+    blobs = rrd_archetype_rows(rrd)[(M.COLOR_COMPRESSED_TOPIC, "EncodedImage:blob")]
     assert len(blobs) == 3 and bytes(blobs[0][0])[:2] == b"\xff\xd8"  # JPEG start-of-image
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import REPO, run_gslog, start_gslog
+from helpers import REPO, run_gslog, start_gslog
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from gslog.run_reader import open_run

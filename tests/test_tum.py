@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _images import color_image, depth_image, write_color, write_depth
+from helpers import color_image, depth_image, write_color, write_depth
 from gslog.source_types import Calibration
 from converters.tum import CAMERAS, TumOptions, TumSource, associate, read_file_list
 from gslog.errors import InputError

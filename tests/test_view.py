@@ -1,11 +1,9 @@
 """gslog view: the .rrd it writes, read back with rerun.chunk, holds the expected entities and rows."""
 from __future__ import annotations
 
-import os
 import signal
 import socket
 import subprocess
-import sys
 import urllib.request
 from collections import defaultdict
 from pathlib import Path
@@ -23,10 +21,9 @@ from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays,
     Timing, apply_map_delta,
 )
-from tests.conftest import REPO, start_gslog
+from helpers import REPO, SCREENSHOT_ENV, start_gslog
 
 N_FRAMES, W, H = 8, 48, 36
-SCREENSHOT_ENV = {**os.environ, "GSLOG_PYTHON": sys.executable}  # the viewer of the rerun-sdk under test
 KEYFRAME_AT = (0, 3, 6)
 
 

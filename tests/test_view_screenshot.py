@@ -28,8 +28,7 @@ from slam.events import (
     KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays, Timing,
     apply_map_delta, diff_maps,
 )
-from tests.conftest import REPO
-from tests.test_view import SCREENSHOT_ENV
+from helpers import REPO, SCREENSHOT_ENV
 
 FRAMES, W, H, KEYFRAME_EVERY, STRIDE, WINDOW = 36, 96, 72, 1, 6, 20
 VIEW_3D = "3D: map, trajectories, loops"
