@@ -13,9 +13,9 @@ sensor time (log time = header stamp, ns):
 - ground truth, when the frame has it: geometry_msgs/PoseStamped camera-to-world on
   ``GROUND_TRUTH_TOPIC`` (frame "world") and a tf2_msgs/TFMessage world -> camera_color_optical_frame
   on ``TF_TOPIC``.
-Metadata records ``gslog.session`` (``SESSION_KEYS``, written before the first frame),
-``gslog.source`` (SourceInfo.extra) and ``gslog.session_summary`` (``SUMMARY_KEYS``, after the last
-frame or on Ctrl-C; absent from a killed recording). Frame stamps must
+Metadata records ``gslog.session`` (written before the first frame), ``gslog.source``
+(SourceInfo.extra) and ``gslog.session_summary`` (after the last frame or on Ctrl-C; absent from a
+killed recording); their keys are listed in docs/format.md. Frame stamps must
 increase strictly.
 The writer discards the output on an error and finishes it on Ctrl-C (gslog.mcap_io).
 
@@ -46,11 +46,6 @@ FORMAT_VERSION = "1"
 SESSION_METADATA = "gslog.session"
 SOURCE_METADATA = "gslog.source"
 SUMMARY_METADATA = "gslog.session_summary"
-SESSION_KEYS = (
-    "format_version", "source_format", "sequence", "converter_version", "depth_units", "depth_unit_m",
-    "depth_encoding", "input_hash", "expected_frames",
-)
-SUMMARY_KEYS = ("frame_count", "ground_truth_poses", "color_encoding", "interrupted")
 MM = 0.001
 
 
