@@ -226,7 +226,7 @@ def evaluate(run_file, session_path, at, every, reference_mesh, mesh_path, voxel
 # --- inspect: diff / view -----------------------------------------------------------------
 def _diff_options(f):
     """A flag per tolerance (gslog.diff.Tolerances): --max-ate 0.01, --same-keyframes, ..."""
-    from gslog.diff import Tolerances
+    from gslog.diff.tolerances import Tolerances
 
     for name, kind, text in reversed(Tolerances.flags()):
         if kind is bool:

@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Iterator
 
 import click
-import cv2
 import numpy as np
 
 from converters.registry import SourceFormat, SourceOptions, flag
@@ -73,6 +72,8 @@ def _calibration(rs, color_profile) -> tuple[Calibration, str]:
 
 def _color_array(rs, frame) -> np.ndarray:
     """A colour frame as HxWx3 uint8 RGB (a copy: librealsense reuses its buffers)."""
+    import cv2
+
     fmt = frame.get_profile().format()
     data = np.asanyarray(frame.get_data())
     if fmt == rs.format.rgb8:

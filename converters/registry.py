@@ -3,7 +3,8 @@ by file suffix or by a folder's contents, each with its own options dataclass (w
 command-line flags).
 
 Adding a source: a module in converters/ with a Source class, an options dataclass (``SourceOptions``,
-fields made with ``flag``) and ``FORMATS = (SourceFormat(...),)``, named in ``MODULES`` below.
+fields made with ``flag``) and ``FORMATS = (SourceFormat(...),)``, named in ``MODULES`` below. The CLI imports every converter module at start (for its flags): keep heavy
+imports (cv2, pyrealsense2) inside the functions that use them.
 """
 from __future__ import annotations
 

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
-import cv2
 import numpy as np
 
 from gslog.source_types import Calibration, SourceFrame, SourceInfo
@@ -71,6 +70,8 @@ def _depth_calibration(k: np.ndarray, width: int, height: int) -> Calibration:
 
 def _to_depth_size(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
     """Colour resized to the depth resolution (area averaging); unchanged when the sizes already match."""
+    import cv2
+
     if rgb.shape[1] == width and rgb.shape[0] == height:
         return rgb
     return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
@@ -78,6 +79,8 @@ def _to_depth_size(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def _decode_image(data: bytes, path, what: str) -> np.ndarray:
     """JPEG/PNG bytes -> HxWx3 uint8 RGB."""
+    import cv2
+
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if img is None:
         raise InputError(path, f"{what} cannot be decoded (corrupt or empty image)")

@@ -12,13 +12,24 @@ DiffResult (``to_dict()``: the --json report) → report (the terminal text). Co
 The result holds both records and the alignments, which is what a Rerun overlay of the two runs
 draws from (gslog/view_diff.py).
 """
-from gslog.diff.compare import (add_eval, chamfer_distance, compare, compare_streams, diff_files,
-                                    dict_changes)
-from gslog.diff.load import MapSizes, RunRecord, load_record
-from gslog.diff.report import format_report, to_json
-from gslog.diff.result import DiffResult, Divergence, Settings, Violation
-from gslog.diff.tolerances import EVAL_TOLERANCES, IDENTICAL, Tolerances
+from __future__ import annotations
 
-__all__ = ["EVAL_TOLERANCES", "IDENTICAL", "DiffResult", "Divergence", "MapSizes", "RunRecord", "Settings",
-           "Tolerances", "Violation", "add_eval", "chamfer_distance", "compare", "compare_streams", "diff_files",
-           "dict_changes", "format_report", "load_record", "to_json"]
+import importlib
+
+# the package's API, each name from its module; imported on first use, so that the CLI can build its
+# flags from tolerances.py without loading the comparisons (torch, the run reader)
+_HOME = {
+    **dict.fromkeys(["add_eval", "chamfer_distance", "compare", "compare_streams", "diff_files", "dict_changes"],
+                    "compare"),
+    **dict.fromkeys(["MapSizes", "RunRecord", "load_record"], "load"),
+    **dict.fromkeys(["format_report", "to_json"], "report"),
+    **dict.fromkeys(["DiffResult", "Divergence", "Settings", "Violation"], "result"),
+    **dict.fromkeys(["EVAL_TOLERANCES", "IDENTICAL", "Tolerances"], "tolerances"),
+}
+__all__ = sorted(_HOME)
+
+
+def __getattr__(name: str):
+    if name not in _HOME:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_HOME[name]}"), name)
