@@ -1,6 +1,6 @@
 """`gslog diff A B`: how B differs from A, and whether that is within tolerance.
 
-load (every input as a RunRecord) → compare (section by section, judged by tolerances) → a typed
+load (every input as a RunRecord) → comparison (section by section, judged by tolerances) → a typed
 DiffResult (``to_dict()``: the --json report) → report (the terminal text). Comparisons:
 
 - poses: per-frame translation/rotation of B from A, raw (runs of one session share a world frame);
@@ -20,7 +20,7 @@ import importlib
 # flags from tolerances.py without loading the comparisons (torch, the run reader)
 _HOME = {
     **dict.fromkeys(["add_eval", "chamfer_distance", "compare", "compare_streams", "diff_files", "dict_changes"],
-                    "compare"),
+                    "comparison"),
     **dict.fromkeys(["MapSizes", "RunRecord", "load_record"], "load"),
     **dict.fromkeys(["format_report", "to_json"], "report"),
     **dict.fromkeys(["DiffResult", "Divergence", "Settings", "Violation"], "result"),

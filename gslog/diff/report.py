@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import math
 
-from gslog.diff.compare import changes_empty
+from gslog.diff.comparison import changes_empty
 from gslog.diff.result import DiffResult
 from gslog.jsonout import dumps
 

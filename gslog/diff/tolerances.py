@@ -2,7 +2,7 @@
 which the command-line flags (``--max-ate``), the YAML keys (``max_ate``) and the eval metrics derive.
 
 Adding a metric with a tolerance: one field here (an eval metric names its gslog eval headline in
-``eval_metric``; a trajectory or map check is also a line in compare.check).
+``eval_metric``; a trajectory or map check is also a line in comparison.check).
 """
 from __future__ import annotations
 
