@@ -248,7 +248,7 @@ def run_rrd(session_path, tmp_path_factory):
         gt = Trajectory(*s.ground_truth())
     events = _run_events(frames, k)
     rrd = tmp_path_factory.mktemp("run") / "run.rrd"
-    rec, _ = V.RecordingSource(V.Output(save=rrd), V.run_blueprint(), "run")
+    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "run")
     counts = V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
     rec.flush()
     rec.disconnect()
@@ -424,7 +424,7 @@ def test_run_view_draws_ground_truth_in_the_slam_world(session_path, tmp_path):
     est = [first_inv @ f.gt_pose for f in frames]  # exact tracking, in the first camera's frame
     events = [PoseEstimate(f.stamp_ns, f.index, T, 5, 0.1, True, np.zeros(2)) for f, T in zip(frames, est)]
     rrd = tmp_path / "anchored.rrd"
-    rec, _ = V.RecordingSource(V.Output(save=rrd), V.run_blueprint(), "anchored")
+    rec, _ = V.open_recording(V.Output(save=rrd), V.run_blueprint(), "anchored")
     V.log_run(rec, events, frames=frames, intrinsics=k, ground_truth=gt)
     rec.disconnect()
     strip = np.array(_column(rrd, "/world/trajectory/ground_truth", "LineStrips3D:strips")[0][1][0])
@@ -461,7 +461,7 @@ def test_headless_screenshot_is_not_blank(run_rrd, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert shot.stat().st_size > 10_000 and "colourful pixels" in r.stdout
     empty = tmp_path / "empty.rrd"
-    rec, _ = V.RecordingSource(V.Output(save=empty), V.run_blueprint(), "empty")
+    rec, _ = V.open_recording(V.Output(save=empty), V.run_blueprint(), "empty")
     rec.flush()
     rec.disconnect()
     blank = subprocess.run([REPO / "scripts" / "screenshot", empty, tmp_path / "blank.png"], capture_output=True,

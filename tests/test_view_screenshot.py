@@ -131,7 +131,7 @@ def test_the_viewer_draws_the_map_of_a_realistic_run(realistic_run, gslog_cli):
     with open_session(session) as s:
         with_map = [e for e in events if isinstance(e, MapDelta)]
         eye = V.map_eye(final.means, np.array([e.T_wc for e in events if isinstance(e, PoseEstimate)]))
-        rec, _ = V.RecordingSource(V.Output(save=bare), V.run_blueprint(eye), "bare")
+        rec, _ = V.open_recording(V.Output(save=bare), V.run_blueprint(eye), "bare")
         V.log_run(rec, [e for e in events if e not in with_map], frames=s.frames(), intrinsics=k)
         rec.flush()
         rec.disconnect()
@@ -146,7 +146,7 @@ def test_the_viewer_draws_the_map_of_a_realistic_run(realistic_run, gslog_cli):
 def test_a_recording_the_viewer_cannot_load_fails_the_screenshot(tmp_path):
     """A cut-off .rrd: the viewer loads no recording, and scripts/screenshot says so and fails."""
     whole = tmp_path / "whole.rrd"
-    rec, _ = V.RecordingSource(V.Output(save=whole), V.run_blueprint(), "whole")
+    rec, _ = V.open_recording(V.Output(save=whole), V.run_blueprint(), "whole")
     rec.log("world/points", V.rr.Points3D(np.zeros((10, 3))))
     rec.disconnect()
     broken = tmp_path / "broken.rrd"
