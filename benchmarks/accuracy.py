@@ -30,7 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gslog import metrics  # noqa: E402
 from gslog import run_format as R  # noqa: E402
-from gslog.record import SourceOptions, record  # noqa: E402
+from converters.record import record  # noqa: E402
+from converters.synthetic import SyntheticOptions  # noqa: E402
 from gslog.replay import run  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
 
@@ -126,9 +127,9 @@ def main() -> None:
                 for s in seqs:
                     session = Path(d) / f"{s.name}_{res}_{noise}.mcap"
                     sensor = {} if noise == "none" else {"noise": noise}
-                    record("synthetic", session, opts=SourceOptions(frames=s.frames, width=w, height=h,
-                                                                    trajectory=s.trajectory, laps=s.laps,
-                                                                    **sensor), progress=False)
+                    record("synthetic", session, options=SyntheticOptions(frames=s.frames, width=w, height=h,
+                                                                          trajectory=s.trajectory, laps=s.laps,
+                                                                          **sensor), progress=False)
                     on = measure(session, args.overrides)
                     off = None if args.no_off else measure(session, args.overrides + ["loop.enabled=false"])
                     for label, m in (("on", on), ("off", off)):

@@ -21,12 +21,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
-import cv2
 import numpy as np
 
-from converters.base import Calibration, SourceFrame, SourceInfo
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
 from converters.images import read_depth_png
+from converters.registry import SourceFormat
 from gslog.errors import InputError
+from gslog.hashing import file_sha256, update_with_file
 from slam.types import Intrinsics
 
 SENS_VERSION = 4
@@ -37,15 +38,6 @@ DEPTH_CODECS = {0: "raw_ushort", 1: "zlib_ushort"}
 # Little-endian, as sensorData.h writes it on x86: version, then the sensor name's uint64 length.
 _HEADER_AFTER_NAME = struct.Struct("<16f16f16f16fiiIIIIfQ")
 _FRAME_HEADER = struct.Struct("<16fQQQQ")
-_HASH_CHUNK = 8 << 20
-
-
-def _sha256_file(path: Path, digest=None) -> "hashlib._Hash":
-    digest = digest or hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(_HASH_CHUNK):
-            digest.update(chunk)
-    return digest
 
 
 def _frame_ranges(indices: list[int]) -> str:
@@ -78,6 +70,8 @@ def _depth_calibration(k: np.ndarray, width: int, height: int) -> Calibration:
 
 def _to_depth_size(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
     """Colour resized to the depth resolution (area averaging); unchanged when the sizes already match."""
+    import cv2
+
     if rgb.shape[1] == width and rgb.shape[0] == height:
         return rgb
     return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
@@ -85,6 +79,8 @@ def _to_depth_size(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
 
 def _decode_image(data: bytes, path, what: str) -> np.ndarray:
     """JPEG/PNG bytes -> HxWx3 uint8 RGB."""
+    import cv2
+
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if img is None:
         raise InputError(path, f"{what} cannot be decoded (corrupt or empty image)")
@@ -136,7 +132,7 @@ class SensSource:
             sequence=self.path.stem,
             calibration=_depth_calibration(self.intrinsic_depth, self.depth_width, self.depth_height),
             depth_scale=1.0 / self.depth_shift,
-            input_hash="sha256:" + _sha256_file(self.path).hexdigest(),
+            input_hash=file_sha256(self.path),
             frame_count=len(self._frames),
             extra={
                 "sensor": self.sensor_name,
@@ -239,11 +235,6 @@ class SensSource:
                                   depth=self._depth(depth, i), gt_pose=_valid_pose(fr.camera_to_world))
 
 
-def open_sens(path: str | Path, fps: float = DEFAULT_FPS) -> SensSource:
-    """A ScanNet ``.sens`` file as a source; bad or truncated files raise InputError before any frame."""
-    return SensSource(path, fps)
-
-
 # --- exported folder ---------------------------------------------------------------------------
 
 
@@ -311,7 +302,7 @@ class ExportedSource:
         intrinsics = sorted(p for p in (self.folder / "intrinsic").glob("*.txt"))
         for p in intrinsics + [p for files in self._files for p in files]:
             digest.update(p.relative_to(self.folder).as_posix().encode() + b"\0")
-            _sha256_file(p, digest)
+            update_with_file(digest, p)
         return "sha256:" + digest.hexdigest()
 
     @staticmethod
@@ -332,6 +323,12 @@ class ExportedSource:
                               depth=depth, gt_pose=pose)
 
 
-def open_exported(folder: str | Path, fps: float = DEFAULT_FPS) -> ExportedSource:
-    """An exported ScanNet folder as a source; missing files and bad matrices raise InputError when opened."""
-    return ExportedSource(folder, fps)
+def is_exported_folder(folder: str | Path) -> bool:
+    return all((Path(folder) / d).is_dir() for d in ("color", "depth", "pose", "intrinsic"))
+
+
+FORMATS = (
+    SourceFormat("scannet-sens", ".sens", "file", lambda s: Path(s).suffix.lower() == ".sens",
+                 lambda path, _: SensSource(path)),
+    SourceFormat("scannet", "exported ScanNet", "folder", is_exported_folder, lambda folder, _: ExportedSource(folder)),
+)

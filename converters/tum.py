@@ -12,22 +12,25 @@
   them and count them in ``invalid_poses``; ``gslog record`` says how many frames have no pose.)
 - Camera: fr1 / fr2 / fr3 intrinsics and distortion (TUM's published calibration) chosen from the
   ``freiburgN`` in the folder name, or ``camera=`` a name ("fr1", "fr2", "fr3", "ros"), a
-  converters.base.Calibration, or values (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) for the image size. Depth: uint16 PNG, metres = raw / depth_factor (5000).
+  gslog.source_types.Calibration, or values (fx, fy, cx, cy[, k1, k2, p1, p2, k3]) for the image size. Depth: uint16 PNG, metres = raw / depth_factor (5000).
 """
 from __future__ import annotations
 
 import hashlib
 import re
-from decimal import Decimal, InvalidOperation
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+import click
 import numpy as np
 
-from converters.base import Calibration, SourceFrame, SourceInfo
 from converters.images import read_color, read_depth_png
+from converters.registry import SourceFormat, SourceOptions, flag
 from gslog.errors import InputError
-from gslog.trajectory import quat_xyzw_to_matrix
+from gslog.metrics import tum_associate
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
+from gslog.trajectory import quat_xyzw_to_matrix, seconds_to_ns
 from slam.types import Intrinsics
 
 DEPTH_FACTOR = 5000.0
@@ -62,44 +65,10 @@ def read_file_list(path: Path) -> dict[str, list[str]]:
     return out
 
 
-def associate(first: list[str], second: list[str], max_dt: float = 0.02, offset: float = 0.0) -> list[tuple[str, str]]:
+def associate(first: list[str], second: list[str], max_dt: float = 0.02) -> list[tuple[str, str]]:
     """TUM associate.py's greedy one-to-one matching of two stamp lists (strings); sorted by ``first``."""
-    a = np.array([float(x) for x in first])
-    b = np.array([float(x) for x in second])
-    order_b = np.argsort(b, kind="stable")
-    bs = b[order_b] + offset
-    cand_d, cand_i, cand_j = [], [], []
-    for i, t in enumerate(a):
-        lo = np.searchsorted(bs, t - max_dt, side="left")
-        hi = np.searchsorted(bs, t + max_dt, side="right")
-        for k in range(lo, hi):
-            d = abs(t - bs[k])
-            if d < max_dt:
-                cand_d.append(d)
-                cand_i.append(i)
-                cand_j.append(order_b[k])
-    if not cand_d:
-        return []
-    cand_d, cand_i, cand_j = np.array(cand_d), np.array(cand_i), np.array(cand_j)
-    # associate.py sorts (diff, a, b) tuples: by difference, then by the stamps' values
-    order = np.lexsort((b[cand_j], a[cand_i], cand_d))
-    used_a, used_b, matches = set(), set(), []
-    for k in order:
-        i, j = cand_i[k], cand_j[k]
-        if i not in used_a and j not in used_b:
-            used_a.add(i)
-            used_b.add(j)
-            matches.append((i, j))
-    matches.sort(key=lambda ij: (a[ij[0]], b[ij[1]]))
-    return [(first[i], second[j]) for i, j in matches]
-
-
-def stamp_to_ns(stamp: str) -> int:
-    """Exact integer nanoseconds of a decimal seconds string."""
-    try:
-        return int(Decimal(stamp) * 1_000_000_000)
-    except InvalidOperation:
-        raise ValueError(f"not a time stamp: {stamp!r}") from None
+    i, j = tum_associate(np.array([float(x) for x in first]), np.array([float(x) for x in second]), max_dt)
+    return [(first[a], second[b]) for a, b in zip(i.tolist(), j.tolist())]
 
 
 def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
@@ -181,7 +150,7 @@ def _camera(folder: Path, camera, size: tuple[int, int]) -> tuple[Calibration, s
 
 
 class TumSource:
-    """converters.base.Source over a TUM RGB-D sequence folder; see the module docstring."""
+    """gslog.source_types.Source over a TUM RGB-D sequence folder; see the module docstring."""
 
     def __init__(self, folder, max_dt: float = 0.02, camera=None, depth_factor: float = DEPTH_FACTOR):
         self.folder = Path(folder)
@@ -229,13 +198,44 @@ class TumSource:
             if depth.shape != color.shape[:2]:
                 raise InputError(self.folder / dp, f"depth is {depth.shape[1]}x{depth.shape[0]}, colour {color.shape[1]}x{color.shape[0]}")
             gt = self.ground_truth.at(float(rgb_stamp)) if self.ground_truth else None
-            yield SourceFrame(stamp_to_ns(rgb_stamp), color, depth, gt)
+            yield SourceFrame(seconds_to_ns(rgb_stamp), color, depth, gt)
 
 
-def open_tum(folder, max_dt: float = 0.02, camera=None, depth_factor: float = DEPTH_FACTOR) -> TumSource:
-    """A TUM RGB-D sequence folder as a Source (``camera``: None = from the name, a name, or a Calibration)."""
-    return TumSource(folder, max_dt, camera, depth_factor)
+def is_tum_folder(folder: str | Path) -> bool:
+    return (Path(folder) / "rgb.txt").is_file() and (Path(folder) / "depth.txt").is_file()
 
 
-def is_tum_folder(folder: Path) -> bool:
-    return (folder / "rgb.txt").is_file() and (folder / "depth.txt").is_file()
+def _intrinsics_values(ctx, param, text: str | None) -> tuple[float, ...] | None:
+    """--intrinsics "fx,fy,cx,cy[,k1,k2,p1,p2,k3]" -> the values, or None."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise click.BadParameter("numbers separated by commas", param_hint="--intrinsics") from None
+    if len(values) not in (4, 9):
+        raise click.BadParameter("fx,fy,cx,cy or fx,fy,cx,cy,k1,k2,p1,p2,k3", param_hint="--intrinsics")
+    return values
+
+
+@dataclass(frozen=True)
+class TumOptions(SourceOptions):
+    """``camera``: None (from the folder name), a name, a Calibration or values; ``intrinsics`` wins over it."""
+
+    max_dt: float = flag(0.02, "--max-dt", "TUM: rgb-depth association window (s, 0.02)",
+                         type=click.FloatRange(min=0, min_open=True))
+    camera: str | Calibration | tuple[float, ...] | None = flag(
+        None, "--camera", "TUM: camera calibration (default from the folder name)",
+        type=click.Choice(["fr1", "fr2", "fr3", "ros"]))
+    intrinsics: tuple[float, ...] | None = flag(
+        None, "--intrinsics", "TUM: calibration 'fx,fy,cx,cy[,k1,k2,p1,p2,k3]' (size from the images)",
+        callback=_intrinsics_values)
+    depth_factor: float = flag(DEPTH_FACTOR, "--depth-factor", "TUM: raw depth units per metre (5000)",
+                               type=click.FloatRange(min=0, min_open=True))
+
+
+FORMATS = (SourceFormat(
+    "tum", "TUM RGB-D", "folder", is_tum_folder,
+    lambda folder, o: TumSource(folder, o.max_dt, o.intrinsics if o.intrinsics is not None else o.camera,
+                                o.depth_factor),
+    TumOptions),)

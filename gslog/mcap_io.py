@@ -97,11 +97,9 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none"
 def _library() -> str:
     from importlib.metadata import version
 
-    try:
-        gslog_version = version("gslog")
-    except Exception:  # not installed: running from a source tree
-        gslog_version = "0"
-    return f"gslog/{gslog_version} rosbags/{version('rosbags')}"
+    from gslog import __version__
+
+    return f"gslog/{__version__} rosbags/{version('rosbags')}"
 
 
 @contextmanager
@@ -597,7 +595,7 @@ class _Scan:
                 return True
             return False
 
-        for offset, record, end in _records(path):
+        for offset, record, _end in _records(path):
             complete = isinstance(record, (DataEnd, Footer))
             if isinstance(record, Chunk):
                 try:

@@ -1,4 +1,4 @@
-"""Session files: writing a converters.base.Source to one .mcap, and reading it back as RGB-D frames.
+"""Session files: writing a gslog.source_types.Source to one .mcap, and reading it back as RGB-D frames.
 
 Writing: ``write_session(source, out_path, color_format=None)`` writes, per frame and at the frame's
 sensor time (log time = header stamp, ns):
@@ -13,9 +13,9 @@ sensor time (log time = header stamp, ns):
 - ground truth, when the frame has it: geometry_msgs/PoseStamped camera-to-world on
   ``GROUND_TRUTH_TOPIC`` (frame "world") and a tf2_msgs/TFMessage world -> camera_color_optical_frame
   on ``TF_TOPIC``.
-Metadata records ``gslog.session`` (``SESSION_KEYS``, written before the first frame),
-``gslog.source`` (SourceInfo.extra) and ``gslog.session_summary`` (``SUMMARY_KEYS``, after the last
-frame or on Ctrl-C; absent from a killed recording). Frame stamps must
+Metadata records ``gslog.session`` (written before the first frame), ``gslog.source``
+(SourceInfo.extra) and ``gslog.session_summary`` (after the last frame or on Ctrl-C; absent from a
+killed recording); their keys are listed in docs/format.md. Frame stamps must
 increase strictly.
 The writer discards the output on an error and finishes it on Ctrl-C (gslog.mcap_io).
 
@@ -36,7 +36,8 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
-from converters.base import Calibration, Source, SourceInfo
+from gslog.source_types import Calibration, Source, SourceInfo
+from gslog import __version__
 from gslog import messages as M
 from gslog.errors import InputError
 from gslog.mcap_io import McapReader, McapWriter
@@ -45,11 +46,6 @@ FORMAT_VERSION = "1"
 SESSION_METADATA = "gslog.session"
 SOURCE_METADATA = "gslog.source"
 SUMMARY_METADATA = "gslog.session_summary"
-SESSION_KEYS = (
-    "format_version", "source_format", "sequence", "converter_version", "depth_units", "depth_unit_m",
-    "depth_encoding", "input_hash", "expected_frames",
-)
-SUMMARY_KEYS = ("frame_count", "ground_truth_poses", "color_encoding", "interrupted")
 MM = 0.001
 
 
@@ -69,13 +65,7 @@ def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
 
 
 def _converter_version(info: SourceInfo) -> str:
-    from importlib.metadata import version
-
-    try:
-        v = version("gslog")
-    except Exception:
-        v = "0"
-    return f"gslog {v} converters.{info.source_format}"
+    return f"gslog {__version__} converters.{info.source_format}"
 
 
 def _check_frame(info: SourceInfo, i: int, color, depth, color_format) -> None:

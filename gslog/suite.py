@@ -34,6 +34,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from gslog import __version__
 from gslog.errors import InputError
 from gslog.jsonout import dumps, plain
 from gslog.outputs import PARTIAL_SUFFIX, atomic_output
@@ -68,12 +69,6 @@ class Job:
                 "threads": self.threads, "key": self.key, "out": str(out)}
 
 
-def _version() -> str:
-    from gslog.replay import _version as package_version
-
-    return package_version("gslog")
-
-
 def renderer_build() -> str:
     """The renderer build a job's key names: the compiled kernel's keyed module name."""
     from slam.render.build import module_name
@@ -86,7 +81,7 @@ def plan(suite: Suite) -> list[Job]:
     from gslog.replay import resolve_config, session_content_hash
     from gslog.session import open_session
 
-    common = {"gslog_version": _version(), "renderer": renderer_build()}
+    common = {"gslog_version": __version__, "renderer": renderer_build()}
     jobs = []
     for s in suite.sessions:
         content, source_format, problem = None, None, None
@@ -386,7 +381,7 @@ def _baseline_rows(baseline: Path | None) -> dict[tuple[str, str], dict]:
 
 def verdict(row: dict, out: Path, suite: Suite, baseline: dict[tuple[str, str], dict]) -> dict:
     """``verdict`` (and for a regression ``divergence`` and ``violations``) of one job's row."""
-    from gslog.diff import diff_files, violation_text
+    from gslog.diff import diff_files
 
     if row.get("error"):
         return {"verdict": "failed"}
@@ -400,16 +395,16 @@ def verdict(row: dict, out: Path, suite: Suite, baseline: dict[tuple[str, str], 
         return {"verdict": "failed", "error": f"diff with the baseline: {e}"}
     if d.within_tolerance:
         return {"verdict": "within"}
-    texts = [violation_text(v) for v in d.violations]
-    gt = d.report.get("ground_truth", {})
+    texts = [v.text() for v in d.violations]
+    gt = d.sections.get("ground_truth", {})
     ate_a, ate_b = gt.get("ate_a", {}).get("translation_m"), gt.get("ate_b", {}).get("translation_m")
     absolute = {"finite", "max_ate_gt"}  # beyond these B is not better whatever the baseline did
-    if ate_a and ate_b and ate_b["rmse"] < ate_a["rmse"] and not absolute & {v["check"] for v in d.violations}:
+    if ate_a and ate_b and ate_b["rmse"] < ate_a["rmse"] and not absolute & {v.check for v in d.violations}:
         return {"verdict": "improved", "violations": texts}
-    div = d.report.get("divergence")
-    if div is not None:
+    div = None
+    if d.divergence is not None:
         stamps = d.b.trajectory.stamps_ns
-        div = {**div, "frame": int(np.searchsorted(stamps, div["stamp_ns"]))}
+        div = {**d.divergence.to_dict(), "frame": int(np.searchsorted(stamps, d.divergence.stamp_ns))}
     return {"verdict": "regressed", "violations": texts, "divergence": div}
 
 
@@ -476,7 +471,7 @@ def format_markdown(result: SuiteResult, suite: Suite) -> str:
 
 
 def results_dict(result: SuiteResult, suite: Suite) -> dict:
-    return {"suite": str(suite.path), "gslog_version": _version(),
+    return {"suite": str(suite.path), "gslog_version": __version__,
             "baseline": None if suite.baseline is None else str(suite.baseline),
             "tolerances": suite.tolerances.given(), "counts": result.counts(), "ran": result.ran,
             "skipped": result.skipped, "exit_code": result.exit_code, "jobs": plain(result.rows)}

@@ -114,13 +114,13 @@ def matrix_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
             part = [(m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s,
                     (m[:, 1, 0] - m[:, 0, 1]) / s, 0.25 * s]
         else:
-            i, j, l = case, (case + 1) % 3, (case + 2) % 3
-            s = 2.0 * np.sqrt(1.0 + m[:, i, i] - m[:, j, j] - m[:, l, l])
+            i, j, n = case, (case + 1) % 3, (case + 2) % 3
+            s = 2.0 * np.sqrt(1.0 + m[:, i, i] - m[:, j, j] - m[:, n, n])
             part = [None] * 4
             part[i] = 0.25 * s
             part[j] = (m[:, j, i] + m[:, i, j]) / s
-            part[l] = (m[:, l, i] + m[:, i, l]) / s
-            part[3] = (m[:, l, j] - m[:, j, l]) / s
+            part[n] = (m[:, n, i] + m[:, i, n]) / s
+            part[3] = (m[:, n, j] - m[:, j, n]) / s
         q[k == case] = np.stack(part, axis=1)
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     q[q[:, 3] < 0] *= -1.0
@@ -130,11 +130,15 @@ def matrix_to_quat_xyzw(r: np.ndarray) -> np.ndarray:
 _FIELD_SPLIT = re.compile(r"[\s,]+")
 
 
-def _stamp_ns(text: str) -> int:
-    """Decimal seconds text → nanoseconds, exactly (rounded half-even below 1 ns)."""
-    value = Decimal(text)
+def seconds_to_ns(text: str) -> int:
+    """Decimal seconds text → integer nanoseconds, exactly (rounded half-even below 1 ns); ValueError
+    when it is not a finite number. The one conversion of a written time (TUM files, --time)."""
+    try:
+        value = Decimal(text)
+    except InvalidOperation:
+        raise ValueError(f"not a time in seconds: {text!r}") from None
     if not value.is_finite():
-        raise InvalidOperation(text)
+        raise ValueError(f"not a time in seconds: {text!r}")
     return int((value * NS_PER_S).to_integral_value())
 
 
@@ -157,9 +161,9 @@ def read_tum(path) -> Trajectory:
         if len(fields) != 8:
             raise InputError(path, f"line {lineno}: expected 8 values 'timestamp tx ty tz qx qy qz qw', got {len(fields)}")
         try:
-            stamps.append(_stamp_ns(fields[0]))
+            stamps.append(seconds_to_ns(fields[0]))
             row = [float(f) for f in fields[1:]]
-        except (InvalidOperation, ValueError):
+        except ValueError:
             raise InputError(path, f"line {lineno}: not a number in {line!r}") from None
         if not all(np.isfinite(row)):
             raise InputError(path, f"line {lineno}: non-finite value in {line!r}")

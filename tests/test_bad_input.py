@@ -14,17 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from _images import color_image, depth_image, write_color, write_depth
+from helpers import IN_PROCESS, TINY_QUICK, set_flags, color_image, depth_image, write_color, write_depth
 from gslog.errors import InputError
 
-TINY = ["mapping.first_iterations=10", "mapping.iterations=2", "tracking.max_iterations=5",
-        "backend_process=false", "keyframes.distance=0.02", "record.snapshot_every=2"]
+TINY = [*TINY_QUICK, IN_PROCESS]
 W, H, N = 32, 24, 6
 K = ("--intrinsics", "30,30,15.5,11.5")  # for the small TUM images
 
 
 def _sets(*extra: str) -> list[str]:
-    return [a for kv in [*TINY, *extra] for a in ("--set", kv)]
+    return set_flags([*TINY, *extra])
 
 
 def _hashes(folder: Path) -> dict[str, str]:
@@ -66,14 +65,15 @@ def _tum_folder(root: Path, frames: int = 4, bad_gt_line: str | None = None) -> 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """Two tiny sessions of different trajectories and a run of each (module-wide, read-only)."""
-    from gslog.record import SourceOptions, record
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("bad_input")
     out = {}
     for name, trajectory in (("loop", "loop"), ("tour", "tour")):
         s = d / f"{name}.mcap"
-        record("synthetic", s, opts=SourceOptions(frames=N, width=W, height=H, trajectory=trajectory), progress=False)
+        record("synthetic", s, options=SyntheticOptions(frames=N, width=W, height=H, trajectory=trajectory), progress=False)
         r = d / f"{name}-run.mcap"
         run(s, r, overrides=TINY, progress=False)
         out[name], out[f"{name}_run"] = s, r
@@ -142,8 +142,8 @@ def test_a_non_finite_quantity_fails_the_diff(files):
     b = RunRecord("b.tum", "tum", Trajectory(gt.stamps_ns, poses))
     result = compare(a, b, Tolerances(max_trans=10.0, max_rot=10.0))  # NaN > 10 is False: passed before
     assert not result.within_tolerance
-    assert result.violations[0]["check"] == "finite"
-    assert "poses.translation_m.rmse" in result.violations[0]["not_finite"]
+    assert result.violations[0].check == "finite"
+    assert "poses.translation_m.rmse" in result.violations[0].detail["not_finite"]
     assert "not finite: poses.translation_m" in format_report(result)
 
 

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from converters import kinect_noise as kn
-from converters.synthetic import open_synthetic
-from gslog.record import SourceOptions, record
+from converters.record import record
+from converters.synthetic import SyntheticOptions, SyntheticSource
+from gslog.errors import InputError
 from gslog.session import open_session
 
 
@@ -43,10 +44,10 @@ def test_depth_is_missing_out_of_range_at_grazing_angles_and_behind_silhouettes(
 def test_exposure_changes_between_frames_and_frames_are_reproducible():
     means = np.array([_flat(2.0, seed=i)[0].mean() for i in range(20)])
     assert means.std() > 1 and np.all(np.abs(means / 128 - 1) < 0.1)  # small changes, frame to frame
-    src = open_synthetic(frames=3, width=64, height=48, trajectory="tour", noise="kinect")
-    exact = open_synthetic(frames=3, width=64, height=48, trajectory="tour")
+    src = SyntheticSource(frames=3, width=64, height=48, trajectory_kind="tour", noise="kinect")
+    exact = SyntheticSource(frames=3, width=64, height=48, trajectory_kind="tour")
     first = [(f.color, f.depth) for f in src.frames()]
-    again = [(f.color, f.depth) for f in open_synthetic(frames=3, width=64, height=48, trajectory="tour",
+    again = [(f.color, f.depth) for f in SyntheticSource(frames=3, width=64, height=48, trajectory_kind="tour",
                                                         noise="kinect").frames()]
     for (c1, d1), (c2, d2), f in zip(first, again, exact.frames()):
         assert np.array_equal(c1, c2) and np.array_equal(d1, d2)
@@ -56,9 +57,9 @@ def test_exposure_changes_between_frames_and_frames_are_reproducible():
 
 def test_record_synthetic_with_the_kinect_model(tmp_path):
     out = tmp_path / "k.mcap"
-    record("synthetic", out, opts=SourceOptions(frames=2, width=64, height=48, noise="kinect"), progress=False)
+    record("synthetic", out, options=SyntheticOptions(frames=2, width=64, height=48, noise="kinect"), progress=False)
     exact = tmp_path / "exact.mcap"
-    record("synthetic", exact, opts=SourceOptions(frames=2, width=64, height=48), progress=False)
+    record("synthetic", exact, options=SyntheticOptions(frames=2, width=64, height=48), progress=False)
     with open_session(out) as s, open_session(exact) as e:
         assert s.metadata["input_hash"] != e.metadata["input_hash"]
         depth, exact_depth = next(iter(s.frames())).depth, next(iter(e.frames())).depth
@@ -67,5 +68,5 @@ def test_record_synthetic_with_the_kinect_model(tmp_path):
 
 
 def test_unknown_noise_model_is_refused():
-    with pytest.raises(ValueError, match="noise must be one of"):
-        open_synthetic(frames=1, noise="tof")
+    with pytest.raises(InputError, match="noise must be one of"):
+        SyntheticSource(frames=1, noise="tof")

@@ -19,20 +19,13 @@ import subprocess
 
 import numpy as np
 import pytest
-from conftest import start_gslog
 
 from gslog import metrics
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from gslog.run_reader import open_run
+from helpers import DRIFTING, FRAMES, LAPS, start_gslog
 
-FRAMES, LAPS = 150, 1.25
-DRIFTING = ["threads=1", "tracking.motion_prior=false", "tracking.converge_window=1", "tracking.max_iterations=40",
-            "tracking.lr_translation=0.003", "tracking.lr_rotation=0.0018", "mapping.first_iterations=30",
-            "mapping.iterations=5", "mapping.pixel_fraction=1.0",
-            # lock-step syncs: tracked against the one-keyframe-older map (sync_lag=1) the walk drifts less
-            "sync_lag=0",
-            "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3"]
 REVISIT_ONLY = ["loop.retrieval=false"]
 
 
@@ -42,12 +35,13 @@ def _gslog(*args) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def tour_runs(tmp_path_factory):
-    from gslog.record import SourceOptions, record
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
     from gslog.replay import run
 
     d = tmp_path_factory.mktemp("tour")
     session = d / "tour.mcap"
-    record("synthetic", session, opts=SourceOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
+    record("synthetic", session, options=SyntheticOptions(frames=FRAMES, width=128, height=96, trajectory="tour",
                                                     laps=LAPS), progress=False)
     sets = [x for kv in DRIFTING for x in ("--set", kv)]
     cli = {name: _gslog("run", session, "-o", d / f"{name}.mcap", "--no-progress", *sets,

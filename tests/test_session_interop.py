@@ -6,29 +6,28 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from converters.base import Calibration, SourceFrame, SourceInfo
-from converters.synthetic import open_synthetic
+from gslog.source_types import Calibration, SourceFrame, SourceInfo
+from converters.synthetic import SyntheticSource
 from gslog import messages as M
 from gslog.errors import InputError
 from gslog.mcap_io import McapReader
 from gslog.session import open_session, write_session
+from helpers import REPO, rerun_exe, rrd_archetype_rows
 from slam.types import Intrinsics
 
-REPO = Path(__file__).resolve().parents[1]
 NODE_CACHE = Path(os.environ.get("GSLOG_NODE_CACHE", Path.home() / ".cache" / "gslog-tests" / "node"))
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     out = tmp_path_factory.mktemp("interop") / "syn.mcap"
-    write_session(open_synthetic(6, 32, 24), out)
+    write_session(SyntheticSource(6, 32, 24), out)
     return out
 
 
@@ -94,33 +93,13 @@ def test_not_a_session(tmp_path):
         open_session(p)
 
 
-def _rerun_exe() -> Path:
-    exe = Path(sys.executable).parent / "rerun"
-    if not exe.exists():
-        pytest.fail(f"the rerun CLI that ships with rerun-sdk is missing at {exe}")
-    return exe
-
-
-def _rrd_archetype_rows(rrd: Path) -> dict[tuple[str, str], list]:
-    """(entity, archetype field) -> list of rows, over every chunk of the recording."""
-    import rerun.chunk as rc
-
-    rows: dict[tuple[str, str], list] = {}
-    for chunk in rc.RrdReader(str(rrd)).stream():
-        batch = chunk.to_record_batch()
-        for name in batch.schema.names:
-            if ":" in name and not name.startswith(("Mcap", "rerun.")):
-                rows.setdefault((chunk.entity_path, name), []).extend(batch.column(name).to_pylist())
-    return rows
-
-
 def test_rerun_reads_archetypes(session, tmp_path):
     rrd = tmp_path / "syn.rrd"
-    r = subprocess.run([_rerun_exe(), "mcap", "convert", session, "-o", rrd], capture_output=True, text=True,
+    r = subprocess.run([rerun_exe(), "mcap", "convert", session, "-o", rrd], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
-    rows = _rrd_archetype_rows(rrd)
-    src = open_synthetic(6, 32, 24)
+    rows = rrd_archetype_rows(rrd)
+    src = SyntheticSource(6, 32, 24)
     frames = list(src.frames())
     k = src.intrinsics
     color = rows[(M.COLOR_TOPIC, "Image:buffer")]
@@ -142,10 +121,10 @@ def test_rerun_reads_archetypes(session, tmp_path):
 
 def test_rerun_reads_compressed_colour(tmp_path):
     out, rrd = tmp_path / "jpeg.mcap", tmp_path / "jpeg.rrd"
-    write_session(open_synthetic(3, 32, 24), out, color_format="jpeg")
-    r = subprocess.run([_rerun_exe(), "mcap", "convert", out, "-o", rrd], capture_output=True, text=True, timeout=120)
+    write_session(SyntheticSource(3, 32, 24), out, color_format="jpeg")
+    r = subprocess.run([rerun_exe(), "mcap", "convert", out, "-o", rrd], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    blobs = _rrd_archetype_rows(rrd)[(M.COLOR_COMPRESSED_TOPIC, "EncodedImage:blob")]
+    blobs = rrd_archetype_rows(rrd)[(M.COLOR_COMPRESSED_TOPIC, "EncodedImage:blob")]
     assert len(blobs) == 3 and bytes(blobs[0][0])[:2] == b"\xff\xd8"  # JPEG start-of-image
 
 
@@ -165,7 +144,7 @@ def _node_modules() -> Path:
 def test_mcap_core_under_node_counts_the_same(session, tmp_path):
     modules = _node_modules()
     jpeg = tmp_path / "jpeg.mcap"
-    write_session(open_synthetic(3, 16, 12), jpeg, color_format="jpeg")
+    write_session(SyntheticSource(3, 16, 12), jpeg, color_format="jpeg")
     for path in (session, jpeg):
         r = subprocess.run(["node", REPO / "tests" / "node" / "count_topics.cjs", path], capture_output=True,
                            text=True, timeout=120, env=dict(os.environ, NODE_PATH=str(modules)))
@@ -181,7 +160,7 @@ def test_same_input_same_messages(tmp_path):
     """Sessions are deterministic message for message (chunk boundaries may follow wall time)."""
     paths = [tmp_path / "a.mcap", tmp_path / "b.mcap"]
     for p in paths:
-        write_session(open_synthetic(4, 16, 12, seed=2, depth_noise=0.01), p)
+        write_session(SyntheticSource(4, 16, 12, seed=2, depth_noise=0.01), p)
     streams = []
     for p in paths:
         with McapReader(p) as r:

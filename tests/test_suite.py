@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from conftest import REPO, run_gslog, start_gslog
+from helpers import REPO, run_gslog, start_gslog
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from gslog.run_reader import open_run
@@ -54,12 +54,14 @@ def rows(folder: Path) -> dict[tuple[str, str], dict]:
 @pytest.fixture(scope="module")
 def workspace(tmp_path_factory):
     """Four synthetic sessions (different seeds) beside a suite file."""
-    from gslog.record import SourceOptions, record
+    from converters.record import record
+
+    from converters.synthetic import SyntheticOptions
 
     root = tmp_path_factory.mktemp("suite")
     (root / "sessions").mkdir()
     for i in range(SESSIONS):
-        record("synthetic", root / "sessions" / f"s{i}.mcap", opts=SourceOptions(frames=8, width=40, height=30, seed=i),
+        record("synthetic", root / "sessions" / f"s{i}.mcap", options=SyntheticOptions(frames=8, width=40, height=30, seed=i),
                progress=False)
     write_suite(root / "suite.yaml", suite_configs())
     return root

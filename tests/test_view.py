@@ -20,7 +20,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun.chunk as rc
 
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from gslog import view as V
 from gslog.session import open_session, write_session
 from gslog.trajectory import Trajectory, matrix_to_quat_xyzw
@@ -28,10 +28,9 @@ from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays,
     Timing, apply_map_delta,
 )
-from tests.conftest import REPO, start_gslog
+from helpers import REPO, SCREENSHOT_ENV, start_gslog
 
 N_FRAMES, W, H = 8, 48, 36
-SCREENSHOT_ENV = {**os.environ, "GSLOG_PYTHON": sys.executable}  # the viewer of the rerun-sdk under test
 KEYFRAME_AT = (0, 3, 6)
 
 
@@ -55,7 +54,7 @@ def rrd_timelines(path) -> set[str]:
 @pytest.fixture(scope="module")
 def session_path(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("view") / "session.mcap"
-    write_session(open_synthetic(frames=N_FRAMES, width=W, height=H), path)
+    write_session(SyntheticSource(frames=N_FRAMES, width=W, height=H), path)
     return path
 
 
@@ -515,7 +514,7 @@ def test_run_view_entities_and_rows(run_rrd):
 def run_file(session_path, run_rrd) -> Path:
     """The events of ``run_rrd`` recorded into a run .mcap beside the session, with its ground truth."""
     from gslog.recorder import RunRecorder
-    from gslog.replay import file_sha256
+    from gslog.hashing import file_sha256
     from gslog.run_format import FORMAT_VERSION, RUN_METADATA
 
     _, _, frames, events = run_rrd
@@ -561,7 +560,7 @@ def test_run_file_without_its_session(run_file, session_path, tmp_path, gslog_cl
     assert r.returncode == 0, r.stderr
     assert rrd_rows(with_session)["/world/camera/color"]["Image:buffer"] == N_FRAMES
     other = tmp_path / "other.mcap"
-    write_session(open_synthetic(frames=2, width=W, height=H, seed=1), other)
+    write_session(SyntheticSource(frames=2, width=W, height=H, seed=1), other)
     r = gslog_cli("view", moved, "--session", other, "--save", tmp_path / "x.rrd")
     assert r.returncode == 2 and "other.mcap: not the session run run.mcap was made from" in r.stderr
     r = gslog_cli("view", session_path, "--session", other, "--save", tmp_path / "x.rrd")
@@ -688,7 +687,7 @@ def test_view_of_a_real_gslog_run(tmp_path, gslog_cli):
     from gslog.run_reader import open_run
 
     session = tmp_path / "tiny.mcap"
-    write_session(open_synthetic(frames=6, width=64, height=48), session)
+    write_session(SyntheticSource(frames=6, width=64, height=48), session)
     run = tmp_path / "tiny_run.mcap"
     r = gslog_cli("run", session, "-o", run, "--no-progress", "--set", "mapping.first_iterations=30",
                   "--set", "mapping.iterations=5", "--set", "tracking.max_iterations=20")

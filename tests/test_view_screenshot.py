@@ -15,7 +15,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from converters.synthetic import open_synthetic
+from converters.synthetic import SyntheticSource
 from gslog import view as V
 from gslog.recorder import RunRecorder
 from gslog.replay import run_metadata
@@ -28,8 +28,7 @@ from slam.events import (
     KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays, Timing,
     apply_map_delta, diff_maps,
 )
-from tests.conftest import REPO
-from tests.test_view import SCREENSHOT_ENV
+from helpers import REPO, SCREENSHOT_ENV
 
 FRAMES, W, H, KEYFRAME_EVERY, STRIDE, WINDOW = 36, 96, 72, 1, 6, 20
 VIEW_3D = "3D: map, trajectories, loops"
@@ -101,7 +100,7 @@ def _delta(f, kf, seq, reason, old, new) -> MapDelta:
 def realistic_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("shot")
     session = d / "room.mcap"
-    write_session(open_synthetic(frames=FRAMES, width=W, height=H), session)
+    write_session(SyntheticSource(frames=FRAMES, width=W, height=H), session)
     with open_session(session) as s:
         frames, k, meta = list(s.frames()), s.calibration.intrinsics, s.metadata
     events = _run_events(frames, k)

@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from slam.geometry import rotmat_to_quat
+
 from .types import Camera, Splats
 
 
@@ -41,26 +43,6 @@ def quats_from_normals(normals: torch.Tensor, generator: torch.Generator) -> tor
     return rotmat_to_quat(R)
 
 
-def rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices (N,3,3) → unit wxyz quaternions (Shepperd's method, branch per row)."""
-    m = R
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cands = torch.stack([
-        torch.stack([1 + tr, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], -1),
-        torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 0, 1] + m[:, 1, 0],
-                     m[:, 0, 2] + m[:, 2, 0]], -1),
-        torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                     m[:, 1, 2] + m[:, 2, 1]], -1),
-        torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1],
-                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1),
-    ], 1)  # (N,4 candidates,4)
-    diag = torch.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], -1)
-    best = diag.argmax(-1)
-    q = cands[torch.arange(R.shape[0]), best]
-    q = q / q.norm(dim=-1, keepdim=True)
-    return q * torch.where(q[:, :1] < 0, -1.0, 1.0)
-
-
 def _room_boxes():
     """Axis-aligned boxes (lo, hi, inward) of a 6×5×3 m room (inward faces) and its furniture."""
     return [
@@ -93,7 +75,7 @@ def room_scene(n: int, seed: int = 0, dtype=torch.float32) -> Splats:
     areas = torch.tensor([float(ea.norm() * eb.norm()) for _, ea, eb, _ in faces], dtype=torch.float64)
     face = torch.multinomial(areas / areas.sum(), n, replacement=True, generator=g)
     st = torch.rand((n, 2), generator=g, dtype=torch.float64)
-    O = torch.stack([f[0] for f in faces])[face]
+    O = torch.stack([f[0] for f in faces])[face]  # noqa: E741  (the triangles' origins, as EA and EB are their edges)
     EA = torch.stack([f[1] for f in faces])[face]
     EB = torch.stack([f[2] for f in faces])[face]
     N = torch.stack([f[3] for f in faces])[face]
