@@ -286,7 +286,9 @@ bool applied             # the loop was kept: keyframes, map and front-end took 
                 "applied": bool(e.applied)}
 
     def read(self, m, ctx: Context) -> PoseGraphResult:
-        stack = lambda poses: np.array([M.pose_matrix(p) for p in poses]).reshape(-1, 4, 4)
+        def stack(poses):
+            return np.array([M.pose_matrix(p) for p in poses]).reshape(-1, 4, 4)
+
         return PoseGraphResult(_stamp(m), m.error_before, m.error_after, m.iterations,
                                m.keyframe_ids.astype(np.int64), stack(m.poses_before), stack(m.poses_after), m.applied)
 
