@@ -1,6 +1,7 @@
 """Losses of tracking and mapping (paper Eqs. tracking loss, L_c, L_D, L_n, L_m) and their masks."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -45,6 +46,32 @@ def tracking_mask(opacity: torch.Tensor, normal: torch.Tensor, rays: torch.Tenso
     """M_n · M_o (no gradient)."""
     with torch.no_grad():
         return normal_mask(normal, rays) & (opacity > opacity_threshold)
+
+
+def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth, rays, exposure: tuple[float, float],
+                            depth_weight: float, opacity_threshold: float):
+    """The tracking loss mean_p M_n·M_o·(|e^a·I_r + b − I| + λ_d·L_D) with, computed by hand, its gradients:
+    (loss, ∂/∂I_r, ∂/∂D_r, ∂/∂(a, b) as a float64 (2,) array). The compiled kernel does it in one pass for
+    float32 CPU images (no autograd graph); other images go through torch's autograd."""
+    a, b = exposure
+    if color_r.device.type == "cpu" and color_r.dtype == torch.float32:
+        from slam.render import build
+
+        ext = build.get()
+        if ext is not None:
+            gain = float(torch.exp(torch.tensor(a, dtype=torch.float32)))
+            loss, g_color, g_depth, g_expo = ext.tracking_loss(
+                color_r.detach(), depth_r.detach(), normal_r.detach(), opacity_r.detach(), color, depth, rays,
+                gain, b, depth_weight, opacity_threshold)
+            return float(loss), g_color, g_depth, g_expo.numpy()
+    c = color_r.detach().requires_grad_(True)
+    d = depth_r.detach().requires_grad_(True)
+    expo = torch.tensor([a, b], dtype=color_r.dtype, device=color_r.device, requires_grad=True)
+    mask = tracking_mask(opacity_r, normal_r, rays, opacity_threshold)
+    residual = tracking_residual(torch.exp(expo[0]) * c + expo[1], d, color, depth, depth_weight)
+    loss = torch.where(mask, residual, torch.zeros_like(residual)).mean()
+    g_color, g_depth, g_expo = torch.autograd.grad(loss, [c, d, expo])
+    return float(loss.detach()), g_color, g_depth, g_expo.detach().cpu().numpy().astype(np.float64)
 
 
 def masked_depth_error(depth_r, depth, opacity, normal, rays, opacity_threshold: float) -> float:

@@ -1,9 +1,11 @@
 """Frame-to-map tracking: AdamW on the pose tangent τ (and exposure), splats frozen (paper Sec. Tracking).
 
-Each step renders the active map at Exp(τ)·T_cw, takes the masked loss
+Each step renders the active map at T_cw, takes the masked loss
 mean_p M_n·M_o·(|a·I_r + b − I| + λ_d |D_r − D|), steps AdamW, folds τ into the pose
 (T_cw ← Exp(τ)·T_cw) and resets τ to zero; it stops when the mean τ of the last few steps is below a
-threshold or after n_iter steps.
+threshold or after n_iter steps. The loss and its image gradients come from one compiled pass, the
+renderer's backward gives only ∂L/∂T_cw (no splat gradients), and ∂L/∂τ at τ = 0 follows in closed
+form: no autograd graph beyond the renderer, no torch optimiser.
 A step that makes the loss, the pose or the exposure non-finite ends tracking unconverged at the
 pose with the lowest loss seen (the start pose at worst): no NaN/inf ever leaves this function.
 """
@@ -16,7 +18,7 @@ import numpy as np
 import torch
 
 from slam.config import TrackingConfig
-from slam.losses import pixel_rays, tracking_mask, tracking_residual
+from slam.losses import pixel_rays, tracking_loss_and_grads
 from slam.render import Camera, Splats, render
 from slam.render.se3 import se3_exp
 from slam.types import Intrinsics
@@ -80,16 +82,10 @@ def track(
     """
     dtype, device = splats.means.dtype, splats.means.device
     T = T_cw.to(torch.float64).clone()
-    rho = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
-    phi = torch.zeros(3, dtype=dtype, device=device, requires_grad=True)
-    expo = torch.zeros(2, dtype=dtype, device=device, requires_grad=True)
-    groups = [
-        {"params": [rho], "lr": cfg.lr_translation},
-        {"params": [phi], "lr": cfg.lr_rotation},
-    ]
-    if cfg.exposure:
-        groups.append({"params": [expo], "lr": cfg.lr_exposure})
-    opt = torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
+    lr_expo = cfg.lr_exposure if cfg.exposure else 0.0
+    opt = AdamW(np.array([cfg.lr_translation] * 3 + [cfg.lr_rotation] * 3 + [lr_expo] * 2),
+                np.array([cfg.weight_decay] * 6 + [cfg.weight_decay if cfg.exposure else 0.0] * 2))
+    params = np.zeros(8)  # τ = (ρ, φ), always 0 before a step (folded into T after it), then log-gain a, offset b
     n_max = cfg.max_iterations if max_iterations is None else max_iterations
     levels = pyramid(K, color, depth, cfg.coarse_levels)
     loss_value, converged, it = float("nan"), False, 0
@@ -98,36 +94,32 @@ def track(
     for level, (K_l, color_l, depth_l) in enumerate(levels):
         full = level == len(levels) - 1
         rays_l = rays if full else pixel_rays(K_l, device)
-        n_pix = K_l.width * K_l.height
         converged, recent = False, []
         n_level = cfg.coarse_iterations if not full else cfg.fine_iterations if len(levels) > 1 else n_max
         for _ in range(max(0, min(n_level, n_max - it))):
             it += 1
-            tau = torch.cat([rho, phi])
-            cam = Camera.from_intrinsics(K_l, T.to(dtype))
-            out = render(splats, cam, tau=tau, backend=backend)
-            col = torch.exp(expo[0]) * out.color + expo[1]
-            mask = tracking_mask(out.opacity, out.normal, rays_l, cfg.opacity_mask)
-            residual = tracking_residual(col, out.depth, color_l, depth_l, cfg.depth_weight)
-            loss = torch.where(mask, residual, torch.zeros_like(residual)).sum() / n_pix
-            value = float(loss.detach())
+            # the pose-only backward: only the world-to-camera matrix asks for a gradient
+            view = T.to(dtype).clone().requires_grad_(True)
+            out = render(splats, Camera.from_intrinsics(K_l, view), backend=backend)
+            value, g_color, g_depth, g_expo = tracking_loss_and_grads(
+                out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
+                cfg.depth_weight, cfg.opacity_mask)
             if not math.isfinite(value):  # the pose T (or the exposure) this loss was rendered with diverged
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             loss_value = value
             if full:  # contributions of coarser levels are in other pixel units
                 contribution = out.contribution
             if value < best_loss:  # a per-pixel mean: comparable across levels
-                best_T, best_loss, best_expo = T.clone(), value, expo.detach().cpu().numpy().astype(np.float64)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+                best_T, best_loss, best_expo = T.clone(), value, params[6:].copy()
+            torch.autograd.backward([out.color, out.depth], [g_color, g_depth])
+            grad = np.concatenate([tangent_gradient(view.grad.double().cpu().numpy(), view.detach().double().cpu().numpy()),
+                                   g_expo])
+            params = opt.step(params, grad)
+            step = torch.as_tensor(params[:6].copy(), dtype=torch.float64)
+            params[:6] = 0.0
             with torch.no_grad():
-                step = torch.cat([rho, phi]).to(torch.float64)
-                T = se3_exp(step) @ T
-                rho.zero_()
-                phi.zero_()
-            exposure = expo.detach().cpu().numpy().astype(np.float64)
-            if not (bool(torch.isfinite(T).all()) and np.isfinite(exposure).all()):
+                T = se3_exp(step.to(device)) @ T
+            if not (bool(torch.isfinite(T).all()) and np.isfinite(params).all()):
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             recent = (recent + [step])[-cfg.converge_window:]
             if len(recent) == cfg.converge_window and float(torch.stack(recent).mean(0).norm()) < cfg.converge_threshold:
@@ -138,9 +130,36 @@ def track(
         iterations=it,
         loss=loss_value,
         converged=converged,
-        exposure=expo.detach().cpu().numpy().astype(np.float64),
+        exposure=params[6:].copy(),
         contribution=contribution,
     )
+
+
+def tangent_gradient(G: np.ndarray, T_cw: np.ndarray) -> np.ndarray:
+    """∂L/∂τ at τ = 0 of a loss of Exp(τ)·T_cw, from G = ∂L/∂T_cw (4,4): ∂Exp/∂τ at 0 is the hat map,
+    so ∂L/∂ρ = G[:3,3] and ∂L/∂φ is the axial vector of the skew part of G·T_cwᵀ (top-left 3×3)."""
+    N = G[:3, :3] @ T_cw[:3, :3].T + np.outer(G[:3, 3], T_cw[:3, 3])
+    return np.array([G[0, 3], G[1, 3], G[2, 3], N[2, 1] - N[1, 2], N[0, 2] - N[2, 0], N[1, 0] - N[0, 1]])
+
+
+class AdamW:
+    """torch.optim.AdamW's update (betas 0.9 / 0.999, eps 1e-8) for the tracker's few float64 parameters,
+    without torch's per-step overhead; lr and weight_decay per parameter."""
+
+    BETAS, EPS = (0.9, 0.999), 1e-8
+
+    def __init__(self, lr: np.ndarray, weight_decay: np.ndarray):
+        self.lr, self.weight_decay = lr, weight_decay
+        self.m, self.v, self.t = np.zeros_like(lr), np.zeros_like(lr), 0
+
+    def step(self, p: np.ndarray, g: np.ndarray) -> np.ndarray:
+        b1, b2 = self.BETAS
+        self.t += 1
+        p = p * (1 - self.lr * self.weight_decay)
+        self.m = b1 * self.m + (1 - b1) * g
+        self.v = b2 * self.v + (1 - b2) * g * g
+        denom = np.sqrt(self.v) / math.sqrt(1 - b2 ** self.t) + self.EPS
+        return p - self.lr / (1 - b1 ** self.t) * self.m / denom
 
 
 def _diverged(T_cw: torch.Tensor, iterations: int, loss: float, exposure: np.ndarray,

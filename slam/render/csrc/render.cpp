@@ -936,6 +936,64 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   return {g_means, g_quats, g_scales, g_colors, g_opac, g_view};
 }
 
+// The tracking loss mean_p M·(|g·C_r + b − C|₁/3 + λ_d·[D > 0]·|D_r − D|), M = [N_r·r < 0]·[O_r > o_min]
+// (slam/losses.py), with its gradients: per pixel for colour and depth, summed for log-gain and offset.
+// One pass in pixel order with double sums: the same bits at any thread count and on every -march.
+// Returns {loss (double), ∂colour (H,W,3), ∂depth (H,W), ∂(log-gain, offset) (2, double)}.
+std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at::Tensor normal_r,
+                                      at::Tensor opacity_r, at::Tensor color, at::Tensor depth, at::Tensor rays,
+                                      double gain, double offset, double depth_weight, double opacity_min) {
+  color_r = color_r.contiguous(); depth_r = depth_r.contiguous(); normal_r = normal_r.contiguous();
+  opacity_r = opacity_r.contiguous(); color = color.contiguous(); depth = depth.contiguous(); rays = rays.contiguous();
+  const int64_t n = depth_r.numel();
+  const auto fopt = color_r.options();
+  at::Tensor g_color = at::empty_like(color_r), g_depth = at::empty_like(depth_r);
+  const float* cr = color_r.data_ptr<float>(); const float* dr = depth_r.data_ptr<float>();
+  const float* nr = normal_r.data_ptr<float>(); const float* orp = opacity_r.data_ptr<float>();
+  const float* c = color.data_ptr<float>(); const float* d = depth.data_ptr<float>(); const float* ry = rays.data_ptr<float>();
+  float* gc = g_color.data_ptr<float>(); float* gd = g_depth.data_ptr<float>();
+  const float fg = float(gain), fb = float(offset), fl = float(depth_weight), fo = float(opacity_min);
+  const float third = 1.0f / 3.0f;
+  const float gc_scale = fg * third / float(n), gd_scale = fl / float(n);
+  auto sgn = [](float x) { return x > 0.0f ? 1.0f : x < 0.0f ? -1.0f : 0.0f; };
+  double loss = 0.0, g_gain = 0.0, g_off = 0.0;
+  for (int64_t p = 0; p < n; ++p) {
+    const float* np_ = nr + 3 * p; const float* rp = ry + 3 * p;
+    const bool m = (np_[0] * rp[0] + np_[1] * rp[1] + np_[2] * rp[2]) < 0.0f && orp[p] > fo;
+    if (!m) {
+      gc[3 * p] = gc[3 * p + 1] = gc[3 * p + 2] = 0.0f;
+      gd[p] = 0.0f;
+      continue;
+    }
+    float li = 0.0f, sg = 0.0f, sgc = 0.0f;
+    for (int k = 0; k < 3; ++k) {
+      const float e = (fg * cr[3 * p + k] + fb) - c[3 * p + k];
+      const float s = sgn(e);
+      li = li + std::fabs(e);
+      sg = sg + s;
+      sgc = sgc + s * cr[3 * p + k];
+      gc[3 * p + k] = s * gc_scale;
+    }
+    float ld = 0.0f;
+    gd[p] = 0.0f;
+    if (d[p] > 0.0f) {
+      const float e = dr[p] - d[p];
+      ld = std::fabs(e);
+      gd[p] = sgn(e) * gd_scale;
+    }
+    loss += double(li * third + fl * ld);
+    g_gain += double(sgc);
+    g_off += double(sg);
+  }
+  const double inv = 1.0 / double(n);
+  at::Tensor out_loss = at::empty({}, fopt.dtype(at::kDouble));
+  out_loss.data_ptr<double>()[0] = loss * inv;
+  at::Tensor g_expo = at::empty({2}, fopt.dtype(at::kDouble));
+  g_expo.data_ptr<double>()[0] = g_gain * gain / 3.0 * inv;
+  g_expo.data_ptr<double>()[1] = g_off / 3.0 * inv;
+  return {out_loss, g_color, g_depth, g_expo};
+}
+
 std::string simd() { return kSimd; }
 
 #if defined(GSLOG_FUSED)
@@ -951,6 +1009,7 @@ std::vector<double> phase_ms() { return std::vector<double>(g_phase_ms, g_phase_
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
+  m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
   m.def("simd", &simd, "the SIMD path compiled in");
   m.def("arith", &arith, "exact (unfused, divisions: the same bits on every path) or fused (FMA, reciprocal estimates)");
   m.def("set_threads", &set_threads, "threads of the kernel's own pool (0: torch's intra-op count)");
