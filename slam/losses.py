@@ -55,9 +55,7 @@ def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth,
     float32 CPU images (no autograd graph); other images go through torch's autograd."""
     a, b = exposure
     if color_r.device.type == "cpu" and color_r.dtype == torch.float32:
-        from slam.render import build
-
-        ext = build.get()
+        ext = _kernel()
         if ext is not None:
             gain = float(torch.exp(torch.tensor(a, dtype=torch.float32)))
             loss, g_color, g_depth, g_expo = ext.tracking_loss(
@@ -86,11 +84,40 @@ def _gaussian_1d(size: int = 11, sigma: float = 1.5, device=None, dtype=torch.fl
     return g / g.sum()
 
 
+SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2
+
+
+class _CompiledSsim(torch.autograd.Function):
+    """SSIM and its gradient in ``a`` from the compiled kernel, in one pass (``b`` is the target)."""
+
+    @staticmethod
+    def forward(ctx, a, b, window):
+        value, grad = _kernel().ssim(a.detach(), b.detach(), window, SSIM_C1, SSIM_C2, ctx.needs_input_grad[0])
+        ctx.save_for_backward(grad if ctx.needs_input_grad[0] else None)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        (grad,) = ctx.saved_tensors
+        return (g * grad if grad is not None else None), None, None
+
+
+def _kernel():
+    from slam.render import build
+
+    return build.get()
+
+
 def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean SSIM of two (H,W,3) images in [0,1] (11×11 Gaussian window, σ = 1.5, zero padding).
 
-    The window is separable: one batched pair of 1-D convolutions filters all five moments.
+    The window is separable. Float32 CPU images with no gradient wanted for ``b`` go through the compiled
+    kernel (forward and gradient in one pass, ~10× cheaper than the autograd graph of the convolutions);
+    otherwise one batched pair of 1-D convolutions filters all five moments.
     """
+    if (a.device.type == "cpu" and a.dtype == b.dtype == torch.float32 and not b.requires_grad
+            and _kernel() is not None):
+        return _CompiledSsim.apply(a, b, _gaussian_1d(dtype=a.dtype))
     x = a.permute(2, 0, 1).unsqueeze(0)
     y = b.permute(2, 0, 1).unsqueeze(0)
     g = _gaussian_1d(device=a.device, dtype=a.dtype)
@@ -101,7 +128,7 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     f = F.conv2d(f, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, pad), groups=c)
     mu_x, mu_y, exx, eyy, exy = f.split(3, dim=1)
     sxx, syy, sxy = exx - mu_x * mu_x, eyy - mu_y * mu_y, exy - mu_x * mu_y
-    c1, c2 = 0.01**2, 0.03**2
+    c1, c2 = SSIM_C1, SSIM_C2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x * mu_x + mu_y * mu_y + c1) * (sxx + syy + c2))
     return s.mean()
 

@@ -672,6 +672,9 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
 // output gradient (numel 0) means zero.
 // Layout of a partial: ΣgP(3) Σi·gP(3) Σj·gP(3) (gP = ∂L/∂p at local pixel (i, j)), ∂det, ∂z_centre,
 // Σ∂ρ2·dx, Σ∂ρ2·dy, ∂opacity, ∂colour(3), ∂normal(3).
+// SPLATS: the colour and opacity partials (only splat gradients need them); NORMALS: the output normal has a
+// gradient (tracking's loss has none). Skipping what is zero or unused changes no other partial's bits.
+template <bool SPLATS, bool NORMALS>
 static void raster_backward(const Params& P, const float* rp, const int32_t* bp, const int32_t* toff,
                             const int32_t* tent, const int32_t* esplat, const float* tfp, const int32_t* lop,
                             const float* opp, const float* dep, const at::Tensor& g_color,
@@ -704,7 +707,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         s.T[q] = tfp[p]; s.last[q] = lop[p];
         maxlast = std::max(maxlast, lop[p]);
         if (gcp) { s.a0[q] = gcp[3 * p]; s.a1[q] = gcp[3 * p + 1]; s.a2[q] = gcp[3 * p + 2]; }
-        if (gnp) { s.a4[q] = gnp[3 * p]; s.a5[q] = gnp[3 * p + 1]; s.a6[q] = gnp[3 * p + 2]; }
+        if (NORMALS) { s.a4[q] = gnp[3 * p]; s.a5[q] = gnp[3 * p + 1]; s.a6[q] = gnp[3 * p + 2]; }
         float go = gop ? gop[p] : 0.0f;
         const float O = opp[p];
         if (gdp && O > 0.0f) {  // depth = Σwz / O
@@ -760,18 +763,23 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         const VF Tk = Tafter * rcp(one - al);
         const VF w = zm(m, al * Tk);
         const VF gC0 = vload(s.a0 + q), gC1 = vload(s.a1 + q), gC2 = vload(s.a2 + q), gD = vload(s.a3 + q);
-        const VF gN0 = vload(s.a4 + q), gN1 = vload(s.a5 + q), gN2 = vload(s.a6 + q), gO = vload(s.a7 + q);
-        const VF gv = fma(gC0, col0, fma(gC1, col1, fma(gC2, col2, fma(gN0, n0, fma(gN1, n1, fma(gN2, n2, fma(gD, z, gO)))))));
+        const VF gO = vload(s.a7 + q);
+        VF gv = fma(gD, z, gO);
+        if constexpr (NORMALS) {
+          const VF gN0 = vload(s.a4 + q), gN1 = vload(s.a5 + q), gN2 = vload(s.a6 + q);
+          gv = fma(gN0, n0, fma(gN1, n1, fma(gN2, n2, gv)));
+          gn0 = fma(w, gN0, gn0); gn1 = fma(w, gN1, gn1); gn2 = fma(w, gN2, gn2);
+        }
+        gv = fma(gC0, col0, fma(gC1, col1, fma(gC2, col2, gv)));
         const VF Q = vload(s.tfin + q);
         const VF diff = gv - Q;
         vstore_m(s.tfin + q, m, fma(al, diff, Q));
         vstore_m(s.T + q, m, Tk);
         const VF ga = zm(m, Tk * diff);
-        gc0 = fma(w, gC0, gc0); gc1 = fma(w, gC1, gc1); gc2 = fma(w, gC2, gc2);
-        gn0 = fma(w, gN0, gn0); gn1 = fma(w, gN1, gn1); gn2 = fma(w, gN2, gn2);
+        if constexpr (SPLATS) { gc0 = fma(w, gC0, gc0); gc1 = fma(w, gC1, gc1); gc2 = fma(w, gC2, gc2); }
         const VF gz = w * gD;
         const MK unclamped = lt(oG, vset(famax));
-        gop_ = fma(zm(unclamped, ga), G, gop_);
+        if constexpr (SPLATS) gop_ = fma(zm(unclamped, ga), G, gop_);
         const VF grho = vset(-0.5f) * G * zm(unclamped, ga * o);
         const VF grho3 = zm(s3, grho), grho2 = grho - grho3;
         const VF gz3 = zm(s3, gz);
@@ -828,7 +836,10 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   const int32_t* vidx = vis_idx.data_ptr<int32_t>();
   auto t0 = Clock::now();
   std::vector<float> part(static_cast<size_t>(E) * GREC);
-  raster_backward(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
+  const bool normals = g_normal.numel() > 0;
+  auto raster = need_splats ? (normals ? raster_backward<true, true> : raster_backward<true, false>)
+                            : (normals ? raster_backward<false, true> : raster_backward<false, false>);
+  raster(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
                   entry_splat.data_ptr<int32_t>(), t_final.data_ptr<float>(), last.data_ptr<int32_t>(),
                   opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color, g_depth, g_normal, g_opacity,
                   part.data());
@@ -994,6 +1005,80 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
   return {out_loss, g_color, g_depth, g_expo};
 }
 
+// Separable "same" filter of an H×W plane with the odd 1-D window g (zero padding): rows, then columns.
+// Every output sums its taps in window order (loops vectorise across pixels, never across taps).
+static void blur(const float* in, float* out, float* tmp, int H, int W, const float* g, int R) {
+  std::fill(tmp, tmp + size_t(H) * W, 0.0f);
+  for (int h = 0; h < H; ++h)
+    for (int k = 0; k <= 2 * R; ++k) {
+      const int hh = h + k - R;
+      if (hh < 0 || hh >= H) continue;
+      const float gk = g[k];
+      const float* src = in + size_t(hh) * W;
+      float* dst = tmp + size_t(h) * W;
+      for (int w = 0; w < W; ++w) dst[w] = dst[w] + gk * src[w];
+    }
+  std::fill(out, out + size_t(H) * W, 0.0f);
+  for (int h = 0; h < H; ++h) {
+    const float* src = tmp + size_t(h) * W;
+    float* dst = out + size_t(h) * W;
+    for (int k = 0; k <= 2 * R; ++k) {
+      const int d = k - R, w0 = std::max(0, -d), w1 = std::min(W, W - d);
+      const float gk = g[k];
+      for (int w = w0; w < w1; ++w) dst[w] = dst[w] + gk * src[w + d];
+    }
+  }
+}
+
+// Mean SSIM of two (H,W,3) images with the Gaussian window g (slam/losses.py ssim) and, when grad is set,
+// its gradient with respect to x (the filter is symmetric, so its adjoint is itself). Returns {ssim, ∂/∂x}.
+std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, double c1, double c2, bool grad) {
+  x = x.contiguous(); y = y.contiguous(); window = window.contiguous();
+  const int H = int(x.size(0)), W = int(x.size(1)), R = int(window.size(0)) / 2;
+  const size_t n = size_t(H) * W;
+  const float* xp = x.data_ptr<float>(); const float* yp = y.data_ptr<float>(); const float* g = window.data_ptr<float>();
+  const float fc1 = float(c1), fc2 = float(c2);
+  std::vector<float> buf(n * 12);
+  float *a = buf.data(), *b = a + n, *tmp = b + n, *mx = tmp + n, *my = mx + n, *exx = my + n, *eyy = exx + n, *exy = eyy + n;
+  float *gm = exy + n, *ge = gm + n, *gxy = ge + n, *f = gxy + n;
+  at::Tensor gx = grad ? at::empty_like(x) : at::Tensor();
+  float* gxp = grad ? gx.data_ptr<float>() : nullptr;
+  const float scale = 1.0f / float(3 * n);
+  double total = 0.0;
+  for (int c = 0; c < 3; ++c) {
+    for (size_t p = 0; p < n; ++p) { a[p] = xp[3 * p + c]; b[p] = yp[3 * p + c]; }
+    blur(a, mx, tmp, H, W, g, R);
+    blur(b, my, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) f[p] = a[p] * a[p];
+    blur(f, exx, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) f[p] = b[p] * b[p];
+    blur(f, eyy, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) f[p] = a[p] * b[p];
+    blur(f, exy, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) {
+      const float ux = mx[p], uy = my[p];
+      const float sxx = exx[p] - ux * ux, syy = eyy[p] - uy * uy, sxy = exy[p] - ux * uy;
+      const float A1 = 2.0f * ux * uy + fc1, A2 = 2.0f * sxy + fc2;
+      const float B1 = ux * ux + uy * uy + fc1, B2 = sxx + syy + fc2;
+      const float B = B1 * B2, S = (A1 * A2) / B;
+      total += double(S);
+      if (grad) {  // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], times 1/(3HW)
+        gm[p] = scale * ((2.0f * uy * (A2 - A1)) / B - (2.0f * ux * S * (B2 - B1)) / B);
+        ge[p] = scale * (-S / B2);
+        gxy[p] = scale * ((2.0f * A1) / B);
+      }
+    }
+    if (!grad) continue;
+    blur(gm, mx, tmp, H, W, g, R);
+    blur(ge, exx, tmp, H, W, g, R);
+    blur(gxy, exy, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) gxp[3 * p + c] = mx[p] + 2.0f * a[p] * exx[p] + b[p] * exy[p];
+  }
+  at::Tensor out = at::empty({}, x.options());
+  out.data_ptr<float>()[0] = float(total / double(3 * n));
+  return {out, gx};
+}
+
 std::string simd() { return kSimd; }
 
 #if defined(GSLOG_FUSED)
@@ -1010,6 +1095,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
   m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
+  m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
   m.def("simd", &simd, "the SIMD path compiled in");
   m.def("arith", &arith, "exact (unfused, divisions: the same bits on every path) or fused (FMA, reciprocal estimates)");
   m.def("set_threads", &set_threads, "threads of the kernel's own pool (0: torch's intra-op count)");
