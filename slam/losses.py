@@ -171,8 +171,33 @@ def mapping_loss(
     l_c = (1 - ssim_weight) * (color_r - color).abs().mean() + ssim_weight * (1 - ssim(color_r, color))
     has_depth = (depth > 0) & (opacity_r.detach() > 1e-3)
     l_d = torch.where(has_depth, (depth_r - depth).abs(), torch.zeros_like(depth)).mean()
+    return l_c + depth_weight * l_d + normal_weight * normal_loss(depth_r, normal_r, has_depth, K)
+
+
+class _CompiledNormalLoss(torch.autograd.Function):
+    """L_n and its gradients in depth and normal from the compiled kernel, in one pass."""
+
+    @staticmethod
+    def forward(ctx, depth_r, normal_r, has_depth, K):
+        want = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        value, g_depth, g_normal = _kernel().normal_loss(depth_r.detach(), normal_r.detach(), has_depth,
+                                                         K.fx, K.fy, K.cx, K.cy, want)
+        ctx.save_for_backward(g_depth, g_normal)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        g_depth, g_normal = ctx.saved_tensors
+        return g * g_depth, g * g_normal, None, None
+
+
+def normal_loss(depth_r: torch.Tensor, normal_r: torch.Tensor, has_depth: torch.Tensor, K: Intrinsics) -> torch.Tensor:
+    """L_n = mean_p ok·(1 − N_D·N̂_r): the rendered normal against the normal of the rendered depth
+    (``ok``: N_D is defined and ``has_depth``). Float32 CPU images go through the compiled kernel
+    (value and gradients in one pass, ~10× cheaper than this autograd graph)."""
+    if depth_r.device.type == "cpu" and depth_r.dtype == normal_r.dtype == torch.float32 and _kernel() is not None:
+        return _CompiledNormalLoss.apply(depth_r, normal_r, has_depth, K)
     n_d, ok = depth_to_normals(depth_r, K)
     ok = ok & has_depth
     n_r = normal_r / normal_r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    l_n = torch.where(ok, 1 - (n_d * n_r).sum(-1), torch.zeros_like(depth)).mean()
-    return l_c + depth_weight * l_d + normal_weight * l_n
+    return torch.where(ok, 1 - (n_d * n_r).sum(-1), torch.zeros_like(depth_r)).mean()

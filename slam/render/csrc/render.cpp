@@ -1079,6 +1079,71 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
   return {out, gx};
 }
 
+// The normal loss L_n = mean_p ok·(1 − n_D·n̂_r) (slam/losses.py mapping_loss): n_D the normal of the
+// rendered depth (cross product of central differences of the back-projected points, turned towards the
+// camera, normalised), n̂_r the normalised rendered normal, ok: the 5-point stencil has depth and has_depth.
+// Returns {L_n, ∂/∂depth_r, ∂/∂normal_r}; gradients are scattered to the stencil in pixel order.
+std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at::Tensor has_depth, double fx,
+                                    double fy, double cx, double cy, bool grad) {
+  depth_r = depth_r.contiguous(); normal_r = normal_r.contiguous(); has_depth = has_depth.contiguous();
+  const int H = int(depth_r.size(0)), W = int(depth_r.size(1));
+  const float* d = depth_r.data_ptr<float>(); const float* N = normal_r.data_ptr<float>();
+  const bool* hd = has_depth.data_ptr<bool>();
+  at::Tensor g_depth = at::zeros_like(depth_r), g_normal = at::zeros_like(normal_r);
+  float* gd = g_depth.data_ptr<float>(); float* gn = g_normal.data_ptr<float>();
+  const float ffx = float(fx), ffy = float(fy), fcx = float(cx), fcy = float(cy);
+  const float eps = 1e-12f, scale = 1.0f / float(size_t(H) * W);
+  auto point = [&](int u, int v, float* P) {
+    const float z = d[size_t(v) * W + u];
+    P[0] = (float(u) - fcx) / ffx * z; P[1] = (float(v) - fcy) / ffy * z; P[2] = z;
+  };
+  std::vector<float> gP(grad ? size_t(H) * W * 3 : 0, 0.0f);
+  double total = 0.0;
+  for (int v = 1; v + 1 < H; ++v)
+    for (int u = 1; u + 1 < W; ++u) {
+      const size_t p = size_t(v) * W + u;
+      if (!(hd[p] && d[p] > 0.0f && d[p + 1] > 0.0f && d[p - 1] > 0.0f && d[p + W] > 0.0f && d[p - W] > 0.0f)) continue;
+      float Pr[3], Pl[3], Pd[3], Pu[3], Pc[3];
+      point(u + 1, v, Pr); point(u - 1, v, Pl); point(u, v + 1, Pd); point(u, v - 1, Pu); point(u, v, Pc);
+      const float a[3] = {Pr[0] - Pl[0], Pr[1] - Pl[1], Pr[2] - Pl[2]};
+      const float b[3] = {Pd[0] - Pu[0], Pd[1] - Pu[1], Pd[2] - Pu[2]};
+      const float c[3] = {a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]};
+      const float cl = std::sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), cn = std::max(cl, eps);
+      float n[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
+      const float sgn = (n[0] * Pc[0] + n[1] * Pc[1] + n[2] * Pc[2]) > 0.0f ? -1.0f : 1.0f;
+      n[0] = sgn * n[0]; n[1] = sgn * n[1]; n[2] = sgn * n[2];
+      const float* q = N + 3 * p;
+      const float ql = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), qn = std::max(ql, eps);
+      const float r[3] = {q[0] / qn, q[1] / qn, q[2] / qn};
+      total += double(1.0f - (n[0] * r[0] + n[1] * r[1] + n[2] * r[2]));
+      if (!grad) continue;
+      // ∂/∂n̂_r = −n·scale, through q/max(|q|, ε)
+      const float g_r[3] = {-n[0] * scale, -n[1] * scale, -n[2] * scale};
+      const float rg = ql > eps ? r[0] * g_r[0] + r[1] * g_r[1] + r[2] * g_r[2] : 0.0f;
+      for (int k = 0; k < 3; ++k) gn[3 * p + k] = (g_r[k] - r[k] * rg) / qn;
+      // ∂/∂n = −n̂_r·scale, through sgn·c/max(|c|, ε), then c = a × b
+      const float g_n[3] = {-r[0] * scale * sgn, -r[1] * scale * sgn, -r[2] * scale * sgn};
+      const float ch[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
+      const float cg = cl > eps ? ch[0] * g_n[0] + ch[1] * g_n[1] + ch[2] * g_n[2] : 0.0f;
+      const float g_c[3] = {(g_n[0] - ch[0] * cg) / cn, (g_n[1] - ch[1] * cg) / cn, (g_n[2] - ch[2] * cg) / cn};
+      const float g_a[3] = {b[1] * g_c[2] - b[2] * g_c[1], b[2] * g_c[0] - b[0] * g_c[2], b[0] * g_c[1] - b[1] * g_c[0]};
+      const float g_b[3] = {g_c[1] * a[2] - g_c[2] * a[1], g_c[2] * a[0] - g_c[0] * a[2], g_c[0] * a[1] - g_c[1] * a[0]};
+      float* gr = gP.data() + 3 * (p + 1); float* gl = gP.data() + 3 * (p - 1);
+      float* gdn = gP.data() + 3 * (p + W); float* gup = gP.data() + 3 * (p - W);
+      for (int k = 0; k < 3; ++k) { gr[k] += g_a[k]; gl[k] -= g_a[k]; gdn[k] += g_b[k]; gup[k] -= g_b[k]; }
+    }
+  if (grad)
+    for (int v = 0; v < H; ++v)
+      for (int u = 0; u < W; ++u) {
+        const size_t p = size_t(v) * W + u;
+        const float* g = gP.data() + 3 * p;
+        gd[p] = g[0] * ((float(u) - fcx) / ffx) + g[1] * ((float(v) - fcy) / ffy) + g[2];
+      }
+  at::Tensor out = at::empty({}, depth_r.options());
+  out.data_ptr<float>()[0] = float(total / double(size_t(H) * W));
+  return {out, g_depth, g_normal};
+}
+
 std::string simd() { return kSimd; }
 
 #if defined(GSLOG_FUSED)
@@ -1096,6 +1161,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "2DGS raster backward (CPU)");
   m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
   m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
+  m.def("normal_loss", &normal_loss, "the depth-normal consistency loss and its gradients (slam/losses.py mapping_loss)");
   m.def("simd", &simd, "the SIMD path compiled in");
   m.def("arith", &arith, "exact (unfused, divisions: the same bits on every path) or fused (FMA, reciprocal estimates)");
   m.def("set_threads", &set_threads, "threads of the kernel's own pool (0: torch's intra-op count)");
