@@ -51,3 +51,61 @@ def test_masked_depth_error_counts_only_masked_valid_pixels():
     rendered = depth + 0.1
     e = masked_depth_error(rendered, depth, opacity, normal, rays, 0.95)
     assert abs(e - 0.1 * (29 * 20) / (30 * 40)) < 1e-6
+
+
+def _grads(fn, *tensors):
+    leaves = [t.clone().requires_grad_(True) for t in tensors]
+    value = fn(*leaves)
+    value.backward()
+    return float(value.detach()), [t.grad for t in leaves]
+
+
+def test_compiled_ssim_and_normal_loss_equal_the_autograd_graphs(monkeypatch):
+    """The kernel's SSIM and normal loss (value and gradients) against the torch definitions."""
+    import slam.losses as L
+    from slam.render import cpu
+
+    if not cpu.available():
+        import pytest
+        pytest.skip("compiled renderer unavailable")
+    torch.manual_seed(0)
+    a = torch.rand(30, 40, 3)
+    b = (a * 0.8 + 0.1 * torch.rand(30, 40, 3)).clamp(0, 1)
+    depth = 1 + 0.3 * torch.rand(30, 40)
+    depth[5:9, 10:14] = 0
+    normal = torch.randn(30, 40, 3)
+    has = torch.rand(30, 40) > 0.1
+    compiled = [_grads(lambda x: L.ssim(x, b), a), _grads(lambda d, n: L.normal_loss(d, n, has, K), depth, normal)]
+    monkeypatch.setattr(L, "_kernel", lambda: None)
+    graph = [_grads(lambda x: L.ssim(x, b), a), _grads(lambda d, n: L.normal_loss(d, n, has, K), depth, normal)]
+    for (v1, g1), (v2, g2) in zip(compiled, graph):
+        assert abs(v1 - v2) < 1e-6
+        for x, y in zip(g1, g2):
+            assert torch.allclose(x, y, rtol=1e-4, atol=1e-5 * float(y.abs().max()))
+
+
+def test_compiled_tracking_loss_and_tangent_gradient_equal_autograd(monkeypatch):
+    """The tracker's hand-made gradients: the kernel's tracking loss against autograd's, and
+    ∂L/∂τ at τ = 0 from ∂L/∂T_cw against autograd through Exp(τ)·T_cw."""
+    import slam.losses as L
+    from slam.render.se3 import se3_exp
+    from slam.tracking import tangent_gradient
+
+    torch.manual_seed(1)
+    color_r, color = torch.rand(30, 40, 3), torch.rand(30, 40, 3)
+    depth_r, depth = 1 + torch.rand(30, 40), 1 + torch.rand(30, 40)
+    depth[0] = 0
+    normal, opacity, rays = -torch.rand(30, 40, 3), torch.rand(30, 40), pixel_rays(K)
+    args = (color_r, depth_r, normal, opacity, color, depth, rays, (0.05, -0.02), 10.0, 0.5)
+    fused = L.tracking_loss_and_grads(*args)
+    monkeypatch.setattr(L, "_kernel", lambda: None)
+    graph = L.tracking_loss_and_grads(*args)
+    assert abs(fused[0] - graph[0]) < 1e-6
+    assert torch.allclose(fused[1], graph[1], atol=1e-9) and torch.allclose(fused[2], graph[2], atol=1e-9)
+    assert abs(fused[3] - graph[3]).max() < 1e-6
+
+    T = se3_exp(torch.tensor([0.1, -0.2, 0.3, 0.2, -0.1, 0.4], dtype=torch.float64))
+    target = torch.randn(4, 4, dtype=torch.float64)
+    tau = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    ((se3_exp(tau) @ T) * target).sum().backward()
+    assert torch.allclose(torch.as_tensor(tangent_gradient(target.numpy(), T.numpy())), tau.grad, atol=1e-12)
