@@ -1,6 +1,7 @@
 """Losses of tracking and mapping (paper Eqs. tracking loss, L_c, L_D, L_n, L_m) and their masks."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -47,6 +48,30 @@ def tracking_mask(opacity: torch.Tensor, normal: torch.Tensor, rays: torch.Tenso
         return normal_mask(normal, rays) & (opacity > opacity_threshold)
 
 
+def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth, rays, exposure: tuple[float, float],
+                            depth_weight: float, opacity_threshold: float):
+    """The tracking loss mean_p M_n·M_o·(|e^a·I_r + b − I| + λ_d·L_D) with, computed by hand, its gradients:
+    (loss, ∂/∂I_r, ∂/∂D_r, ∂/∂(a, b) as a float64 (2,) array). The compiled kernel does it in one pass for
+    float32 CPU images (no autograd graph); other images go through torch's autograd."""
+    a, b = exposure
+    if color_r.device.type == "cpu" and color_r.dtype == torch.float32:
+        ext = _kernel()
+        if ext is not None:
+            gain = float(torch.exp(torch.tensor(a, dtype=torch.float32)))
+            loss, g_color, g_depth, g_expo = ext.tracking_loss(
+                color_r.detach(), depth_r.detach(), normal_r.detach(), opacity_r.detach(), color, depth, rays,
+                gain, b, depth_weight, opacity_threshold)
+            return float(loss), g_color, g_depth, g_expo.numpy()
+    c = color_r.detach().requires_grad_(True)
+    d = depth_r.detach().requires_grad_(True)
+    expo = torch.tensor([a, b], dtype=color_r.dtype, device=color_r.device, requires_grad=True)
+    mask = tracking_mask(opacity_r, normal_r, rays, opacity_threshold)
+    residual = tracking_residual(torch.exp(expo[0]) * c + expo[1], d, color, depth, depth_weight)
+    loss = torch.where(mask, residual, torch.zeros_like(residual)).mean()
+    g_color, g_depth, g_expo = torch.autograd.grad(loss, [c, d, expo])
+    return float(loss.detach()), g_color, g_depth, g_expo.detach().cpu().numpy().astype(np.float64)
+
+
 def masked_depth_error(depth_r, depth, opacity, normal, rays, opacity_threshold: float) -> float:
     """e_t: mean over all pixels of M_n·M_o·|D_r − D| (valid measured depth only)."""
     m = tracking_mask(opacity, normal, rays, opacity_threshold) & (depth > 0)
@@ -59,11 +84,40 @@ def _gaussian_1d(size: int = 11, sigma: float = 1.5, device=None, dtype=torch.fl
     return g / g.sum()
 
 
+SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2
+
+
+class _CompiledSsim(torch.autograd.Function):
+    """SSIM and its gradient in ``a`` from the compiled kernel, in one pass (``b`` is the target)."""
+
+    @staticmethod
+    def forward(ctx, a, b, window):
+        value, grad = _kernel().ssim(a.detach(), b.detach(), window, SSIM_C1, SSIM_C2, ctx.needs_input_grad[0])
+        ctx.save_for_backward(grad if ctx.needs_input_grad[0] else None)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        (grad,) = ctx.saved_tensors
+        return (g * grad if grad is not None else None), None, None
+
+
+def _kernel():
+    from slam.render import build
+
+    return build.get()
+
+
 def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean SSIM of two (H,W,3) images in [0,1] (11×11 Gaussian window, σ = 1.5, zero padding).
 
-    The window is separable: one batched pair of 1-D convolutions filters all five moments.
+    The window is separable. Float32 CPU images with no gradient wanted for ``b`` go through the compiled
+    kernel (forward and gradient in one pass, ~10× cheaper than the autograd graph of the convolutions);
+    otherwise one batched pair of 1-D convolutions filters all five moments.
     """
+    if (a.device.type == "cpu" and a.dtype == b.dtype == torch.float32 and not b.requires_grad
+            and _kernel() is not None):
+        return _CompiledSsim.apply(a, b, _gaussian_1d(dtype=a.dtype))
     x = a.permute(2, 0, 1).unsqueeze(0)
     y = b.permute(2, 0, 1).unsqueeze(0)
     g = _gaussian_1d(device=a.device, dtype=a.dtype)
@@ -74,7 +128,7 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     f = F.conv2d(f, g.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, pad), groups=c)
     mu_x, mu_y, exx, eyy, exy = f.split(3, dim=1)
     sxx, syy, sxy = exx - mu_x * mu_x, eyy - mu_y * mu_y, exy - mu_x * mu_y
-    c1, c2 = 0.01**2, 0.03**2
+    c1, c2 = SSIM_C1, SSIM_C2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x * mu_x + mu_y * mu_y + c1) * (sxx + syy + c2))
     return s.mean()
 
@@ -117,8 +171,33 @@ def mapping_loss(
     l_c = (1 - ssim_weight) * (color_r - color).abs().mean() + ssim_weight * (1 - ssim(color_r, color))
     has_depth = (depth > 0) & (opacity_r.detach() > 1e-3)
     l_d = torch.where(has_depth, (depth_r - depth).abs(), torch.zeros_like(depth)).mean()
+    return l_c + depth_weight * l_d + normal_weight * normal_loss(depth_r, normal_r, has_depth, K)
+
+
+class _CompiledNormalLoss(torch.autograd.Function):
+    """L_n and its gradients in depth and normal from the compiled kernel, in one pass."""
+
+    @staticmethod
+    def forward(ctx, depth_r, normal_r, has_depth, K):
+        want = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
+        value, g_depth, g_normal = _kernel().normal_loss(depth_r.detach(), normal_r.detach(), has_depth,
+                                                         K.fx, K.fy, K.cx, K.cy, want)
+        ctx.save_for_backward(g_depth, g_normal)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        g_depth, g_normal = ctx.saved_tensors
+        return g * g_depth, g * g_normal, None, None
+
+
+def normal_loss(depth_r: torch.Tensor, normal_r: torch.Tensor, has_depth: torch.Tensor, K: Intrinsics) -> torch.Tensor:
+    """L_n = mean_p ok·(1 − N_D·N̂_r): the rendered normal against the normal of the rendered depth
+    (``ok``: N_D is defined and ``has_depth``). Float32 CPU images go through the compiled kernel
+    (value and gradients in one pass, ~10× cheaper than this autograd graph)."""
+    if depth_r.device.type == "cpu" and depth_r.dtype == normal_r.dtype == torch.float32 and _kernel() is not None:
+        return _CompiledNormalLoss.apply(depth_r, normal_r, has_depth, K)
     n_d, ok = depth_to_normals(depth_r, K)
     ok = ok & has_depth
     n_r = normal_r / normal_r.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    l_n = torch.where(ok, 1 - (n_d * n_r).sum(-1), torch.zeros_like(depth)).mean()
-    return l_c + depth_weight * l_d + normal_weight * l_n
+    return torch.where(ok, 1 - (n_d * n_r).sum(-1), torch.zeros_like(depth_r)).mean()

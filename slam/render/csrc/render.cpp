@@ -672,6 +672,9 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
 // output gradient (numel 0) means zero.
 // Layout of a partial: ΣgP(3) Σi·gP(3) Σj·gP(3) (gP = ∂L/∂p at local pixel (i, j)), ∂det, ∂z_centre,
 // Σ∂ρ2·dx, Σ∂ρ2·dy, ∂opacity, ∂colour(3), ∂normal(3).
+// SPLATS: the colour and opacity partials (only splat gradients need them); NORMALS: the output normal has a
+// gradient (tracking's loss has none). Skipping what is zero or unused changes no other partial's bits.
+template <bool SPLATS, bool NORMALS>
 static void raster_backward(const Params& P, const float* rp, const int32_t* bp, const int32_t* toff,
                             const int32_t* tent, const int32_t* esplat, const float* tfp, const int32_t* lop,
                             const float* opp, const float* dep, const at::Tensor& g_color,
@@ -704,7 +707,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         s.T[q] = tfp[p]; s.last[q] = lop[p];
         maxlast = std::max(maxlast, lop[p]);
         if (gcp) { s.a0[q] = gcp[3 * p]; s.a1[q] = gcp[3 * p + 1]; s.a2[q] = gcp[3 * p + 2]; }
-        if (gnp) { s.a4[q] = gnp[3 * p]; s.a5[q] = gnp[3 * p + 1]; s.a6[q] = gnp[3 * p + 2]; }
+        if (NORMALS) { s.a4[q] = gnp[3 * p]; s.a5[q] = gnp[3 * p + 1]; s.a6[q] = gnp[3 * p + 2]; }
         float go = gop ? gop[p] : 0.0f;
         const float O = opp[p];
         if (gdp && O > 0.0f) {  // depth = Σwz / O
@@ -760,18 +763,23 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
         const VF Tk = Tafter * rcp(one - al);
         const VF w = zm(m, al * Tk);
         const VF gC0 = vload(s.a0 + q), gC1 = vload(s.a1 + q), gC2 = vload(s.a2 + q), gD = vload(s.a3 + q);
-        const VF gN0 = vload(s.a4 + q), gN1 = vload(s.a5 + q), gN2 = vload(s.a6 + q), gO = vload(s.a7 + q);
-        const VF gv = fma(gC0, col0, fma(gC1, col1, fma(gC2, col2, fma(gN0, n0, fma(gN1, n1, fma(gN2, n2, fma(gD, z, gO)))))));
+        const VF gO = vload(s.a7 + q);
+        VF gv = fma(gD, z, gO);
+        if constexpr (NORMALS) {
+          const VF gN0 = vload(s.a4 + q), gN1 = vload(s.a5 + q), gN2 = vload(s.a6 + q);
+          gv = fma(gN0, n0, fma(gN1, n1, fma(gN2, n2, gv)));
+          gn0 = fma(w, gN0, gn0); gn1 = fma(w, gN1, gn1); gn2 = fma(w, gN2, gn2);
+        }
+        gv = fma(gC0, col0, fma(gC1, col1, fma(gC2, col2, gv)));
         const VF Q = vload(s.tfin + q);
         const VF diff = gv - Q;
         vstore_m(s.tfin + q, m, fma(al, diff, Q));
         vstore_m(s.T + q, m, Tk);
         const VF ga = zm(m, Tk * diff);
-        gc0 = fma(w, gC0, gc0); gc1 = fma(w, gC1, gc1); gc2 = fma(w, gC2, gc2);
-        gn0 = fma(w, gN0, gn0); gn1 = fma(w, gN1, gn1); gn2 = fma(w, gN2, gn2);
+        if constexpr (SPLATS) { gc0 = fma(w, gC0, gc0); gc1 = fma(w, gC1, gc1); gc2 = fma(w, gC2, gc2); }
         const VF gz = w * gD;
         const MK unclamped = lt(oG, vset(famax));
-        gop_ = fma(zm(unclamped, ga), G, gop_);
+        if constexpr (SPLATS) gop_ = fma(zm(unclamped, ga), G, gop_);
         const VF grho = vset(-0.5f) * G * zm(unclamped, ga * o);
         const VF grho3 = zm(s3, grho), grho2 = grho - grho3;
         const VF gz3 = zm(s3, gz);
@@ -828,7 +836,10 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   const int32_t* vidx = vis_idx.data_ptr<int32_t>();
   auto t0 = Clock::now();
   std::vector<float> part(static_cast<size_t>(E) * GREC);
-  raster_backward(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
+  const bool normals = g_normal.numel() > 0;
+  auto raster = need_splats ? (normals ? raster_backward<true, true> : raster_backward<true, false>)
+                            : (normals ? raster_backward<false, true> : raster_backward<false, false>);
+  raster(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
                   entry_splat.data_ptr<int32_t>(), t_final.data_ptr<float>(), last.data_ptr<int32_t>(),
                   opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color, g_depth, g_normal, g_opacity,
                   part.data());
@@ -936,6 +947,203 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   return {g_means, g_quats, g_scales, g_colors, g_opac, g_view};
 }
 
+// The tracking loss mean_p M·(|g·C_r + b − C|₁/3 + λ_d·[D > 0]·|D_r − D|), M = [N_r·r < 0]·[O_r > o_min]
+// (slam/losses.py), with its gradients: per pixel for colour and depth, summed for log-gain and offset.
+// One pass in pixel order with double sums: the same bits at any thread count and on every -march.
+// Returns {loss (double), ∂colour (H,W,3), ∂depth (H,W), ∂(log-gain, offset) (2, double)}.
+std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at::Tensor normal_r,
+                                      at::Tensor opacity_r, at::Tensor color, at::Tensor depth, at::Tensor rays,
+                                      double gain, double offset, double depth_weight, double opacity_min) {
+  color_r = color_r.contiguous(); depth_r = depth_r.contiguous(); normal_r = normal_r.contiguous();
+  opacity_r = opacity_r.contiguous(); color = color.contiguous(); depth = depth.contiguous(); rays = rays.contiguous();
+  const int64_t n = depth_r.numel();
+  const auto fopt = color_r.options();
+  at::Tensor g_color = at::empty_like(color_r), g_depth = at::empty_like(depth_r);
+  const float* cr = color_r.data_ptr<float>(); const float* dr = depth_r.data_ptr<float>();
+  const float* nr = normal_r.data_ptr<float>(); const float* orp = opacity_r.data_ptr<float>();
+  const float* c = color.data_ptr<float>(); const float* d = depth.data_ptr<float>(); const float* ry = rays.data_ptr<float>();
+  float* gc = g_color.data_ptr<float>(); float* gd = g_depth.data_ptr<float>();
+  const float fg = float(gain), fb = float(offset), fl = float(depth_weight), fo = float(opacity_min);
+  const float third = 1.0f / 3.0f;
+  const float gc_scale = fg * third / float(n), gd_scale = fl / float(n);
+  auto sgn = [](float x) { return x > 0.0f ? 1.0f : x < 0.0f ? -1.0f : 0.0f; };
+  double loss = 0.0, g_gain = 0.0, g_off = 0.0;
+  for (int64_t p = 0; p < n; ++p) {
+    const float* np_ = nr + 3 * p; const float* rp = ry + 3 * p;
+    const bool m = (np_[0] * rp[0] + np_[1] * rp[1] + np_[2] * rp[2]) < 0.0f && orp[p] > fo;
+    if (!m) {
+      gc[3 * p] = gc[3 * p + 1] = gc[3 * p + 2] = 0.0f;
+      gd[p] = 0.0f;
+      continue;
+    }
+    float li = 0.0f, sg = 0.0f, sgc = 0.0f;
+    for (int k = 0; k < 3; ++k) {
+      const float e = (fg * cr[3 * p + k] + fb) - c[3 * p + k];
+      const float s = sgn(e);
+      li = li + std::fabs(e);
+      sg = sg + s;
+      sgc = sgc + s * cr[3 * p + k];
+      gc[3 * p + k] = s * gc_scale;
+    }
+    float ld = 0.0f;
+    gd[p] = 0.0f;
+    if (d[p] > 0.0f) {
+      const float e = dr[p] - d[p];
+      ld = std::fabs(e);
+      gd[p] = sgn(e) * gd_scale;
+    }
+    loss += double(li * third + fl * ld);
+    g_gain += double(sgc);
+    g_off += double(sg);
+  }
+  const double inv = 1.0 / double(n);
+  at::Tensor out_loss = at::empty({}, fopt.dtype(at::kDouble));
+  out_loss.data_ptr<double>()[0] = loss * inv;
+  at::Tensor g_expo = at::empty({2}, fopt.dtype(at::kDouble));
+  g_expo.data_ptr<double>()[0] = g_gain * gain / 3.0 * inv;
+  g_expo.data_ptr<double>()[1] = g_off / 3.0 * inv;
+  return {out_loss, g_color, g_depth, g_expo};
+}
+
+// Separable "same" filter of an H×W plane with the odd 1-D window g (zero padding): rows, then columns.
+// Every output sums its taps in window order (loops vectorise across pixels, never across taps).
+static void blur(const float* in, float* out, float* tmp, int H, int W, const float* g, int R) {
+  std::fill(tmp, tmp + size_t(H) * W, 0.0f);
+  for (int h = 0; h < H; ++h)
+    for (int k = 0; k <= 2 * R; ++k) {
+      const int hh = h + k - R;
+      if (hh < 0 || hh >= H) continue;
+      const float gk = g[k];
+      const float* src = in + size_t(hh) * W;
+      float* dst = tmp + size_t(h) * W;
+      for (int w = 0; w < W; ++w) dst[w] = dst[w] + gk * src[w];
+    }
+  std::fill(out, out + size_t(H) * W, 0.0f);
+  for (int h = 0; h < H; ++h) {
+    const float* src = tmp + size_t(h) * W;
+    float* dst = out + size_t(h) * W;
+    for (int k = 0; k <= 2 * R; ++k) {
+      const int d = k - R, w0 = std::max(0, -d), w1 = std::min(W, W - d);
+      const float gk = g[k];
+      for (int w = w0; w < w1; ++w) dst[w] = dst[w] + gk * src[w + d];
+    }
+  }
+}
+
+// Mean SSIM of two (H,W,3) images with the Gaussian window g (slam/losses.py ssim) and, when grad is set,
+// its gradient with respect to x (the filter is symmetric, so its adjoint is itself). Returns {ssim, ∂/∂x}.
+std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, double c1, double c2, bool grad) {
+  x = x.contiguous(); y = y.contiguous(); window = window.contiguous();
+  const int H = int(x.size(0)), W = int(x.size(1)), R = int(window.size(0)) / 2;
+  const size_t n = size_t(H) * W;
+  const float* xp = x.data_ptr<float>(); const float* yp = y.data_ptr<float>(); const float* g = window.data_ptr<float>();
+  const float fc1 = float(c1), fc2 = float(c2);
+  std::vector<float> buf(n * 12);
+  float *a = buf.data(), *b = a + n, *tmp = b + n, *mx = tmp + n, *my = mx + n, *exx = my + n, *eyy = exx + n, *exy = eyy + n;
+  float *gm = exy + n, *ge = gm + n, *gxy = ge + n, *f = gxy + n;
+  at::Tensor gx = grad ? at::empty_like(x) : at::Tensor();
+  float* gxp = grad ? gx.data_ptr<float>() : nullptr;
+  const float scale = 1.0f / float(3 * n);
+  double total = 0.0;
+  for (int c = 0; c < 3; ++c) {
+    for (size_t p = 0; p < n; ++p) { a[p] = xp[3 * p + c]; b[p] = yp[3 * p + c]; }
+    blur(a, mx, tmp, H, W, g, R);
+    blur(b, my, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) f[p] = a[p] * a[p];
+    blur(f, exx, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) f[p] = b[p] * b[p];
+    blur(f, eyy, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) f[p] = a[p] * b[p];
+    blur(f, exy, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) {
+      const float ux = mx[p], uy = my[p];
+      const float sxx = exx[p] - ux * ux, syy = eyy[p] - uy * uy, sxy = exy[p] - ux * uy;
+      const float A1 = 2.0f * ux * uy + fc1, A2 = 2.0f * sxy + fc2;
+      const float B1 = ux * ux + uy * uy + fc1, B2 = sxx + syy + fc2;
+      const float B = B1 * B2, S = (A1 * A2) / B;
+      total += double(S);
+      if (grad) {  // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], times 1/(3HW)
+        gm[p] = scale * ((2.0f * uy * (A2 - A1)) / B - (2.0f * ux * S * (B2 - B1)) / B);
+        ge[p] = scale * (-S / B2);
+        gxy[p] = scale * ((2.0f * A1) / B);
+      }
+    }
+    if (!grad) continue;
+    blur(gm, mx, tmp, H, W, g, R);
+    blur(ge, exx, tmp, H, W, g, R);
+    blur(gxy, exy, tmp, H, W, g, R);
+    for (size_t p = 0; p < n; ++p) gxp[3 * p + c] = mx[p] + 2.0f * a[p] * exx[p] + b[p] * exy[p];
+  }
+  at::Tensor out = at::empty({}, x.options());
+  out.data_ptr<float>()[0] = float(total / double(3 * n));
+  return {out, gx};
+}
+
+// The normal loss L_n = mean_p ok·(1 − n_D·n̂_r) (slam/losses.py mapping_loss): n_D the normal of the
+// rendered depth (cross product of central differences of the back-projected points, turned towards the
+// camera, normalised), n̂_r the normalised rendered normal, ok: the 5-point stencil has depth and has_depth.
+// Returns {L_n, ∂/∂depth_r, ∂/∂normal_r}; gradients are scattered to the stencil in pixel order.
+std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at::Tensor has_depth, double fx,
+                                    double fy, double cx, double cy, bool grad) {
+  depth_r = depth_r.contiguous(); normal_r = normal_r.contiguous(); has_depth = has_depth.contiguous();
+  const int H = int(depth_r.size(0)), W = int(depth_r.size(1));
+  const float* d = depth_r.data_ptr<float>(); const float* N = normal_r.data_ptr<float>();
+  const bool* hd = has_depth.data_ptr<bool>();
+  at::Tensor g_depth = at::zeros_like(depth_r), g_normal = at::zeros_like(normal_r);
+  float* gd = g_depth.data_ptr<float>(); float* gn = g_normal.data_ptr<float>();
+  const float ffx = float(fx), ffy = float(fy), fcx = float(cx), fcy = float(cy);
+  const float eps = 1e-12f, scale = 1.0f / float(size_t(H) * W);
+  auto point = [&](int u, int v, float* P) {
+    const float z = d[size_t(v) * W + u];
+    P[0] = (float(u) - fcx) / ffx * z; P[1] = (float(v) - fcy) / ffy * z; P[2] = z;
+  };
+  std::vector<float> gP(grad ? size_t(H) * W * 3 : 0, 0.0f);
+  double total = 0.0;
+  for (int v = 1; v + 1 < H; ++v)
+    for (int u = 1; u + 1 < W; ++u) {
+      const size_t p = size_t(v) * W + u;
+      if (!(hd[p] && d[p] > 0.0f && d[p + 1] > 0.0f && d[p - 1] > 0.0f && d[p + W] > 0.0f && d[p - W] > 0.0f)) continue;
+      float Pr[3], Pl[3], Pd[3], Pu[3], Pc[3];
+      point(u + 1, v, Pr); point(u - 1, v, Pl); point(u, v + 1, Pd); point(u, v - 1, Pu); point(u, v, Pc);
+      const float a[3] = {Pr[0] - Pl[0], Pr[1] - Pl[1], Pr[2] - Pl[2]};
+      const float b[3] = {Pd[0] - Pu[0], Pd[1] - Pu[1], Pd[2] - Pu[2]};
+      const float c[3] = {a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]};
+      const float cl = std::sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), cn = std::max(cl, eps);
+      float n[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
+      const float sgn = (n[0] * Pc[0] + n[1] * Pc[1] + n[2] * Pc[2]) > 0.0f ? -1.0f : 1.0f;
+      n[0] = sgn * n[0]; n[1] = sgn * n[1]; n[2] = sgn * n[2];
+      const float* q = N + 3 * p;
+      const float ql = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), qn = std::max(ql, eps);
+      const float r[3] = {q[0] / qn, q[1] / qn, q[2] / qn};
+      total += double(1.0f - (n[0] * r[0] + n[1] * r[1] + n[2] * r[2]));
+      if (!grad) continue;
+      // ∂/∂n̂_r = −n·scale, through q/max(|q|, ε)
+      const float g_r[3] = {-n[0] * scale, -n[1] * scale, -n[2] * scale};
+      const float rg = ql > eps ? r[0] * g_r[0] + r[1] * g_r[1] + r[2] * g_r[2] : 0.0f;
+      for (int k = 0; k < 3; ++k) gn[3 * p + k] = (g_r[k] - r[k] * rg) / qn;
+      // ∂/∂n = −n̂_r·scale, through sgn·c/max(|c|, ε), then c = a × b
+      const float g_n[3] = {-r[0] * scale * sgn, -r[1] * scale * sgn, -r[2] * scale * sgn};
+      const float ch[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
+      const float cg = cl > eps ? ch[0] * g_n[0] + ch[1] * g_n[1] + ch[2] * g_n[2] : 0.0f;
+      const float g_c[3] = {(g_n[0] - ch[0] * cg) / cn, (g_n[1] - ch[1] * cg) / cn, (g_n[2] - ch[2] * cg) / cn};
+      const float g_a[3] = {b[1] * g_c[2] - b[2] * g_c[1], b[2] * g_c[0] - b[0] * g_c[2], b[0] * g_c[1] - b[1] * g_c[0]};
+      const float g_b[3] = {g_c[1] * a[2] - g_c[2] * a[1], g_c[2] * a[0] - g_c[0] * a[2], g_c[0] * a[1] - g_c[1] * a[0]};
+      float* gr = gP.data() + 3 * (p + 1); float* gl = gP.data() + 3 * (p - 1);
+      float* gdn = gP.data() + 3 * (p + W); float* gup = gP.data() + 3 * (p - W);
+      for (int k = 0; k < 3; ++k) { gr[k] += g_a[k]; gl[k] -= g_a[k]; gdn[k] += g_b[k]; gup[k] -= g_b[k]; }
+    }
+  if (grad)
+    for (int v = 0; v < H; ++v)
+      for (int u = 0; u < W; ++u) {
+        const size_t p = size_t(v) * W + u;
+        const float* g = gP.data() + 3 * p;
+        gd[p] = g[0] * ((float(u) - fcx) / ffx) + g[1] * ((float(v) - fcy) / ffy) + g[2];
+      }
+  at::Tensor out = at::empty({}, depth_r.options());
+  out.data_ptr<float>()[0] = float(total / double(size_t(H) * W));
+  return {out, g_depth, g_normal};
+}
+
 std::string simd() { return kSimd; }
 
 #if defined(GSLOG_FUSED)
@@ -951,6 +1159,9 @@ std::vector<double> phase_ms() { return std::vector<double>(g_phase_ms, g_phase_
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
+  m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
+  m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
+  m.def("normal_loss", &normal_loss, "the depth-normal consistency loss and its gradients (slam/losses.py mapping_loss)");
   m.def("simd", &simd, "the SIMD path compiled in");
   m.def("arith", &arith, "exact (unfused, divisions: the same bits on every path) or fused (FMA, reciprocal estimates)");
   m.def("set_threads", &set_threads, "threads of the kernel's own pool (0: torch's intra-op count)");
