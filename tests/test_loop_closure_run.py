@@ -7,10 +7,10 @@ leave every frame's rotation a little short of converged, so the heading drifts
 by tens of degrees over a lap (translation steps are large enough to keep up). Nothing edits poses,
 and nothing in ``loop.*`` is changed: the loop has to be found and verified by the defaults.
 Runs side by side: loop closure on in this process (for the back-end's final map), the same
-through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline), and
-the revisit trigger alone (``loop.retrieval=false``). Measured: ATE 0.111 m with loop closure,
-0.259 m without (0.43); the revisit trigger alone 0.122 m; 45 minutes for the four runs on 2 cores
-shared at load average ~20 (a run alone at load ~10: 21 minutes).
+through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline); with
+``-m slow`` also the revisit trigger alone (``loop.retrieval=false``; tests/test_slam_loop.py has the
+default suite's revisit test). Measured: ATE 0.111 m with loop closure, 0.259 m without (0.43); the
+revisit trigger alone 0.122 m; the three runs take ~5.5 minutes on a quiet 2-core machine.
 """
 from __future__ import annotations
 
@@ -46,12 +46,22 @@ def tour_runs(tmp_path_factory):
     sets = [x for kv in DRIFTING for x in ("--set", kv)]
     cli = {name: _gslog("run", session, "-o", d / f"{name}.mcap", "--no-progress", *sets,
                         *[x for kv in extra for x in ("--set", kv)])
-           for name, extra in (("on_cli", []), ("off", ["loop.enabled=false"]), ("revisit", REVISIT_ONLY))}
+           for name, extra in (("on_cli", []), ("off", ["loop.enabled=false"]))}
     result = run(session, d / "on.mcap", overrides=DRIFTING, progress=False)
     for p in cli.values():
         _, err = p.communicate(timeout=3600)
         assert p.returncode == 0, err
     return result, d
+
+
+@pytest.fixture(scope="module")
+def revisit_run(tour_runs):
+    """The same walk with retrieval off: the revisit trigger is the only source of candidates."""
+    from gslog.replay import run
+
+    d = tour_runs[1]
+    run(d / "tour.mcap", d / "revisit.mcap", overrides=DRIFTING + REVISIT_ONLY, progress=False)
+    return d / "revisit.mcap"
 
 
 def _keyframes(run) -> dict[int, tuple[int, int]]:
@@ -101,9 +111,9 @@ def test_the_loop_is_closed_at_the_revisit_and_halves_the_error(tour_runs):
     assert ate_on <= 0.5 * ate_off
 
 
-def test_the_revisit_trigger_alone_closes_the_loop(tour_runs):
-    _, d = tour_runs
-    with open_run(d / "revisit.mcap") as run:
+@pytest.mark.slow
+def test_the_revisit_trigger_alone_closes_the_loop(revisit_run):
+    with open_run(revisit_run) as run:
         candidates = [c for _, c in run.events(R.LOOP_CANDIDATE_TOPIC)]
         assert candidates and all(c.trigger == "revisit" for c in candidates)
         accepted = _accepted_at_the_revisit(run)

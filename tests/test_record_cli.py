@@ -72,10 +72,12 @@ def test_record_and_recover_json(tmp_path, gslog_cli):
     from gslog.mcap_io import McapReader
 
     out, mesh = tmp_path / "s.mcap", tmp_path / "room.ply"
-    r = gslog_cli("record", "synthetic", "-o", out, "--frames", 4, "--width", 320, "--height", 240, "--mesh", mesh,
+    # 16 raw frames at 320x240 (8.6 MB) fill three 4 MiB chunks whatever the machine's speed, so a cut at
+    # two thirds leaves whole chunks to recover
+    r = gslog_cli("record", "synthetic", "-o", out, "--frames", 16, "--width", 320, "--height", 240, "--mesh", mesh,
                   "--json", "--no-progress")
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout) == {"frames": 4, "ground_truth": 4, "path": str(out), "mesh": str(mesh)}
+    assert json.loads(r.stdout) == {"frames": 16, "ground_truth": 16, "path": str(out), "mesh": str(mesh)}
     assert mesh.is_file()
     cut = tmp_path / "cut.mcap"
     data = out.read_bytes()
