@@ -10,7 +10,7 @@ Runs side by side: loop closure on in this process (for the back-end's final map
 through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline); with
 ``-m slow`` also the revisit trigger alone (``loop.retrieval=false``; tests/test_slam_loop.py has the
 default suite's revisit test). Measured: ATE 0.111 m with loop closure, 0.259 m without (0.43); the
-revisit trigger alone 0.122 m; the three runs take ~5.5 minutes on a quiet 2-core machine.
+revisit trigger alone 0.122 m; the three runs take ~4 minutes on a quiet 2-core machine.
 """
 from __future__ import annotations
 
