@@ -30,7 +30,7 @@ class TrackingConfig:
 
     max_iterations: int = 120  # n_iter: most steps in all
     coarse_levels: int = 1  # coarse-to-fine: this many halved resolutions first (0: full resolution only)
-    coarse_iterations: int = 25  # most steps at each coarse level (40: ATE 2.8 mm on the sample at 320x240, 25: 3.1)
+    coarse_iterations: int = 30  # most steps at each coarse level (sample at 320x240: 30 -> ATE 2.97 mm, 25 -> 3.63)
     fine_iterations: int = 8  # most steps at full resolution after coarse levels
     converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
     converge_window: int = 5  # steps averaged by that test
