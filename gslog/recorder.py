@@ -17,7 +17,7 @@ from gslog import messages as M
 from gslog import run_events as E
 from gslog import run_format as R
 from gslog.mcap_io import McapWriter
-from slam.events import Timing
+from slam.events import PoseEstimate, Timing
 
 
 def event_messages(event, ctx: E.Context | None = None) -> list[tuple[str, dict]]:
@@ -30,12 +30,15 @@ def event_messages(event, ctx: E.Context | None = None) -> list[tuple[str, dict]
 
 
 class RunRecorder:
-    """A run .mcap being written; ``seconds`` is the wall time spent recording (for the time split)."""
+    """A run .mcap being written; ``seconds`` is the wall time spent recording (for the time split),
+    ``poses`` the pose estimates written (what the run's summary counts as frames, even when Ctrl-C
+    lands between a frame's writing and its tally)."""
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, dict[str, str]]):
         self._w = McapWriter(path, metadata, schemas=E.SCHEMAS, keep_on_error=True, flush_interval_s=0.5)
         self.path = self._w.path
         self.seconds = 0.0
+        self.poses = 0
         self._ctx = E.Context()
 
     def _write(self, topic: str, stamp_ns: int, msg: dict) -> None:
@@ -48,6 +51,7 @@ class RunRecorder:
         for e in events:
             for topic, msg in event_messages(e, self._ctx):
                 self._write(topic, e.stamp_ns, msg)
+            self.poses += isinstance(e, PoseEstimate)
         self.seconds += time.perf_counter() - t0
 
     def record_frame(self, frame_index: int, stamp_ns: int, events: Iterable) -> None:

@@ -236,9 +236,7 @@ class RunResult:
 
     def _tally(self, events: list) -> None:
         for e in events:
-            if isinstance(e, PoseEstimate):
-                self.frames += 1
-            elif isinstance(e, KeyframeDecision) and e.is_keyframe:
+            if isinstance(e, KeyframeDecision) and e.is_keyframe:
                 self.keyframes += 1
             elif isinstance(e, MapDelta):
                 self.splats, self.active_splats = e.n_splats, e.n_active
@@ -305,6 +303,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 raise
             finally:
                 result.wall_s = time.perf_counter() - t0
+                result.frames = rec.poses
                 result.stage_s["recording"] = rec.seconds
                 _, stamps, poses = corrected_trajectory(estimates)
                 result.ate, result.ate_unavailable = _ate(stamps, poses, gt)
