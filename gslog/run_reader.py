@@ -189,7 +189,8 @@ def find_session(run_path: str | os.PathLike, run_meta: dict[str, str],
     content hash the run recorded (``session_content_hash``; older runs: the file's
     ``session_hash``): one that does not is bad input (InputError), never silently used.
     """
-    from gslog.replay import file_sha256, session_content_hash
+    from gslog.hashing import file_sha256
+    from gslog.replay import session_content_hash
 
     run_path = Path(run_path)
 
