@@ -103,7 +103,7 @@ def _library() -> str:
 
 
 @contextmanager
-def _sigint_held():
+def sigint_held():
     """Hold a main-thread SIGINT back until the block is done, then raise it as KeyboardInterrupt."""
     if threading.current_thread() is not threading.main_thread() \
             or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
@@ -147,6 +147,7 @@ class McapWriter:
         self._closed = False
         self._write_failed: OSError | None = None  # a failed background flush, raised by the next write
         self.message_count = 0
+        self.topic_counts: Counter[str] = Counter()  # counted with the write, so a Ctrl-C cannot split the two
         try:
             self._stream = open(self.partial_path, "wb")
             self._w = _RawWriter(self._stream, chunk_size=chunk_size, compression=_COMPRESSION[compression],
@@ -198,7 +199,7 @@ class McapWriter:
     def write(self, topic: str, schema_name: str, log_time_ns: int, msg: dict,
               publish_time_ns: int | None = None) -> None:
         """Encode ``msg`` (a dict following the schema) to CDR and add it at ``log_time_ns``."""
-        with _sigint_held(), self._lock:
+        with sigint_held(), self._lock:
             self._channel(topic, schema_name)
             data = cdr.encode(schema_name, msg, self._texts[schema_name])
             self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
@@ -206,7 +207,7 @@ class McapWriter:
     def write_encoded(self, topic: str, schema_name: str, log_time_ns: int, data: bytes,
                       publish_time_ns: int | None = None) -> None:
         """Add an already CDR-encoded message (used by ``recover`` to copy without re-encoding)."""
-        with _sigint_held(), self._lock:
+        with sigint_held(), self._lock:
             self._channel(topic, schema_name)
             self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
 
@@ -221,16 +222,17 @@ class McapWriter:
         self._w.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=pub)
         self._pending = True
         self.message_count += 1
+        self.topic_counts[topic] += 1
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A metadata record; values are converted to str."""
-        with _sigint_held(), self._lock:
+        with sigint_held(), self._lock:
             self._w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
             self._stream.flush()
 
     def flush(self) -> None:
         """Close the open chunk and hand everything written so far to the OS."""
-        with _sigint_held(), self._lock:
+        with sigint_held(), self._lock:
             if self._closed:
                 return
             if self._pending:
@@ -251,7 +253,7 @@ class McapWriter:
     def close(self) -> None:
         """Finish a valid file (last chunk, summary, footer) and put it in place of ``path``."""
         self._stop_flusher()
-        with _sigint_held(), self._lock:
+        with sigint_held(), self._lock:
             if self._closed:
                 return
             try:

@@ -16,8 +16,8 @@ import numpy as np
 from gslog import messages as M
 from gslog import run_events as E
 from gslog import run_format as R
-from gslog.mcap_io import McapWriter
-from slam.events import PoseEstimate, Timing
+from gslog.mcap_io import McapWriter, sigint_held
+from slam.events import Timing
 
 
 def event_messages(event, ctx: E.Context | None = None) -> list[tuple[str, dict]]:
@@ -31,27 +31,29 @@ def event_messages(event, ctx: E.Context | None = None) -> list[tuple[str, dict]
 
 class RunRecorder:
     """A run .mcap being written; ``seconds`` is the wall time spent recording (for the time split),
-    ``poses`` the pose estimates written (what the run's summary counts as frames, even when Ctrl-C
-    lands between a frame's writing and its tally)."""
+    ``poses`` the pose estimates written (counted by the writer with each write: what the summary calls frames)."""
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, dict[str, str]]):
         self._w = McapWriter(path, metadata, schemas=E.SCHEMAS, keep_on_error=True, flush_interval_s=0.5)
         self.path = self._w.path
         self.seconds = 0.0
-        self.poses = 0
         self._ctx = E.Context()
+
+    @property
+    def poses(self) -> int:
+        return self._w.topic_counts[R.POSE_TOPIC]
 
     def _write(self, topic: str, stamp_ns: int, msg: dict) -> None:
         schema = E.TOPIC_SCHEMAS[topic]
         self._w.write_encoded(topic, schema, stamp_ns, E.encode(schema, msg))
 
     def record(self, events: Iterable) -> None:
-        """Write events in the order given."""
+        """Write events in the order given, all of them or (Ctrl-C before the first) none."""
         t0 = time.perf_counter()
-        for e in events:
-            for topic, msg in event_messages(e, self._ctx):
-                self._write(topic, e.stamp_ns, msg)
-            self.poses += isinstance(e, PoseEstimate)
+        with sigint_held():
+            for e in events:
+                for topic, msg in event_messages(e, self._ctx):
+                    self._write(topic, e.stamp_ns, msg)
         self.seconds += time.perf_counter() - t0
 
     def record_frame(self, frame_index: int, stamp_ns: int, events: Iterable) -> None:

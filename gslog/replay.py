@@ -35,6 +35,7 @@ from gslog import __version__, metrics
 from gslog import run_format as R
 from gslog.errors import InputError
 from gslog.hashing import file_sha256
+from gslog.mcap_io import sigint_held
 from gslog.outputs import check_outputs
 from gslog.recorder import RunRecorder
 from gslog.session import SESSION_METADATA, SessionFrame, open_session
@@ -282,17 +283,19 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                             rec.ground_truth(sf.stamp_ns, sf.gt_pose)
                             gt.append((sf.stamp_ns, sf.gt_pose))
                         events = slam.process(prep(sf))
-                        rec.record_frame(sf.index, sf.stamp_ns, events)
-                        result._tally(events)
-                        estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
+                        with sigint_held():  # a Ctrl-C lands between frames: file, tally and trajectory agree
+                            rec.record_frame(sf.index, sf.stamp_ns, events)
+                            result._tally(events)
+                            estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
                         children.update()
                         result.backend_peak_rss_mb = children.peak_mb
                         bar.update(1)
                         bar.set_postfix(keyframes=result.keyframes, splats=result.splats, refresh=False)
                     events = slam.finish()
-                    rec.record(events)
-                    result._tally(events)
-                    estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
+                    with sigint_held():
+                        rec.record(events)
+                        result._tally(events)
+                        estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
                     result.final_map = slam.backend_map
             except KeyboardInterrupt:
                 result.interrupted = True

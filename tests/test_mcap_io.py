@@ -8,7 +8,7 @@ import pytest
 
 from gslog import messages as M
 from gslog.errors import InputError
-from gslog.mcap_io import McapReader, McapWriter, _sigint_held, recover
+from gslog.mcap_io import McapReader, McapWriter, sigint_held, recover
 
 DELTA = "gslog_msgs/msg/MapDelta"
 DELTA_TEXT = M.msgdef(
@@ -171,7 +171,7 @@ def python_sigint():
 def test_ctrl_c_during_a_write_waits_for_the_write_then_interrupts(tmp_path, python_sigint):
     done = []
     with pytest.raises(KeyboardInterrupt):
-        with _sigint_held():
+        with sigint_held():
             os.kill(os.getpid(), signal.SIGINT)  # delivered now, held back ...
             done.append(True)  # ... so the write goes on to its end
     assert done and signal.getsignal(signal.SIGINT) is signal.default_int_handler
@@ -192,3 +192,25 @@ def test_ctrl_c_during_a_write_waits_for_the_write_then_interrupts(tmp_path, pyt
     assert done == [True]
     with McapReader(path) as r:
         assert not r.truncated and [t for _, t, _ in r.messages()] == [1, 2]
+
+
+def test_ctrl_c_while_a_frame_is_recorded_writes_the_whole_frame_and_counts_it(tmp_path, python_sigint, monkeypatch):
+    from gslog import run_events as E
+    from gslog import run_format as R
+    from gslog.recorder import RunRecorder
+    from slam.events import PoseEstimate
+
+    encode = E.encode
+
+    def interrupted_encode(schema, msg):  # Ctrl-C lands while the frame's messages are being encoded
+        os.kill(os.getpid(), signal.SIGINT)
+        return encode(schema, msg)
+
+    path = tmp_path / "run.mcap"
+    with pytest.raises(KeyboardInterrupt):
+        with RunRecorder(path, {}) as rec:
+            monkeypatch.setattr(E, "encode", interrupted_encode)
+            rec.record([PoseEstimate(10 + i, i, np.eye(4), 5, 0.1, True, np.zeros(2)) for i in range(3)])
+    assert rec.poses == 3  # what the run's summary counts as frames is what the file holds
+    with McapReader(path) as r:
+        assert not r.truncated and r.topic_counts()[R.POSE_TOPIC] == 3

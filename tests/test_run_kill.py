@@ -109,9 +109,6 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
         assert len(run.map_at()) > 0
 
 
-# Out of the default suite until its race is fixed: since the merges of stop 20, about one Ctrl-C in four either
-# exits -2 (a KeyboardInterrupt escaping the CLI) or leaves the summary one frame short of the file (open defect)
-@pytest.mark.slow
 def test_ctrl_c_finishes_the_file_with_what_was_recorded(tmp_path):
     proc, out, seen, watcher, tail = _start_run(tmp_path)
     try:
@@ -122,7 +119,7 @@ def test_ctrl_c_finishes_the_file_with_what_was_recorded(tmp_path):
         if proc.poll() is None:
             proc.kill()
     watcher.join(timeout=5)
-    assert code == 130
+    assert code == 130, tail[0].decode(errors="replace")[-1500:]
     assert b"interrupted; what was recorded so far is in" in tail[0]
     assert not list(tmp_path.glob("*.partial"))
     with open_run(out) as run:
