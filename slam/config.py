@@ -34,6 +34,10 @@ class TrackingConfig:
     fine_iterations: int = 8  # most steps at full resolution after coarse levels
     converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
     converge_window: int = 5  # steps averaged by that test
+    lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
+    converge_lr_scale: float = 0.0  # a level stops once that decay has brought its lrs below this share
+    cull: bool = True  # steps render only the splats whose support meets the image grown by cull_margin
+    cull_margin: float = 16.0  # pixels at full resolution; culled again when the pose moves enough to need it
     motion_prior: bool = True  # start from the constant-velocity prediction instead of the last pose
     lr_translation: float = 0.001
     lr_rotation: float = 0.0025
@@ -286,6 +290,7 @@ LIMITS: dict[str, Range | Choice] = {
     "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE,
     "tracking.coarse_levels": Range(0, 8), "tracking.coarse_iterations": STEPS, "tracking.fine_iterations": STEPS,
     "tracking.converge_window": Range(1, 1000),
+    "tracking.lr_decay": Range(0.0, 1.0), "tracking.cull_margin": NON_NEGATIVE, "tracking.converge_lr_scale": Range(0.0, 1.0),
     "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
     "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION,
     "keyframes.covisibility": FRACTION, "keyframes.distance": NON_NEGATIVE, "keyframes.visibility": NON_NEGATIVE,

@@ -8,6 +8,8 @@ renderer's backward gives only ∂L/∂T_cw (no splat gradients), and ∂L/∂τ
 form: no autograd graph beyond the renderer, no torch optimiser.
 A step that makes the loss, the pose or the exposure non-finite ends tracking unconverged at the
 pose with the lowest loss seen (the start pose at worst): no NaN/inf ever leaves this function.
+The pose and the optimiser live in float64 numpy/Python floats summed in a fixed order; only the
+renderer and the loss touch tensors.
 """
 from __future__ import annotations
 
@@ -19,8 +21,9 @@ import torch
 
 from slam.config import TrackingConfig
 from slam.losses import pixel_rays, tracking_loss_and_grads
-from slam.render import Camera, Splats, render
-from slam.render.se3 import se3_exp
+from slam.render import Camera, Splats
+from slam.render.api import pose_raster
+from slam.render.se3 import matmul4, se3_exp_np
 from slam.types import Intrinsics
 
 
@@ -75,13 +78,18 @@ def track(
 
     Coarse to fine: up to ``cfg.coarse_iterations`` steps at each of ``cfg.coarse_levels`` halved
     resolutions, then up to ``cfg.fine_iterations`` at full resolution (all of them there when the
-    image has no coarse level), ``max_iterations`` (default ``cfg.max_iterations``) steps at most in all;
-    each level stops early once the mean of its last ``cfg.converge_window`` steps moves the pose less
-    than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not). The
-    optimiser (its moments) carries over from level to level. Splats get no gradient (pose-only backward).
+    image has no coarse level), ``max_iterations`` (default ``cfg.max_iterations``) steps at most in all.
+    A level stops early once the mean of its last ``cfg.converge_window`` steps moves the pose less
+    than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not), or
+    once ``cfg.lr_decay``, applied after every step that did not lower the level's loss, has taken the
+    learning rates below ``cfg.converge_lr_scale`` of their start. The optimiser's moments carry over
+    from level to level. Splats get no gradient (pose-only backward). With ``cfg.cull`` the steps
+    render only the splats whose support meets the image grown by ``cfg.cull_margin`` pixels at the
+    start pose, culled again whenever the pose has moved enough that a splat outside could have come
+    in: the same images as rendering every splat, without projecting the others at every step.
     """
     dtype, device = splats.means.dtype, splats.means.device
-    T = T_cw.to(torch.float64).clone()
+    T = T_cw.detach().to(torch.float64).cpu().numpy().copy()
     lr_expo = cfg.lr_exposure if cfg.exposure else 0.0
     opt = AdamW(np.array([cfg.lr_translation] * 3 + [cfg.lr_rotation] * 3 + [lr_expo] * 2),
                 np.array([cfg.weight_decay] * 6 + [cfg.weight_decay if cfg.exposure else 0.0] * 2))
@@ -89,18 +97,21 @@ def track(
     n_max = cfg.max_iterations if max_iterations is None else max_iterations
     levels = pyramid(K, color, depth, cfg.coarse_levels)
     loss_value, converged, it = float("nan"), False, 0
+    raster = pose_raster(splats, backend)
+    subset = _Subset(raster, K, cfg) if cfg.cull else None
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
-    best_T, best_loss, best_expo = T.clone(), math.inf, np.zeros(2)
+    best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     for level, (K_l, color_l, depth_l) in enumerate(levels):
         full = level == len(levels) - 1
         rays_l = rays if full else pixel_rays(K_l, device)
+        camera = Camera.from_intrinsics(K_l, torch.eye(4))  # its pose is the T given to each render
         converged, recent = False, []
         n_level = cfg.coarse_iterations if not full else cfg.fine_iterations if len(levels) > 1 else n_max
+        opt.lr_scale, level_best = 1.0, math.inf
         for _ in range(max(0, min(n_level, n_max - it))):
             it += 1
-            # the pose-only backward: only the world-to-camera matrix asks for a gradient
-            view = T.to(dtype).clone().requires_grad_(True)
-            out = render(splats, Camera.from_intrinsics(K_l, view), backend=backend)
+            step_raster = subset.at(T) if subset is not None else raster
+            out = step_raster.render(camera, T)
             value, g_color, g_depth, g_expo = tracking_loss_and_grads(
                 out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
                 cfg.depth_weight, cfg.opacity_mask)
@@ -108,25 +119,29 @@ def track(
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             loss_value = value
             if full:  # contributions of coarser levels are in other pixel units
-                contribution = out.contribution
+                contribution = subset.scatter(out.contribution, len(splats)) if subset is not None else out.contribution
             if value < best_loss:  # a per-pixel mean: comparable across levels
-                best_T, best_loss, best_expo = T.clone(), value, params[6:].copy()
-            torch.autograd.backward([out.color, out.depth], [g_color, g_depth])
-            grad = np.concatenate([tangent_gradient(view.grad.double().cpu().numpy(), view.detach().double().cpu().numpy()),
-                                   g_expo])
+                best_T, best_loss, best_expo = T.copy(), value, params[6:].copy()
+            if value < level_best:
+                level_best = value
+            else:  # the last step did not lower this level's loss: smaller steps from here on
+                opt.lr_scale *= cfg.lr_decay
+                if opt.lr_scale < cfg.converge_lr_scale:
+                    converged = True
+                    break
+            grad = np.concatenate([tangent_gradient(step_raster.pose_gradient(g_color, g_depth), T), g_expo])
             params = opt.step(params, grad)
-            step = torch.as_tensor(params[:6].copy(), dtype=torch.float64)
+            step = params[:6].copy()
             params[:6] = 0.0
-            with torch.no_grad():
-                T = se3_exp(step.to(device)) @ T
-            if not (bool(torch.isfinite(T).all()) and np.isfinite(params).all()):
+            T = matmul4(se3_exp_np(step), T)
+            if not (np.isfinite(T).all() and np.isfinite(params).all()):
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             recent = (recent + [step])[-cfg.converge_window:]
-            if len(recent) == cfg.converge_window and float(torch.stack(recent).mean(0).norm()) < cfg.converge_threshold:
+            if len(recent) == cfg.converge_window and _mean_norm(recent) < cfg.converge_threshold:
                 converged = True
                 break
     return TrackingResult(
-        T_cw=T,
+        T_cw=torch.from_numpy(T).to(device),
         iterations=it,
         loss=loss_value,
         converged=converged,
@@ -135,10 +150,59 @@ def track(
     )
 
 
+def _mean_norm(steps: list[np.ndarray]) -> float:
+    """‖mean of the steps‖, summed in list order."""
+    total = np.zeros(6)
+    for s in steps:
+        total = total + s
+    m = total / len(steps)
+    return math.sqrt(sum(float(x) * float(x) for x in m))
+
+
+class _Subset:
+    """The splats a frame's tracking renders: culled at the first pose, culled again once the pose has
+    moved far enough that a splat's support box could have crossed the margin. That bound, in pixels,
+    is 2·f·(‖ΔR − I‖_F + ‖Δt‖ / z_min) with z_min the nearest kept splat's depth: a point at depth
+    z ≥ z_min moves by about f·(θ + ‖Δt‖/z) with θ ≤ ‖ΔR − I‖_F, doubled for the off-axis pixels and
+    the boxes' growth."""
+
+    def __init__(self, raster, K: Intrinsics, cfg: TrackingConfig):
+        self._full, self._margin = raster, cfg.cull_margin
+        self._camera = Camera.from_intrinsics(K, torch.eye(4))
+        self._focal = max(K.fx, K.fy)
+        self._index: torch.Tensor | None = None
+        self._raster, self._at, self._zmin = raster, None, 0.0
+
+    def at(self, T: np.ndarray):
+        """The raster to render pose ``T`` with (the last subset while it still holds)."""
+        if self._at is None or (self._index is not None and self._moved(T) > self._margin):
+            index, self._zmin = self._full.cull(self._camera, T, self._margin)
+            self._index, self._at = index, T.copy()
+            self._raster = self._full if index is None else self._full.subset(index)
+        return self._raster
+
+    def _moved(self, T: np.ndarray) -> float:
+        D = matmul4(T, np.linalg.inv(self._at))
+        rot = math.sqrt(sum((float(D[i, j]) - (i == j)) ** 2 for i in range(3) for j in range(3)))
+        shift = math.sqrt(sum(float(D[i, 3]) ** 2 for i in range(3)))
+        if self._zmin <= 0.0:
+            return math.inf
+        return 2.0 * self._focal * (rot + shift / self._zmin)
+
+    def scatter(self, values: torch.Tensor, n: int) -> torch.Tensor:
+        """Per-subset-splat ``values`` as (n,) over all splats (zero for the culled ones)."""
+        if self._index is None:
+            return values
+        return torch.zeros(n, dtype=values.dtype, device=values.device).index_copy_(0, self._index, values)
+
+
 def tangent_gradient(G: np.ndarray, T_cw: np.ndarray) -> np.ndarray:
     """∂L/∂τ at τ = 0 of a loss of Exp(τ)·T_cw, from G = ∂L/∂T_cw (4,4): ∂Exp/∂τ at 0 is the hat map,
-    so ∂L/∂ρ = G[:3,3] and ∂L/∂φ is the axial vector of the skew part of G·T_cwᵀ (top-left 3×3)."""
-    N = G[:3, :3] @ T_cw[:3, :3].T + np.outer(G[:3, 3], T_cw[:3, 3])
+    so ∂L/∂ρ = G[:3,3] and ∂L/∂φ is the axial vector of the skew part of G·T_cwᵀ (top-left 3×3),
+    summed in Python floats in a fixed order."""
+    g, t = G.tolist(), T_cw.tolist()
+    N = np.array([[g[i][0] * t[j][0] + g[i][1] * t[j][1] + g[i][2] * t[j][2] + g[i][3] * t[j][3] for j in range(3)]
+                  for i in range(3)])
     return np.array([G[0, 3], G[1, 3], G[2, 3], N[2, 1] - N[1, 2], N[0, 2] - N[2, 0], N[1, 0] - N[0, 1]])
 
 
@@ -151,19 +215,21 @@ class AdamW:
     def __init__(self, lr: np.ndarray, weight_decay: np.ndarray):
         self.lr, self.weight_decay = lr, weight_decay
         self.m, self.v, self.t = np.zeros_like(lr), np.zeros_like(lr), 0
+        self.lr_scale = 1.0  # the tracker's decay of every learning rate
 
     def step(self, p: np.ndarray, g: np.ndarray) -> np.ndarray:
         b1, b2 = self.BETAS
         self.t += 1
-        p = p * (1 - self.lr * self.weight_decay)
+        lr = self.lr * self.lr_scale
+        p = p * (1 - lr * self.weight_decay)
         self.m = b1 * self.m + (1 - b1) * g
         self.v = b2 * self.v + (1 - b2) * g * g
         denom = np.sqrt(self.v) / math.sqrt(1 - b2 ** self.t) + self.EPS
-        return p - self.lr / (1 - b1 ** self.t) * self.m / denom
+        return p - lr / (1 - b1 ** self.t) * self.m / denom
 
 
-def _diverged(T_cw: torch.Tensor, iterations: int, loss: float, exposure: np.ndarray,
+def _diverged(T_cw: np.ndarray, iterations: int, loss: float, exposure: np.ndarray,
               contribution: torch.Tensor) -> TrackingResult:
     """Tracking stopped by a non-finite loss, pose or exposure: the best finite state, unconverged."""
-    return TrackingResult(T_cw=T_cw, iterations=iterations, loss=loss if math.isfinite(loss) else math.nan,
+    return TrackingResult(T_cw=torch.from_numpy(T_cw).to(contribution.device), iterations=iterations, loss=loss if math.isfinite(loss) else math.nan,
                           converged=False, exposure=exposure, contribution=torch.nan_to_num(contribution))

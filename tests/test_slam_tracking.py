@@ -94,24 +94,94 @@ def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where):
     cfg = Config().tracking
     start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
     calls = []
-    real_render, real_exp = tracking_module.render, tracking_module.se3_exp
+    real_raster, real_exp = tracking_module.pose_raster, tracking_module.se3_exp_np
 
-    def nan_render(*a, **k):
-        calls.append(1)
-        out = real_render(*a, **k)
-        return dataclasses.replace(out, color=out.color * float("nan")) if len(calls) > 3 else out
+    class NanRaster:
+        def __init__(self, raster):
+            self._raster = raster
+
+        def render(self, camera, T):
+            calls.append(1)
+            out = self._raster.render(camera, T)
+            return dataclasses.replace(out, color=out.color * float("nan")) if len(calls) > 3 else out
+
+        def pose_gradient(self, g_color, g_depth):
+            return self._raster.pose_gradient(g_color, g_depth)
+
+        def cull(self, camera, T, margin):
+            return self._raster.cull(camera, T, margin)
+
+        def subset(self, index):
+            return NanRaster(self._raster.subset(index))
 
     def nan_exp(step):
         calls.append(1)
         return real_exp(step) * (float("nan") if len(calls) > 3 else 1.0)
 
     if where == "loss":
-        monkeypatch.setattr(tracking_module, "render", nan_render)
+        monkeypatch.setattr(tracking_module, "pose_raster", lambda *a: NanRaster(real_raster(*a)))
     else:
-        monkeypatch.setattr(tracking_module, "se3_exp", nan_exp)
+        monkeypatch.setattr(tracking_module, "se3_exp_np", nan_exp)
     res = track(splats, K, start, color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=80)
     assert not res.converged and res.iterations == 4
     assert torch.isfinite(res.T_cw).all() and np.isfinite(res.exposure).all() and np.isfinite(res.loss)
     assert torch.isfinite(res.contribution).all()
     # the best of the three finite steps: closer to the truth than the start
     assert _pose_error(res.T_cw, T_true)[0] < _pose_error(start, T_true)[0]
+
+
+def test_se3_exp_np_matches_the_torch_exponential():
+    from slam.render.se3 import matmul4, se3_exp_np
+
+    for tau in ([1e-3, -2e-3, 5e-4, 2e-3, -1e-3, 3e-3], [0.1, 0.2, -0.3, 0.05, 0.09, -0.02],
+                [0.3, -0.1, 0.2, 0.8, -0.4, 0.3], [0.0] * 6):
+        t = torch.tensor(tau, dtype=torch.float64)
+        np.testing.assert_allclose(se3_exp_np(t.numpy()), se3_exp(t).numpy(), rtol=0, atol=1e-15)
+    A, B = se3_exp(torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5, 0.6], dtype=torch.float64)).numpy(), np.arange(16.0).reshape(4, 4)
+    np.testing.assert_allclose(matmul4(A, B), A @ B, rtol=1e-15)
+
+
+def test_culled_tracking_gives_the_same_bits_as_rendering_every_splat():
+    """Splats far outside the view (behind the camera, beside the frustum) are culled once per frame,
+    and tracking on the subset returns exactly what tracking on all splats does."""
+    from slam.render import Splats, cpu
+
+    if not cpu.available():
+        pytest.skip("the compiled renderer is not built")
+    K, splats, T_true, color, depth = _scene()
+    n = len(splats)
+    # copies of the scene moved 100 m sideways and 5 m behind the camera: never visible
+    T_wc = torch.linalg.inv(T_true).float()
+    side = splats.means + T_wc[:3, 0] * 100.0
+    behind = splats.means - T_wc[:3, 2] * 5.0
+    more = Splats(torch.cat([splats.means, side, behind]), splats.quats.repeat(3, 1), splats.scales.repeat(3, 1),
+                  splats.colors.repeat(3, 1), splats.opacities.repeat(3))
+    start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
+    cfg = Config().tracking
+    index, zmin = cpu.PoseRaster(more).cull(Camera.from_intrinsics(K, torch.eye(4)), start.numpy(), cfg.cull_margin)
+    assert 0 < len(index) <= n and zmin > 0  # only the scene itself is kept
+    culled = track(more, K, start, color, depth, pixel_rays(K), cfg, max_iterations=30)
+    cfg.cull = False
+    every = track(more, K, start, color, depth, pixel_rays(K), cfg, max_iterations=30)
+    assert culled.iterations == every.iterations
+    assert torch.equal(culled.T_cw, every.T_cw) and culled.loss == every.loss
+    assert torch.equal(culled.contribution, every.contribution) and (culled.contribution[n:] == 0).all()
+
+
+def test_the_direct_pose_raster_gives_autograds_pose_gradient():
+    from slam.losses import tracking_loss_and_grads
+    from slam.render import cpu
+
+    if not cpu.available():
+        pytest.skip("the compiled renderer is not built")
+    K, splats, T_true, color, depth = _scene()
+    T = (se3_exp(torch.tensor([0.01, 0.0, -0.01, 0.005, 0.0, 0.004], dtype=torch.float64)) @ T_true).numpy()
+    cam = Camera.from_intrinsics(K, torch.eye(4))
+    grads = []
+    for raster in (cpu.PoseRaster(splats), __import__("slam.render.api", fromlist=["x"]).AutogradPoseRaster(splats, "cpu")):
+        out = raster.render(cam, T)
+        _, g_c, g_d, _ = tracking_loss_and_grads(out.color, out.depth, out.normal, out.opacity, color, depth,
+                                                 pixel_rays(K), (0.0, 0.0), 5.0, 0.95)
+        grads.append(raster.pose_gradient(g_c, g_d))
+    assert np.abs(grads[0]).max() > 0
+    assert np.array_equal(grads[0], grads[1])

@@ -1,6 +1,9 @@
 """render(): one entry point in front of the reference and the compiled CPU kernel."""
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import torch
 
 from .reference import render_reference
@@ -34,3 +37,45 @@ def render(splats: Splats, camera: Camera, tau: torch.Tensor | None = None, back
     if device.type == "cpu" and dtype == torch.float32 and cpu.available():
         return cpu.render_cpu(splats, camera, T_cw)
     return render_reference(splats, camera, T_cw)
+
+
+class AutogradPoseRaster:
+    """``PoseRaster``'s interface over render() and autograd, for the backends and tensors the compiled
+    kernel does not take (the reference, CUDA, float64): no culling (its subset is every splat)."""
+
+    def __init__(self, splats: Splats, backend: str):
+        self._splats, self._backend = splats, backend
+        self._last = None
+
+    def render(self, camera: Camera, world_to_camera: np.ndarray) -> RenderOutput:
+        s = self._splats
+        view = torch.as_tensor(world_to_camera, dtype=s.means.dtype, device=s.means.device).requires_grad_(True)
+        cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, view)
+        out = render(s, cam, backend=self._backend)
+        self._last = (view, out)
+        return out
+
+    def pose_gradient(self, g_color: torch.Tensor, g_depth: torch.Tensor) -> np.ndarray:
+        view, out = self._last
+        torch.autograd.backward([out.color, out.depth], [g_color, g_depth])
+        return view.grad.double().cpu().numpy()
+
+    def cull(self, camera: Camera, world_to_camera: np.ndarray, margin: float):
+        return None, math.inf
+
+
+def pose_raster(splats: Splats, backend: str = "auto"):
+    """What the tracker renders with: the compiled kernel called directly (``cpu.PoseRaster``) where
+    render() would use it, else ``AutogradPoseRaster``."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    splats.validate()
+    from . import cpu
+
+    kernel_takes = splats.means.device.type == "cpu" and splats.means.dtype == torch.float32
+    if backend == "cpu" or (backend == "auto" and kernel_takes and cpu.available()):
+        if not kernel_takes:
+            raise ValueError(f"the cpu render backend takes float32 CPU tensors, got {splats.means.dtype} "
+                             f"on {splats.means.device}")
+        return cpu.PoseRaster(splats)
+    return AutogradPoseRaster(splats, backend)

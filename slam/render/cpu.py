@@ -1,7 +1,9 @@
 """The compiled CPU renderer behind an autograd.Function: the kernel's hand-written backward gives
-the gradients of every splat parameter and of the world-to-camera matrix (hence of τ)."""
+the gradients of every splat parameter and of the world-to-camera matrix (hence of τ); and the
+same forward and pose-only backward called directly (``PoseRaster``) for the tracker's loop."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from . import build
@@ -55,3 +57,53 @@ def render_cpu(splats: Splats, camera: Camera, world_to_camera: torch.Tensor) ->
         world_to_camera.to(torch.float32), args)
     return RenderOutput(color=color, depth=depth, normal=normal, opacity=opacity, contribution=contribution,
                         visible=visible)
+
+
+class PoseRaster:
+    """Renders fixed float32 CPU splats at changing poses and gives ∂L/∂T_cw of the last render from the
+    loss's colour and depth gradients: the kernel's forward and pose-only backward without autograd's
+    Function, graph and leaf tensors (a tracking step's overhead). The same calls as ``render_cpu`` and
+    ``backward()`` with only the pose asking for a gradient, so the same bits."""
+
+    def __init__(self, splats: Splats):
+        if build.get() is None:
+            raise RuntimeError("the compiled CPU renderer could not be built; use backend='reference'")
+        self._tensors = [t.detach().contiguous() for t in (splats.means, splats.quats, splats.scales, splats.colors,
+                                                         splats.opacities)]
+        self._saved = None
+
+    def render(self, camera: Camera, world_to_camera: np.ndarray) -> RenderOutput:
+        """Render at ``world_to_camera`` ((4,4) float64 array, taken to float32 as render_cpu does)."""
+        means, quats, scales, colors, opacities = self._tensors
+        args = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy), int(camera.width),
+                int(camera.height))
+        view = torch.from_numpy(np.ascontiguousarray(world_to_camera, dtype=np.float32))
+        color, depth, normal, opacity, contribution, visible, *state = build.get().forward(
+            means, quats, scales, colors, opacities, view, *args, *_CONSTANTS)
+        self._saved = (view, args, opacity, depth, state)
+        return RenderOutput(color=color, depth=depth, normal=normal, opacity=opacity, contribution=contribution,
+                            visible=visible)
+
+    def pose_gradient(self, g_color: torch.Tensor, g_depth: torch.Tensor) -> np.ndarray:
+        """∂L/∂T_cw (4,4 float64) of the last render, given ∂L/∂colour and ∂L/∂depth."""
+        view, args, opacity, depth, state = self._saved
+        means, quats, scales = self._tensors[:3]
+        empty = means.new_empty(0)
+        *_, g_view = build.get().backward(means, quats, scales, view, *args, *_CONSTANTS, *state, opacity, depth,
+                                          g_color, g_depth, empty, empty, False, True)
+        return g_view.double().numpy()
+
+    def subset(self, index: torch.Tensor) -> "PoseRaster":
+        """The raster of the splats at ``index`` (int64, ascending)."""
+        return PoseRaster(Splats(*(t.index_select(0, index) for t in self._tensors)))
+
+    def cull(self, camera: Camera, world_to_camera: np.ndarray, margin: float) -> tuple[torch.Tensor, float]:
+        """Indices (ascending) of the splats whose α-support meets the image grown by ``margin`` pixels on
+        every side, and the smallest camera depth among them: a subset that renders the same bits at every
+        pose where no splat outside it becomes visible."""
+        means, quats, scales, _, opacities = self._tensors
+        view = torch.from_numpy(np.ascontiguousarray(world_to_camera, dtype=np.float32))
+        idx, zmin = build.get().cull(means, quats, scales, opacities, view, float(camera.fx), float(camera.fy),
+                                     float(camera.cx), float(camera.cy), int(camera.width), int(camera.height),
+                                     NEAR, float(margin))
+        return idx, float(zmin)

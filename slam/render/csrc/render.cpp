@@ -467,6 +467,39 @@ struct alignas(64) TileState {
   int32_t last[256];
 };
 
+// The splats a tracker may see while the pose moves a little: those whose α-support box meets the image
+// grown by `margin` pixels on every side, centre in front of near/2. Returns {indices (int64, ascending),
+// the smallest camera depth among them (double; inf when none)}. Rendering that subset gives the same bits
+// as rendering all splats wherever it holds every splat forward() finds visible: forward() keeps the
+// visible splats in index order, so their depth order, tile entries and reduction blocks are unchanged.
+std::vector<at::Tensor> cull(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor opacities,
+                             at::Tensor viewmat, double fx, double fy, double cx, double cy, int64_t W, int64_t H,
+                             double near, double margin) {
+  const double m = std::max(0.0, margin);
+  const int64_t pad = int64_t(std::ceil(m));
+  const Params P = make_params(viewmat, fx, fy, cx + pad, cy + pad, W + 2 * pad, H + 2 * pad, 0.5 * near, 0, 0, 0, 0);
+  means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous(); opacities = opacities.contiguous();
+  const int64_t N = means.size(0);
+  const float* mp = means.data_ptr<float>(); const float* qp = quats.data_ptr<float>();
+  const float* sp = scales.data_ptr<float>(); const float* op = opacities.data_ptr<float>();
+  std::vector<int64_t> keep;
+  keep.reserve(size_t(N));
+  double zmin = INFINITY;
+  for (int64_t k = 0; k < N; ++k) {
+    Geo g;
+    geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, g);
+    int32_t box[4];
+    if (!support_box(P, g, op[k], box)) continue;
+    keep.push_back(k);
+    zmin = std::min(zmin, g.r2.z);
+  }
+  at::Tensor idx = at::empty({int64_t(keep.size())}, means.options().dtype(at::kLong));
+  std::copy(keep.begin(), keep.end(), idx.data_ptr<int64_t>());
+  at::Tensor z = at::empty({}, means.options().dtype(at::kDouble));
+  z.data_ptr<double>()[0] = zmin;
+  return {idx, z};
+}
+
 std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor colors,
                                 at::Tensor opacities, at::Tensor viewmat, double fx, double fy, double cx, double cy,
                                 int64_t W, int64_t H, double near, double amax, double amin, double tmin,
@@ -1159,6 +1192,7 @@ std::vector<double> phase_ms() { return std::vector<double>(g_phase_ms, g_phase_
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
+  m.def("cull", &cull, "indices of the splats whose support meets the image grown by a margin (tracking's subset)");
   m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
   m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
   m.def("normal_loss", &normal_loss, "the depth-normal consistency loss and its gradients (slam/losses.py mapping_loss)");
