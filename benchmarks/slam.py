@@ -1,16 +1,19 @@
 """`gslog run` speed, accuracy and record size on the sample session, today's defaults next to the old ones.
 
-    .venv/bin/python benchmarks/slam.py                          # all 90 frames at 320x240 and 160x120
-    .venv/bin/python benchmarks/slam.py --res 640x480 --session big.mcap   # a scaled-up session
+    .venv/bin/python benchmarks/slam.py                          # all 90 frames at 320x240, 160x120, 640x480
+    .venv/bin/python benchmarks/slam.py --res 640x480 --baseline-res 640x480   # with the old defaults there too
     .venv/bin/python benchmarks/slam.py --frames 30 --res 160x120 --set tracking.coarse_levels=1 --no-baseline
 
-For every resolution it runs the defaults and then the previous defaults (``BASELINE``: the values
+640x480 is the 320x240 sample scaled up (``input.scale=2``, bilinear colour, nearest depth): the
+issue's "scaled-up session". For every resolution it runs the defaults and, at those of ``--baseline-res``
+(by default not 640x480, where the old defaults take a quarter of an hour), then the previous defaults (``BASELINE``: the values
 the config had before the speed work, so a speed-up is a ratio measured side by side on the same
 machine in the same minute) and prints per run: frames/s (wall clock), ATE RMSE, tracking ms and
 iterations per frame, mapping ms per keyframe, each process's busy share of the wall clock (front-end:
 tracking + recording; back-end: mapping + loop closure), and the run file's KiB per frame with its
 share of the session's, and the CPU seconds each process used (less sensitive to a busy machine than
-the wall clock; the back-end's is counted when its process ends). Targets on 2 cores (issue 10): >= 2 frames/s at 320x240, >= 4 at 160x120.
+the wall clock; the back-end's is counted when its process ends). Targets on 2 cores (issue 10): >= 2 frames/s
+at 320x240, >= 4 at 160x120, >= 0.5 at 640x480.
 Timings are wall-clock: on a shared machine read them with the load averages printed before and after.
 """
 from __future__ import annotations
@@ -37,7 +40,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 # the front-end waiting for every keyframe's map, every pixel in every mapping iteration)
 BASELINE = [
     "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.motion_prior=false",
-    "tracking.converge_window=1",
+    "tracking.converge_window=1", "tracking.cull=false",
     "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
 ]
 
@@ -78,7 +81,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--session", type=Path, default=SAMPLE)
     ap.add_argument("--frames", type=int, default=None, help="frames of the session to run (default: all)")
-    ap.add_argument("--res", default="320x240,160x120", help="comma-separated WxH (the session's aspect ratio)")
+    ap.add_argument("--res", default="320x240,160x120,640x480",
+                    help="comma-separated WxH (the session's aspect ratio; above its size the frames are scaled up)")
+    ap.add_argument("--baseline-res", default="320x240,160x120",
+                    help="the resolutions of --res that also run the previous defaults")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override of the new defaults (the baseline run does not get it)")
     ap.add_argument("--no-baseline", action="store_true", help="skip the previous defaults' run")
@@ -102,7 +108,8 @@ def main() -> None:
         scale = w / k.width
         if round(k.height * scale) != h:
             raise SystemExit(f"{res} is not the session's aspect ratio ({k.width}x{k.height})")
-        runs = [("defaults", args.overrides)] + ([] if args.no_baseline else [("baseline", BASELINE)])
+        with_baseline = not args.no_baseline and res in args.baseline_res.split(",")
+        runs = [("defaults", args.overrides)] + ([("baseline", BASELINE)] if with_baseline else [])
         for name, overrides in runs:
             m = measure(args.session, res, scale, args.frames, overrides)
             rows.append(m)
@@ -111,8 +118,8 @@ def main() -> None:
                   f"{m['front']:>10.0%} {m['back']:>9.0%} {m['kib']:>9.1f} {m['kib'] / session_per_frame:>10.1%} "
                   f"{m['cpu_front']:>8.0f}/{m['cpu_back']:<7.0f}  {loadavg()}", flush=True)
             m["config"] = name
-    if not args.no_baseline:
-        for res in dict.fromkeys(m["res"] for m in rows):
+    for res in dict.fromkeys(m["res"] for m in rows):
+        if sum(m["res"] == res for m in rows) == 2:
             new, old = (next(m for m in rows if m["res"] == res and m["config"] == c) for c in ("defaults", "baseline"))
             cpu = (old["cpu_front"] + old["cpu_back"]) / (new["cpu_front"] + new["cpu_back"])
             print(f"{res}: {new['fps'] / old['fps']:.2f}x frames/s, {cpu:.2f}x less CPU time, "
