@@ -36,6 +36,7 @@ class TrackingConfig:
     converge_window: int = 5  # steps averaged by that test
     lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
     converge_lr_scale: float = 0.0  # a level stops once that decay has brought its lrs below this share
+    coarse_alpha_min: float = 1.0 / 255.0  # coarse levels skip splat-pixel pairs below this alpha (compiled kernel)
     cull: bool = True  # steps render only the splats whose support meets the image grown by cull_margin
     cull_margin: float = 16.0  # pixels at full resolution; culled again when the pose moves enough to need it
     motion_prior: bool = True  # start from the constant-velocity prediction instead of the last pose
@@ -290,7 +291,8 @@ LIMITS: dict[str, Range | Choice] = {
     "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE,
     "tracking.coarse_levels": Range(0, 8), "tracking.coarse_iterations": STEPS, "tracking.fine_iterations": STEPS,
     "tracking.converge_window": Range(1, 1000),
-    "tracking.lr_decay": Range(0.0, 1.0), "tracking.cull_margin": NON_NEGATIVE, "tracking.converge_lr_scale": Range(0.0, 1.0),
+    "tracking.lr_decay": Range(0.0, 1.0), "tracking.cull_margin": NON_NEGATIVE,
+    "tracking.coarse_alpha_min": Range(1.0 / 255.0, 0.99), "tracking.converge_lr_scale": Range(0.0, 1.0),
     "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
     "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION,
     "keyframes.covisibility": FRACTION, "keyframes.distance": NON_NEGATIVE, "keyframes.visibility": NON_NEGATIVE,

@@ -23,6 +23,7 @@ from slam.config import TrackingConfig
 from slam.losses import pixel_rays, tracking_loss_and_grads
 from slam.render import Camera, Splats
 from slam.render.api import pose_raster
+from slam.render.reference import ALPHA_MIN
 from slam.render.se3 import matmul4, se3_exp_np
 from slam.types import Intrinsics
 
@@ -83,7 +84,8 @@ def track(
     than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not), or
     once ``cfg.lr_decay``, applied after every step that did not lower the level's loss, has taken the
     learning rates below ``cfg.converge_lr_scale`` of their start. The optimiser's moments carry over
-    from level to level. Splats get no gradient (pose-only backward). With ``cfg.cull`` the steps
+    from level to level. Coarse levels render with the compiled kernel's α threshold
+    ``cfg.coarse_alpha_min`` (the renderer's 1/255 by default). Splats get no gradient (pose-only backward). With ``cfg.cull`` the steps
     render only the splats whose support meets the image grown by ``cfg.cull_margin`` pixels at the
     start pose, culled again whenever the pose has moved enough that a splat outside could have come
     in: the same images as rendering every splat, without projecting the others at every step.
@@ -111,7 +113,7 @@ def track(
         for _ in range(max(0, min(n_level, n_max - it))):
             it += 1
             step_raster = subset.at(T) if subset is not None else raster
-            out = step_raster.render(camera, T)
+            out = step_raster.render(camera, T, ALPHA_MIN if full else cfg.coarse_alpha_min)
             value, g_color, g_depth, g_expo = tracking_loss_and_grads(
                 out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
                 cfg.depth_weight, cfg.opacity_mask)

@@ -100,9 +100,9 @@ def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where):
         def __init__(self, raster):
             self._raster = raster
 
-        def render(self, camera, T):
+        def render(self, camera, T, alpha_min):
             calls.append(1)
-            out = self._raster.render(camera, T)
+            out = self._raster.render(camera, T, alpha_min)
             return dataclasses.replace(out, color=out.color * float("nan")) if len(calls) > 3 else out
 
         def pose_gradient(self, g_color, g_depth):

@@ -47,7 +47,8 @@ class AutogradPoseRaster:
         self._splats, self._backend = splats, backend
         self._last = None
 
-    def render(self, camera: Camera, world_to_camera: np.ndarray) -> RenderOutput:
+    def render(self, camera: Camera, world_to_camera: np.ndarray, alpha_min: float | None = None) -> RenderOutput:
+        """render() at ``world_to_camera``; ``alpha_min`` is the compiled kernel's alone and ignored here."""
         s = self._splats
         view = torch.as_tensor(world_to_camera, dtype=s.means.dtype, device=s.means.device).requires_grad_(True)
         cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, view)

@@ -72,15 +72,18 @@ class PoseRaster:
                                                          splats.opacities)]
         self._saved = None
 
-    def render(self, camera: Camera, world_to_camera: np.ndarray) -> RenderOutput:
-        """Render at ``world_to_camera`` ((4,4) float64 array, taken to float32 as render_cpu does)."""
+    def render(self, camera: Camera, world_to_camera: np.ndarray, alpha_min: float = ALPHA_MIN) -> RenderOutput:
+        """Render at ``world_to_camera`` ((4,4) float64 array, taken to float32 as render_cpu does);
+        ``alpha_min`` above the renderer's 1/255 drops the fainter splat-pixel pairs (smaller boxes: cheaper,
+        coarser)."""
         means, quats, scales, colors, opacities = self._tensors
         args = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy), int(camera.width),
                 int(camera.height))
         view = torch.from_numpy(np.ascontiguousarray(world_to_camera, dtype=np.float32))
+        constants = (NEAR, ALPHA_MAX, float(alpha_min), T_MIN, FILTER_INV_SQUARE)
         color, depth, normal, opacity, contribution, visible, *state = build.get().forward(
-            means, quats, scales, colors, opacities, view, *args, *_CONSTANTS)
-        self._saved = (view, args, opacity, depth, state)
+            means, quats, scales, colors, opacities, view, *args, *constants)
+        self._saved = (view, args + constants, opacity, depth, state)
         return RenderOutput(color=color, depth=depth, normal=normal, opacity=opacity, contribution=contribution,
                             visible=visible)
 
@@ -89,7 +92,7 @@ class PoseRaster:
         view, args, opacity, depth, state = self._saved
         means, quats, scales = self._tensors[:3]
         empty = means.new_empty(0)
-        *_, g_view = build.get().backward(means, quats, scales, view, *args, *_CONSTANTS, *state, opacity, depth,
+        *_, g_view = build.get().backward(means, quats, scales, view, *args, *state, opacity, depth,
                                           g_color, g_depth, empty, empty, False, True)
         return g_view.double().numpy()
 
@@ -105,5 +108,5 @@ class PoseRaster:
         view = torch.from_numpy(np.ascontiguousarray(world_to_camera, dtype=np.float32))
         idx, zmin = build.get().cull(means, quats, scales, opacities, view, float(camera.fx), float(camera.fy),
                                      float(camera.cx), float(camera.cy), int(camera.width), int(camera.height),
-                                     NEAR, float(margin))
+                                     NEAR, ALPHA_MIN, float(margin))
         return idx, float(zmin)

@@ -289,9 +289,10 @@ static inline void geometry(const Params& P, const float* mean, const float* qua
   g.r2 = {tu.z, tv.z, m.z};
 }
 
-// Frustum culling and the pixel box of the α ≥ 1/255 support; mirrors reference.support_box.
+// Frustum culling and the pixel box of the α ≥ amin support; mirrors reference.support_box (amin = 1/255,
+// whose reciprocal is 255 exactly; a coarse tracking level may ask for a larger amin, a smaller box).
 static inline bool support_box(const Params& P, const Geo& g, double o, int32_t* box) {
-  const double lnv = ln_fixed(255.0 * o);
+  const double lnv = ln_fixed((1.0 / P.amin) * o);
   const double Tw2 = g.r2.z;
   if (!(Tw2 > P.near) || !(lnv > 0)) return false;
   const double r3 = 2.0 * lnv;
@@ -468,16 +469,16 @@ struct alignas(64) TileState {
 };
 
 // The splats a tracker may see while the pose moves a little: those whose α-support box meets the image
-// grown by `margin` pixels on every side, centre in front of near/2. Returns {indices (int64, ascending),
+// grown by `margin` pixels on every side, centre in front of near/2, for the α ≥ amin support. Returns {indices (int64, ascending),
 // the smallest camera depth among them (double; inf when none)}. Rendering that subset gives the same bits
 // as rendering all splats wherever it holds every splat forward() finds visible: forward() keeps the
 // visible splats in index order, so their depth order, tile entries and reduction blocks are unchanged.
 std::vector<at::Tensor> cull(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor opacities,
                              at::Tensor viewmat, double fx, double fy, double cx, double cy, int64_t W, int64_t H,
-                             double near, double margin) {
+                             double near, double amin, double margin) {
   const double m = std::max(0.0, margin);
   const int64_t pad = int64_t(std::ceil(m));
-  const Params P = make_params(viewmat, fx, fy, cx + pad, cy + pad, W + 2 * pad, H + 2 * pad, 0.5 * near, 0, 0, 0, 0);
+  const Params P = make_params(viewmat, fx, fy, cx + pad, cy + pad, W + 2 * pad, H + 2 * pad, 0.5 * near, 0, amin, 0, 0);
   means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous(); opacities = opacities.contiguous();
   const int64_t N = means.size(0);
   const float* mp = means.data_ptr<float>(); const float* qp = quats.data_ptr<float>();
