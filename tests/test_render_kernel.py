@@ -174,3 +174,30 @@ def test_an_edge_on_splat_gives_finite_gradients_like_the_reference():
         assert all(torch.isfinite(g).all() for g in grads[backend]), backend
     for a, b in zip(grads["cpu"], grads["reference"]):
         assert torch.allclose(a, b, rtol=1e-3, atol=1e-3 * float(b.abs().max()) + 1e-6)
+
+
+def test_a_higher_alpha_threshold_matches_the_reference_with_that_threshold(monkeypatch):
+    """tracking.coarse_alpha_min: the kernel's support box and α test from its amin argument, against
+    the reference with ALPHA_MIN set to the same value — outputs and the pose gradient (PoseRaster)."""
+    import numpy as np
+
+    from slam.render import cpu, reference
+    from slam.render.api import AutogradPoseRaster
+
+    s, cam = SCENES["room"]
+    T = cam.world_to_camera.double().numpy()
+    fast = cpu.PoseRaster(s)
+    out = fast.render(cam, T, alpha_min=0.05)
+    monkeypatch.setattr(reference, "ALPHA_MIN", 0.05)
+    slow = AutogradPoseRaster(Splats(*(getattr(s, n).detach().double() for n in PARAMS)), "reference")
+    ref = slow.render(cam, T)
+    faint = fast.render(cam, T)  # the default threshold: more pairs, so a different image
+    assert _rel(faint.opacity, out.opacity) > 1e-3
+    for n in OUTPUTS + ("contribution",):
+        assert _rel(getattr(out, n), getattr(ref, n)) < 1e-5, n
+    out = fast.render(cam, T, alpha_min=0.05)
+    g = torch.Generator().manual_seed(1)
+    gc, gd = torch.rand(out.color.shape, generator=g), torch.rand(out.depth.shape, generator=g)
+    mine = fast.pose_gradient(gc, gd)
+    theirs = slow.pose_gradient(gc.double(), gd.double())
+    assert np.abs(mine - theirs).max() / np.abs(theirs).max() < 1e-4

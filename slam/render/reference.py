@@ -54,12 +54,12 @@ class Projection:
 
 
 def support_box(Tu, Tv, Tw, opacities, width: int, height: int):
-    """Pixel box of the α ≥ 1/255 support (3D ellipse ∪ low-pass disc) and the visibility mask.
+    """Pixel box of the α ≥ ALPHA_MIN (1/255) support (3D ellipse ∪ low-pass disc) and the visibility mask.
 
     Computed in float64 from detached inputs; the kernel does the same in double.
     """
     Tu, Tv, Tw = Tu.double(), Tv.double(), Tw.double()
-    lnv = torch.log(255.0 * opacities.double())
+    lnv = torch.log((1.0 / ALPHA_MIN) * opacities.double())  # 1 / (1/255) is 255 exactly
     r3 = 2.0 * lnv  # u² + v² bound of the ellipse part
 
     def dual(i, j):
