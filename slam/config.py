@@ -32,11 +32,13 @@ class TrackingConfig:
     coarse_levels: int = 1  # coarse-to-fine: this many halved resolutions first (0: full resolution only)
     coarse_iterations: int = 30  # most steps at each coarse level (sample at 320x240: 30 -> ATE 2.97 mm, 25 -> 3.63)
     fine_iterations: int = 8  # most steps at full resolution after coarse levels
-    converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
+    converge_threshold: float = 2e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
+    # (sample at 320x240: 1e-4 never fires, 37.9 steps a frame; 2e-4 34.3, ATE 3.03 -> 2.99 mm; 3e-4 28.7, 3.24 mm)
     converge_window: int = 5  # steps averaged by that test
     lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
+    # (1: off; sample at 320x240: 0.9 with converge_lr_scale 0.3 gave 27.6 steps but ATE 4.74 mm, 0.8/0.1 7.64 mm)
     converge_lr_scale: float = 0.0  # a level stops once that decay has brought its lrs below this share
-    coarse_alpha_min: float = 1.0 / 255.0  # coarse levels skip splat-pixel pairs below this alpha (compiled kernel)
+    coarse_alpha_min: float = 0.05  # coarse levels skip splat-pixel pairs below this alpha (compiled kernel; 1/255 off)
     cull: bool = True  # steps render only the splats whose support meets the image grown by cull_margin
     cull_margin: float = 16.0  # pixels at full resolution; culled again when the pose moves enough to need it
     motion_prior: bool = True  # start from the constant-velocity prediction instead of the last pose
