@@ -40,7 +40,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 # the front-end waiting for every keyframe's map, every pixel in every mapping iteration)
 BASELINE = [
     "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.motion_prior=false",
-    "tracking.converge_window=1", "tracking.converge_threshold=1e-4", "tracking.cull=false",
+    "tracking.converge_window=1", "tracking.cull=false",
     "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
 ]
 
