@@ -33,8 +33,8 @@ class TrackingConfig:
     coarse_iterations: int = 30  # most steps at each coarse level (sample at 320x240: 30 -> ATE 2.97 mm, 25 -> 3.63)
     fine_iterations: int = 8  # most steps at full resolution after coarse levels
     converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
-    # and the exposure's mean step < this * lr_exposure / lr_translation (2e-4: at 320x240 37.9 steps as 1e-4;
-    # at 160x120, where it decides, 40.4 -> 27.2 steps but ATE 2.68 -> 3.97 mm)
+    # (2e-4 with the exposure also in the test: 320x240 37.9 steps as 1e-4, 160x120 40.4 -> 27.2 but ATE 2.68 -> 3.97
+    # mm; 2e-4 on the pose alone: 320x240 37.9 -> 34.3, 2.99 mm, but a darker frame keeps gain -0.07 of -0.22)
     converge_window: int = 5  # steps averaged by that test
     lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
     # (1: off; sample at 320x240: 0.9 with converge_lr_scale 0.3 gave 27.6 steps but ATE 4.74 mm, 0.8/0.1 7.64 mm)

@@ -81,8 +81,7 @@ def track(
     resolutions, then up to ``cfg.fine_iterations`` at full resolution (all of them there when the
     image has no coarse level), ``max_iterations`` (default ``cfg.max_iterations``) steps at most in all.
     A level stops early once the mean of its last ``cfg.converge_window`` steps moves the pose less
-    than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not) and
-    their exposure steps less than that threshold times lr_exposure / lr_translation, or
+    than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not), or
     once ``cfg.lr_decay``, applied after every step that did not lower the level's loss, has taken the
     learning rates below ``cfg.converge_lr_scale`` of their start. The optimiser's moments carry over
     from level to level. Coarse levels render with the compiled kernel's α threshold
@@ -98,8 +97,6 @@ def track(
                 np.array([cfg.weight_decay] * 6 + [cfg.weight_decay if cfg.exposure else 0.0] * 2))
     params = np.zeros(8)  # τ = (ρ, φ), always 0 before a step (folded into T after it), then log-gain a, offset b
     n_max = cfg.max_iterations if max_iterations is None else max_iterations
-    # the exposure's steps are Adam's too, so in proportion to its learning rate
-    expo_threshold = math.inf if lr_expo == 0 else cfg.converge_threshold * lr_expo / max(cfg.lr_translation, 1e-12)
     levels = pyramid(K, color, depth, cfg.coarse_levels)
     loss_value, converged, it = float("nan"), False, 0
     raster = pose_raster(splats, backend)
@@ -135,16 +132,14 @@ def track(
                     converged = True
                     break
             grad = np.concatenate([tangent_gradient(step_raster.pose_gradient(g_color, g_depth), T), g_expo])
-            expo_before = params[6:].copy()
             params = opt.step(params, grad)
             step = params[:6].copy()
             params[:6] = 0.0
             T = matmul4(se3_exp_np(step), T)
             if not (np.isfinite(T).all() and np.isfinite(params).all()):
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
-            recent = (recent + [(step, params[6:] - expo_before)])[-cfg.converge_window:]
-            if len(recent) == cfg.converge_window and _mean_norm([r[0] for r in recent]) < cfg.converge_threshold \
-                    and _mean_norm([r[1] for r in recent]) < expo_threshold:
+            recent = (recent + [step])[-cfg.converge_window:]
+            if len(recent) == cfg.converge_window and _mean_norm(recent) < cfg.converge_threshold:
                 converged = True
                 break
     return TrackingResult(
@@ -159,7 +154,7 @@ def track(
 
 def _mean_norm(steps: list[np.ndarray]) -> float:
     """‖mean of the steps‖, summed in list order."""
-    total = np.zeros_like(steps[0])
+    total = np.zeros(6)
     for s in steps:
         total = total + s
     m = total / len(steps)
