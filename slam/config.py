@@ -33,7 +33,15 @@ class TrackingConfig:
     coarse_iterations: int = 30  # most steps at each coarse level (sample at 320x240: 30 -> ATE 2.97 mm, 25 -> 3.63)
     fine_iterations: int = 8  # most steps at full resolution after coarse levels
     converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
+    # (2e-4 with the exposure also in the test: 320x240 37.9 steps as 1e-4, 160x120 40.4 -> 27.2 but ATE 2.68 -> 3.97
+    # mm; 2e-4 on the pose alone: 320x240 37.9 -> 34.3, 2.99 mm, but a darker frame keeps gain -0.07 of -0.22)
     converge_window: int = 5  # steps averaged by that test
+    lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
+    # (1: off; sample at 320x240: 0.9 with converge_lr_scale 0.3 gave 27.6 steps but ATE 4.74 mm, 0.8/0.1 7.64 mm)
+    converge_lr_scale: float = 0.0  # a level stops once that decay has brought its lrs below this share
+    coarse_alpha_min: float = 0.05  # coarse levels skip splat-pixel pairs below this alpha (compiled kernel; 1/255 off)
+    cull: bool = True  # steps render only the splats whose support meets the image grown by cull_margin
+    cull_margin: float = 16.0  # pixels at full resolution; culled again when the pose moves enough to need it
     motion_prior: bool = True  # start from the constant-velocity prediction instead of the last pose
     lr_translation: float = 0.001
     lr_rotation: float = 0.0025
@@ -286,6 +294,8 @@ LIMITS: dict[str, Range | Choice] = {
     "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE,
     "tracking.coarse_levels": Range(0, 8), "tracking.coarse_iterations": STEPS, "tracking.fine_iterations": STEPS,
     "tracking.converge_window": Range(1, 1000),
+    "tracking.lr_decay": Range(0.0, 1.0), "tracking.cull_margin": NON_NEGATIVE,
+    "tracking.coarse_alpha_min": Range(1.0 / 255.0, 0.99), "tracking.converge_lr_scale": Range(0.0, 1.0),
     "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
     "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION,
     "keyframes.covisibility": FRACTION, "keyframes.distance": NON_NEGATIVE, "keyframes.visibility": NON_NEGATIVE,

@@ -289,9 +289,10 @@ static inline void geometry(const Params& P, const float* mean, const float* qua
   g.r2 = {tu.z, tv.z, m.z};
 }
 
-// Frustum culling and the pixel box of the α ≥ 1/255 support; mirrors reference.support_box.
+// Frustum culling and the pixel box of the α ≥ amin support; mirrors reference.support_box (amin = 1/255,
+// whose reciprocal is 255 exactly; a coarse tracking level may ask for a larger amin, a smaller box).
 static inline bool support_box(const Params& P, const Geo& g, double o, int32_t* box) {
-  const double lnv = ln_fixed(255.0 * o);
+  const double lnv = ln_fixed((1.0 / P.amin) * o);
   const double Tw2 = g.r2.z;
   if (!(Tw2 > P.near) || !(lnv > 0)) return false;
   const double r3 = 2.0 * lnv;
@@ -466,6 +467,39 @@ struct alignas(64) TileState {
   float T[256], a0[256], a1[256], a2[256], a3[256], a4[256], a5[256], a6[256], a7[256], tfin[256];
   int32_t last[256];
 };
+
+// The splats a tracker may see while the pose moves a little: those whose α-support box meets the image
+// grown by `margin` pixels on every side, centre in front of near/2, for the α ≥ amin support. Returns {indices (int64, ascending),
+// the smallest camera depth among them (double; inf when none)}. Rendering that subset gives the same bits
+// as rendering all splats wherever it holds every splat forward() finds visible: forward() keeps the
+// visible splats in index order, so their depth order, tile entries and reduction blocks are unchanged.
+std::vector<at::Tensor> cull(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor opacities,
+                             at::Tensor viewmat, double fx, double fy, double cx, double cy, int64_t W, int64_t H,
+                             double near, double amin, double margin) {
+  const double m = std::max(0.0, margin);
+  const int64_t pad = int64_t(std::ceil(m));
+  const Params P = make_params(viewmat, fx, fy, cx + pad, cy + pad, W + 2 * pad, H + 2 * pad, 0.5 * near, 0, amin, 0, 0);
+  means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous(); opacities = opacities.contiguous();
+  const int64_t N = means.size(0);
+  const float* mp = means.data_ptr<float>(); const float* qp = quats.data_ptr<float>();
+  const float* sp = scales.data_ptr<float>(); const float* op = opacities.data_ptr<float>();
+  std::vector<int64_t> keep;
+  keep.reserve(size_t(N));
+  double zmin = INFINITY;
+  for (int64_t k = 0; k < N; ++k) {
+    Geo g;
+    geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, g);
+    int32_t box[4];
+    if (!support_box(P, g, op[k], box)) continue;
+    keep.push_back(k);
+    zmin = std::min(zmin, g.r2.z);
+  }
+  at::Tensor idx = at::empty({int64_t(keep.size())}, means.options().dtype(at::kLong));
+  std::copy(keep.begin(), keep.end(), idx.data_ptr<int64_t>());
+  at::Tensor z = at::empty({}, means.options().dtype(at::kDouble));
+  z.data_ptr<double>()[0] = zmin;
+  return {idx, z};
+}
 
 std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor colors,
                                 at::Tensor opacities, at::Tensor viewmat, double fx, double fy, double cx, double cy,
@@ -1159,6 +1193,7 @@ std::vector<double> phase_ms() { return std::vector<double>(g_phase_ms, g_phase_
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
+  m.def("cull", &cull, "indices of the splats whose support meets the image grown by a margin (tracking's subset)");
   m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
   m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
   m.def("normal_loss", &normal_loss, "the depth-normal consistency loss and its gradients (slam/losses.py mapping_loss)");
