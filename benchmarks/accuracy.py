@@ -84,9 +84,10 @@ def loop_errors(run_file: Path) -> list[tuple[object, float, float]]:
         return out
 
 
-def measure(session: Path, overrides: list[str]) -> dict:
+def measure(session: Path, overrides: list[str], keep: Path | None = None, label: str = "on") -> dict:
+    """One run of ``session``; its run file is kept as ``keep/<session stem>_<label>.mcap`` when asked."""
     with tempfile.TemporaryDirectory() as d:
-        out = Path(d) / "run.mcap"
+        out = (keep if keep is not None else Path(d)) / f"{session.stem}_{label}.mcap"
         t0 = time.perf_counter()
         result = run(session, out, overrides=overrides, progress=False)
         wall = time.perf_counter() - t0
@@ -110,8 +111,13 @@ def main() -> None:
     ap.add_argument("--res", nargs="*", default=list(RESOLUTIONS))
     ap.add_argument("--noise", nargs="*", default=list(NOISES), choices=NOISES)
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override (key=value)")
-    ap.add_argument("--no-off", action="store_true", help="only the runs with loop closure on")
+    ap.add_argument("--loops", nargs="*", default=["on", "off"], choices=("on", "off"),
+                    help="which runs: loop closure on, off (default both; the on/off ratio needs both)")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep sessions and run files in this folder (a session there is reused, not recorded again)")
     args = ap.parse_args()
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
     seqs = [s for s in SEQUENCES if args.only is None or s.name in args.only]
     print(f"load average before: {loadavg()}")
     print(f"overrides: {args.overrides or 'none (defaults)'}")
@@ -125,13 +131,15 @@ def main() -> None:
             w, h = (int(x) for x in res.split("x"))
             for noise in args.noise:
                 for s in seqs:
-                    session = Path(d) / f"{s.name}_{res}_{noise}.mcap"
+                    session = (args.keep or Path(d)) / f"{s.name}_{res}_{noise}.mcap"
                     sensor = {} if noise == "none" else {"noise": noise}
-                    record("synthetic", session, options=SyntheticOptions(frames=s.frames, width=w, height=h,
-                                                                          trajectory=s.trajectory, laps=s.laps,
-                                                                          **sensor), progress=False)
-                    on = measure(session, args.overrides)
-                    off = None if args.no_off else measure(session, args.overrides + ["loop.enabled=false"])
+                    if not session.exists():
+                        record("synthetic", session, options=SyntheticOptions(
+                            frames=s.frames, width=w, height=h, trajectory=s.trajectory, laps=s.laps, **sensor),
+                            progress=False)
+                    on = measure(session, args.overrides, args.keep, "on") if "on" in args.loops else None
+                    off = measure(session, args.overrides + ["loop.enabled=false"], args.keep, "off") \
+                        if "off" in args.loops else None
                     for label, m in (("on", on), ("off", off)):
                         if m is None:
                             continue
@@ -139,6 +147,8 @@ def main() -> None:
                         print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:7.2f} {m['rot_deg']:7.2f} "
                               f"{m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} {m['false']:5d} "
                               f"{m['worst']:>14} {m['fps']:6.2f} {ratio:>7}", flush=True)
+                    if on is None:
+                        continue
                     totals["false"] += on["false"]
                     if s.returns and on["accepted"] == 0:
                         totals["missed"].append(f"{s.name}/{res}/{noise}")
