@@ -118,24 +118,27 @@ def recover(broken, output, as_json):
 
 
 
-# --- replay: run / export -----------------------------------------------------------------
-@gslog.command()
-@click.argument("session", type=click.Path())
-@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Run file to write (.mcap).")
-@click.option("--config", "config_path", type=click.Path(), default=None, help="YAML config (over the source's preset).")
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
-              help="Config override, e.g. --set tracking.max_iterations=60 (repeatable).")
-@click.option("--scale", type=click.FloatRange(min=0, max=4, min_open=True), default=None,
-              help="Resolution scale, at most 4, intrinsics scaled to match (same as --set input.scale=S).")
-@click.option("--seed", type=int, default=None, help="Random seed (same as --set seed=N).")
-@click.option("--realtime", is_flag=True, help="Free-running mode: frames paced by their stamps, late ones dropped.")
-@click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after this many frames.")
-@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-@click.option("--no-progress", is_flag=True, help="No progress bar.")
-def run(session, output, config_path, overrides, scale, seed, realtime, frames, as_json, no_progress):
-    """Replay SESSION through 2DGS-SLAM and record every pose, keyframe and map delta into a run .mcap."""
-    from gslog.replay import format_summary, run as run_session, to_json
+# --- replay: config / run / export --------------------------------------------------------
+def _config_flags(f):
+    """The flags that resolve a run's config (gslog run, gslog config show)."""
+    from slam.config import PRESETS
 
+    for flag in reversed([
+        click.option("--preset", type=click.Choice(PRESETS), default=None,
+                     help="Per-dataset preset (a file in slam/presets/; default: the one of the session's source)."),
+        click.option("--config", "config_path", type=click.Path(), default=None, help="YAML config (over the preset)."),
+        click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+                     help="Config override, e.g. --set tracking.max_iterations=60 (repeatable)."),
+        click.option("--scale", type=click.FloatRange(min=0, max=4, min_open=True), default=None,
+                     help="Resolution scale, at most 4, intrinsics scaled to match (same as --set input.scale=S)."),
+        click.option("--seed", type=int, default=None, help="Random seed (same as --set seed=N)."),
+        click.option("--realtime", is_flag=True, help="Free-running mode: frames paced by their stamps, late ones dropped."),
+    ]):
+        f = flag(f)
+    return f
+
+
+def _config_sets(overrides, scale, seed, realtime) -> list[str]:
     sets = list(overrides)
     if scale is not None:
         sets.append(f"input.scale={scale!r}")
@@ -143,9 +146,62 @@ def run(session, output, config_path, overrides, scale, seed, realtime, frames, 
         sets.append(f"seed={seed}")
     if realtime:
         sets.append("mode=realtime")
+    return sets
+
+
+@gslog.group("config")
+def config_group() -> None:
+    """The SLAM config: the per-dataset presets and the config a run would use."""
+
+
+@config_group.command("show")
+@click.argument("session", type=click.Path(), required=False)
+@_config_flags
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of YAML.")
+def config_show(session, preset, config_path, overrides, scale, seed, realtime, as_json):
+    """Print the effective config `gslog run SESSION` would use with the same flags (YAML, usable as --config).
+
+    Without SESSION: the default preset, or --preset's.
+    """
+    import yaml
+
+    from gslog.jsonout import dumps
+    from gslog.replay import session_config
+    from slam.config import preset_path
+
+    cfg = session_config(session, config_path, _config_sets(overrides, scale, seed, realtime), preset)
+    if as_json:
+        click.echo(dumps({"preset_file": str(preset_path(cfg.preset)), "config": cfg.to_dict()}))
+        return
+    click.echo(f"# effective config; preset {cfg.preset!r} from {preset_path(cfg.preset)}"
+               + (f", then {config_path}" if config_path else "") + (", then --set" if overrides else ""))
+    click.echo(yaml.safe_dump(cfg.to_dict(), sort_keys=False), nl=False)
+
+
+@config_group.command("presets")
+def config_presets() -> None:
+    """List the presets and their files (each key in them commented with why)."""
+    from slam.config import PRESETS, preset_path
+
+    for name in PRESETS:
+        click.echo(f"{name:<10} {preset_path(name)}")
+
+
+@gslog.command()
+@click.argument("session", type=click.Path())
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Run file to write (.mcap).")
+@_config_flags
+@click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after this many frames.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+def run(session, output, preset, config_path, overrides, scale, seed, realtime, frames, as_json, no_progress):
+    """Replay SESSION through 2DGS-SLAM and record every pose, keyframe and map delta into a run .mcap."""
+    from gslog.replay import format_summary, run as run_session, to_json
+
+    sets = _config_sets(overrides, scale, seed, realtime)
     try:
         result = run_session(session, output, config_path=config_path, overrides=sets, frames=frames,
-                             progress=not no_progress)
+                             progress=not no_progress, preset=preset)
     except KeyboardInterrupt:
         click.echo(f"gslog: interrupted; what was recorded so far is in {output}", err=True)
         raise

@@ -39,7 +39,7 @@ from gslog.outputs import check_outputs
 from gslog.recorder import RunRecorder
 from gslog.session import SESSION_METADATA, SessionFrame, open_session
 from gslog.trajectory import Trajectory
-from slam.config import PRESETS, Config, dotted, load_config
+from slam.config import PRESETS, Config, PresetError, dotted, load_config
 from slam.events import (
     DroppedFrame, KeyframeDecision, MapDelta, PoseEstimate, PoseGraphResult, SplatArrays, Timing, corrected_trajectory,
 )
@@ -51,32 +51,52 @@ TRAJECTORY_EVENTS = (PoseEstimate, KeyframeDecision, PoseGraphResult)
 
 # --- config ---------------------------------------------------------------------------------
 def resolve_config(source_format: str | None, config_path: str | os.PathLike | None = None,
-                   overrides: Iterable[str] = ()) -> Config:
-    """Preset of the session's source format → YAML → ``key=value``.
+                   overrides: Iterable[str] = (), preset: str | None = None) -> Config:
+    """Preset → YAML → ``key=value``.
 
-    The preset is the source format's own ("tum"), else its family's ("scannet-sens" → "scannet",
-    "realsense-bag" → "realsense"), else the default.
+    The preset is ``preset`` when given (``gslog run --preset``), else the source format's own
+    ("tum"), else its family's ("scannet-sens" → "scannet", "realsense-bag" → "realsense"), else
+    the default; each is a file in slam/presets/.
     """
-    family = (source_format or "").split("-")[0]
-    preset = source_format if source_format in PRESETS else family if family in PRESETS else None
-    if config_path is not None:
-        path = Path(config_path)
-        if not path.is_file():
-            raise InputError(path, "no such config file")
-        try:
-            cfg = load_config(preset, path)
-        except yaml.YAMLError as e:
-            raise InputError(path, f"not a YAML file ({type(e).__name__})") from None
-        except ValueError as e:
-            raise InputError(path, str(e)) from None
-    else:
-        cfg = load_config(preset)
+    if preset is None:
+        family = (source_format or "").split("-")[0]
+        preset = source_format if source_format in PRESETS else family if family in PRESETS else None
+    elif preset not in PRESETS:
+        raise InputError("--preset", f"no preset {preset!r} (known: {', '.join(PRESETS)})")
+    try:
+        if config_path is not None:
+            path = Path(config_path)
+            if not path.is_file():
+                raise InputError(path, "no such config file")
+            try:
+                cfg = load_config(preset, path)
+            except PresetError:
+                raise
+            except yaml.YAMLError as e:
+                raise InputError(path, f"not a YAML file ({type(e).__name__})") from None
+            except ValueError as e:
+                raise InputError(path, str(e)) from None
+        else:
+            cfg = load_config(preset)
+    except PresetError as e:
+        raise InputError(e.path, e.problem) from None
     try:
         cfg.override(overrides)
         cfg.check_device()
     except ValueError as e:
         raise InputError("--set", str(e)) from None
     return cfg
+
+
+def session_config(session_path: str | os.PathLike | None, config_path=None, overrides: Iterable[str] = (),
+                   preset: str | None = None) -> Config:
+    """The config `gslog run` would use on ``session_path`` (None: a session without a source format)."""
+    if session_path is None:
+        return resolve_config(None, config_path, overrides, preset)
+    with open_session(Path(session_path)) as session:
+        if "format_version" not in session.metadata:
+            raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
+        return resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
 
 
 def flatten_config(values: dict) -> dict[str, str]:
@@ -247,10 +267,11 @@ class RunResult:
 
 
 def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_path=None,
-        overrides: Iterable[str] = (), frames: int | None = None, progress: bool = True) -> RunResult:
+        overrides: Iterable[str] = (), frames: int | None = None, progress: bool = True,
+        preset: str | None = None) -> RunResult:
     """Replay ``session_path`` through the SLAM into the run file ``output`` (see the module docstring).
 
-    ``frames``: stop after this many session frames.
+    ``frames``: stop after this many session frames; ``preset``: instead of the session's source format's.
     """
     from tqdm import tqdm
 
@@ -261,7 +282,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
     with open_session(session_path) as session:
         if "format_version" not in session.metadata:
             raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
-        cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides)
+        cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
         prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
         meta = {R.RUN_METADATA: run_metadata(session_path, session.metadata, cfg, frames, Path(out)),
                 R.CONFIG_METADATA: flatten_config(cfg.to_dict())}

@@ -1,6 +1,7 @@
 """The SLAM configuration: one typed object with the paper's defaults and per-dataset presets.
 
-Resolution order: defaults → preset of the session's source format → YAML file → dotted
+Resolution order: defaults → preset of the session's source format (a commented YAML file in
+slam/presets/, read like a ``--config`` file) → YAML file → dotted
 ``key=value`` overrides. ``Config.to_dict()`` is the fully resolved form that a run records.
 """
 from __future__ import annotations
@@ -318,24 +319,41 @@ LIMITS: dict[str, Range | Choice] = {
 ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) with a < b
 
 
-# Per-dataset values from the paper and the authors' code (PAPER.md): the tracking depth weight
-# lambda_d and the loop acceptance threshold epsilon_t; TUM also uses larger tracking lrs.
-# RealSense follows TUM (a comparable consumer depth sensor); synthetic data is noise-free like Replica.
-PRESETS: dict[str, dict[str, Any]] = {
-    "default": {},
-    "replica": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
-    # the synthetic room may carry Kinect-like noise (--noise kinect), so epsilon_t stays at the default
-    "synthetic": {"tracking": {"depth_weight": 10.0}},
-    "tum": {
-        "tracking": {"depth_weight": 1.0, "lr_rotation": 0.003, "lr_translation": 0.0015},
-        "loop": {"tracking_error": 0.045},
-    },
-    "scannet": {"tracking": {"depth_weight": 5.0}, "loop": {"tracking_error": 0.045}},
-    "realsense": {
-        "tracking": {"depth_weight": 1.0, "lr_rotation": 0.003, "lr_translation": 0.0015},
-        "loop": {"tracking_error": 0.045},
-    },
-}
+# Per-dataset presets: one commented YAML file each in slam/presets/ (a user can read why every value
+# is what it is), named after the source format whose sessions they apply to; "default" changes nothing.
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+PRESETS: tuple[str, ...] = ("default",) + tuple(sorted(p.stem for p in PRESET_DIR.glob("*.yaml") if p.stem != "default"))
+
+
+def preset_path(name: str) -> Path:
+    """The file of preset ``name``."""
+    return PRESET_DIR / f"{name}.yaml"
+
+
+class PresetError(ValueError):
+    """A preset file that cannot be applied: ``path`` and ``problem`` (the message names the file)."""
+
+    def __init__(self, path: Path, problem: str):
+        self.path, self.problem = path, problem
+        super().__init__(f"preset file {path}: {problem}")
+
+
+def apply_preset(cfg: Config, name: str) -> Config:
+    """``cfg.update`` with the values of preset file ``name``; a bad file, key or value is a PresetError."""
+    path = preset_path(name)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise PresetError(path, f"cannot read it as YAML ({type(e).__name__})") from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise PresetError(path, "top level must be a mapping")
+    try:
+        return cfg.update(data)
+    except ValueError as e:
+        raise PresetError(path, str(e)) from None
+
+
 LIMITS["preset"] = Choice(tuple(PRESETS))
 
 
@@ -344,13 +362,13 @@ def load_config(
     yaml_path: str | Path | None = None,
     overrides: Iterable[str] = (),
 ) -> Config:
-    """Defaults → preset for ``source_format`` → YAML file → overrides."""
+    """Defaults → preset for ``source_format`` (its file in slam/presets/) → YAML file → overrides."""
     cfg = Config()
     preset = (source_format or "default").lower()
     if preset not in PRESETS:
         raise ValueError(f"no config preset for source format {source_format!r} (known: {', '.join(PRESETS)})")
     cfg.preset = preset
-    cfg.update(PRESETS[preset])
+    apply_preset(cfg, preset)
     if yaml_path is not None:
         data = yaml.safe_load(Path(yaml_path).read_text()) or {}
         if not isinstance(data, dict):

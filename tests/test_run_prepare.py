@@ -106,3 +106,24 @@ def test_config_errors_name_their_source(tmp_path):
 def test_recorded_config_reads_back_as_the_resolved_config():
     cfg = resolve_config("tum", None, ["mapping.iterations=4", "record.map_every_iteration=true"])
     assert unflatten(flatten_config(cfg.to_dict())) == cfg.to_dict()
+
+
+def test_run_preset_flag_and_config_show(gslog_cli, tmp_path):
+    """`gslog config show` prints the config a run would use; it reads back as --config to the same config."""
+    import yaml
+
+    from slam.config import load_config
+
+    r = gslog_cli("config", "show", "--preset", "tum", "--set", "seed=4")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("# effective config; preset 'tum' from ") and "tum.yaml" in r.stdout.splitlines()[0]
+    shown = yaml.safe_load(r.stdout)
+    assert shown == load_config("tum", overrides=["seed=4"]).to_dict()
+    p = tmp_path / "shown.yaml"
+    p.write_text(r.stdout)
+    assert resolve_config(None, p).to_dict() == shown
+    assert resolve_config("synthetic", None, preset="replica").loop.tracking_error == 0.005  # --preset wins
+    r = gslog_cli("config", "presets")
+    assert r.returncode == 0 and [line.split()[0] for line in r.stdout.splitlines()][:2] == ["default", "realsense"]
+    r = gslog_cli("config", "show", "--preset", "kinect")
+    assert r.returncode == 2 and "kinect" in r.stderr

@@ -101,3 +101,59 @@ def test_cuda_without_cuda_says_so():
     with pytest.raises(ValueError, match="has no CUDA device"):
         load_config(None, overrides=["device=cuda"])
     assert Config.from_dict(Config(device="cuda").to_dict()).device == "cuda"  # a recorded config still reads
+
+
+# The presets as they were before they became files (slam/config.py's PRESETS dict): a preset file
+# must give exactly these values, so moving them changed no run.
+PRESET_VALUES = {
+    "default": {},
+    "replica": {"tracking.depth_weight": 10.0, "loop.tracking_error": 0.005},
+    "synthetic": {"tracking.depth_weight": 10.0},
+    "tum": {"tracking.depth_weight": 1.0, "tracking.lr_rotation": 0.003, "tracking.lr_translation": 0.0015,
+            "loop.tracking_error": 0.045},
+    "scannet": {"tracking.depth_weight": 5.0, "loop.tracking_error": 0.045},
+    "realsense": {"tracking.depth_weight": 1.0, "tracking.lr_rotation": 0.003, "tracking.lr_translation": 0.0015,
+                  "loop.tracking_error": 0.045},
+}
+
+
+@pytest.mark.parametrize("name", sorted(PRESET_VALUES))
+def test_each_preset_file_loads_and_gives_its_values(name):
+    import yaml
+
+    from slam.config import PRESETS, dotted, preset_path
+
+    assert name in PRESETS and preset_path(name).is_file()
+    text = preset_path(name).read_text()
+    assert text.lstrip().startswith("#")  # a file a user reads: it says what it is for
+    data = yaml.safe_load(text)
+    assert isinstance(data, dict)
+    expected = {**dotted(Config().to_dict()), **PRESET_VALUES[name], "preset": name}
+    assert dotted(load_config(name).to_dict()) == expected
+
+
+def test_every_preset_file_is_a_preset():
+    from slam.config import PRESET_DIR, PRESETS
+
+    assert sorted(p.stem for p in PRESET_DIR.glob("*.yaml")) == sorted(PRESETS) == sorted(PRESET_VALUES)
+
+
+@pytest.mark.parametrize("text,match", [
+    ("tracking:\n  depth_weigth: 1.0\n", "unknown config key 'tracking.depth_weigth'"),
+    ("loop:\n  tracking_error: -1\n", "loop.tracking_error: must be > 0"),
+    ("- 1\n", "top level must be a mapping"),
+    ("tracking: [\n", "cannot read it as YAML"),
+])
+def test_a_bad_preset_file_is_an_error_naming_the_file(tmp_path, monkeypatch, text, match):
+    import slam.config as C
+    from gslog.errors import InputError
+    from gslog.replay import resolve_config
+
+    (tmp_path / "tum.yaml").write_text(text)
+    monkeypatch.setattr(C, "PRESET_DIR", tmp_path)
+    with pytest.raises(C.PresetError, match=match) as e:
+        load_config("tum")
+    assert str(tmp_path / "tum.yaml") in str(e.value)
+    with pytest.raises(InputError, match=match) as e:  # what `gslog run` reports: the preset file, not --config
+        resolve_config("tum", None)
+    assert e.value.path == str(tmp_path / "tum.yaml")
