@@ -104,7 +104,7 @@ class LoopConfig:
     revisit_opacity: float = 0.5  # ... counting pixels whose inactive-map opacity exceeds this
     overlap_depth: float = 0.05  # tau_d metres
     overlap_ratio: float = 0.5  # delta_o
-    tracking_error: float = 0.045  # epsilon_t metres, per dataset
+    tracking_error: float = 0.045  # epsilon_t metres, per dataset: depth error of a render at the relocalized pose
     min_inliers: int = 30  # RANSAC inliers needed for a relocalization
     max_sigma_translation: float = 0.0075  # metres: relocalized poses less certain than this are rejected ...
     max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
@@ -112,8 +112,6 @@ class LoopConfig:
     orb_min_keypoints: int = 1000  # ... this many corners are found (slam.loop.features.loop_features)
     orb_working_width: int = 640  # loop features are computed on the session's colour resized to this width
     candidate_distance: float = 1.0  # metres between camera centres a candidate may be, plus the pose graph's drift bound
-    max_refinement_translation: float = 0.05  # metres: tracking in the active map may move the relocalized
-    max_refinement_rotation_deg: float = 2.0  # candidate pose this far (the edge is the relocalized pose)
     min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older ...
     min_loop_path: float = 1.0  # ... and this many metres of keyframe path back (nearer is odometry's neighbourhood)
     reactivation_keyframes: int = 5  # T
@@ -306,8 +304,7 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.min_inliers": Range(3, 1_000_000), "loop.max_sigma_translation": POSITIVE,
     "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
     "loop.orb_min_keypoints": Range(0, 100_000), "loop.orb_working_width": Range(32, 4096),
-    "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE, "loop.max_refinement_translation": POSITIVE,
-    "loop.max_refinement_rotation_deg": POSITIVE,
+    "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE,
     "loop.min_keyframe_gap": COUNT, "loop.reactivation_keyframes": COUNT, "loop.pgo_max_iterations": STEPS,
     "loop.pgo_drift_translation": NON_NEGATIVE, "loop.pgo_drift_translation_per_m": NON_NEGATIVE,
     "loop.pgo_drift_rotation_deg": NON_NEGATIVE, "loop.pgo_drift_rotation_deg_per_m": NON_NEGATIVE,

@@ -14,15 +14,15 @@ Run once per keyframe message, after the keyframe was integrated (so it is deter
    a shorter path odometry has not drifted enough for a loop to correct, and a loop's own error
    would be the larger one).
 2. Verification (paper Sec. Loop detection): metric RGB-D relocalization of the keyframe against
-   the candidate (slam.loop.relocalize: RANSAC + overlap test); the candidate's image is then placed
-   by tracking it in the active map from that pose, and accepted when the masked depth error e_t of
-   that tracking is below ε_t and the tracking moved the candidate at most
-   ``max_refinement_translation`` / ``max_refinement_rotation_deg`` from the relocalized pose.
-3. The loop edge is the relocalized pose (RANSAC + Gauss–Newton on measured depth of both images),
-   not the tracked one: the active map the candidate is tracked in carries the very drift the loop
-   is to remove, and tracking in it pulls the candidate along (measured: 6-15 cm off against
-   ground truth, where the relocalized pose was within 2 cm). Tracking is the check that the
-   relocalized pose also fits the map. The edge goes into the GTSAM pose graph (slam.pose_graph,
+   the candidate (slam.loop.relocalize: RANSAC + overlap test); the active map is then rendered at
+   the candidate's pose as the relocalization places it beside the keyframe, and the candidate is
+   accepted when the masked depth error e_t of that render against its measured depth is below ε_t.
+   The paper first refines that pose by tracking the candidate in the active map; here tracking
+   moved relocalized poses that were 0-2 cm right by 6-10 cm (the active map covers the candidate's
+   view only in part and carries the drift the loop is to remove), and then rejected them, so the
+   check is on the pose the loop will use.
+3. The loop edge is the relocalized pose (RANSAC + Gauss–Newton on measured depth of both images).
+   The edge goes into the GTSAM pose graph (slam.pose_graph,
    whose consistency guard may still reject it); every splat then moves with its anchor keyframe
    t_c, ΔT = T_new·T_old⁻¹, and inactive splats seen in the next T keyframes with t_c newer than
    the candidate are reactivated.
@@ -49,8 +49,7 @@ from slam.loop.features import LoopFeatureParams, loop_features
 from slam.losses import masked_depth_error, pixel_rays
 from slam.mapping import Keyframe, Mapper
 from slam.pose_graph import LoopConstraint, PoseGraph, PoseGraphParams
-from slam.render import Camera, Splats, render
-from slam.tracking import track
+from slam.render import Camera, render
 
 _NO_POSE = np.full((4, 4), np.nan)
 
@@ -165,40 +164,21 @@ class LoopCloser:
             pose = _NO_POSE if r.T_candidate_current is None else r.T_candidate_current
             return [self._verdict(kf, cand_id, trigger, similarity, "relocalization: " + r.reason,
                                   r.n_inliers, r.overlap, pose=pose)], False
-        # place the candidate's image in the active map, starting from the relocalized pose
-        T_wc_cand = kf.T_wc @ np.linalg.inv(r.T_candidate_current)
+        # the candidate's image placed at the relocalized pose must fit the active map there
+        T_cand_cur = r.T_candidate_current  # the loop edge (module docstring, step 3)
         m = self.mapper.map
         if not m.active.any():
-            return [self._verdict(kf, cand_id, trigger, similarity, "no active map to refine in", r.n_inliers,
-                                  r.overlap, pose=r.T_candidate_current)], False
+            return [self._verdict(kf, cand_id, trigger, similarity, "no active map to check in", r.n_inliers,
+                                  r.overlap, pose=T_cand_cur)], False
+        T_cw_cand = torch.as_tensor(np.linalg.inv(kf.T_wc @ np.linalg.inv(T_cand_cur)), dtype=torch.float32,
+                                    device=self.mapper.device)
         with torch.no_grad():
-            s = m.splats(m.active)
-            splats = Splats(s.means.detach(), s.quats.detach(), s.scales.detach(), s.colors.detach(),
-                            s.opacities.detach())
-        T_cw0 = torch.as_tensor(np.linalg.inv(T_wc_cand), dtype=torch.float64, device=self.mapper.device)
-        res = track(splats, K, T_cw0, cand.color, cand.depth, self._rays, self.cfg.tracking,
-                    backend=self.cfg.render_backend)
-        with torch.no_grad():
-            out = render(splats, Camera.from_intrinsics(K, res.T_cw.to(torch.float32)), backend=self.cfg.render_backend)
+            out = render(m.splats(m.active), Camera.from_intrinsics(K, T_cw_cand), backend=self.cfg.render_backend)
         e_t = masked_depth_error(out.depth, cand.depth, out.opacity, out.normal, self._rays, self.cfg.tracking.opacity_mask)
-        T_wc_cand_refined = torch.linalg.inv(res.T_cw).cpu().numpy()
-        T_cand_cur = r.T_candidate_current  # the loop edge (module docstring, step 3)
         eps = self.cfg.loop.tracking_error
-        if not np.all(np.isfinite(T_wc_cand_refined)):
-            return [self._verdict(kf, cand_id, trigger, similarity, "refined loop pose is not finite", r.n_inliers,
-                                  r.overlap, e_t, T_cand_cur)], False
         if not e_t < eps:
-            return [self._verdict(kf, cand_id, trigger, similarity, f"tracking error e_t {e_t:.4f} m not below "
-                                  f"epsilon_t {eps} m", r.n_inliers, r.overlap, e_t, T_cand_cur)], False
-        moved = np.linalg.inv(T_wc_cand) @ T_wc_cand_refined
-        moved_t = float(np.linalg.norm(moved[:3, 3]))
-        moved_r = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(moved[:3, :3]) - 1) / 2))))
-        lc = self.cfg.loop
-        if moved_t > lc.max_refinement_translation or moved_r > lc.max_refinement_rotation_deg:
-            return [self._verdict(kf, cand_id, trigger, similarity, f"tracking in the active map moved the "
-                                  f"relocalized pose {moved_t:.3f} m / {moved_r:.2f} deg (limits "
-                                  f"{lc.max_refinement_translation} m / {lc.max_refinement_rotation_deg} deg)",
-                                  r.n_inliers, r.overlap, e_t, T_cand_cur)], False
+            return [self._verdict(kf, cand_id, trigger, similarity, f"depth error e_t {e_t:.4f} m at the relocalized "
+                                  f"pose not below epsilon_t {eps} m", r.n_inliers, r.overlap, e_t, T_cand_cur)], False
         edge = LoopConstraint(cand_id, kf.keyframe_id, T_cand_cur)
         before = {k: self.graph.pose(k) for k in sorted(self.mapper.keyframes)}
         self.graph.add_loop(edge)
