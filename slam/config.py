@@ -99,7 +99,10 @@ class LoopConfig:
 
     enabled: bool = True
     retrieval: bool = True  # appearance retrieval proposes candidates (False: the revisit trigger alone)
-    similarity_threshold: float = 0.025  # s_r
+    # s_r on the normalised ORB kernel score (1 = the same image; slam.loop.retrieval), not the paper's ASMK
+    # 0.025: on benchmarks/accuracy.py's tour1.25 and loop at 160x120 true revisits scored >= 0.128, the
+    # candidates below 0.1 (20 of 80, 21 of 87) were all views 1.5 m and > 130 deg apart that relocalization rejected
+    similarity_threshold: float = 0.1
     revisit_area: float = 0.5  # a_v: share of the image the inactive map covers ...
     revisit_opacity: float = 0.5  # ... counting pixels whose inactive-map opacity exceeds this
     overlap_depth: float = 0.05  # tau_d metres

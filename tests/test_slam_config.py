@@ -11,7 +11,8 @@ def test_paper_defaults():
     assert (c.keyframes.covisibility, c.keyframes.distance, c.tracking.max_iterations) == (0.9, 0.15, 120)
     assert (c.mapping.ssim_weight, c.mapping.depth_weight, c.mapping.normal_weight) == (0.125, 0.5, 0.02)
     assert (c.mapping.n_active, c.mapping.n_inactive, c.mapping.voxel_size) == (3, 2, 0.05)
-    assert (c.loop.similarity_threshold, c.loop.revisit_area, c.loop.overlap_ratio) == (0.025, 0.5, 0.5)
+    assert (c.loop.revisit_area, c.loop.overlap_ratio) == (0.5, 0.5)
+    assert c.loop.similarity_threshold == 0.1  # s_r on gslog's own normalised retrieval score (config.py), not the paper's 0.025
     assert c.mode == "deterministic" and c.backend_process and c.loop.enabled and c.device == "auto"
 
 
