@@ -172,7 +172,7 @@ class LoopCandidate:
     similarity: float  # retrieval score (NaN for revisit)
     inliers: int  # RANSAC inliers (-1 if not reached)
     overlap: float  # O_lc (NaN if not reached)
-    tracking_error: float  # e_t after refinement (NaN if not reached)
+    tracking_error: float  # e_t: masked depth error of the active map rendered at the relocalized pose (NaN if not reached)
     accepted: bool
     reason: str  # why accepted / rejected
     relative_pose: np.ndarray  # (4,4) T_candidate_current (camera-to-camera), NaN if none
