@@ -10,7 +10,7 @@ Runs side by side: loop closure on in this process (for the back-end's final map
 through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline); with
 ``-m slow`` also the revisit trigger alone (``loop.retrieval=false``; tests/test_slam_loop.py has the
 default suite's revisit test). Measured: ATE 0.103 m with loop closure, 0.238 m without (0.43), 7 loops
-accepted, the worst 1.3 cm off (before e_t at the relocalized pose and s_r 0.1: 0.111 / 0.259 m); the
+accepted, the worst 1.3 cm off (the previous stop, with tracking refinement: 0.111 / 0.259 m); the
 revisit trigger alone 0.122 m; the three runs take ~4 minutes on a quiet 2-core machine (20 at load 19).
 """
 from __future__ import annotations
