@@ -8,7 +8,7 @@ The set (``SEQUENCES``): the synthetic room's closed "loop", "tour"s of 1, 1.25 
 "open" path that never comes back, each noise-free and with the Kinect model (``--noise kinect``,
 converters.kinect_noise), at 160x120 and 320x240. Every sequence is recorded once and run twice with
 the default config (the "synthetic" preset): loop closure on and ``loop.enabled=false``.
-One row per run: ATE RMSE (cm) and rotation RMSE (deg) after SE(3) alignment, the keyframe count,
+One row per run: ATE RMSE (cm) and rotation RMSE (deg) after SE(3) alignment (the open path, a straight line: after aligning the first poses, marked *), the keyframe count,
 loops accepted and rejected (LoopCandidate verdicts), false loops — accepted loops whose relative
 pose T_candidate_current is wrong by more than 5 cm or 2 deg against ground truth — the worst
 accepted loop's error, and frames/s (wall clock; read it with the load averages printed).
@@ -34,6 +34,7 @@ from converters.record import record  # noqa: E402
 from converters.synthetic import SyntheticOptions  # noqa: E402
 from gslog.replay import run  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
+from gslog.trajectory import Trajectory  # noqa: E402
 
 FALSE_LOOP_TRANSLATION = 0.05  # metres
 FALSE_LOOP_ROTATION_DEG = 2.0
@@ -84,6 +85,19 @@ def loop_errors(run_file: Path) -> list[tuple[object, float, float]]:
         return out
 
 
+def trajectory_error(estimate: Trajectory, reference: Trajectory) -> tuple[metrics.AteResult, str]:
+    """ATE after SE(3) Umeyama alignment, or, where the reference is a straight line (the "open" path:
+    the rotation about it is undetermined), after aligning the first poses (evo's --align_origin)."""
+    try:
+        return metrics.ate(estimate, reference), "se3"
+    except ValueError as e:
+        if "degenerate" not in str(e):
+            raise
+    at = dict(zip(reference.stamps_ns.tolist(), reference.poses))
+    first = at[int(estimate.stamps_ns[0])] @ np.linalg.inv(estimate.poses[0])
+    return metrics.ate(Trajectory(estimate.stamps_ns, first @ estimate.poses), reference, align="none"), "origin"
+
+
 def measure(session: Path, overrides: list[str], keep: Path | None = None, label: str = "on") -> dict:
     """One run of ``session``; its run file is kept as ``keep/<session stem>_<label>.mcap`` when asked."""
     with tempfile.TemporaryDirectory() as d:
@@ -93,13 +107,13 @@ def measure(session: Path, overrides: list[str], keep: Path | None = None, label
         wall = time.perf_counter() - t0
         loops = loop_errors(out)
         with open_run(out) as r:
-            a = metrics.ate(r.trajectory(), r.ground_truth())
+            a, align = trajectory_error(r.trajectory(), r.ground_truth())
             verdicts = [c for _, c in r.events(R.LOOP_CANDIDATE_TOPIC)]
             keyframes = sum(1 for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe)
             frames = len(r.trajectory())
     false = [x for x in loops if x[1] > FALSE_LOOP_TRANSLATION or x[2] > FALSE_LOOP_ROTATION_DEG]
     worst = max(loops, key=lambda x: x[1], default=None)
-    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, keyframes=keyframes,
+    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=keyframes,
                 accepted=len(loops), rejected=len(verdicts) - len(loops), false=len(false),
                 worst=f"{100 * worst[1]:.1f}cm/{worst[2]:.2f}d" if worst else "-", fps=frames / wall,
                 splats=result.splats)
@@ -144,7 +158,8 @@ def main() -> None:
                         if m is None:
                             continue
                         ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if label == "on" and off else ""
-                        print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:7.2f} {m['rot_deg']:7.2f} "
+                        origin = "*" if m["align"] == "origin" else " "
+                        print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:6.2f}{origin} {m['rot_deg']:7.2f} "
                               f"{m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} {m['false']:5d} "
                               f"{m['worst']:>14} {m['fps']:6.2f} {ratio:>7}", flush=True)
                     if on is None:
@@ -152,6 +167,7 @@ def main() -> None:
                     totals["false"] += on["false"]
                     if s.returns and on["accepted"] == 0:
                         totals["missed"].append(f"{s.name}/{res}/{noise}")
+    print("* ATE after aligning the first poses: the path is a straight line, SE(3) Umeyama is degenerate")
     print(f"false loops in all: {totals['false']}; returning sequences without an accepted loop: "
           f"{', '.join(totals['missed']) or 'none'}")
     print(f"load average after: {loadavg()}")
