@@ -139,7 +139,7 @@ def main() -> None:
            f"{'acc':>4} {'rej':>4} {'false':>5} {'worst loop':>14} {'fps':>6} {'on/off':>7}"
     print(head)
     print("-" * len(head))
-    totals = dict(false=0, missed=[])
+    totals = dict(false=0, missed=[], origin=False)
     with tempfile.TemporaryDirectory() as d:
         for res in args.res:
             w, h = (int(x) for x in res.split("x"))
@@ -159,6 +159,7 @@ def main() -> None:
                             continue
                         ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if label == "on" and off else ""
                         origin = "*" if m["align"] == "origin" else " "
+                        totals["origin"] |= m["align"] == "origin"
                         print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:6.2f}{origin} {m['rot_deg']:7.2f} "
                               f"{m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} {m['false']:5d} "
                               f"{m['worst']:>14} {m['fps']:6.2f} {ratio:>7}", flush=True)
@@ -167,7 +168,8 @@ def main() -> None:
                     totals["false"] += on["false"]
                     if s.returns and on["accepted"] == 0:
                         totals["missed"].append(f"{s.name}/{res}/{noise}")
-    print("* ATE after aligning the first poses: the path is a straight line, SE(3) Umeyama is degenerate")
+    if totals["origin"]:
+        print("* ATE after aligning the first poses: the path is a straight line, SE(3) Umeyama is degenerate")
     print(f"false loops in all: {totals['false']}; returning sequences without an accepted loop: "
           f"{', '.join(totals['missed']) or 'none'}")
     print(f"load average after: {loadavg()}")
