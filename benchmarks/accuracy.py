@@ -8,7 +8,7 @@ The set (``SEQUENCES``): the synthetic room's closed "loop", "tour"s of 1, 1.25 
 "open" path that never comes back, each noise-free and with the Kinect model (``--noise kinect``,
 converters.kinect_noise), at 160x120 and 320x240. Every sequence is recorded once and run twice with
 the default config (the "synthetic" preset): loop closure on and ``loop.enabled=false``.
-One row per run: ATE RMSE (cm) and rotation RMSE (deg) after SE(3) alignment, the keyframe count,
+One row per run: ATE RMSE (cm) and rotation RMSE (deg) after SE(3) alignment (the open path, a straight line: after aligning the first poses, marked *), the keyframe count,
 loops accepted and rejected (LoopCandidate verdicts), false loops — accepted loops whose relative
 pose T_candidate_current is wrong by more than 5 cm or 2 deg against ground truth — the worst
 accepted loop's error, and frames/s (wall clock; read it with the load averages printed).
@@ -34,6 +34,7 @@ from converters.record import record  # noqa: E402
 from converters.synthetic import SyntheticOptions  # noqa: E402
 from gslog.replay import run  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
+from gslog.trajectory import Trajectory  # noqa: E402
 
 FALSE_LOOP_TRANSLATION = 0.05  # metres
 FALSE_LOOP_ROTATION_DEG = 2.0
@@ -84,21 +85,35 @@ def loop_errors(run_file: Path) -> list[tuple[object, float, float]]:
         return out
 
 
-def measure(session: Path, overrides: list[str]) -> dict:
+def trajectory_error(estimate: Trajectory, reference: Trajectory) -> tuple[metrics.AteResult, str]:
+    """ATE after SE(3) Umeyama alignment, or, where the reference is a straight line (the "open" path:
+    the rotation about it is undetermined), after aligning the first poses (evo's --align_origin)."""
+    try:
+        return metrics.ate(estimate, reference), "se3"
+    except ValueError as e:
+        if "degenerate" not in str(e):
+            raise
+    at = dict(zip(reference.stamps_ns.tolist(), reference.poses))
+    first = at[int(estimate.stamps_ns[0])] @ np.linalg.inv(estimate.poses[0])
+    return metrics.ate(Trajectory(estimate.stamps_ns, first @ estimate.poses), reference, align="none"), "origin"
+
+
+def measure(session: Path, overrides: list[str], keep: Path | None = None, label: str = "on") -> dict:
+    """One run of ``session``; its run file is kept as ``keep/<session stem>_<label>.mcap`` when asked."""
     with tempfile.TemporaryDirectory() as d:
-        out = Path(d) / "run.mcap"
+        out = (keep if keep is not None else Path(d)) / f"{session.stem}_{label}.mcap"
         t0 = time.perf_counter()
         result = run(session, out, overrides=overrides, progress=False)
         wall = time.perf_counter() - t0
         loops = loop_errors(out)
         with open_run(out) as r:
-            a = metrics.ate(r.trajectory(), r.ground_truth())
+            a, align = trajectory_error(r.trajectory(), r.ground_truth())
             verdicts = [c for _, c in r.events(R.LOOP_CANDIDATE_TOPIC)]
             keyframes = sum(1 for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe)
             frames = len(r.trajectory())
     false = [x for x in loops if x[1] > FALSE_LOOP_TRANSLATION or x[2] > FALSE_LOOP_ROTATION_DEG]
     worst = max(loops, key=lambda x: x[1], default=None)
-    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, keyframes=keyframes,
+    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=keyframes,
                 accepted=len(loops), rejected=len(verdicts) - len(loops), false=len(false),
                 worst=f"{100 * worst[1]:.1f}cm/{worst[2]:.2f}d" if worst else "-", fps=frames / wall,
                 splats=result.splats)
@@ -110,8 +125,13 @@ def main() -> None:
     ap.add_argument("--res", nargs="*", default=list(RESOLUTIONS))
     ap.add_argument("--noise", nargs="*", default=list(NOISES), choices=NOISES)
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override (key=value)")
-    ap.add_argument("--no-off", action="store_true", help="only the runs with loop closure on")
+    ap.add_argument("--loops", nargs="*", default=["on", "off"], choices=("on", "off"),
+                    help="which runs: loop closure on, off (default both; the on/off ratio needs both)")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="keep sessions and run files in this folder (a session there is reused, not recorded again)")
     args = ap.parse_args()
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
     seqs = [s for s in SEQUENCES if args.only is None or s.name in args.only]
     print(f"load average before: {loadavg()}")
     print(f"overrides: {args.overrides or 'none (defaults)'}")
@@ -119,29 +139,37 @@ def main() -> None:
            f"{'acc':>4} {'rej':>4} {'false':>5} {'worst loop':>14} {'fps':>6} {'on/off':>7}"
     print(head)
     print("-" * len(head))
-    totals = dict(false=0, missed=[])
+    totals = dict(false=0, missed=[], origin=False)
     with tempfile.TemporaryDirectory() as d:
         for res in args.res:
             w, h = (int(x) for x in res.split("x"))
             for noise in args.noise:
                 for s in seqs:
-                    session = Path(d) / f"{s.name}_{res}_{noise}.mcap"
+                    session = (args.keep or Path(d)) / f"{s.name}_{res}_{noise}.mcap"
                     sensor = {} if noise == "none" else {"noise": noise}
-                    record("synthetic", session, options=SyntheticOptions(frames=s.frames, width=w, height=h,
-                                                                          trajectory=s.trajectory, laps=s.laps,
-                                                                          **sensor), progress=False)
-                    on = measure(session, args.overrides)
-                    off = None if args.no_off else measure(session, args.overrides + ["loop.enabled=false"])
+                    if not session.exists():
+                        record("synthetic", session, options=SyntheticOptions(
+                            frames=s.frames, width=w, height=h, trajectory=s.trajectory, laps=s.laps, **sensor),
+                            progress=False)
+                    on = measure(session, args.overrides, args.keep, "on") if "on" in args.loops else None
+                    off = measure(session, args.overrides + ["loop.enabled=false"], args.keep, "off") \
+                        if "off" in args.loops else None
                     for label, m in (("on", on), ("off", off)):
                         if m is None:
                             continue
                         ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if label == "on" and off else ""
-                        print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:7.2f} {m['rot_deg']:7.2f} "
+                        origin = "*" if m["align"] == "origin" else " "
+                        totals["origin"] |= m["align"] == "origin"
+                        print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:6.2f}{origin} {m['rot_deg']:7.2f} "
                               f"{m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} {m['false']:5d} "
                               f"{m['worst']:>14} {m['fps']:6.2f} {ratio:>7}", flush=True)
+                    if on is None:
+                        continue
                     totals["false"] += on["false"]
                     if s.returns and on["accepted"] == 0:
                         totals["missed"].append(f"{s.name}/{res}/{noise}")
+    if totals["origin"]:
+        print("* ATE after aligning the first poses: the path is a straight line, SE(3) Umeyama is degenerate")
     print(f"false loops in all: {totals['false']}; returning sequences without an accepted loop: "
           f"{', '.join(totals['missed']) or 'none'}")
     print(f"load average after: {loadavg()}")

@@ -1,6 +1,7 @@
 """The SLAM configuration: one typed object with the paper's defaults and per-dataset presets.
 
-Resolution order: defaults → preset of the session's source format → YAML file → dotted
+Resolution order: defaults → preset of the session's source format (a commented YAML file in
+slam/presets/, read like a ``--config`` file) → YAML file → dotted
 ``key=value`` overrides. ``Config.to_dict()`` is the fully resolved form that a run records.
 """
 from __future__ import annotations
@@ -106,12 +107,15 @@ class LoopConfig:
 
     enabled: bool = True
     retrieval: bool = True  # appearance retrieval proposes candidates (False: the revisit trigger alone)
-    similarity_threshold: float = 0.025  # s_r
+    # s_r on the normalised ORB kernel score (1 = the same image; slam.loop.retrieval), not the paper's ASMK
+    # 0.025: on benchmarks/accuracy.py's tour1.25 and loop at 160x120 true revisits scored >= 0.128, the
+    # candidates below 0.1 (20 of 80, 21 of 87) were all views 1.5 m and > 130 deg apart that relocalization rejected
+    similarity_threshold: float = 0.1
     revisit_area: float = 0.5  # a_v: share of the image the inactive map covers ...
     revisit_opacity: float = 0.5  # ... counting pixels whose inactive-map opacity exceeds this
     overlap_depth: float = 0.05  # tau_d metres
     overlap_ratio: float = 0.5  # delta_o
-    tracking_error: float = 0.045  # epsilon_t metres, per dataset
+    tracking_error: float = 0.045  # epsilon_t metres, per dataset: depth error of a render at the relocalized pose
     min_inliers: int = 30  # RANSAC inliers needed for a relocalization
     max_sigma_translation: float = 0.0075  # metres: relocalized poses less certain than this are rejected ...
     max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
@@ -119,8 +123,6 @@ class LoopConfig:
     orb_min_keypoints: int = 1000  # ... this many corners are found (slam.loop.features.loop_features)
     orb_working_width: int = 640  # loop features are computed on the session's colour resized to this width
     candidate_distance: float = 1.0  # metres between camera centres a candidate may be, plus the pose graph's drift bound
-    max_refinement_translation: float = 0.05  # metres: tracking in the active map may move the relocalized
-    max_refinement_rotation_deg: float = 2.0  # candidate pose this far (the edge is the relocalized pose)
     min_keyframe_gap: int = 5  # candidates must be at least this many keyframes older ...
     min_loop_path: float = 1.0  # ... and this many metres of keyframe path back (nearer is odometry's neighbourhood)
     reactivation_keyframes: int = 5  # T
@@ -315,8 +317,7 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.min_inliers": Range(3, 1_000_000), "loop.max_sigma_translation": POSITIVE,
     "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
     "loop.orb_min_keypoints": Range(0, 100_000), "loop.orb_working_width": Range(32, 4096),
-    "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE, "loop.max_refinement_translation": POSITIVE,
-    "loop.max_refinement_rotation_deg": POSITIVE,
+    "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE,
     "loop.min_keyframe_gap": COUNT, "loop.reactivation_keyframes": COUNT, "loop.pgo_max_iterations": STEPS,
     "loop.pgo_drift_translation": NON_NEGATIVE, "loop.pgo_drift_translation_per_m": NON_NEGATIVE,
     "loop.pgo_drift_rotation_deg": NON_NEGATIVE, "loop.pgo_drift_rotation_deg_per_m": NON_NEGATIVE,
@@ -328,24 +329,41 @@ LIMITS: dict[str, Range | Choice] = {
 ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) with a < b
 
 
-# Per-dataset values from the paper and the authors' code (PAPER.md): the tracking depth weight
-# lambda_d and the loop acceptance threshold epsilon_t; TUM also uses larger tracking lrs.
-# RealSense follows TUM (a comparable consumer depth sensor); synthetic data is noise-free like Replica.
-PRESETS: dict[str, dict[str, Any]] = {
-    "default": {},
-    "replica": {"tracking": {"depth_weight": 10.0}, "loop": {"tracking_error": 0.005}},
-    # the synthetic room may carry Kinect-like noise (--noise kinect), so epsilon_t stays at the default
-    "synthetic": {"tracking": {"depth_weight": 10.0}},
-    "tum": {
-        "tracking": {"depth_weight": 1.0, "lr_rotation": 0.003, "lr_translation": 0.0015},
-        "loop": {"tracking_error": 0.045},
-    },
-    "scannet": {"tracking": {"depth_weight": 5.0}, "loop": {"tracking_error": 0.045}},
-    "realsense": {
-        "tracking": {"depth_weight": 1.0, "lr_rotation": 0.003, "lr_translation": 0.0015},
-        "loop": {"tracking_error": 0.045},
-    },
-}
+# Per-dataset presets: one commented YAML file each in slam/presets/ (a user can read why every value
+# is what it is), named after the source format whose sessions they apply to; "default" changes nothing.
+PRESET_DIR = Path(__file__).resolve().parent / "presets"
+PRESETS: tuple[str, ...] = ("default",) + tuple(sorted(p.stem for p in PRESET_DIR.glob("*.yaml") if p.stem != "default"))
+
+
+def preset_path(name: str) -> Path:
+    """The file of preset ``name``."""
+    return PRESET_DIR / f"{name}.yaml"
+
+
+class PresetError(ValueError):
+    """A preset file that cannot be applied: ``path`` and ``problem`` (the message names the file)."""
+
+    def __init__(self, path: Path, problem: str):
+        self.path, self.problem = path, problem
+        super().__init__(f"preset file {path}: {problem}")
+
+
+def apply_preset(cfg: Config, name: str) -> Config:
+    """``cfg.update`` with the values of preset file ``name``; a bad file, key or value is a PresetError."""
+    path = preset_path(name)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise PresetError(path, f"cannot read it as YAML ({type(e).__name__})") from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise PresetError(path, "top level must be a mapping")
+    try:
+        return cfg.update(data)
+    except ValueError as e:
+        raise PresetError(path, str(e)) from None
+
+
 LIMITS["preset"] = Choice(tuple(PRESETS))
 
 
@@ -354,13 +372,13 @@ def load_config(
     yaml_path: str | Path | None = None,
     overrides: Iterable[str] = (),
 ) -> Config:
-    """Defaults → preset for ``source_format`` → YAML file → overrides."""
+    """Defaults → preset for ``source_format`` (its file in slam/presets/) → YAML file → overrides."""
     cfg = Config()
     preset = (source_format or "default").lower()
     if preset not in PRESETS:
         raise ValueError(f"no config preset for source format {source_format!r} (known: {', '.join(PRESETS)})")
     cfg.preset = preset
-    cfg.update(PRESETS[preset])
+    apply_preset(cfg, preset)
     if yaml_path is not None:
         data = yaml.safe_load(Path(yaml_path).read_text()) or {}
         if not isinstance(data, dict):
