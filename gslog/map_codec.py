@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam.events import MapDelta, PoseGraphResult, SplatArrays, apply_map_delta
+from slam.publish import correction_of, move_rows
 
 RESIDUAL_FIELDS = ("means", "quats", "scales", "colors", "opacities", "active", "t_c", "d_c", "t_l")
 _UINT = {1: np.uint8, 4: np.uint32, 8: np.uint64}
@@ -51,31 +52,10 @@ def apply_residual(planes: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     return (_bits(predicted) ^ x).view(predicted.dtype)
 
 
-def correction_of(result: PoseGraphResult) -> dict[int, np.ndarray]:
-    """Per keyframe, the rigid motion ΔT (4×4, float64) an applied pose-graph correction gave it."""
-    return {int(k): a @ np.linalg.inv(b) for k, b, a in zip(result.keyframe_ids, result.poses_before, result.poses_after)}
-
-
 def predict(rows: SplatArrays, correction: dict[int, np.ndarray] | None) -> SplatArrays:
     """The rows' predicted new values: as they were, moved with their anchor keyframe's ΔT when
-    ``correction`` has it (the arithmetic of ``slam.gaussian_map.GaussianMap.transform_rows``)."""
-    out = rows.take(np.arange(len(rows)))
-    if not correction or not len(rows):
-        return out
-    moved = np.flatnonzero(np.isin(rows.t_c, np.fromiter(correction, np.int64)))
-    if not len(moved):
-        return out
-    import torch
-
-    from slam.geometry import quat_multiply, rotmat_to_quat
-
-    with torch.no_grad():
-        T = torch.as_tensor(np.stack([correction[int(k)] for k in rows.t_c[moved]])).to(torch.float32)
-        mu = torch.from_numpy(rows.means[moved])
-        out.means[moved] = ((T[:, :3, :3] @ mu.unsqueeze(-1)).squeeze(-1) + T[:, :3, 3]).numpy()
-        q = quat_multiply(rotmat_to_quat(T[:, :3, :3]), torch.from_numpy(rows.quats[moved]))
-        out.quats[moved] = (q / q.norm(dim=-1, keepdim=True)).numpy()
-    return out
+    ``correction`` has it (``slam.publish.move_rows``, the code that moves the published map)."""
+    return move_rows(rows, correction)
 
 
 def _rows(state: SplatArrays, ids: np.ndarray, sequence: int) -> SplatArrays:

@@ -2,6 +2,8 @@
 
 It runs in a spawned process (``backend_main``) or in the caller's process (tests); the code is the
 same. Every answer's last map delta has ``synced=True``: that is the map the front-end takes.
+The deltas carry the *published* map (slam/publish.py: the optimiser's values on stated grids, a row
+re-sent only when it moved), not the optimiser's full-precision state: the published map is the map.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from slam.events import MapDelta, MapSnapshot, PoseGraphResult, SplatArrays, Tim
 from slam.loop_closing import LoopCloser
 from slam.mapping import Keyframe, Mapper, frame_tensors
 from slam.parent_watch import exit_with_parent
+from slam.publish import Publisher
 from slam.repro import configure_threads
 from slam.types import Intrinsics
 
@@ -60,9 +63,11 @@ class BackEnd:
         self.device = torch.device(cfg.torch_device())
         self.mapper = Mapper(cfg, K, self.device)
         self.loop = LoopCloser(cfg, self.mapper) if cfg.loop.enabled else None
-        self._last = SplatArrays.empty()
+        self.publisher = Publisher(cfg.publish)
+        self._last = SplatArrays.empty()  # the published map as the last delta left it
         self._sequence = 0
         self._syncs = 0
+        self._snapshot_sequence = -1  # the sequence of the last snapshot's delta
         self._last_kf: KeyframeMessage | None = None
         self._corrections: list[tuple[int, np.ndarray]] = []  # (keyframe id, ΔT of that keyframe) per applied loop
 
@@ -70,7 +75,7 @@ class BackEnd:
         if isinstance(msg, KeyframeMessage):
             return Reply(self.keyframe(msg), answers_keyframe=True)
         if isinstance(msg, StopMessage):
-            return Reply([], final_map=self.mapper.map.export())
+            return Reply(self._final_snapshot(), final_map=self._last)
         raise TypeError(f"unknown back-end message {type(msg).__name__}")
 
     def keyframe(self, msg: KeyframeMessage) -> list:
@@ -98,8 +103,11 @@ class BackEnd:
             loop_events, corrected = self.loop.process(kf, msg.color if msg.loop_color is None else msg.loop_color)
             loop_events.append(Timing(msg.stamp_ns, msg.frame_index, "loop", (time.perf_counter() - t1) * 1e3))
         if corrected:
+            applied = [e for e in loop_events if isinstance(e, PoseGraphResult) and e.applied]
             self._corrections += [(msg.keyframe_id, e.poses_after[-1] @ np.linalg.inv(e.poses_before[-1]))
-                                  for e in loop_events if isinstance(e, PoseGraphResult) and e.applied]
+                                  for e in applied]
+            for e in applied:  # the published rows follow their keyframes as the optimiser's did
+                self.publisher.correct(e)
             events += loop_events
             events += self._sync(msg, "loop", 0, float("nan"))
         else:
@@ -137,11 +145,19 @@ class BackEnd:
         self._syncs += 1
         every = self.cfg.record.snapshot_every
         if every > 0 and self._syncs % every == 0:
+            self._snapshot_sequence = synced.sequence
             return [MapSnapshot(msg.stamp_ns, synced.sequence, self._last)]
         return []
 
+    def _final_snapshot(self) -> list:
+        """With ``record.final_snapshot``: the map after the last delta, unless a snapshot already is."""
+        if not self.cfg.record.final_snapshot or self._last_kf is None or self._snapshot_sequence == self._sequence - 1:
+            return []
+        return [MapSnapshot(self._last_kf.stamp_ns, self._sequence - 1, self._last)]
+
     def _delta(self, msg: KeyframeMessage, reason: str, synced: bool, n_iter: int, loss: float) -> MapDelta:
-        new = self.mapper.map.export()
+        """The change of the published map since the last delta (the optimiser's state published now)."""
+        new = self.publisher.publish(self.mapper.map.export())
         added, removed, updated, activated, deactivated = diff_maps(self._last, new)
         self._last = new
         d = MapDelta(

@@ -138,11 +138,28 @@ class RealtimeConfig:
 
 
 @dataclass
+class PublishConfig:
+    """The map the back-end publishes at each sync (slam/publish.py): the front-end tracks exactly it
+    and the run records exactly it. Each parameter on a power-of-two grid; a published row is re-sent
+    only when a parameter moved by ``deadband`` quanta. ``enabled: false`` publishes the optimiser's
+    full-precision map at every change (the behaviour before issue 11, bit for bit)."""
+
+    enabled: bool = True
+    means_bits: int = 13  # centres (and d_c) on a 2^-13 m grid: 0.12 mm
+    quats_bits: int = 12  # unit-quaternion components on a 2^-12 grid (not renormalised; renderers normalise)
+    scales_bits: int = 8  # extents to 8 significant bits: 2^-8 = 0.4 % relative
+    colors_bits: int = 8  # RGB on a 2^-8 grid (the camera's own quantum)
+    opacities_bits: int = 8  # opacities on a 2^-8 grid, inside [2^-8, 1 - 2^-8]
+    deadband: float = 2.0  # a published row is re-sent when a parameter moved this many quanta (<= 1: any change)
+
+
+@dataclass
 class RecordConfig:
     """What the SLAM emits beyond the required events."""
 
     map_every_iteration: bool = False  # debug: a map delta after every mapping iteration
-    snapshot_every: int = 10  # a full map snapshot (and its PointCloud2) every this many map syncs (0: never)
+    snapshot_every: int = 0  # a full map snapshot (and its PointCloud2) every this many map syncs (0: never)
+    final_snapshot: bool = True  # and one of the final map at the end (PointCloud2 viewers see the map)
 
 
 @dataclass
@@ -167,6 +184,7 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    publish: PublishConfig = field(default_factory=PublishConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -314,6 +332,8 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.odometry_sigma_rotation_deg": POSITIVE, "loop.odometry_sigma_translation": POSITIVE,
     "loop.loop_sigma_rotation_deg": POSITIVE, "loop.loop_sigma_translation": POSITIVE,
     "realtime.max_lag_s": NON_NEGATIVE, "record.snapshot_every": COUNT,
+    "publish.means_bits": Range(1, 40), "publish.quats_bits": Range(1, 40), "publish.scales_bits": Range(1, 23),
+    "publish.colors_bits": Range(1, 40), "publish.opacities_bits": Range(1, 40), "publish.deadband": Range(0, 1e6),
 }
 ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) with a < b
 

@@ -1,0 +1,119 @@
+"""The map the back-end publishes: its optimiser's values on stated power-of-two grids, a row re-sent
+only when it moved.
+
+The optimiser keeps its full-precision state. At every map delta the back-end derives the
+*published* map from it (:meth:`Publisher.publish`): each parameter rounded to its grid
+(``PublishConfig``), and a row already published re-published only when one of its rounded
+parameters moved by at least ``deadband`` quanta from the published value; the others keep their
+published values. The front-end tracks against exactly this map and the run records exactly it,
+so the run rebuilds the map the SLAM used. Rounded values have their low mantissa bits zero, which
+is what makes them cheap on disk.
+
+Structure is always current: added rows are published at once, removed rows leave at once, and the
+active flag (which rows the tracker renders) is the optimiser's. The bookkeeping t_c, d_c and t_l
+of a row is as of its last publication. A loop correction moves the published rows with their
+anchor keyframe t_c by that keyframe's ΔT (:func:`move_rows`, the code the run reader predicts
+with too), so a correction re-sends no values, only which rows moved.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from slam.config import PublishConfig
+from slam.events import PoseGraphResult, SplatArrays
+
+_COPIED = ("means", "quats", "scales", "colors", "opacities", "t_c", "d_c", "t_l")  # a published row's values
+
+
+def on_grid(x: np.ndarray, bits: int) -> np.ndarray:
+    """``x`` rounded to the nearest multiple of 2^-bits (ties to even); exact in float32."""
+    s = np.float32(2.0 ** bits)
+    return (np.rint(x * s) / s).astype(np.float32)
+
+
+def to_significant_bits(x: np.ndarray, bits: int) -> np.ndarray:
+    """Positive ``x`` rounded to ``bits`` significant bits (a relative grid of 2^-bits)."""
+    m, e = np.frexp(x.astype(np.float32))
+    return np.ldexp(np.rint(m * np.float32(2.0 ** bits)) / np.float32(2.0 ** bits), e).astype(np.float32)
+
+
+def rounded(s: SplatArrays, cfg: PublishConfig) -> SplatArrays:
+    """Every row of ``s`` on the publication grids (opacities kept inside (0, 1): a logit exists)."""
+    q = np.float32(2.0 ** -cfg.opacities_bits)
+    return SplatArrays(
+        ids=s.ids.copy(), means=on_grid(s.means, cfg.means_bits), quats=on_grid(s.quats, cfg.quats_bits),
+        scales=to_significant_bits(s.scales, cfg.scales_bits),
+        colors=np.clip(on_grid(s.colors, cfg.colors_bits), 0, 1),
+        opacities=np.clip(on_grid(s.opacities, cfg.opacities_bits), q, 1 - q),
+        active=s.active.copy(), t_c=s.t_c.copy(), d_c=on_grid(s.d_c, cfg.means_bits), t_l=s.t_l.copy())
+
+
+def moved(new: SplatArrays, old: SplatArrays, cfg: PublishConfig) -> np.ndarray:
+    """Per row: some rounded parameter of ``new`` differs from ``old`` (the same ids) by at least
+    ``deadband`` quanta (scales: relatively, in units of 2^-scales_bits)."""
+    out = np.zeros(len(new), dtype=bool)
+    if not len(new):
+        return out
+    band = max(cfg.deadband, 0.0)
+    for name, bits in (("means", cfg.means_bits), ("quats", cfg.quats_bits), ("colors", cfg.colors_bits),
+                       ("opacities", cfg.opacities_bits)):
+        d = np.abs(getattr(new, name).astype(np.float64) - getattr(old, name)).reshape(len(new), -1).max(axis=1)
+        out |= (d > 0) & (d >= band * 2.0 ** -bits)
+    d = np.abs(np.log2(new.scales.astype(np.float64)) - np.log2(old.scales)).max(axis=1)
+    out |= (d > 0) & (d >= band * 2.0 ** -cfg.scales_bits)
+    return out
+
+
+def correction_of(result: PoseGraphResult) -> dict[int, np.ndarray]:
+    """Per keyframe, the rigid motion ΔT (4×4, float64) an applied pose-graph correction gave it."""
+    return {int(k): a @ np.linalg.inv(b) for k, b, a in zip(result.keyframe_ids, result.poses_before, result.poses_after)}
+
+
+def move_rows(rows: SplatArrays, correction: dict[int, np.ndarray] | None) -> SplatArrays:
+    """The rows moved with their anchor keyframe's ΔT where ``correction`` has it (float32 torch, the
+    arithmetic of ``slam.gaussian_map.GaussianMap.transform_rows``); the others as they were."""
+    out = rows.take(np.arange(len(rows)))
+    if not correction or not len(rows):
+        return out
+    sel = np.flatnonzero(np.isin(rows.t_c, np.fromiter(correction, np.int64)))
+    if not len(sel):
+        return out
+    import torch
+
+    from slam.geometry import quat_multiply, rotmat_to_quat
+
+    with torch.no_grad():
+        T = torch.as_tensor(np.stack([correction[int(k)] for k in rows.t_c[sel]])).to(torch.float32)
+        mu = torch.from_numpy(rows.means[sel])
+        out.means[sel] = ((T[:, :3, :3] @ mu.unsqueeze(-1)).squeeze(-1) + T[:, :3, 3]).numpy()
+        q = quat_multiply(rotmat_to_quat(T[:, :3, :3]), torch.from_numpy(rows.quats[sel]))
+        out.quats[sel] = (q / q.norm(dim=-1, keepdim=True)).numpy()
+    return out
+
+
+class Publisher:
+    """The published map (``map``), moved on by the optimiser's exports and by loop corrections."""
+
+    def __init__(self, cfg: PublishConfig):
+        self.cfg = cfg
+        self.map = SplatArrays.empty()
+
+    def publish(self, full: SplatArrays) -> SplatArrays:
+        """The published map after the optimiser reached ``full`` (its export, rows sorted by id)."""
+        if not self.cfg.enabled:
+            self.map = full
+            return full
+        new = rounded(full, self.cfg)
+        known = np.isin(new.ids, self.map.ids)
+        rows = np.flatnonzero(known)
+        old = self.map.take(np.searchsorted(self.map.ids, new.ids[rows]))
+        still = ~moved(new.take(rows), old, self.cfg)
+        for name in _COPIED:
+            getattr(new, name)[rows[still]] = getattr(old, name)[still]
+        self.map = new
+        return new
+
+    def correct(self, result: PoseGraphResult) -> None:
+        """An applied loop correction: every published row follows its anchor keyframe."""
+        if result.applied:
+            self.map = move_rows(self.map, correction_of(result))

@@ -1,0 +1,168 @@
+"""The published map (slam/publish.py): the optimiser's values on the stated grids, a row re-sent only
+when it moved by the deadband, loop corrections moving the published rows; the front-end tracks it and
+the run rebuilds it bit for bit; ``publish.enabled=false`` is the full-precision map of before."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gslog import run_format as R
+from gslog.recorder import RunRecorder
+from gslog.run_reader import open_run
+from slam.config import PublishConfig, load_config
+from slam.events import MapDelta, MapSnapshot, PoseGraphResult, SplatArrays, apply_map_delta
+from slam.pipeline import SlamPipeline
+from slam.publish import Publisher, move_rows, correction_of, rounded
+from helpers import rigid, splats
+
+RNG = np.random.default_rng(5)
+CFG = PublishConfig()
+
+
+def _on_grid(x: np.ndarray, bits: int) -> bool:
+    return bool(np.all(x.astype(np.float64) * 2.0 ** bits == np.rint(x.astype(np.float64) * 2.0 ** bits)))
+
+
+def _copy(s: SplatArrays) -> SplatArrays:
+    return s.take(np.arange(len(s)))
+
+
+def test_published_values_lie_on_their_grids():
+    s = splats(200)
+    s.opacities[:3] = [1e-7, 0.99999, 0.5]
+    p = rounded(s, CFG)
+    assert _on_grid(p.means, CFG.means_bits) and _on_grid(p.quats, CFG.quats_bits)
+    assert _on_grid(p.colors, CFG.colors_bits) and _on_grid(p.opacities, CFG.opacities_bits)
+    assert _on_grid(p.d_c, CFG.means_bits)
+    m, _ = np.frexp(p.scales)  # 8 significant bits: the mantissa's low 15 bits are zero
+    assert _on_grid(m, CFG.scales_bits) and (p.scales.view(np.uint32) & (2 ** 15 - 1) == 0).all()
+    assert (p.opacities > 0).all() and (p.opacities < 1).all()  # the logit stays finite
+    assert np.abs(p.means - s.means).max() <= 2.0 ** -(CFG.means_bits + 1)
+    assert np.abs(p.scales / s.scales - 1).max() <= 2.0 ** -CFG.scales_bits
+    assert np.array_equal(p.ids, s.ids) and np.array_equal(p.t_l, s.t_l) and np.array_equal(p.active, s.active)
+
+
+def test_a_row_is_re_published_only_past_the_deadband():
+    pub = Publisher(CFG)
+    full = splats(100)
+    first = _copy(pub.publish(full))
+    q = 2.0 ** -CFG.means_bits
+    later = _copy(full)
+    later.means[:10, 0] += np.float32(0.6 * q)  # under the two-quantum deadband: not re-sent
+    later.means[10:20, 1] += np.float32(3 * q)  # past it
+    later.colors[20:30, 2] = np.clip(later.colors[20:30, 2] + np.float32(0.6 * 2.0 ** -CFG.colors_bits), 0, 1)
+    later.scales[30:40] *= np.float32(1.02)  # 2 % > 2 * 2^-8 relative
+    later.t_l[:] = 9  # bookkeeping alone re-sends nothing
+    later.active[90:] = False  # the active flag is always current
+    added = splats(7, 100)
+    later = SplatArrays.concat([later.take(np.arange(5, 100)), added])  # 5 removed, 7 added
+    second = pub.publish(later)
+    old = first.take(np.arange(5, 100))
+    values = ("means", "quats", "scales", "colors", "opacities", "t_c", "d_c", "t_l")
+    same = np.array([all(np.array_equal(getattr(old, n)[i], getattr(second, n)[i]) for n in values)
+                     for i in range(95)])
+    resent = np.flatnonzero(~same) + 5
+    assert set(resent.tolist()) == set(range(10, 20)) | set(range(30, 40))
+    assert np.array_equal(second.ids, np.arange(5, 107)) and len(second) == 102
+    assert np.array_equal(second.active, later.active) and not second.active[85:95].any()
+    assert second.take(np.arange(95, 102)).equals(rounded(added, CFG))  # added rows at once
+    assert (second.t_l[resent - 5] == 9).all() and (second.t_l[:5] != 9).all()  # t_l as of publication
+
+
+def test_a_loop_correction_moves_the_published_rows_with_their_keyframes():
+    pub = Publisher(CFG)
+    full = splats(60)
+    full.t_c[:] = np.arange(60) % 3
+    before = pub.publish(full)
+    ids = np.array([0, 1])
+    poses = np.stack([rigid(RNG) for _ in ids])
+    result = PoseGraphResult(0, 1.0, 0.1, 3, ids, poses, np.stack([rigid(RNG) @ T for T in poses]), True)
+    pub.correct(result)
+    moved = move_rows(before, correction_of(result))
+    assert pub.map.equals(moved)
+    assert np.array_equal(moved.means[full.t_c == 2], before.means[full.t_c == 2])
+    assert not np.isclose(moved.means[full.t_c == 0], before.means[full.t_c == 0]).all()
+    pub.correct(PoseGraphResult(0, 1.0, 1.0, 3, ids, poses, poses @ poses, False))  # rejected: no motion
+    assert pub.map.equals(moved)
+
+
+def test_disabled_publishes_the_full_precision_map():
+    pub = Publisher(PublishConfig(enabled=False))
+    full = splats(30)
+    assert pub.publish(full) is full
+
+
+# --- the SLAM publishing, end to end --------------------------------------------------------
+FAST = ["backend_process=false", "threads=1", "tracking.max_iterations=30", "mapping.first_iterations=30",
+        "mapping.iterations=5", "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3"]
+
+
+@pytest.fixture(scope="module")
+def slam_runs():
+    """The short synthetic walk with the published map (defaults) and with publish.enabled=false;
+    for the former, the optimiser's export beside every published map."""
+    from converters.synthetic import SyntheticSource
+    from slam.types import Frame
+
+    src = SyntheticSource(frames=60, width=48, height=36)
+    frames = [Frame(i, sf.stamp_ns, sf.color, sf.depth, src.intrinsics) for i, sf in zip(range(12), src.frames())]
+    runs = {}
+    for name, extra in (("published", []), ("exact", ["publish.enabled=false"])):
+        pairs = []
+        original = Publisher.publish
+
+        def spy(self, full, pairs=pairs):
+            out = original(self, full)
+            pairs.append((full, _copy(out)))
+            return out
+
+        Publisher.publish = spy
+        try:
+            events = []
+            with SlamPipeline(load_config("synthetic", overrides=FAST + extra), src.intrinsics) as slam:
+                for f in frames:
+                    events += slam.process(f)
+                frontend = slam.frontend_map
+                events += slam.finish()
+        finally:
+            Publisher.publish = original
+        runs[name] = (events, pairs, slam.backend_map, frontend)
+    return runs
+
+
+def test_the_front_end_tracks_the_published_map_and_it_stays_near_the_optimiser(slam_runs):
+    events, pairs, final, frontend = slam_runs["published"]
+    deltas = [e for e in events if isinstance(e, MapDelta)]
+    assert len(deltas) == len(pairs) >= 4
+    state = SplatArrays.empty()
+    for d, (full, published) in zip(deltas, pairs):
+        state = apply_map_delta(state, d)
+        assert state.equals(published)  # the deltas carry exactly the published map
+        assert np.array_equal(state.ids, full.ids) and np.array_equal(state.active, full.active)
+        band = CFG.deadband + 0.5  # a kept row is within the deadband of the optimiser, plus rounding
+        assert np.abs(state.means - full.means).max() <= band * 2.0 ** -CFG.means_bits
+        assert np.abs(state.colors - full.colors).max() <= band * 2.0 ** -CFG.colors_bits
+        assert np.abs(np.log2(state.scales / full.scales)).max() <= band * 2.0 ** -CFG.scales_bits
+        assert _on_grid(state.means, CFG.means_bits)  # no loop in this walk: every value on its grid
+    assert state.equals(final) and frontend.equals(final)  # the back-end's final map is the published one
+    snaps = [e for e in events if isinstance(e, MapSnapshot)]
+    assert len(snaps) == 1 and snaps[0].sequence == deltas[-1].sequence and snaps[0].splats.equals(final)
+
+
+def test_the_deadband_sends_fewer_rows_than_the_full_precision_map(slam_runs):
+    n = {k: sum(len(e.updated) for e in v[0] if isinstance(e, MapDelta)) for k, v in slam_runs.items()}
+    assert n["published"] < 0.5 * n["exact"], n
+    exact_events, exact_pairs, exact_final, _ = slam_runs["exact"]
+    assert all(full.equals(p) for full, p in exact_pairs)  # enabled=false: the optimiser's own values
+    assert not _on_grid(exact_final.means, CFG.means_bits)
+
+
+def test_the_recorded_run_rebuilds_the_published_map_at_every_delta(slam_runs, tmp_path):
+    events, pairs, final, _ = slam_runs["published"]
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}}) as rec:
+        rec.record(events)
+    with open_run(path) as run:
+        rebuilt = [s for _, _, s in run.map_states()]
+        assert run.map_at().equals(final)
+    assert len(rebuilt) == len(pairs) and all(a.equals(p) for a, (_, p) in zip(rebuilt, pairs))
