@@ -5,6 +5,8 @@ format 2's bytes go.
     .venv/bin/python benchmarks/run_size.py                       # 160x120 and 320x240, 30 frames
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 160x120
     .venv/bin/python benchmarks/run_size.py --file RUN.mcap         # re-record an existing run both ways
+    .venv/bin/python benchmarks/run_size.py --frames 90 --res 320x240 --set publish.enabled=false \
+        --set record.snapshot_every=10 --set record.final_snapshot=false   # the defaults before issue 11's item 4
 
 Each run is replayed once (recorded in format 2 by gslog run); its events are then read back and
 recorded again both ways, so the two sizes and the two recorder times are for the same events.
@@ -109,6 +111,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=30, help="frames of the session to run (default 30)")
     ap.add_argument("--res", default="160x120,320x240", help="comma-separated WxH (must divide the session's size)")
     ap.add_argument("--file", type=Path, help="re-record this run file both ways instead of running the SLAM")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for the runs (repeatable)")
     args = ap.parse_args()
 
     from gslog.replay import run
@@ -120,13 +124,13 @@ def main() -> None:
     print(f"session {args.session.name}: {k.width}x{k.height}, {session_frames} frames, "
           f"{session_per_frame / 1024:.1f} KiB/frame; load average {os.getloadavg()[0]:.2f}")
     print(f"{'run':>12} {'frames':>6} {'v1 KiB/frame':>12} {'v2 KiB/frame':>12} {'v2/v1':>6} "
-          f"{'v1 of session':>13} {'v2 of session':>13} {'v1 rec s':>8} {'v2 rec s':>8}")
+          f"{'v1 of session':>13} {'v2 of session':>13} {'v1 rec s':>8} {'v2 rec s':>8} {'ATE mm':>7}")
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         jobs = []
         if args.file is not None:
             with open_run(args.file) as r:
-                jobs.append((args.file.name, args.file, len(r.trajectory(corrected=False))))
+                jobs.append((args.file.name, args.file, len(r.trajectory(corrected=False)), float("nan")))
         else:
             for res in args.res.split(","):
                 w, h = (int(x) for x in res.lower().split("x"))
@@ -134,14 +138,15 @@ def main() -> None:
                 if round(k.height * scale) != h:
                     raise SystemExit(f"{res} is not the session's aspect ratio ({k.width}x{k.height})")
                 out = d / f"{res}.mcap"
-                r = run(args.session, out, overrides=[f"input.scale={scale!r}"], frames=args.frames, progress=True)
-                jobs.append((res, out, r.frames))
-        for name, path, frames in jobs:
+                r = run(args.session, out, overrides=[f"input.scale={scale!r}", *args.overrides], frames=args.frames, progress=True)
+                jobs.append((res, out, r.frames, r.ate.rmse if r.ate is not None else float("nan")))
+        for name, path, frames, ate in jobs:
             sizes = record_both(path, d)
             (b1, t1), (b2, t2) = sizes["1"], sizes["2"]
             f1, f2 = b1 / frames, b2 / frames
             print(f"{name:>12} {frames:>6} {f1 / 1024:>12.1f} {f2 / 1024:>12.1f} {f2 / f1:>6.2f} "
-                  f"{f1 / session_per_frame:>13.1%} {f2 / session_per_frame:>13.1%} {t1:>8.2f} {t2:>8.2f}", flush=True)
+                  f"{f1 / session_per_frame:>13.1%} {f2 / session_per_frame:>13.1%} {t1:>8.2f} {t2:>8.2f} "
+                  f"{ate * 1e3:>7.2f}", flush=True)
             print(breakdown(d / "v2.mcap", frames, session_per_frame), flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
 

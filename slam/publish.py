@@ -3,15 +3,16 @@ only when it moved.
 
 The optimiser keeps its full-precision state. At every map delta the back-end derives the
 *published* map from it (:meth:`Publisher.publish`): each parameter rounded to its grid
-(``PublishConfig``), and a row already published re-published only when one of its rounded
-parameters moved by at least ``deadband`` quanta from the published value; the others keep their
-published values. The front-end tracks against exactly this map and the run records exactly it,
+(``PublishConfig``), and a parameter of a row already published (its centre, rotation, extents,
+colour or opacity) re-published only when its rounded value moved by at least ``deadband`` quanta
+from the published one; otherwise it keeps its published value, so the published map is within
+(deadband + ½) quanta of the optimiser's. The front-end tracks against exactly this map and the run records exactly it,
 so the run rebuilds the map the SLAM used. Rounded values have their low mantissa bits zero, which
 is what makes them cheap on disk.
 
 Structure is always current: added rows are published at once, removed rows leave at once, and the
 active flag (which rows the tracker renders) is the optimiser's. The bookkeeping t_c, d_c and t_l
-of a row is as of its last publication. A loop correction moves the published rows with their
+of a row is as of the last publication of any of its parameters. A loop correction moves the published rows with their
 anchor keyframe t_c by that keyframe's ΔT (:func:`move_rows`, the code the run reader predicts
 with too), so a correction re-sends no values, only which rows moved.
 """
@@ -22,7 +23,8 @@ import numpy as np
 from slam.config import PublishConfig
 from slam.events import PoseGraphResult, SplatArrays
 
-_COPIED = ("means", "quats", "scales", "colors", "opacities", "t_c", "d_c", "t_l")  # a published row's values
+PARAMETERS = ("means", "quats", "scales", "colors", "opacities")  # each published on its own
+BOOKKEEPING = ("t_c", "d_c", "t_l")  # published with any parameter of the row
 
 
 def on_grid(x: np.ndarray, bits: int) -> np.ndarray:
@@ -48,19 +50,17 @@ def rounded(s: SplatArrays, cfg: PublishConfig) -> SplatArrays:
         active=s.active.copy(), t_c=s.t_c.copy(), d_c=on_grid(s.d_c, cfg.means_bits), t_l=s.t_l.copy())
 
 
-def moved(new: SplatArrays, old: SplatArrays, cfg: PublishConfig) -> np.ndarray:
-    """Per row: some rounded parameter of ``new`` differs from ``old`` (the same ids) by at least
-    ``deadband`` quanta (scales: relatively, in units of 2^-scales_bits)."""
-    out = np.zeros(len(new), dtype=bool)
-    if not len(new):
-        return out
+def moved(new: SplatArrays, old: SplatArrays, cfg: PublishConfig) -> dict[str, np.ndarray]:
+    """Per parameter, per row: its rounded value in ``new`` differs from ``old`` (the same ids) by at
+    least ``deadband`` quanta in some component (scales: relatively, in units of 2^-scales_bits)."""
     band = max(cfg.deadband, 0.0)
-    for name, bits in (("means", cfg.means_bits), ("quats", cfg.quats_bits), ("colors", cfg.colors_bits),
-                       ("opacities", cfg.opacities_bits)):
-        d = np.abs(getattr(new, name).astype(np.float64) - getattr(old, name)).reshape(len(new), -1).max(axis=1)
-        out |= (d > 0) & (d >= band * 2.0 ** -bits)
-    d = np.abs(np.log2(new.scales.astype(np.float64)) - np.log2(old.scales)).max(axis=1)
-    out |= (d > 0) & (d >= band * 2.0 ** -cfg.scales_bits)
+    out = {}
+    for name in PARAMETERS:
+        a, b = getattr(new, name).astype(np.float64), getattr(old, name).astype(np.float64)
+        if name == "scales":
+            a, b = np.log2(a), np.log2(b)
+        d = np.abs(a - b).reshape(len(new), int(np.prod(a.shape[1:]))).max(axis=1, initial=0.0)
+        out[name] = (d > 0) & (d >= band * 2.0 ** -getattr(cfg, f"{name}_bits"))
     return out
 
 
@@ -107,8 +107,11 @@ class Publisher:
         known = np.isin(new.ids, self.map.ids)
         rows = np.flatnonzero(known)
         old = self.map.take(np.searchsorted(self.map.ids, new.ids[rows]))
-        still = ~moved(new.take(rows), old, self.cfg)
-        for name in _COPIED:
+        moves = moved(new.take(rows), old, self.cfg)
+        for name, m in moves.items():
+            getattr(new, name)[rows[~m]] = getattr(old, name)[~m]
+        still = ~np.logical_or.reduce(list(moves.values()))
+        for name in BOOKKEEPING:
             getattr(new, name)[rows[still]] = getattr(old, name)[still]
         self.map = new
         return new
