@@ -7,6 +7,7 @@ file with what was recorded (``gslog.mcap_io.McapWriter`` with ``keep_on_error``
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 from typing import Iterable
@@ -16,6 +17,7 @@ import numpy as np
 from gslog import messages as M
 from gslog import run_events as E
 from gslog import run_format as R
+from gslog.map_codec import grids_of_config
 from gslog.mcap_io import McapWriter
 from slam.events import PoseEstimate, Timing
 
@@ -39,7 +41,9 @@ class RunRecorder:
         self.path = self._w.path
         self.seconds = 0.0
         self.poses = 0
-        self._ctx = E.Context()
+        config = metadata.get(R.CONFIG_METADATA) or {}
+        self._ctx = E.Context(grids_of_config(config))  # the grids the back-end publishes its map on
+        self._final_points = json.loads(config.get("record.final_points", "false")) is True
 
     def _write(self, topic: str, stamp_ns: int, msg: dict) -> None:
         schema = E.TOPIC_SCHEMAS[topic]
@@ -66,13 +70,19 @@ class RunRecorder:
 
     def final_estimate(self, stamps_ns: np.ndarray, poses: np.ndarray, map_in_world: np.ndarray) -> None:
         """At the end: the corrected trajectory (one PoseStamped per tracked frame, at its stamp, so
-        evo reads it from the MCAP) and ``map_in_world`` as the static map->world transform, stamped
-        at the first frame so viewers that trust frame ids draw estimate and ground truth together."""
+        evo reads it from the MCAP), ``map_in_world`` as the static map->world transform, stamped
+        at the first frame so viewers that trust frame ids draw estimate and ground truth together,
+        and with ``record.final_points`` the final map's splat centres and colours as a PointCloud2
+        at the last frame (the map the deltas built: what viewers without gslog_msgs can draw)."""
         for t, T in zip(stamps_ns.tolist(), poses):
             self._write(R.CORRECTED_TRAJECTORY_TOPIC, t, M.pose_stamped(t, R.MAP_FRAME, T))
         if len(stamps_ns):
             t0 = int(stamps_ns[0])
             self._write(R.TF_STATIC_TOPIC, t0, M.tf_message(t0, M.WORLD_FRAME, R.MAP_FRAME, map_in_world))
+        final = self._ctx.coder.state
+        if self._final_points and len(stamps_ns) and len(final):
+            t1 = int(stamps_ns[-1])
+            self._write(R.MAP_POINTS_TOPIC, t1, M.point_cloud(t1, R.MAP_FRAME, final.means, final.colors))
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._w.add_metadata(name, data)

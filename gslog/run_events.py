@@ -17,7 +17,7 @@ import numpy as np
 from gslog import cdr
 from gslog import messages as M
 from gslog import run_format as R
-from gslog.map_codec import MapCoder, correction_from
+from gslog.map_codec import MapCoder, correction_from, grids_from
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
     PoseGraphResult, SplatArrays, Timing, apply_map_delta,
@@ -46,11 +46,12 @@ def _stamp(m) -> int:
 
 class Context:
     """What coding an event may depend on besides the event: the map so far (map deltas are coded
-    against it; an applied pose-graph correction is kept for the next delta) and, when reading, the
-    companion messages not yet claimed, by topic and header stamp."""
+    against it; an applied pose-graph correction is kept for the next delta; when writing, the grids
+    the map is published on) and, when reading, the companion messages not yet claimed, by topic and
+    header stamp."""
 
-    def __init__(self) -> None:
-        self.coder = MapCoder()
+    def __init__(self, grids: dict[str, int] | None = None) -> None:
+        self.coder = MapCoder(grids)
         self.companions: dict[str, dict[int, Any]] = {}
 
 
@@ -153,6 +154,7 @@ int64[] activated_ids
 int64[] deactivated_ids
 int32[] correction_keyframes  # a loop correction: the keyframes it moved (their splats move with them)
 float64[] correction     # 16 per keyframe: row-major 4x4 map motion T_after * T_before^-1
+uint8[] grid_bits        # published map's grids b: means (2^-b m), quats, scales (b significant bits), colors, opacities, d_c; empty: exact
 uint32 n_splats          # after the delta
 uint32 n_active
 uint32 iterations        # mapping iterations since the previous delta
@@ -183,7 +185,7 @@ float64[<=1] loss        # mean mapping loss over them; empty when there were no
         if plain:
             ctx.coder.state = apply_map_delta(ctx.coder.state, d)
             return d
-        return ctx.coder.decode(d, m.updated, correction_from(m))
+        return ctx.coder.decode(d, m.updated, correction_from(m), grids_from(m))
 
 
 class Snapshot(EventSpec):
@@ -356,10 +358,11 @@ def map_delta_v1_schema() -> str:
     sep = M.msgdef("", ("x", "")).splitlines()[1] + "\n"
     main, *deps = SCHEMAS[Delta.schema].split(sep)
     main = main.replace("SplatUpdate updated", "SplatArray updated")
-    main = "\n".join(line for line in main.splitlines() if not line.startswith(("int32[] correction", "float64[] correction")))
+    main = "\n".join(line for line in main.splitlines()
+                     if not line.startswith(("int32[] correction", "float64[] correction", "uint8[] grid_bits")))
     return main + "\n" + "".join(sep + d for d in deps if not d.startswith("MSG: gslog_msgs/SplatUpdate"))
 
 
 def map_delta_v1_message(message: dict, updated) -> dict:
     """A format-2 MapDelta message dict as version 1 wrote it, with ``updated`` (gslog_msgs/SplatArray) rows."""
-    return {**{k: v for k, v in message.items() if not k.startswith("correction")}, "updated": updated}
+    return {**{k: v for k, v in message.items() if not k.startswith(("correction", "grid_bits"))}, "updated": updated}

@@ -39,8 +39,10 @@ MAP_FRAME = "map"  # the SLAM's own frame (its first camera): every estimate and
 CAMERA_FRAME = "slam_camera"  # the estimated camera (child of map in /tf)
 
 # --- metadata records -----------------------------------------------------------------------
-FORMAT_VERSION = "2"  # 2: updated map rows coded against their prediction (gslog.map_codec); 1: plain rows
-READABLE_VERSIONS = ("1", "2")
+# 3: the map published on grids, updated rows in grid quanta; 2: updated map rows coded against their
+# prediction (gslog.map_codec); 1: plain rows
+FORMAT_VERSION = "3"
+READABLE_VERSIONS = ("1", "2", "3")
 RUN_METADATA = "gslog.run"  # provenance: session hash, versions, platform, seed
 CONFIG_METADATA = "gslog.config"  # the fully resolved config, dotted keys -> JSON values
 SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
@@ -76,19 +78,28 @@ int64[] t_l              # N: last observing keyframe id
 SPLAT_UPDATE_DEFINITION = """\
 # N rows of the map overwritten by a delta, coded against the values they are predicted to have
 # (gslog.map_codec): their values before the delta, moved by the delta's correction when it has
-# one. Each field: bits of the new values XOR bits of the predicted ones (row-major, as in
-# SplatArray), as byte planes (every value's first byte, then every second byte, ...); empty when
-# no row's value changed.
+# one (and back onto the delta's grids). Without grids (MapDelta.grid_bits empty) each field holds
+# the bits of the new values XOR bits of the predicted ones (row-major, as in SplatArray), as byte
+# planes (every value's first byte, then every second byte, ...). With grids, the float fields marked
+# "quanta" hold instead the whole number of grid quanta k from prediction to new value, zigzag-coded
+# (0, -1, 1, ... -> 0, 1, 2, ...) as int64 byte planes, and their _fix field the bits of the new
+# values XOR those of prediction + k quanta. Any field is empty when all its values are zero.
 int64[] id_steps         # N: the first row's id, then each id minus the previous one (rows sorted by id)
-uint8[] means            # N*3 float32
-uint8[] quats            # N*4 float32
-uint8[] scales           # N*2 float32
-uint8[] colors           # N*3 float32
-uint8[] opacities        # N float32
+uint8[] means            # N*3 float32 (quanta: 2^-means_bits m)
+uint8[] quats            # N*4 float32 (quanta: 2^-quats_bits)
+uint8[] scales           # N*2 float32 (quanta: the last of scales_bits significant bits)
+uint8[] colors           # N*3 float32 (quanta: 2^-colors_bits)
+uint8[] opacities        # N float32 (quanta: 2^-opacities_bits)
 uint8[] active           # N bool
 uint8[] t_c              # N int64
-uint8[] d_c              # N float32
+uint8[] d_c              # N float32 (quanta: 2^-d_c_bits m)
 uint8[] t_l              # N int64
+uint8[] means_fix        # with grids: N*3 float32 XOR planes; empty when exact
+uint8[] quats_fix
+uint8[] scales_fix
+uint8[] colors_fix
+uint8[] opacities_fix
+uint8[] d_c_fix
 """
 
 

@@ -67,7 +67,6 @@ class BackEnd:
         self._last = SplatArrays.empty()  # the published map as the last delta left it
         self._sequence = 0
         self._syncs = 0
-        self._snapshot_sequence = -1  # the sequence of the last snapshot's delta
         self._last_kf: KeyframeMessage | None = None
         self._corrections: list[tuple[int, np.ndarray]] = []  # (keyframe id, ΔT of that keyframe) per applied loop
 
@@ -75,7 +74,7 @@ class BackEnd:
         if isinstance(msg, KeyframeMessage):
             return Reply(self.keyframe(msg), answers_keyframe=True)
         if isinstance(msg, StopMessage):
-            return Reply(self._final_snapshot(), final_map=self._last)
+            return Reply([], final_map=self._last)
         raise TypeError(f"unknown back-end message {type(msg).__name__}")
 
     def keyframe(self, msg: KeyframeMessage) -> list:
@@ -145,15 +144,8 @@ class BackEnd:
         self._syncs += 1
         every = self.cfg.record.snapshot_every
         if every > 0 and self._syncs % every == 0:
-            self._snapshot_sequence = synced.sequence
             return [MapSnapshot(msg.stamp_ns, synced.sequence, self._last)]
         return []
-
-    def _final_snapshot(self) -> list:
-        """With ``record.final_snapshot``: the map after the last delta, unless a snapshot already is."""
-        if not self.cfg.record.final_snapshot or self._last_kf is None or self._snapshot_sequence == self._sequence - 1:
-            return []
-        return [MapSnapshot(self._last_kf.stamp_ns, self._sequence - 1, self._last)]
 
     def _delta(self, msg: KeyframeMessage, reason: str, synced: bool, n_iter: int, loss: float) -> MapDelta:
         """The change of the published map since the last delta (the optimiser's state published now)."""

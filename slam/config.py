@@ -145,12 +145,13 @@ class PublishConfig:
     full-precision map at every change (the behaviour before issue 11, bit for bit)."""
 
     enabled: bool = True
-    means_bits: int = 13  # centres (and d_c) on a 2^-13 m grid: 0.12 mm
-    quats_bits: int = 12  # unit-quaternion components on a 2^-12 grid (not renormalised; renderers normalise)
-    scales_bits: int = 8  # extents to 8 significant bits: 2^-8 = 0.4 % relative
-    colors_bits: int = 8  # RGB on a 2^-8 grid (the camera's own quantum)
-    opacities_bits: int = 8  # opacities on a 2^-8 grid, inside [2^-8, 1 - 2^-8]
-    deadband: float = 2.0  # a published row is re-sent when a parameter moved this many quanta (<= 1: any change)
+    means_bits: int = 12  # centres on a 2^-12 m grid: 0.24 mm
+    quats_bits: int = 7  # unit-quaternion components on a 2^-7 grid (not renormalised; renderers normalise)
+    scales_bits: int = 6  # extents to 6 significant bits: 2^-6 = 1.6 % relative
+    colors_bits: int = 7  # RGB on a 2^-7 grid (two of the camera's 8-bit levels)
+    opacities_bits: int = 6  # opacities on a 2^-6 grid, inside [2^-6, 1 - 2^-6]
+    d_c_bits: int = 7  # the bookkeeping distance d_c on a 2^-7 m grid (it only orders keyframes)
+    deadband: float = 3.0  # a parameter is re-sent when it moved this many quanta (<= 1: any change)
 
 
 @dataclass
@@ -159,7 +160,7 @@ class RecordConfig:
 
     map_every_iteration: bool = False  # debug: a map delta after every mapping iteration
     snapshot_every: int = 0  # a full map snapshot (and its PointCloud2) every this many map syncs (0: never)
-    final_snapshot: bool = True  # and one of the final map at the end (PointCloud2 viewers see the map)
+    final_points: bool = True  # the final map's splat centres as a PointCloud2 at the end (for viewers without gslog_msgs)
 
 
 @dataclass
@@ -333,7 +334,7 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.loop_sigma_rotation_deg": POSITIVE, "loop.loop_sigma_translation": POSITIVE,
     "realtime.max_lag_s": NON_NEGATIVE, "record.snapshot_every": COUNT,
     "publish.means_bits": Range(1, 40), "publish.quats_bits": Range(1, 40), "publish.scales_bits": Range(1, 23),
-    "publish.colors_bits": Range(1, 40), "publish.opacities_bits": Range(1, 40), "publish.deadband": Range(0, 1e6),
+    "publish.colors_bits": Range(1, 40), "publish.opacities_bits": Range(1, 40), "publish.d_c_bits": Range(1, 40), "publish.deadband": Range(0, 1e6),
 }
 ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) with a < b
 

@@ -13,8 +13,8 @@ is what makes them cheap on disk.
 Structure is always current: added rows are published at once, removed rows leave at once, and the
 active flag (which rows the tracker renders) is the optimiser's. The bookkeeping t_c, d_c and t_l
 of a row is as of the last publication of any of its parameters. A loop correction moves the published rows with their
-anchor keyframe t_c by that keyframe's ΔT (:func:`move_rows`, the code the run reader predicts
-with too), so a correction re-sends no values, only which rows moved.
+anchor keyframe t_c by that keyframe's ΔT and back onto the grids (:func:`follow`, the code the
+run reader predicts with too), so a correction re-sends no values, only which rows moved.
 """
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def rounded(s: SplatArrays, cfg: PublishConfig) -> SplatArrays:
         scales=to_significant_bits(s.scales, cfg.scales_bits),
         colors=np.clip(on_grid(s.colors, cfg.colors_bits), 0, 1),
         opacities=np.clip(on_grid(s.opacities, cfg.opacities_bits), q, 1 - q),
-        active=s.active.copy(), t_c=s.t_c.copy(), d_c=on_grid(s.d_c, cfg.means_bits), t_l=s.t_l.copy())
+        active=s.active.copy(), t_c=s.t_c.copy(), d_c=on_grid(s.d_c, cfg.d_c_bits), t_l=s.t_l.copy())
 
 
 def moved(new: SplatArrays, old: SplatArrays, cfg: PublishConfig) -> dict[str, np.ndarray]:
@@ -91,6 +91,18 @@ def move_rows(rows: SplatArrays, correction: dict[int, np.ndarray] | None) -> Sp
     return out
 
 
+def follow(rows: SplatArrays, correction: dict[int, np.ndarray] | None, means_bits: int | None = None,
+           quats_bits: int | None = None) -> SplatArrays:
+    """:func:`move_rows`, then the moved centres and rotations back on their grids (when given): how the
+    published map follows a loop correction, and how the run reader predicts it."""
+    out = move_rows(rows, correction)
+    if correction and len(rows) and means_bits is not None:
+        sel = np.isin(rows.t_c, np.fromiter(correction, np.int64))
+        out.means[sel] = on_grid(out.means[sel], means_bits)
+        out.quats[sel] = on_grid(out.quats[sel], quats_bits)
+    return out
+
+
 class Publisher:
     """The published map (``map``), moved on by the optimiser's exports and by loop corrections."""
 
@@ -119,4 +131,5 @@ class Publisher:
     def correct(self, result: PoseGraphResult) -> None:
         """An applied loop correction: every published row follows its anchor keyframe."""
         if result.applied:
-            self.map = move_rows(self.map, correction_of(result))
+            c = self.cfg
+            self.map = follow(self.map, correction_of(result), *((c.means_bits, c.quats_bits) if c.enabled else ()))

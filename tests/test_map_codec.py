@@ -108,9 +108,9 @@ def test_version_1_run_files_still_read(tmp_path):
 
 def test_a_newer_format_version_is_a_one_line_error(tmp_path, gslog_cli):
     path = tmp_path / "future.mcap"
-    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "3"}}) as rec:
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "4"}}) as rec:
         rec.record([_delta(0, "init", SplatArrays.empty(), splats(3))])
-    with pytest.raises(InputError, match="run format version 3; this gslog reads versions 1, 2"):
+    with pytest.raises(InputError, match="run format version 4; this gslog reads versions 1, 2, 3"):
         open_run(path)
     r = gslog_cli("export", path, "--ply", tmp_path / "m.ply")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 3" in r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 4" in r.stderr

@@ -6,13 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gslog import run_events as E
 from gslog import run_format as R
 from gslog.recorder import RunRecorder
+from gslog.replay import flatten_config
 from gslog.run_reader import open_run
 from slam.config import PublishConfig, load_config
 from slam.events import MapDelta, MapSnapshot, PoseGraphResult, SplatArrays, apply_map_delta
 from slam.pipeline import SlamPipeline
-from slam.publish import Publisher, move_rows, correction_of, rounded
+from slam.publish import Publisher, correction_of, follow, move_rows, rounded
 from helpers import rigid, splats
 
 RNG = np.random.default_rng(5)
@@ -48,10 +50,11 @@ def test_a_row_is_re_published_only_past_the_deadband():
     first = _copy(pub.publish(full))
     q = 2.0 ** -CFG.means_bits
     later = _copy(full)
-    later.means[:10, 0] += np.float32(0.6 * q)  # under the two-quantum deadband: not re-sent
-    later.means[10:20, 1] += np.float32(3 * q)  # past it
+    past = CFG.deadband + 1
+    later.means[:10, 0] += np.float32(0.6 * q)  # under the deadband: not re-sent
+    later.means[10:20, 1] += np.float32(past * q)  # past it
     later.colors[20:30, 2] = np.clip(later.colors[20:30, 2] + np.float32(0.6 * 2.0 ** -CFG.colors_bits), 0, 1)
-    later.scales[30:40] *= np.float32(1.02)  # 2 % > 2 * 2^-8 relative
+    later.scales[30:40] *= np.float32(2 ** (past * 2.0 ** -CFG.scales_bits))
     later.t_l[:] = 9  # bookkeeping alone re-sends nothing
     later.active[90:] = False  # the active flag is always current
     added = splats(7, 100)
@@ -78,10 +81,13 @@ def test_a_loop_correction_moves_the_published_rows_with_their_keyframes():
     poses = np.stack([rigid(RNG) for _ in ids])
     result = PoseGraphResult(0, 1.0, 0.1, 3, ids, poses, np.stack([rigid(RNG) @ T for T in poses]), True)
     pub.correct(result)
-    moved = move_rows(before, correction_of(result))
+    moved = follow(before, correction_of(result), CFG.means_bits, CFG.quats_bits)
     assert pub.map.equals(moved)
     assert np.array_equal(moved.means[full.t_c == 2], before.means[full.t_c == 2])
-    assert not np.isclose(moved.means[full.t_c == 0], before.means[full.t_c == 0]).all()
+    rigid_motion = move_rows(before, correction_of(result))  # the optimiser's rows move so, and the published
+    assert not np.isclose(moved.means[full.t_c == 0], before.means[full.t_c == 0]).all()  # ones follow them
+    assert np.abs(moved.means - rigid_motion.means).max() <= 2.0 ** -(CFG.means_bits + 1)  # back on the grid
+    assert _on_grid(moved.means, CFG.means_bits) and _on_grid(moved.quats, CFG.quats_bits)
     pub.correct(PoseGraphResult(0, 1.0, 1.0, 3, ids, poses, poses @ poses, False))  # rejected: no motion
     assert pub.map.equals(moved)
 
@@ -119,19 +125,20 @@ def slam_runs():
         Publisher.publish = spy
         try:
             events = []
-            with SlamPipeline(load_config("synthetic", overrides=FAST + extra), src.intrinsics) as slam:
+            cfg = load_config("synthetic", overrides=FAST + extra)
+            with SlamPipeline(cfg, src.intrinsics) as slam:
                 for f in frames:
                     events += slam.process(f)
-                frontend = slam.frontend_map
                 events += slam.finish()
+                frontend = slam.frontend_map  # every answer applied
         finally:
             Publisher.publish = original
-        runs[name] = (events, pairs, slam.backend_map, frontend)
+        runs[name] = (events, pairs, slam.backend_map, frontend, cfg)
     return runs
 
 
 def test_the_front_end_tracks_the_published_map_and_it_stays_near_the_optimiser(slam_runs):
-    events, pairs, final, frontend = slam_runs["published"]
+    events, pairs, final, frontend, _ = slam_runs["published"]
     deltas = [e for e in events if isinstance(e, MapDelta)]
     assert len(deltas) == len(pairs) >= 4
     state = SplatArrays.empty()
@@ -149,20 +156,33 @@ def test_the_front_end_tracks_the_published_map_and_it_stays_near_the_optimiser(
     assert len(snaps) == 1 and snaps[0].sequence == deltas[-1].sequence and snaps[0].splats.equals(final)
 
 
-def test_the_deadband_sends_fewer_rows_than_the_full_precision_map(slam_runs):
-    n = {k: sum(len(e.updated) for e in v[0] if isinstance(e, MapDelta)) for k, v in slam_runs.items()}
-    assert n["published"] < 0.5 * n["exact"], n
-    exact_events, exact_pairs, exact_final, _ = slam_runs["exact"]
+def _record(path, events, cfg):
+    meta = {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}, R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
+    with RunRecorder(path, meta) as rec:
+        rec.record(events)
+    return path
+
+
+def test_the_published_map_costs_a_fraction_of_the_full_precision_map(slam_runs, tmp_path):
+    exact_events, exact_pairs, exact_final, _, _ = slam_runs["exact"]
     assert all(full.equals(p) for full, p in exact_pairs)  # enabled=false: the optimiser's own values
     assert not _on_grid(exact_final.means, CFG.means_bits)
+    size = {}
+    for name, (events, _, final, _, cfg) in slam_runs.items():
+        path = _record(tmp_path / f"{name}.mcap", [e for e in events if not isinstance(e, MapSnapshot)], cfg)
+        size[name] = path.stat().st_size
+        with open_run(path) as run:
+            assert run.map_at().equals(final)
+    assert size["published"] < 0.65 * size["exact"], size
 
 
 def test_the_recorded_run_rebuilds_the_published_map_at_every_delta(slam_runs, tmp_path):
-    events, pairs, final, _ = slam_runs["published"]
-    path = tmp_path / "run.mcap"
-    with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}}) as rec:
-        rec.record(events)
+    events, pairs, final, _, cfg = slam_runs["published"]
+    path = _record(tmp_path / "run.mcap", events, cfg)
     with open_run(path) as run:
+        grids = {tuple(E.decode(m.schema.name, m.data, m.schema.data.decode()).grid_bits.tolist())
+                 for m in run.raw_messages([R.MAP_DELTA_TOPIC])}
+        assert grids == {(CFG.means_bits, CFG.quats_bits, CFG.scales_bits, CFG.colors_bits, CFG.opacities_bits)}
         rebuilt = [s for _, _, s in run.map_states()]
         assert run.map_at().equals(final)
     assert len(rebuilt) == len(pairs) and all(a.equals(p) for a, (_, p) in zip(rebuilt, pairs))
