@@ -1,5 +1,6 @@
-"""Run format 2: map deltas coded against the map before them rebuild it bit-exactly, a loop
-correction costs little, version 1 files still read and unknown versions fail in one line."""
+"""Run formats 2 and 3: map deltas coded against the map before them (in grid quanta when the map is
+published on grids) rebuild it bit-exactly, a loop correction costs little, version 1 and 2 files
+still read and unknown versions fail in one line."""
 from __future__ import annotations
 
 import numpy as np
@@ -104,6 +105,50 @@ def test_version_1_run_files_still_read(tmp_path):
             w.write(topic, E.Delta.schema, d.stamp_ns, map_delta_v1_message(msg, splat_array(d.updated)))
     with open_run(path) as run:
         assert run.map_at().equals(apply_map_delta(old, deltas[1]))
+
+
+def test_version_2_run_files_still_read(tmp_path):
+    """Format 2: no grid_bits in MapDelta, no _fix fields in SplatUpdate; every residual is XOR planes."""
+    old = splats(40)
+    deltas = [_delta(0, "init", SplatArrays.empty(), old), _delta(1, "keyframe", old, _nudged(old))]
+    v2 = "\n".join(line for line in E.SCHEMAS[E.Delta.schema].splitlines()
+                   if not line.startswith("uint8[] grid_bits") and "_fix" not in line.split("#")[0])
+    path = tmp_path / "v2.mcap"
+    with McapWriter(path, {R.RUN_METADATA: {"format_version": "2"}}, schemas={E.Delta.schema: v2}) as w:
+        ctx = E.Context()  # no grids: the coding version 2 wrote
+        for d in deltas:
+            (topic, msg), = event_messages(d, ctx)
+            msg = {k: v for k, v in msg.items() if k != "grid_bits"}
+            msg["updated"] = {k: v for k, v in msg["updated"].items() if not k.endswith("_fix")}
+            w.write_encoded(topic, E.Delta.schema, d.stamp_ns, E.encode(E.Delta.schema, msg, v2))
+    states = [apply_map_delta(SplatArrays.empty(), deltas[0])]
+    states.append(apply_map_delta(states[0], deltas[1]))
+    with open_run(path) as run:
+        rebuilt = [s for _, _, s in run.map_states()]
+    assert len(rebuilt) == 2 and all(a.equals(b) for a, b in zip(rebuilt, states))
+
+
+def test_grid_quanta_are_exact_for_any_value_and_cheap_on_the_grid():
+    q = 2.0 ** -12
+    before = SplatArrays.concat([splats(300)])
+    for name in ("means", "quats", "colors", "opacities", "d_c"):
+        getattr(before, name)[:] = np.rint(getattr(before, name) / q) * q
+    before.scales[:] = np.ldexp(np.rint(np.frexp(before.scales)[0] * 64) / 64, np.frexp(before.scales)[1])
+    grids = dict(zip(C.GRIDS, (12, 12, 6, 12, 12, 12)))
+    after = before.take(np.arange(len(before)))
+    after.means += (RNG.integers(-5, 6, after.means.shape) * q).astype(np.float32)  # a few quanta each
+    after.scales[:] = np.ldexp(np.frexp(after.scales)[0] + np.float32(1 / 64), np.frexp(after.scales)[1])
+    msg = C.encode_update(before, after, None, 1, grids)
+    assert all(len(msg[f + "_fix"]) == 0 for f in C.GRIDS)  # on the grid: no fix-up bytes
+    assert len(msg["means"]) == after.means.size * 8 and not msg["means"][after.means.size:].any()  # one byte plane
+    off = after.take(np.arange(len(after)))
+    off.means[0, 0] = np.float32(0.1234567)  # off the grid
+    off.colors[1, 2] = np.float32(np.nan)
+    off.scales[2, 0] = np.float32(1e-30)
+    m2 = C.encode_update(before, off, None, 1, grids)
+    decoded = C.decode_update(before, type("M", (), m2), None, 1, grids)
+    assert all(getattr(decoded, f).tobytes() == getattr(off, f).tobytes() for f in C.RESIDUAL_FIELDS)
+    assert len(m2["means_fix"]) > 0
 
 
 def test_a_newer_format_version_is_a_one_line_error(tmp_path, gslog_cli):

@@ -12,7 +12,7 @@ from gslog.recorder import RunRecorder
 from gslog.replay import flatten_config
 from gslog.run_reader import open_run
 from slam.config import PublishConfig, load_config
-from slam.events import MapDelta, MapSnapshot, PoseGraphResult, SplatArrays, apply_map_delta
+from slam.events import MapDelta, MapSnapshot, PoseEstimate, PoseGraphResult, SplatArrays, apply_map_delta
 from slam.pipeline import SlamPipeline
 from slam.publish import Publisher, correction_of, follow, move_rows, rounded
 from helpers import rigid, splats
@@ -152,8 +152,7 @@ def test_the_front_end_tracks_the_published_map_and_it_stays_near_the_optimiser(
         assert np.abs(np.log2(state.scales / full.scales)).max() <= band * 2.0 ** -CFG.scales_bits
         assert _on_grid(state.means, CFG.means_bits)  # no loop in this walk: every value on its grid
     assert state.equals(final) and frontend.equals(final)  # the back-end's final map is the published one
-    snaps = [e for e in events if isinstance(e, MapSnapshot)]
-    assert len(snaps) == 1 and snaps[0].sequence == deltas[-1].sequence and snaps[0].splats.equals(final)
+    assert not [e for e in events if isinstance(e, MapSnapshot)]  # record.snapshot_every: 0 by default
 
 
 def _record(path, events, cfg):
@@ -178,11 +177,20 @@ def test_the_published_map_costs_a_fraction_of_the_full_precision_map(slam_runs,
 
 def test_the_recorded_run_rebuilds_the_published_map_at_every_delta(slam_runs, tmp_path):
     events, pairs, final, _, cfg = slam_runs["published"]
-    path = _record(tmp_path / "run.mcap", events, cfg)
+    path = tmp_path / "run.mcap"
+    meta = {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}, R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
+    with RunRecorder(path, meta) as rec:
+        rec.record(events)
+        poses = [e for e in events if isinstance(e, PoseEstimate)]
+        rec.final_estimate(np.array([p.stamp_ns for p in poses]), np.stack([p.T_wc for p in poses]), np.eye(4))
     with open_run(path) as run:
+        (cloud,) = list(run.raw_messages([R.MAP_POINTS_TOPIC]))  # the final map for PointCloud2 viewers
+        assert cloud.log_time_ns == poses[-1].stamp_ns
+        xyz = np.frombuffer(E.decode(cloud.schema.name, cloud.data, cloud.schema.data.decode()).data, np.float32)
+        assert np.array_equal(xyz.reshape(len(final), -1)[:, :3], final.means)
         grids = {tuple(E.decode(m.schema.name, m.data, m.schema.data.decode()).grid_bits.tolist())
                  for m in run.raw_messages([R.MAP_DELTA_TOPIC])}
-        assert grids == {(CFG.means_bits, CFG.quats_bits, CFG.scales_bits, CFG.colors_bits, CFG.opacities_bits)}
+        assert grids == {(CFG.means_bits, CFG.quats_bits, CFG.scales_bits, CFG.colors_bits, CFG.opacities_bits, CFG.d_c_bits)}
         rebuilt = [s for _, _, s in run.map_states()]
         assert run.map_at().equals(final)
     assert len(rebuilt) == len(pairs) and all(a.equals(p) for a, (_, p) in zip(rebuilt, pairs))
