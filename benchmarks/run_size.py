@@ -1,6 +1,6 @@
 """Run file size on the sample session: run KiB/frame, its share of the session, recorder time,
-format 2 (gslog.map_codec) against format 1 (plain updated rows) for the same events, and where
-format 2's bytes go.
+format 3 (gslog.map_codec) against format 1 (plain updated rows) for the same events, and where
+format 3's bytes go.
 
     .venv/bin/python benchmarks/run_size.py                       # 160x120 and 320x240, 30 frames
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 160x120
@@ -8,8 +8,9 @@ format 2's bytes go.
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 320x240 --set publish.enabled=false \
         --set record.snapshot_every=10 --set record.final_snapshot=false   # the defaults before issue 11's item 4
 
-Each run is replayed once (recorded in format 2 by gslog run); its events are then read back and
-recorded again both ways, so the two sizes and the two recorder times are for the same events.
+Each run is replayed once (recorded in format 3 by gslog run: "file", with the final trajectory and
+point cloud); its events are then read back and recorded again both ways, so the two sizes and the
+two recorder times are for the same events.
 Timings are wall-clock: read them with the load average printed.
 
 "where" splits the format-2 file by what it carries, each part zstd-compressed on its own (so the
@@ -34,30 +35,31 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 from gslog import messages as M  # noqa: E402
 from gslog import run_events as E  # noqa: E402
 from gslog import run_format as R  # noqa: E402
-from gslog.map_codec import RESIDUAL_FIELDS  # noqa: E402
+from gslog.map_codec import GRIDS, RESIDUAL_FIELDS  # noqa: E402
 from gslog.mcap_io import McapWriter  # noqa: E402
 from gslog.recorder import RunRecorder, event_messages  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
 from slam.events import MapDelta  # noqa: E402
 
+FIX_FIELDS = tuple(f"{g}_fix" for g in GRIDS)
 SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 
 
 def record_both(run_path: Path, out_dir: Path) -> dict[str, tuple[int, float]]:
-    """The run's events recorded in format 2 and in format 1: {format: (bytes, recorder seconds)}."""
+    """The run's events recorded in format 3 and in format 1: {format: (bytes, recorder seconds)}."""
     with open_run(run_path) as run:
         meta = {k: v for k, v in run.metadata.items() if k != R.SUMMARY_METADATA}
         gt = run.ground_truth()
         events = [e for _, _, e in run.iter_events()]
     sizes = {}
-    v2 = out_dir / "v2.mcap"
+    v3 = out_dir / "v3.mcap"
     t0 = time.perf_counter()
-    with RunRecorder(v2, meta) as rec:
+    with RunRecorder(v3, meta) as rec:
         if gt is not None:
             for s, T in zip(gt.stamps_ns, gt.poses):
                 rec.ground_truth(int(s), T)
         rec.record(events)
-    sizes["2"] = (v2.stat().st_size, time.perf_counter() - t0)
+    sizes["3"] = (v3.stat().st_size, time.perf_counter() - t0)
     v1 = out_dir / "v1.mcap"
     schemas = {**E.SCHEMAS, E.Delta.schema: E.map_delta_v1_schema()}
     t0 = time.perf_counter()
@@ -74,7 +76,7 @@ def record_both(run_path: Path, out_dir: Path) -> dict[str, tuple[int, float]]:
                 schema = E.TOPIC_SCHEMAS[topic]
                 w.write_encoded(topic, schema, e.stamp_ns, E.encode(schema, msg, schemas[schema]))
     sizes["1"] = (v1.stat().st_size, time.perf_counter() - t0)
-    with open_run(v1) as a, open_run(v2) as b:  # both rebuild the same map at every delta
+    with open_run(v1) as a, open_run(v3) as b:  # both rebuild the same map at every delta
         assert all(x.equals(y) for (_, _, x), (_, _, y) in zip(a.map_states(), b.map_states()))
     return sizes
 
@@ -88,7 +90,8 @@ def breakdown(path: Path, frames: int, session_per_frame: float) -> str:
         for m in run.raw_messages():
             if m.topic == R.MAP_DELTA_TOPIC:
                 d = E.decode(m.schema.name, m.data, m.schema.data.decode())
-                parts["updated"] += [getattr(d.updated, f).tobytes() for f in ("id_steps", *RESIDUAL_FIELDS)]
+                parts["updated"] += [getattr(d.updated, f).tobytes() for f in ("id_steps", *RESIDUAL_FIELDS, *FIX_FIELDS)
+                                     if hasattr(d.updated, f)]
                 parts["added"] += [getattr(d.added, f).tobytes() for f in E.SPLAT_FIELDS]
                 rows["updated"] += len(d.updated.id_steps)
                 rows["added"] += len(d.added.ids)
@@ -123,8 +126,9 @@ def main() -> None:
     session_per_frame = args.session.stat().st_size / session_frames
     print(f"session {args.session.name}: {k.width}x{k.height}, {session_frames} frames, "
           f"{session_per_frame / 1024:.1f} KiB/frame; load average {os.getloadavg()[0]:.2f}")
-    print(f"{'run':>12} {'frames':>6} {'v1 KiB/frame':>12} {'v2 KiB/frame':>12} {'v2/v1':>6} "
-          f"{'v1 of session':>13} {'v2 of session':>13} {'v1 rec s':>8} {'v2 rec s':>8} {'ATE mm':>7}")
+    print(f"{'run':>12} {'frames':>6} {'v1 KiB/frame':>12} {'v3 KiB/frame':>12} {'v3/v1':>6} "
+          f"{'v1 of session':>13} {'v3 of session':>13} {'v1 rec s':>8} {'v3 rec s':>8} {'ATE mm':>7} "
+          f"{'file MB':>8} {'file of session':>15}")
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         jobs = []
@@ -142,12 +146,13 @@ def main() -> None:
                 jobs.append((res, out, r.frames, r.ate.rmse if r.ate is not None else float("nan")))
         for name, path, frames, ate in jobs:
             sizes = record_both(path, d)
-            (b1, t1), (b2, t2) = sizes["1"], sizes["2"]
+            (b1, t1), (b2, t2) = sizes["1"], sizes["3"]
             f1, f2 = b1 / frames, b2 / frames
             print(f"{name:>12} {frames:>6} {f1 / 1024:>12.1f} {f2 / 1024:>12.1f} {f2 / f1:>6.2f} "
                   f"{f1 / session_per_frame:>13.1%} {f2 / session_per_frame:>13.1%} {t1:>8.2f} {t2:>8.2f} "
-                  f"{ate * 1e3:>7.2f}", flush=True)
-            print(breakdown(d / "v2.mcap", frames, session_per_frame), flush=True)
+                  f"{ate * 1e3:>7.2f} {path.stat().st_size / 1e6:>8.3f} "
+                  f"{path.stat().st_size / frames / session_per_frame:>15.1%}", flush=True)
+            print(breakdown(d / "v3.mcap", frames, session_per_frame), flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
 
 

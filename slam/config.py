@@ -160,7 +160,7 @@ class RecordConfig:
 
     map_every_iteration: bool = False  # debug: a map delta after every mapping iteration
     snapshot_every: int = 0  # a full map snapshot (and its PointCloud2) every this many map syncs (0: never)
-    final_points: bool = True  # the final map's splat centres as a PointCloud2 at the end (for viewers without gslog_msgs)
+    final_points: bool = False  # the final map's splat centres as a PointCloud2 at the end (for viewers without gslog_msgs)
 
 
 @dataclass

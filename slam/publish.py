@@ -11,8 +11,8 @@ so the run rebuilds the map the SLAM used. Rounded values have their low mantiss
 is what makes them cheap on disk.
 
 Structure is always current: added rows are published at once, removed rows leave at once, and the
-active flag (which rows the tracker renders) is the optimiser's. The bookkeeping t_c, d_c and t_l
-of a row is as of the last publication of any of its parameters. A loop correction moves the published rows with their
+active flag (which rows the tracker renders) is the optimiser's, and so is the anchor keyframe t_c
+(which keyframe's correction the row follows); d_c and t_l are as of the last change of t_c. A loop correction moves the published rows with their
 anchor keyframe t_c by that keyframe's ΔT and back onto the grids (:func:`follow`, the code the
 run reader predicts with too), so a correction re-sends no values, only which rows moved.
 """
@@ -24,7 +24,7 @@ from slam.config import PublishConfig
 from slam.events import PoseGraphResult, SplatArrays
 
 PARAMETERS = ("means", "quats", "scales", "colors", "opacities")  # each published on its own
-BOOKKEEPING = ("t_c", "d_c", "t_l")  # published with any parameter of the row
+BOOKKEEPING = ("t_c", "d_c", "t_l")  # published when the row's anchor t_c changes
 
 
 def on_grid(x: np.ndarray, bits: int) -> np.ndarray:
@@ -122,9 +122,9 @@ class Publisher:
         moves = moved(new.take(rows), old, self.cfg)
         for name, m in moves.items():
             getattr(new, name)[rows[~m]] = getattr(old, name)[~m]
-        still = ~np.logical_or.reduce(list(moves.values()))
+        same_anchor = new.t_c[rows] == old.t_c
         for name in BOOKKEEPING:
-            getattr(new, name)[rows[still]] = getattr(old, name)[still]
+            getattr(new, name)[rows[same_anchor]] = getattr(old, name)[same_anchor]
         self.map = new
         return new
 

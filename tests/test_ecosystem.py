@@ -189,16 +189,16 @@ def test_viewers_without_gslog_msgs_get_the_map_as_points_and_the_camera_in_tf(t
     _, run_path, _ = tiny
     msgs = _rosbags_messages(run_path)
     with open_run(run_path) as run:
-        snapshots = run.events(R.MAP_SNAPSHOT_TOPIC)
+        maps = [snap.splats for _, snap in run.events(R.MAP_SNAPSHOT_TOPIC)] + [run.map_at()]  # + the final map
         traj = run.trajectory(corrected=False)
     clouds = msgs[R.MAP_POINTS_TOPIC]
-    assert len(clouds) == len(snapshots) > 0
-    for cloud, (_, snap) in zip(clouds, snapshots):
-        assert cloud.header.frame_id == R.MAP_FRAME and cloud.width == len(snap.splats)
+    assert len(clouds) == len(maps) > 1
+    for cloud, splats in zip(clouds, maps):
+        assert cloud.header.frame_id == R.MAP_FRAME and cloud.width == len(splats)
         v = np.frombuffer(cloud.data, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
-        np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), snap.splats.means)
+        np.testing.assert_array_equal(np.stack([v["x"], v["y"], v["z"]], 1), splats.means)
         rgb = np.stack([(v["rgb"] >> 16) & 255, (v["rgb"] >> 8) & 255, v["rgb"] & 255], 1) / 255
-        np.testing.assert_allclose(rgb, snap.splats.colors, atol=0.5 / 255 + 1e-6)
+        np.testing.assert_allclose(rgb, splats.colors, atol=0.5 / 255 + 1e-6)
     tfs = [m.transforms[0] for m in msgs[R.TF_TOPIC]]
     assert {(t.header.frame_id, t.child_frame_id) for t in tfs} == {(R.MAP_FRAME, R.CAMERA_FRAME)}
     np.testing.assert_allclose([_matrix(t.transform.translation, t.transform.rotation) for t in tfs], traj.poses,
@@ -212,7 +212,7 @@ def test_viewers_without_gslog_msgs_get_the_map_as_points_and_the_camera_in_tf(t
     rows = rrd_archetype_rows(rrd)
     positions = rows[(R.MAP_POINTS_TOPIC, "Points3D:positions")]
     assert len(positions) == len(clouds)
-    np.testing.assert_allclose(positions[-1], snapshots[-1][1].splats.means, atol=1e-6)
+    np.testing.assert_allclose(positions[-1], maps[-1].means, atol=1e-6)
     assert (R.MAP_POINTS_TOPIC, "Points3D:rgb") in rows
     assert rows[(R.TF_TOPIC, "Transform3D:child_frame")][0] == [R.CAMERA_FRAME]
 

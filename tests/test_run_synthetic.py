@@ -76,8 +76,7 @@ def check_rebuilt_map(result, path):
         assert rebuilt.equals(result.final_map)  # ids and every parameter, exactly
         states = {d.sequence: (t, s) for t, d, s in run.map_states()}
         assert states[max(states)][1].equals(result.final_map)
-        snapshots = run.events(R.MAP_SNAPSHOT_TOPIC)
-        assert snapshots, "no map snapshot to rebuild from"
+        snapshots = run.events(R.MAP_SNAPSHOT_TOPIC)  # with record.snapshot_every (the tiny runs' 2; default 0)
         for t, snap in snapshots:  # every snapshot is the map its deltas give
             assert snap.splats.equals(states[snap.sequence][1])
             assert run.map_at(t).equals(states[max(s for s, (ts, _) in states.items() if ts <= t)][1])
