@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 # that keeps the back-end in the test's process. TINY_QUICK: fewer iterations, for runs that only
 # need to exist.
 TINY = ("mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
-        "keyframes.distance=0.02", "record.snapshot_every=2")
+        "keyframes.distance=0.02", "record.snapshot_every=2", "record.final_points=true")
 QUICK_ITERATIONS = ("mapping.first_iterations=10", "mapping.iterations=2", "tracking.max_iterations=5")
 TINY_QUICK = (*QUICK_ITERATIONS, "keyframes.distance=0.02", "record.snapshot_every=2")
 IN_PROCESS = "backend_process=false"

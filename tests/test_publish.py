@@ -55,21 +55,25 @@ def test_a_row_is_re_published_only_past_the_deadband():
     later.means[10:20, 1] += np.float32(past * q)  # past it
     later.colors[20:30, 2] = np.clip(later.colors[20:30, 2] + np.float32(0.6 * 2.0 ** -CFG.colors_bits), 0, 1)
     later.scales[30:40] *= np.float32(2 ** (past * 2.0 ** -CFG.scales_bits))
-    later.t_l[:] = 9  # bookkeeping alone re-sends nothing
+    later.t_l[:] = 9  # t_l alone re-sends nothing ...
+    later.t_c[50:60] = 8 + (later.t_c[50:60] == 8)  # ... a new anchor does, with its d_c and t_l
     later.active[90:] = False  # the active flag is always current
     added = splats(7, 100)
     later = SplatArrays.concat([later.take(np.arange(5, 100)), added])  # 5 removed, 7 added
     second = pub.publish(later)
     old = first.take(np.arange(5, 100))
-    values = ("means", "quats", "scales", "colors", "opacities", "t_c", "d_c", "t_l")
+    values = ("means", "quats", "scales", "colors", "opacities")
     same = np.array([all(np.array_equal(getattr(old, n)[i], getattr(second, n)[i]) for n in values)
                      for i in range(95)])
     resent = np.flatnonzero(~same) + 5
     assert set(resent.tolist()) == set(range(10, 20)) | set(range(30, 40))
+    anchored = np.flatnonzero(second.t_c[:95] != old.t_c) + 5
+    assert set(anchored.tolist()) == set(range(50, 60))
     assert np.array_equal(second.ids, np.arange(5, 107)) and len(second) == 102
     assert np.array_equal(second.active, later.active) and not second.active[85:95].any()
     assert second.take(np.arange(95, 102)).equals(rounded(added, CFG))  # added rows at once
-    assert (second.t_l[resent - 5] == 9).all() and (second.t_l[:5] != 9).all()  # t_l as of publication
+    assert (second.t_l[45:55] == 9).all()  # d_c and t_l as of the anchor's change
+    assert np.array_equal(second.t_l[:45], old.t_l[:45]) and np.array_equal(second.d_c[:45], old.d_c[:45])
 
 
 def test_a_loop_correction_moves_the_published_rows_with_their_keyframes():
@@ -178,8 +182,8 @@ def test_the_published_map_costs_a_fraction_of_the_full_precision_map(slam_runs,
 def test_the_recorded_run_rebuilds_the_published_map_at_every_delta(slam_runs, tmp_path):
     events, pairs, final, _, cfg = slam_runs["published"]
     path = tmp_path / "run.mcap"
-    meta = {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}, R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
-    with RunRecorder(path, meta) as rec:
+    config = flatten_config({**cfg.to_dict(), "record": {**cfg.to_dict()["record"], "final_points": True}})
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}, R.CONFIG_METADATA: config}) as rec:
         rec.record(events)
         poses = [e for e in events if isinstance(e, PoseEstimate)]
         rec.final_estimate(np.array([p.stamp_ns for p in poses]), np.stack([p.T_wc for p in poses]), np.eye(4))
