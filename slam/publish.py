@@ -12,7 +12,8 @@ is what makes them cheap on disk.
 
 Structure is always current: added rows are published at once, removed rows leave at once, and the
 active flag (which rows the tracker renders) is the optimiser's, and so is the anchor keyframe t_c
-(which keyframe's correction the row follows); d_c and t_l are as of the last change of t_c. A loop correction moves the published rows with their
+(which keyframe's correction the row follows). The back-end's own bookkeeping d_c and t_l (which
+keyframe is closest, when a splat turns inactive) is published as it was when the row was added. A loop correction moves the published rows with their
 anchor keyframe t_c by that keyframe's ΔT and back onto the grids (:func:`follow`, the code the
 run reader predicts with too), so a correction re-sends no values, only which rows moved.
 """
@@ -24,7 +25,6 @@ from slam.config import PublishConfig
 from slam.events import PoseGraphResult, SplatArrays
 
 PARAMETERS = ("means", "quats", "scales", "colors", "opacities")  # each published on its own
-BOOKKEEPING = ("t_c", "d_c", "t_l")  # published when the row's anchor t_c changes
 
 
 def on_grid(x: np.ndarray, bits: int) -> np.ndarray:
@@ -122,9 +122,8 @@ class Publisher:
         moves = moved(new.take(rows), old, self.cfg)
         for name, m in moves.items():
             getattr(new, name)[rows[~m]] = getattr(old, name)[~m]
-        same_anchor = new.t_c[rows] == old.t_c
-        for name in BOOKKEEPING:
-            getattr(new, name)[rows[same_anchor]] = getattr(old, name)[same_anchor]
+        for name in ("d_c", "t_l"):  # as published when the row was added
+            getattr(new, name)[rows] = getattr(old, name)
         self.map = new
         return new
 

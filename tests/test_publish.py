@@ -55,8 +55,9 @@ def test_a_row_is_re_published_only_past_the_deadband():
     later.means[10:20, 1] += np.float32(past * q)  # past it
     later.colors[20:30, 2] = np.clip(later.colors[20:30, 2] + np.float32(0.6 * 2.0 ** -CFG.colors_bits), 0, 1)
     later.scales[30:40] *= np.float32(2 ** (past * 2.0 ** -CFG.scales_bits))
-    later.t_l[:] = 9  # t_l alone re-sends nothing ...
-    later.t_c[50:60] = 8 + (later.t_c[50:60] == 8)  # ... a new anchor does, with its d_c and t_l
+    later.t_l[:] = 9  # t_l and d_c are the back-end's: not re-sent
+    later.d_c[:] = 0.5
+    later.t_c[50:60] = 8 + (later.t_c[50:60] == 8)  # a new anchor is (a loop correction follows it)
     later.active[90:] = False  # the active flag is always current
     added = splats(7, 100)
     later = SplatArrays.concat([later.take(np.arange(5, 100)), added])  # 5 removed, 7 added
@@ -72,8 +73,7 @@ def test_a_row_is_re_published_only_past_the_deadband():
     assert np.array_equal(second.ids, np.arange(5, 107)) and len(second) == 102
     assert np.array_equal(second.active, later.active) and not second.active[85:95].any()
     assert second.take(np.arange(95, 102)).equals(rounded(added, CFG))  # added rows at once
-    assert (second.t_l[45:55] == 9).all()  # d_c and t_l as of the anchor's change
-    assert np.array_equal(second.t_l[:45], old.t_l[:45]) and np.array_equal(second.d_c[:45], old.d_c[:45])
+    assert np.array_equal(second.t_l[:95], old.t_l) and np.array_equal(second.d_c[:95], old.d_c)  # as added
 
 
 def test_a_loop_correction_moves_the_published_rows_with_their_keyframes():
