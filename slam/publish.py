@@ -28,9 +28,10 @@ PARAMETERS = ("means", "quats", "scales", "colors", "opacities")  # each publish
 
 
 def on_grid(x: np.ndarray, bits: int) -> np.ndarray:
-    """``x`` rounded to the nearest multiple of 2^-bits (ties to even); exact in float32."""
+    """``x`` rounded to the nearest multiple of 2^-bits (ties to even; -0.0 made +0.0, as the run reader's
+    prediction + k quanta gives it); exact in float32."""
     s = np.float32(2.0 ** bits)
-    return (np.rint(x * s) / s).astype(np.float32)
+    return (np.rint(x * s) / s + np.float32(0.0)).astype(np.float32)
 
 
 def to_significant_bits(x: np.ndarray, bits: int) -> np.ndarray:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gslog import map_codec as C
 from gslog import run_events as E
 from gslog import run_format as R
 from gslog.recorder import RunRecorder
@@ -32,6 +33,7 @@ def _copy(s: SplatArrays) -> SplatArrays:
 def test_published_values_lie_on_their_grids():
     s = splats(200)
     s.opacities[:3] = [1e-7, 0.99999, 0.5]
+    s.quats[:5, 1] = -1e-4
     p = rounded(s, CFG)
     assert _on_grid(p.means, CFG.means_bits) and _on_grid(p.quats, CFG.quats_bits)
     assert _on_grid(p.colors, CFG.colors_bits) and _on_grid(p.opacities, CFG.opacities_bits)
@@ -42,6 +44,7 @@ def test_published_values_lie_on_their_grids():
     assert np.abs(p.means - s.means).max() <= 2.0 ** -(CFG.means_bits + 1)
     assert np.abs(p.scales / s.scales - 1).max() <= 2.0 ** -CFG.scales_bits
     assert np.array_equal(p.ids, s.ids) and np.array_equal(p.t_l, s.t_l) and np.array_equal(p.active, s.active)
+    assert not np.signbit(p.quats[p.quats == 0]).any()  # small negatives round to +0.0, never -0.0
 
 
 def test_a_row_is_re_published_only_past_the_deadband():
@@ -192,8 +195,10 @@ def test_the_recorded_run_rebuilds_the_published_map_at_every_delta(slam_runs, t
         assert cloud.log_time_ns == poses[-1].stamp_ns
         xyz = np.frombuffer(E.decode(cloud.schema.name, cloud.data, cloud.schema.data.decode()).data, np.float32)
         assert np.array_equal(xyz.reshape(len(final), -1)[:, :3], final.means)
-        grids = {tuple(E.decode(m.schema.name, m.data, m.schema.data.decode()).grid_bits.tolist())
-                 for m in run.raw_messages([R.MAP_DELTA_TOPIC])}
+        decoded = [E.decode(m.schema.name, m.data, m.schema.data.decode()) for m in run.raw_messages([R.MAP_DELTA_TOPIC])]
+        grids = {tuple(d.grid_bits.tolist()) for d in decoded}
+        # a map on its grids needs no fix-up bytes (no loop here): every update is whole quanta
+        assert not any(len(getattr(d.updated, f + "_fix")) for d in decoded for f in C.GRIDS)
         assert grids == {(CFG.means_bits, CFG.quats_bits, CFG.scales_bits, CFG.colors_bits, CFG.opacities_bits, CFG.d_c_bits)}
         rebuilt = [s for _, _, s in run.map_states()]
         assert run.map_at().equals(final)
