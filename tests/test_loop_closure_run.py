@@ -14,6 +14,7 @@ revisit trigger alone 0.122 m; the three runs take ~4 minutes on a quiet 2-core 
 """
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 
@@ -132,12 +133,19 @@ def test_the_map_rebuilt_after_the_loop_is_the_back_ends_corrected_map(tour_runs
         t_loop, d_loop = loop_syncs[0]
         states = {s.sequence: m for _, s, m in run.map_states()}
         before, after = states[d_loop.sequence - 1], states[d_loop.sequence]
-    # every splat moved rigidly with its anchor keyframe: p' = dT[t_c] p
+        config = run.metadata[R.CONFIG_METADATA]
+    # every published splat moved rigidly with its anchor keyframe, p' = dT[t_c] p, back on the means
+    # grid (slam.publish.follow); a splat the optimiser moved past the deadband meanwhile is re-published,
+    # within the deadband of the optimiser's, whose own splat moved rigidly from within the deadband of p
     dT = {int(k): a @ np.linalg.inv(b) for k, b, a in zip(graph.keyframe_ids, graph.poses_before, graph.poses_after)}
     assert np.array_equal(before.ids, after.ids)
     moved = np.stack([dT[int(k)] for k in before.t_c])
     expect = np.einsum("nij,nj->ni", moved[:, :3, :3], before.means) + moved[:, :3, 3]
-    np.testing.assert_allclose(after.means, expect, atol=1e-4)
+    q, band = 2.0 ** -json.loads(config["publish.means_bits"]), json.loads(config["publish.deadband"])
+    error = np.abs(after.means - expect).max(axis=1)
+    assert error.max() <= (2 * band + 1) * q + 1e-4
+    followed = error <= 0.5 * q + 1e-5  # moved and rounded, not re-published
+    assert followed.mean() > 0.5, followed.mean()
     assert np.abs(after.means - before.means).max() > 0.01, "the correction moved the map"
 
 
