@@ -93,7 +93,7 @@ def breakdown(path: Path, frames: int, session_per_frame: float) -> str:
                 parts["updated"] += [getattr(d.updated, f).tobytes() for f in ("id_steps", *RESIDUAL_FIELDS, *FIX_FIELDS)
                                      if hasattr(d.updated, f)]
                 parts["added"] += [getattr(d.added, f).tobytes() for f in E.SPLAT_FIELDS]
-                rows["updated"] += len(d.updated.id_steps)
+                rows["updated"] += len(d.updated.id_steps) // (8 if d.updated.id_steps.dtype == "uint8" else 1)
                 rows["added"] += len(d.added.ids)
             elif m.topic in (R.MAP_SNAPSHOT_TOPIC, R.MAP_POINTS_TOPIC):
                 parts["snapshots"].append(bytes(m.data))

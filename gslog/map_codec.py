@@ -21,7 +21,8 @@ map before it alone. Decoding puts the residual back onto the same prediction: t
 bit-exactly, whatever the prediction computed.
 
 Added splats stay plain typed arrays (a ROS 2 tool reads them without gslog); ids of updated rows
-are written as steps (the first id, then the differences), which are mostly 1.
+are written as steps (the first id, then the differences), which are small: in version 3 as uint64
+byte planes too, so the seven high planes are zero runs.
 """
 from __future__ import annotations
 
@@ -120,7 +121,8 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
                   sequence: int, grids: dict[str, int] | None = None) -> dict:
     """gslog_msgs/SplatUpdate of ``updated`` (rows of ``state``) against their prediction."""
     predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
-    msg = {"id_steps": np.diff(updated.ids, prepend=np.int64(0))}
+    steps = np.diff(updated.ids, prepend=np.int64(0)).astype(np.uint64)
+    msg = {"id_steps": np.ascontiguousarray(steps.view(np.uint8).reshape(-1, 8).T).reshape(-1)}
     for name in RESIDUAL_FIELDS:
         value, pred = getattr(updated, name), getattr(predicted, name)
         if grids and name in GRIDS:
@@ -137,7 +139,10 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
 def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | None, sequence: int,
                   grids: dict[str, int] | None = None) -> SplatArrays:
     """The updated rows of a decoded gslog_msgs/SplatUpdate, given the map before the delta."""
-    ids = np.cumsum(np.asarray(msg.id_steps, np.int64))
+    steps = np.asarray(msg.id_steps)
+    if steps.dtype == np.uint8:  # version 3: uint64 byte planes (version 2: plain int64)
+        steps = np.ascontiguousarray(steps.reshape(8, -1).T).view(np.uint64).reshape(-1).view(np.int64)
+    ids = np.cumsum(steps.astype(np.int64))
     predicted = predict(_rows(state, ids, sequence), correction, grids)
     values = {}
     for name in RESIDUAL_FIELDS:

@@ -84,7 +84,7 @@ SPLAT_UPDATE_DEFINITION = """\
 # "quanta" hold instead the whole number of grid quanta k from prediction to new value, zigzag-coded
 # (0, -1, 1, ... -> 0, 1, 2, ...) as int64 byte planes, and their _fix field the bits of the new
 # values XOR those of prediction + k quanta. Any field is empty when all its values are zero.
-int64[] id_steps         # N: the first row's id, then each id minus the previous one (rows sorted by id)
+uint8[] id_steps         # N uint64 as byte planes: the first row's id, then each id minus the previous one (sorted)
 uint8[] means            # N*3 float32 (quanta: 2^-means_bits m)
 uint8[] quats            # N*4 float32 (quanta: 2^-quats_bits)
 uint8[] scales           # N*2 float32 (quanta: the last of scales_bits significant bits)

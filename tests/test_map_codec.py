@@ -108,10 +108,11 @@ def test_version_1_run_files_still_read(tmp_path):
 
 
 def test_version_2_run_files_still_read(tmp_path):
-    """Format 2: no grid_bits in MapDelta, no _fix fields in SplatUpdate; every residual is XOR planes."""
+    """Format 2: no grid_bits in MapDelta, no _fix fields in SplatUpdate, plain int64 id steps; every
+    residual is XOR planes."""
     old = splats(40)
     deltas = [_delta(0, "init", SplatArrays.empty(), old), _delta(1, "keyframe", old, _nudged(old))]
-    v2 = "\n".join(line for line in E.SCHEMAS[E.Delta.schema].splitlines()
+    v2 = "\n".join(line.replace("uint8[] id_steps", "int64[] id_steps") for line in E.SCHEMAS[E.Delta.schema].splitlines()
                    if not line.startswith("uint8[] grid_bits") and "_fix" not in line.split("#")[0])
     path = tmp_path / "v2.mcap"
     with McapWriter(path, {R.RUN_METADATA: {"format_version": "2"}}, schemas={E.Delta.schema: v2}) as w:
@@ -120,6 +121,7 @@ def test_version_2_run_files_still_read(tmp_path):
             (topic, msg), = event_messages(d, ctx)
             msg = {k: v for k, v in msg.items() if k != "grid_bits"}
             msg["updated"] = {k: v for k, v in msg["updated"].items() if not k.endswith("_fix")}
+            msg["updated"]["id_steps"] = np.diff(d.updated.ids, prepend=np.int64(0))  # plain int64 steps
             w.write_encoded(topic, E.Delta.schema, d.stamp_ns, E.encode(E.Delta.schema, msg, v2))
     states = [apply_map_delta(SplatArrays.empty(), deltas[0])]
     states.append(apply_map_delta(states[0], deltas[1]))
