@@ -124,7 +124,7 @@ def slam_runs():
         pairs = []
         original = Publisher.publish
 
-        def spy(self, full, pairs=pairs):
+        def spy(self, full, pairs=pairs, original=original):
             out = original(self, full)
             pairs.append((full, _copy(out)))
             return out
