@@ -148,11 +148,29 @@ class RealtimeConfig:
 
 
 @dataclass
+class PublishConfig:
+    """The map the back-end publishes at each sync (slam/publish.py): the front-end tracks exactly it
+    and the run records exactly it. Each parameter on a power-of-two grid; a published row is re-sent
+    only when a parameter moved by ``deadband`` quanta. ``enabled: false`` publishes the optimiser's
+    full-precision map at every change (the behaviour before issue 11, bit for bit)."""
+
+    enabled: bool = True
+    means_bits: int = 10  # centres on a 2^-10 m grid: 0.98 mm (a fifth of a 320x240 pixel at 1 m)
+    quats_bits: int = 5  # unit-quaternion components on a 2^-5 grid (not renormalised; renderers normalise)
+    scales_bits: int = 5  # extents to 5 significant bits: 2^-5 = 3 % relative
+    colors_bits: int = 6  # RGB on a 2^-6 grid (four of the camera's 8-bit levels)
+    opacities_bits: int = 5  # opacities on a 2^-5 grid, inside [2^-5, 1 - 2^-5]
+    d_c_bits: int = 4  # the bookkeeping distance d_c on a 2^-4 m grid (the back-end keeps its own)
+    deadband: float = 3.0  # a parameter is re-sent when it moved this many quanta (<= 1: any change)
+
+
+@dataclass
 class RecordConfig:
     """What the SLAM emits beyond the required events."""
 
     map_every_iteration: bool = False  # debug: a map delta after every mapping iteration
-    snapshot_every: int = 10  # a full map snapshot (and its PointCloud2) every this many map syncs (0: never)
+    snapshot_every: int = 0  # a full map snapshot (and its PointCloud2) every this many map syncs (0: never)
+    final_points: bool = False  # the final map's splat centres as a PointCloud2 at the end (for viewers without gslog_msgs)
 
 
 @dataclass
@@ -177,6 +195,7 @@ class Config:
     loop: LoopConfig = field(default_factory=LoopConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    publish: PublishConfig = field(default_factory=PublishConfig)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -325,6 +344,8 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.odometry_sigma_rotation_deg": POSITIVE, "loop.odometry_sigma_translation": POSITIVE,
     "loop.loop_sigma_rotation_deg": POSITIVE, "loop.loop_sigma_translation": POSITIVE,
     "realtime.max_lag_s": NON_NEGATIVE, "record.snapshot_every": COUNT,
+    "publish.means_bits": Range(1, 40), "publish.quats_bits": Range(1, 40), "publish.scales_bits": Range(1, 23),
+    "publish.colors_bits": Range(1, 40), "publish.opacities_bits": Range(1, 40), "publish.d_c_bits": Range(1, 40), "publish.deadband": Range(0, 1e6),
 }
 ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) with a < b
 
