@@ -179,10 +179,15 @@ def config_show(session, preset, config_path, overrides, scale, seed, realtime, 
 
 
 @config_group.command("presets")
-def config_presets() -> None:
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of text.")
+def config_presets(as_json) -> None:
     """List the presets and their files (each key in them commented with why)."""
+    from gslog.jsonout import dumps
     from slam.config import PRESETS, preset_path
 
+    if as_json:
+        click.echo(dumps({"presets": {name: str(preset_path(name)) for name in PRESETS}}))
+        return
     for name in PRESETS:
         click.echo(f"{name:<10} {preset_path(name)}")
 

@@ -61,10 +61,18 @@ def test_shell_completion_through_click():
 
 
 def test_every_command_has_json():
-    """Every command reports something; each prints it as JSON with --json (issue 12)."""
+    """Every command (each of a group's too) reports something; each prints it as JSON with --json (issue 12)."""
+    import click
+
     import cli
 
-    assert [name for name, c in cli.gslog.commands.items() if not any("--json" in p.opts for p in c.params)] == []
+    def leaves(group, prefix=""):
+        for name, c in group.commands.items():
+            yield from leaves(c, f"{prefix}{name} ") if isinstance(c, click.Group) else [(f"{prefix}{name}", c)]
+
+    names = [name for name, _ in leaves(cli.gslog)]
+    assert "config presets" in names and "run" in names
+    assert [name for name, c in leaves(cli.gslog) if not any("--json" in p.opts for p in c.params)] == []
 
 
 def test_record_and_recover_json(tmp_path, gslog_cli):

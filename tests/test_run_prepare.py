@@ -1,7 +1,9 @@
 """What the replayer hands the SLAM: undistorted, scaled frames and the config resolved from the session."""
 from __future__ import annotations
 
+import json
 import textwrap
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,6 +14,7 @@ from gslog.errors import InputError
 from gslog.replay import FramePreparer, flatten_config, resolve_config
 from gslog.run_reader import unflatten
 from gslog.session import SessionFrame
+from slam.config import preset_path
 from slam.types import Intrinsics
 
 # TUM fr1 (PAPER.md), on a 160x120 crop-free downscale of its 640x480 image
@@ -125,5 +128,7 @@ def test_run_preset_flag_and_config_show(gslog_cli, tmp_path):
     assert resolve_config("synthetic", None, preset="replica").loop.tracking_error == 0.005  # --preset wins
     r = gslog_cli("config", "presets")
     assert r.returncode == 0 and [line.split()[0] for line in r.stdout.splitlines()][:2] == ["default", "realsense"]
+    listed = json.loads(gslog_cli("config", "presets", "--json").stdout)["presets"]
+    assert Path(listed["tum"]) == preset_path("tum") and preset_path("tum").is_file()
     r = gslog_cli("config", "show", "--preset", "kinect")
     assert r.returncode == 2 and "kinect" in r.stderr
