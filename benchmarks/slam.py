@@ -42,6 +42,8 @@ BASELINE = [
     "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.motion_prior=false",
     "tracking.converge_window=1", "tracking.cull=false",
     "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
+    # and before issue 11's published map: full-precision deltas, a snapshot every 10 syncs
+    "publish.enabled=false", "record.snapshot_every=10",
 ]
 
 

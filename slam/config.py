@@ -155,13 +155,13 @@ class PublishConfig:
     full-precision map at every change (the behaviour before issue 11, bit for bit)."""
 
     enabled: bool = True
-    means_bits: int = 10  # centres on a 2^-10 m grid: 0.98 mm (a fifth of a 320x240 pixel at 1 m)
-    quats_bits: int = 5  # unit-quaternion components on a 2^-5 grid (not renormalised; renderers normalise)
-    scales_bits: int = 5  # extents to 5 significant bits: 2^-5 = 3 % relative
-    colors_bits: int = 6  # RGB on a 2^-6 grid (four of the camera's 8-bit levels)
-    opacities_bits: int = 5  # opacities on a 2^-5 grid, inside [2^-5, 1 - 2^-5]
+    means_bits: int = 11  # centres on a 2^-11 m grid: 0.49 mm (an eighth of a 320x240 pixel at 1 m)
+    quats_bits: int = 7  # unit-quaternion components on a 2^-7 grid (not renormalised; renderers normalise)
+    scales_bits: int = 6  # extents to 6 significant bits: 2^-6 = 1.6 % relative
+    colors_bits: int = 7  # RGB on a 2^-7 grid (two of the camera's 8-bit levels)
+    opacities_bits: int = 7  # opacities on a 2^-7 grid, inside [2^-7, 1 - 2^-7]
     d_c_bits: int = 4  # the bookkeeping distance d_c on a 2^-4 m grid (the back-end keeps its own)
-    deadband: float = 3.0  # a parameter is re-sent when it moved this many quanta (<= 1: any change)
+    deadband: float = 2.0  # a parameter is re-sent when it moved this many quanta (<= 1: any change)
 
 
 @dataclass
