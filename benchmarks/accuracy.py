@@ -17,7 +17,6 @@ A run with loop closure on is followed by the ratio of its ATE to the run withou
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import tempfile
 import time
@@ -32,12 +31,10 @@ from gslog import metrics  # noqa: E402
 from gslog import run_format as R  # noqa: E402
 from converters.record import record  # noqa: E402
 from converters.synthetic import SyntheticOptions  # noqa: E402
+from gslog.evaluation import loop_truth  # noqa: E402
 from gslog.replay import run  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
 from gslog.trajectory import Trajectory  # noqa: E402
-
-FALSE_LOOP_TRANSLATION = 0.05  # metres
-FALSE_LOOP_ROTATION_DEG = 2.0
 
 
 @dataclass(frozen=True)
@@ -68,23 +65,6 @@ def loadavg() -> str:
     return Path("/proc/loadavg").read_text().strip()
 
 
-def loop_errors(run_file: Path) -> list[tuple[object, float, float]]:
-    """(LoopCandidate, translation error m, rotation error deg) of every accepted loop against ground truth."""
-    with open_run(run_file) as r:
-        gt = r.ground_truth()
-        gt_at = dict(zip(gt.stamps_ns.tolist(), gt.poses))
-        kf_stamp = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
-        out = []
-        for _, c in r.events(R.LOOP_CANDIDATE_TOPIC):
-            if not c.accepted:
-                continue
-            true = np.linalg.inv(gt_at[kf_stamp[c.candidate_keyframe_id]]) @ gt_at[c.stamp_ns]
-            err = np.linalg.inv(true) @ c.relative_pose
-            angle = math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(err[:3, :3]) - 1) / 2))))
-            out.append((c, float(np.linalg.norm(err[:3, 3])), angle))
-        return out
-
-
 def trajectory_error(estimate: Trajectory, reference: Trajectory) -> tuple[metrics.AteResult, str]:
     """ATE after SE(3) Umeyama alignment, or, where the reference is a straight line (the "open" path:
     the rotation about it is undetermined), after aligning the first poses (evo's --align_origin)."""
@@ -105,18 +85,17 @@ def measure(session: Path, overrides: list[str], keep: Path | None = None, label
         t0 = time.perf_counter()
         result = run(session, out, overrides=overrides, progress=False)
         wall = time.perf_counter() - t0
-        loops = loop_errors(out)
         with open_run(out) as r:
             a, align = trajectory_error(r.trajectory(), r.ground_truth())
             verdicts = [c for _, c in r.events(R.LOOP_CANDIDATE_TOPIC)]
-            keyframes = sum(1 for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe)
+            keyframe_of = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
+            loops = [x for x in loop_truth(verdicts, keyframe_of, r.ground_truth()) if x.candidate.accepted]
             frames = len(r.trajectory())
-    false = [x for x in loops if x[1] > FALSE_LOOP_TRANSLATION or x[2] > FALSE_LOOP_ROTATION_DEG]
-    worst = max(loops, key=lambda x: x[1], default=None)
-    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=keyframes,
-                accepted=len(loops), rejected=len(verdicts) - len(loops), false=len(false),
-                worst=f"{100 * worst[1]:.1f}cm/{worst[2]:.2f}d" if worst else "-", fps=frames / wall,
-                splats=result.splats)
+    worst = max(loops, key=lambda x: x.pose_error_m, default=None)
+    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=len(keyframe_of),
+                accepted=len(loops), rejected=len(verdicts) - len(loops), false=sum(x.false for x in loops),
+                worst=f"{100 * worst.pose_error_m:.1f}cm/{worst.pose_error_deg:.2f}d" if worst else "-",
+                fps=frames / wall, splats=result.splats)
 
 
 def main() -> None:

@@ -20,35 +20,21 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from gslog import run_format as R  # noqa: E402
+from gslog.evaluation import loop_truth  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
 
 REVISIT_DISTANCE = 0.5  # metres between camera centres ...
 REVISIT_ANGLE_DEG = 30.0  # ... and degrees between optical axes: the two views overlap
 
 
-def rotation_deg(R3: np.ndarray) -> float:
-    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(R3) - 1) / 2))))
-
-
 def candidates(run_file: Path) -> list[dict]:
     """The run's LoopCandidates with their ground-truth geometry."""
     with open_run(run_file) as r:
-        gt = r.ground_truth()
-        gt_at = dict(zip(gt.stamps_ns.tolist(), gt.poses))
-        kf_stamp = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
-        out = []
-        for _, c in r.events(R.LOOP_CANDIDATE_TOPIC):
-            a, b = gt_at[kf_stamp[c.candidate_keyframe_id]], gt_at[c.stamp_ns]
-            true = np.linalg.inv(a) @ b
-            dist = float(np.linalg.norm(true[:3, 3]))
-            angle = math.degrees(math.acos(max(-1.0, min(1.0, float(a[:3, 2] @ b[:3, 2])))))
-            pose_t = pose_r = math.nan
-            if np.all(np.isfinite(c.relative_pose)):
-                err = np.linalg.inv(true) @ c.relative_pose
-                pose_t, pose_r = float(np.linalg.norm(err[:3, 3])), rotation_deg(err[:3, :3])
-            out.append(dict(run=run_file.stem, c=c, dist=dist, angle=angle, pose_t=pose_t, pose_r=pose_r,
-                            revisit=dist < REVISIT_DISTANCE and angle < REVISIT_ANGLE_DEG))
-        return out
+        keyframe_of = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
+        truth = loop_truth([c for _, c in r.events(R.LOOP_CANDIDATE_TOPIC)], keyframe_of, r.ground_truth())
+    return [dict(run=run_file.stem, c=x.candidate, dist=x.distance_m, angle=x.axes_deg, pose_t=x.pose_error_m,
+                 pose_r=x.pose_error_deg, revisit=x.distance_m < REVISIT_DISTANCE and x.axes_deg < REVISIT_ANGLE_DEG)
+            for x in truth]
 
 
 def main() -> None:

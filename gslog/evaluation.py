@@ -15,7 +15,9 @@ then (pose-graph corrections up to that time applied):
 - map: splats (active), the size of its PLY (``gslog export``) and of the arrays gslog holds it in;
 - resources recorded by ``gslog run`` (``gslog.run_resources``): wall time, frames/s (frames /
   total time, the paper's FPS) and peak resident memory of the gslog process and the back-end;
-- loops: candidates accepted / rejected, loop edges, applied pose-graph optimisations;
+- loops: candidates accepted / rejected, applied pose-graph optimisations and, with ground truth,
+  false loops (an accepted loop whose relative pose is off the ground truth's by more than 5 cm or
+  2°, issue 18's definition) and the worst accepted loop's error (``loop_truth``);
 - mesh (with a reference mesh): the map's rendered depth at the keyframes, fused into a TSDF mesh
   (gslog.mesh, as the paper: "we render depth images at keyframe poses using the global Gaussian
   splat map, followed by TSDF fusion"), moved into the reference's frame with the ATE alignment,
@@ -43,6 +45,8 @@ LPIPS_NOTE = "not computed: LPIPS needs learned network weights that no package 
 DEFAULT_EVERY = 5
 FUSE_MIN_OPACITY = 0.5  # rendered depth is fused only where the map covers the pixel this much
 END = np.iinfo(np.int64).max
+FALSE_LOOP_M, FALSE_LOOP_DEG = 0.05, 2.0  # an accepted loop off the ground truth by more is a false loop
+GT_MAX_DIFF_NS = 10_000_000  # a keyframe's ground truth: the nearest pose within 10 ms (evo's default)
 
 
 @dataclass
@@ -110,6 +114,7 @@ class RunState:
     trajectory: Trajectory  # corrected estimates up to the time
     frame_index: np.ndarray
     keyframe_stamps: set
+    keyframe_of: dict  # keyframe id -> its stamp
     loop_candidates: list
     pose_graphs: list
     splats: SplatArrays
@@ -131,6 +136,7 @@ def read_run(run_path: Path, time_ns: int | None) -> RunState:
         return RunState(
             run_path, Trajectory(stamps, poses), index,
             {e.stamp_ns for e in events if isinstance(e, KeyframeDecision) and e.is_keyframe},
+            {e.keyframe_id: e.stamp_ns for e in events if isinstance(e, KeyframeDecision) and e.is_keyframe},
             [e for e in events if isinstance(e, LoopCandidate)], [e for e in events if isinstance(e, PoseGraphResult)],
             run.map_at(time_ns), run.ground_truth(), run.config, run.metadata)
 
@@ -169,10 +175,52 @@ def _resources(metadata: dict) -> dict:
     return {k: float(v) for k, v in rec.items()}
 
 
+@dataclass(frozen=True)
+class LoopTruth:
+    """A loop candidate against the ground truth: how far apart its two views truly are, and how far
+    off its relative pose is (NaN where relocalization gave none)."""
+
+    candidate: LoopCandidate
+    distance_m: float  # between the two cameras' true centres
+    axes_deg: float  # between their true optical axes
+    pose_error_m: float
+    pose_error_deg: float
+
+    @property
+    def false(self) -> bool:
+        return self.candidate.accepted and not (self.pose_error_m <= FALSE_LOOP_M and self.pose_error_deg <= FALSE_LOOP_DEG)
+
+
+def loop_truth(candidates: list, keyframe_of: dict, ground_truth: Trajectory) -> list[LoopTruth]:
+    """Each candidate whose two frames have a ground-truth pose within ``GT_MAX_DIFF_NS``."""
+    stamps = np.asarray(ground_truth.stamps_ns, dtype=np.int64)
+    out = []
+    for c in candidates:
+        want = np.array([keyframe_of.get(c.candidate_keyframe_id, -1), c.stamp_ns], dtype=np.int64)
+        i, diff = metrics.nearest(stamps, want)
+        if want[0] < 0 or (diff > GT_MAX_DIFF_NS).any():
+            continue
+        a, b = ground_truth.poses[i[0]], ground_truth.poses[i[1]]
+        true = np.linalg.inv(a) @ b
+        axes = math.degrees(math.acos(float(np.clip(a[:3, 2] @ b[:3, 2], -1.0, 1.0))))
+        t = r = math.nan
+        if np.all(np.isfinite(c.relative_pose)):
+            err = np.linalg.inv(true) @ c.relative_pose
+            t, r = float(np.linalg.norm(err[:3, 3])), math.degrees(float(metrics.rotation_angle(err[:3, :3])))
+        out.append(LoopTruth(c, float(np.linalg.norm(true[:3, 3])), axes, t, r))
+    return out
+
+
 def _loops(st: RunState) -> dict:
     accepted = sum(1 for c in st.loop_candidates if c.accepted)
-    return {"candidates": len(st.loop_candidates), "accepted": accepted, "rejected": len(st.loop_candidates) - accepted,
-            "pose_graph_applied": sum(1 for p in st.pose_graphs if p.applied)}
+    out = {"candidates": len(st.loop_candidates), "accepted": accepted, "rejected": len(st.loop_candidates) - accepted,
+           "pose_graph_applied": sum(1 for p in st.pose_graphs if p.applied)}
+    if st.ground_truth is not None:
+        truth = [x for x in loop_truth(st.loop_candidates, st.keyframe_of, st.ground_truth) if x.candidate.accepted]
+        worst = max(truth, key=lambda x: (x.pose_error_m, x.pose_error_deg), default=None)
+        out.update(false=sum(x.false for x in truth), checked_against_ground_truth=len(truth),
+                   worst_m=worst.pose_error_m if worst else None, worst_deg=worst.pose_error_deg if worst else None)
+    return out
 
 
 @dataclass
@@ -333,6 +381,7 @@ def headline(report: dict) -> dict[str, float]:
         "peak_rss_mb_backend": g(report, "resources", "peak_rss_mb_backend"),
         "peak_rss_mb_total": None if rss is None else rss + (g(report, "resources", "peak_rss_mb_backend") or 0),
         "loops_accepted": g(report, "loops", "accepted"), "loops_rejected": g(report, "loops", "rejected"),
+        "loops_false": g(report, "loops", "false"),
     }
     if "mesh" in report and "f1" in report["mesh"]:
         out.update({"mesh_accuracy_cm": 100 * report["mesh"]["accuracy_m"],
@@ -392,7 +441,9 @@ def format_report(report: dict) -> str:
                                       else "back-end in the same process")))
     lp = report["loops"]
     lines.append(f"loops       {lp['accepted']} accepted, {lp['rejected']} rejected; "
-                 f"{lp['pose_graph_applied']} pose-graph corrections applied")
+                 f"{lp['pose_graph_applied']} pose-graph corrections applied" + (
+                     f"; {lp['false']} false (> 5 cm or 2° off the ground truth)" if "false" in lp else "") + (
+                     f", worst {100 * lp['worst_m']:.1f} cm / {lp['worst_deg']:.2f}°" if lp.get("worst_m") is not None else ""))
     if "mesh" in report:
         m = report["mesh"]
         lines.append(f"mesh        TSDF of {m['fused']}, voxel {100 * m['voxel_m']:.1f} cm: "

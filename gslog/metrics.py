@@ -67,7 +67,7 @@ class Association:
         return int(self.ref_idx.shape[0])
 
 
-def _nearest(stamps: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def nearest(stamps: np.ndarray, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For each query, index into ``stamps`` of the nearest stamp (np.argmin's choice: lowest index on
     ties) and ``|stamps[i] - q|``, without the |queries|x|stamps| matrix evo builds row by row."""
     order = np.argsort(stamps, kind="stable")
@@ -94,7 +94,7 @@ def associate(reference: Trajectory, estimate: Trajectory, method: str = "evo",
     if method == "evo":
         est_longer = len(estimate) > len(reference)
         short, long_ = (t_ref, t_est) if est_longer else (t_est, t_ref)
-        idx_long, diff = _nearest(long_, short)
+        idx_long, diff = nearest(long_, short)
         keep = diff <= max_diff
         idx_short = np.nonzero(keep)[0]
         idx_long = idx_long[keep]

@@ -20,7 +20,7 @@ from gslog.replay import flatten_config
 from gslog.session import write_session
 from gslog.trajectory import matrix_to_quat_xyzw
 from slam.config import load_config
-from slam.events import KeyframeDecision, MapDelta, PoseEstimate, SplatArrays
+from slam.events import KeyframeDecision, LoopCandidate, MapDelta, PoseEstimate, SplatArrays
 
 W, H, FRAMES = 64, 48, 4
 KEYFRAMES = (0, 2)
@@ -116,8 +116,9 @@ def exact_splats(src, displace: float = 0.0) -> SplatArrays:
                        active=np.ones(n, bool), t_c=np.zeros(n), d_c=np.ones(n), t_l=np.zeros(n))
 
 
-def write_run(path: Path, session: Path, src, splats: SplatArrays) -> Path:
-    """A run file whose poses are the ground truth and whose map is ``splats`` (one delta)."""
+def write_run(path: Path, session: Path, src, splats: SplatArrays, last_events: tuple = ()) -> Path:
+    """A run file whose poses are the ground truth and whose map is ``splats`` (one delta); the last
+    frame also records ``last_events``."""
     cfg = load_config(None)
     meta = {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION, "session": session.name,
                              "session_hash": file_sha256(session)},
@@ -133,7 +134,7 @@ def write_run(path: Path, session: Path, src, splats: SplatArrays) -> Path:
                 empty = np.zeros(0, np.int64)
                 events.append(MapDelta(stamp, 0, 0, 0, True, "init", splats, empty, SplatArrays.empty(), empty, empty,
                                        len(splats), len(splats), 0, math.nan))
-            rec.record(events)
+            rec.record(events + (list(last_events) if i == len(src.poses) - 1 else []))
     return path
 
 
@@ -327,3 +328,27 @@ def test_eval_of_a_real_run_reports_its_speed_and_memory(room, tmp_path, gslog_c
     assert report["rendering"]["keyframes"]["count"] >= 1 and report["rendering"]["keyframes"]["psnr_db"] > 10
     r = gslog_cli("eval", run, "--no-progress")
     assert "frames/s" in r.stdout and "LPIPS       not computed" in r.stdout
+
+
+def test_eval_counts_false_loops_against_the_ground_truth(room, tmp_path, gslog_cli):
+    """An accepted loop whose relative pose is more than 5 cm or 2 deg off the ground truth's is false
+    (issue 18); rejected candidates without a pose are not counted; the worst accepted loop is named."""
+    d, session, src, _ = room
+    last = len(src.poses) - 1
+    true = np.linalg.inv(src.poses[0]) @ src.poses[last]  # the last frame in keyframe 0's camera
+    off = true.copy()
+    off[:3, 3] += [0.06, 0.0, 0.0]
+
+    def candidate(rel, accepted):
+        return LoopCandidate(src.stamp_ns(last), last, 1, 0, "retrieval", 0.5, 40, 0.6, 0.01, accepted,
+                             "accepted" if accepted else "too few matches", rel)
+
+    run = write_run(tmp_path / "loops.mcap", session, src, exact_splats(src),
+                    (candidate(true, True), candidate(off, True), candidate(np.full((4, 4), np.nan), False)))
+    r = gslog_cli("eval", run, "--json", "--no-progress", "--every", "100")
+    assert r.returncode == 0, r.stderr
+    loops = json.loads(r.stdout)["loops"]
+    assert (loops["accepted"], loops["rejected"], loops["false"], loops["checked_against_ground_truth"]) == (2, 1, 1, 2)
+    assert loops["worst_m"] == pytest.approx(0.06, abs=1e-9) and loops["worst_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert "1 false (> 5 cm or 2° off the ground truth), worst 6.0 cm" in gslog_cli("eval", run, "--no-progress",
+                                                                                    "--every", "100").stdout

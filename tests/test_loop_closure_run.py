@@ -25,6 +25,7 @@ import pytest
 from gslog import metrics
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
+from gslog.evaluation import loop_truth
 from gslog.run_reader import open_run
 from helpers import DRIFTING, FRAMES, LAPS, start_gslog
 
@@ -71,15 +72,6 @@ def _keyframes(run) -> dict[int, tuple[int, int]]:
     return {k.keyframe_id: (k.frame_index, k.stamp_ns) for _, k in run.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
 
 
-def _loop_error(run, candidate) -> tuple[float, float]:
-    """(m, deg) between an accepted loop's relative pose and the ground truth's."""
-    gt = run.ground_truth()
-    at = dict(zip(gt.stamps_ns.tolist(), gt.poses))
-    true = np.linalg.inv(at[_keyframes(run)[candidate.candidate_keyframe_id][1]]) @ at[candidate.stamp_ns]
-    e = np.linalg.inv(true) @ candidate.relative_pose
-    return float(np.linalg.norm(e[:3, 3])), math.degrees(math.acos(min(1.0, (np.trace(e[:3, :3]) - 1) / 2)))
-
-
 def _accepted_at_the_revisit(run) -> list:
     """Accepted loops, each asserted to be a true one: late in the first lap back to its beginning,
     with a relative pose within 5 cm / 2 deg of the ground truth's."""
@@ -90,9 +82,11 @@ def _accepted_at_the_revisit(run) -> list:
     first = accepted[0]
     assert kf[first.keyframe_id][0] >= 0.8 * per_lap
     assert kf[first.candidate_keyframe_id][0] <= 0.2 * per_lap
-    for c in accepted:
-        t, r = _loop_error(run, c)
-        assert t <= 0.05 and r <= 2.0, f"false loop {c.candidate_keyframe_id}->{c.keyframe_id}: {t:.3f} m {r:.2f} deg"
+    truth = loop_truth(accepted, {k: stamp for k, (_, stamp) in kf.items()}, run.ground_truth())
+    assert len(truth) == len(accepted)
+    for x in truth:
+        c = x.candidate
+        assert not x.false, f"false loop {c.candidate_keyframe_id}->{c.keyframe_id}: {x.pose_error_m:.3f} m {x.pose_error_deg:.2f} deg"
     return accepted
 
 
