@@ -204,7 +204,8 @@ def test_perfect_map_scores_near_perfect(room, tmp_path):
     n = report["map"]["splats"]
     assert n == len(KEYFRAMES) * W * H
     assert report["map"]["ply_mb"] == pytest.approx(n * 17 * 4 / 1e6, rel=0.01)
-    assert report["loops"] == {"candidates": 0, "accepted": 0, "rejected": 0, "pose_graph_applied": 0}
+    assert report["loops"] == {"candidates": 0, "accepted": 0, "rejected": 0, "pose_graph_applied": 0, "false": 0,
+                               "checked_against_ground_truth": 0, "worst_m": None, "worst_deg": None}
     assert "unavailable" in report["resources"]  # written by gslog run only
 
 
