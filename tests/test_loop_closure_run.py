@@ -9,9 +9,9 @@ and nothing in ``loop.*`` is changed: the loop has to be found and verified by t
 Runs side by side: loop closure on in this process (for the back-end's final map), the same
 through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline); with
 ``-m slow`` also the revisit trigger alone (``loop.retrieval=false``; tests/test_slam_loop.py has the
-default suite's revisit test). Measured: ATE 0.103 m with loop closure, 0.238 m without (0.43), 7 loops
-accepted, the worst 1.3 cm off (the previous stop, with tracking refinement: 0.111 / 0.259 m); the
-revisit trigger alone 0.122 m; the three runs take ~4 minutes on a quiet 2-core machine (20 at load 19).
+default suite's revisit test). Measured with the published map's default grids (issue 11): ATE 0.112 m with
+loop closure, 0.227 m without (0.495; on the coarser grids first proposed 0.51, on full precision before the
+merge 0.103 / 0.238 m); the three runs take ~5 minutes on a quiet 2-core machine.
 """
 from __future__ import annotations
 
