@@ -24,8 +24,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-# this script shares its name with the slam package: keep its own folder off the import path
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+# this script shares its name with the slam package: keep its own folder off the import path, and put
+# its checkout first, so it measures the code beside it and not whichever gslog is installed
+sys.path[:] = [str(Path(__file__).resolve().parents[1])] + [
+    p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
 import numpy as np  # noqa: E402
 
