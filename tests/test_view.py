@@ -243,11 +243,26 @@ def test_connect_streams_into_a_running_viewer(session_path, session_rrd, tmp_pa
         r = gslog_cli("view", session_path, "--connect", port, "--no-progress")
         assert r.returncode == 0, r.stderr
         assert f"session, {N_FRAMES} frames -> rerun+http://127.0.0.1:{port}/proxy" in r.stdout
+        _wait_written(got, rrd_rows(session_rrd))
     finally:
         err = _stop(viewer)
     assert got.is_file(), err
     assert rrd_rows(got) == rrd_rows(session_rrd)
     assert _blueprint_activations(got) == [(V.SESSION_APPLICATION_ID, "false", "true")]
+
+
+def _wait_written(rrd, want: dict, timeout_s: float = 30) -> None:
+    """Until ``rerun --save`` has written ``want``'s rows to ``rrd``: gslog returns once its data is sent,
+    and the viewer may still be writing when it is stopped (the stop would cut what it had not written)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            if rrd.is_file() and rrd_rows(rrd) == want:
+                return
+        except Exception:  # a chunk half written: read again
+            pass
+        time.sleep(0.2)
+
 
 
 def test_connect_to_nothing_or_a_bad_url_is_one_line(session_path, gslog_cli, monkeypatch):
