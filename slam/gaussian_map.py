@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from slam.events import SplatArrays
-from slam.geometry import quat_multiply, rotmat_to_quat
+from slam.geometry import rigid_motion
 from slam.render import Splats
 
 PARAMS = ("means", "quats", "log_scales", "colors", "opacity_logits")
@@ -169,11 +169,8 @@ class GaussianMap:
         idx = torch.as_tensor(np.flatnonzero(rows) if rows.dtype == bool else rows, device=self.device)
         if len(idx) == 0:
             return
-        T = T.to(self.device, torch.float32)
-        mu = self.params["means"][idx]
-        self.params["means"][idx] = (T[:, :3, :3] @ mu.unsqueeze(-1)).squeeze(-1) + T[:, :3, 3]
-        dq = rotmat_to_quat(T[:, :3, :3])
-        self.params["quats"][idx] = quat_multiply(dq, self.params["quats"][idx])
+        means, quats = rigid_motion(self.params["means"][idx], self.params["quats"][idx], T.to(self.device, torch.float32))
+        self.params["means"][idx], self.params["quats"][idx] = means, quats
         for name in ("means", "quats"):
             self._m[name][idx] = 0
             self._v[name][idx] = 0

@@ -38,3 +38,11 @@ def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         ],
         dim=-1,
     )
+
+
+def rigid_motion(means: torch.Tensor, quats: torch.Tensor, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Splat centres (R,3) and rotations (R,4, wxyz) moved by per-row 4×4 transforms ``T`` (R,4,4, float32):
+    the one arithmetic the back-end's map and the published map (and so the run reader) move rows with."""
+    means = (T[:, :3, :3] @ means.unsqueeze(-1)).squeeze(-1) + T[:, :3, 3]
+    return means, quat_multiply(rotmat_to_quat(T[:, :3, :3]), quats)
+

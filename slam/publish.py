@@ -71,8 +71,8 @@ def correction_of(result: PoseGraphResult) -> dict[int, np.ndarray]:
 
 
 def move_rows(rows: SplatArrays, correction: dict[int, np.ndarray] | None) -> SplatArrays:
-    """The rows moved with their anchor keyframe's ΔT where ``correction`` has it (float32 torch, the
-    arithmetic of ``slam.gaussian_map.GaussianMap.transform_rows``); the others as they were."""
+    """The rows moved with their anchor keyframe's ΔT where ``correction`` has it (float32 torch,
+    ``slam.geometry.rigid_motion`` as the back-end's map moves them, then normalised); the others as they were."""
     out = rows.take(np.arange(len(rows)))
     if not correction or not len(rows):
         return out
@@ -81,13 +81,12 @@ def move_rows(rows: SplatArrays, correction: dict[int, np.ndarray] | None) -> Sp
         return out
     import torch
 
-    from slam.geometry import quat_multiply, rotmat_to_quat
+    from slam.geometry import rigid_motion
 
     with torch.no_grad():
         T = torch.as_tensor(np.stack([correction[int(k)] for k in rows.t_c[sel]])).to(torch.float32)
-        mu = torch.from_numpy(rows.means[sel])
-        out.means[sel] = ((T[:, :3, :3] @ mu.unsqueeze(-1)).squeeze(-1) + T[:, :3, 3]).numpy()
-        q = quat_multiply(rotmat_to_quat(T[:, :3, :3]), torch.from_numpy(rows.quats[sel]))
+        means, q = rigid_motion(torch.from_numpy(rows.means[sel]), torch.from_numpy(rows.quats[sel]), T)
+        out.means[sel] = means.numpy()
         out.quats[sel] = (q / q.norm(dim=-1, keepdim=True)).numpy()
     return out
 

@@ -184,11 +184,11 @@ class _Subset:
         return self._raster
 
     def _moved(self, T: np.ndarray) -> float:
+        if self._zmin <= 0.0:
+            return math.inf
         D = matmul4(T, np.linalg.inv(self._at))
         rot = math.sqrt(sum((float(D[i, j]) - (i == j)) ** 2 for i in range(3) for j in range(3)))
         shift = math.sqrt(sum(float(D[i, 3]) ** 2 for i in range(3)))
-        if self._zmin <= 0.0:
-            return math.inf
         return 2.0 * self._focal * (rot + shift / self._zmin)
 
     def scatter(self, values: torch.Tensor, n: int) -> torch.Tensor:
