@@ -19,6 +19,15 @@ PARAMS = ("means", "quats", "log_scales", "colors", "opacity_logits")
 _WIDTH = {"means": 3, "quats": 4, "log_scales": 2, "colors": 3, "opacity_logits": 0}
 
 
+def _compiled_adam(device: torch.device):
+    """The compiled kernel module when the map lives on the CPU and it builds, else None (torch's code)."""
+    if device.type != "cpu":
+        return None
+    from slam.render import build
+
+    return build.get()
+
+
 def _logit(p: torch.Tensor) -> torch.Tensor:
     p = p.clamp(1e-6, 1 - 1e-6)
     return torch.log(p) - torch.log1p(-p)
@@ -134,7 +143,21 @@ class GaussianMap:
         """One Adam step on the rows that received a gradient (unseen splats keep still); returns their count.
 
         A row with a non-finite gradient in any parameter is left out of the step (its moments too), so a
-        NaN/inf from one rendering never enters the map."""
+        NaN/inf from one rendering never enters the map. On CPU the compiled kernel's ``sparse_adam`` does
+        it in one pass over the rows; the torch code below is its reference (CUDA, no compiler)."""
+        kernel = _compiled_adam(self.device)
+        if kernel is not None:
+            names = [n for n, p in self.params.items() if p.grad is not None]
+            stepped = kernel.sparse_adam([self.params[n].detach() for n in names],
+                                         [self.params[n].grad.contiguous() for n in names],
+                                         [self._m[n] for n in names], [self._v[n] for n in names], self._steps,
+                                         [float(lrs[n]) for n in names], float(betas[0]), float(betas[1]), float(eps))
+            self.params["colors"].clamp_(0.0, 1.0)
+            return int(stepped)
+        return self._adam_step_torch(lrs, betas, eps)
+
+    @torch.no_grad()
+    def _adam_step_torch(self, lrs: dict[str, float], betas=(0.9, 0.999), eps: float = 1e-15) -> int:
         touched = torch.zeros(len(self), dtype=torch.bool, device=self.device)
         finite = torch.ones(len(self), dtype=torch.bool, device=self.device)
         for p in self.params.values():

@@ -164,3 +164,42 @@ def test_nearest_neighbour_distance_is_exact():
     np.testing.assert_allclose(d[ok], brute.min(1), rtol=0, atol=1e-12)
     assert d[3] == d[7] == 0 and np.isnan(d[11])
     assert np.isinf(nearest_neighbour_distance(p[:1])).all()
+
+
+def _random_map(seed: int, n: int = 200) -> GaussianMap:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    m = GaussianMap()
+    m.add(rng.normal(size=(n, 3)), q / np.linalg.norm(q, axis=1, keepdims=True), rng.uniform(0.01, 0.1, (n, 2)),
+          rng.uniform(0, 1, (n, 3)), rng.uniform(0.1, 0.9, n), 0, np.ones(n))
+    return m
+
+
+def test_compiled_adam_step_matches_its_torch_reference():
+    """Several steps with gradients on changing rows (some rows never, one NaN): the kernel's one pass and
+    the torch code agree to float32 rounding, row counts and step counts exactly."""
+    from slam.render import build
+
+    if build.get() is None:
+        pytest.skip("compiled renderer unavailable")
+    lrs = {"means": 0.01, "quats": 0.002, "log_scales": 0.005, "colors": 0.02, "opacity_logits": 0.05}
+    maps = [_random_map(3), _random_map(3)]
+    rng = np.random.default_rng(4)
+    for it in range(6):
+        rows = rng.random(200) < 0.6
+        rows[:10] = False  # never touched
+        grads = {n: torch.from_numpy(rng.normal(size=tuple(p.shape)).astype(np.float32)) * torch.from_numpy(
+            rows.reshape((-1,) + (1,) * (p.dim() - 1)).astype(np.float32)) for n, p in maps[0].params.items()}
+        grads["colors"][20, 1] = float("nan") if it == 2 else grads["colors"][20, 1]
+        counts = []
+        for k, m in enumerate(maps):
+            for n, p in m.params.items():
+                p.grad = None if (n == "quats" and it == 1) else grads[n].clone()
+            counts.append(m.adam_step(lrs) if k == 0 else m._adam_step_torch(lrs))
+            m.zero_grad()
+        assert counts[0] == counts[1] > 0
+    a, b = maps[0].export(), maps[1].export()
+    assert torch.equal(maps[0]._steps, maps[1]._steps)
+    for f in ("means", "quats", "scales", "colors", "opacities"):
+        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=2e-6, atol=1e-6)  # 1e-4 of a step
+    assert np.array_equal(a.means[:10], _random_map(3).export().means[:10])

@@ -47,6 +47,8 @@ struct VI { __m512i v; };
 using MK = __mmask16;
 static inline VF vset(float a) { return {_mm512_set1_ps(a)}; }
 static inline VF vload(const float* p) { return {_mm512_load_ps(p)}; }
+static inline VF vloadu(const float* p) { return {_mm512_loadu_ps(p)}; }
+static inline void vstoreu(float* p, VF a) { _mm512_storeu_ps(p, a.v); }
 static inline void vstore_m(float* p, MK m, VF a) { _mm512_mask_store_ps(p, m, a.v); }
 static inline VF operator+(VF a, VF b) { return {_mm512_add_ps(a.v, b.v)}; }
 static inline VF operator-(VF a, VF b) { return {_mm512_sub_ps(a.v, b.v)}; }
@@ -101,6 +103,8 @@ struct MK {  // lane masks as all-ones / all-zeros floats
 #define GSLOG_2(expr_lo, expr_hi) VF{expr_lo, expr_hi}
 static inline VF vset(float a) { const __m256 v = _mm256_set1_ps(a); return {v, v}; }
 static inline VF vload(const float* p) { return {_mm256_load_ps(p), _mm256_load_ps(p + 8)}; }
+static inline VF vloadu(const float* p) { return {_mm256_loadu_ps(p), _mm256_loadu_ps(p + 8)}; }
+static inline void vstoreu(float* p, VF a) { _mm256_storeu_ps(p, a.lo); _mm256_storeu_ps(p + 8, a.hi); }
 static inline void vstore_m(float* p, MK m, VF a) {
   _mm256_store_ps(p, _mm256_blendv_ps(_mm256_load_ps(p), a.lo, m.lo));
   _mm256_store_ps(p + 8, _mm256_blendv_ps(_mm256_load_ps(p + 8), a.hi, m.hi));
@@ -166,6 +170,8 @@ using MK = uint32_t;
 #define GSLOG_LANES for (int l = 0; l < 16; ++l)
 static inline VF vset(float a) { VF r; GSLOG_LANES r.v[l] = a; return r; }
 static inline VF vload(const float* p) { VF r; GSLOG_LANES r.v[l] = p[l]; return r; }
+static inline VF vloadu(const float* p) { return vload(p); }
+static inline void vstoreu(float* p, VF a) { GSLOG_LANES p[l] = a.v[l]; }
 // masked stores without branches (a mispredicted branch per lane costs more than the store)
 static inline void vstore_m(float* p, MK m, VF a) { GSLOG_LANES { const float o = p[l]; p[l] = (m >> l & 1u) ? a.v[l] : o; } }
 static inline VF operator+(VF a, VF b) { VF r; GSLOG_LANES r.v[l] = a.v[l] + b.v[l]; return r; }
@@ -1040,26 +1046,41 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
 }
 
 // Separable "same" filter of an H×W plane with the odd 1-D window g (zero padding): rows, then columns.
-// Every output sums its taps in window order (loops vectorise across pixels, never across taps).
-static void blur(const float* in, float* out, float* tmp, int H, int W, const float* g, int R) {
-  std::fill(tmp, tmp + size_t(H) * W, 0.0f);
-  for (int h = 0; h < H; ++h)
-    for (int k = 0; k <= 2 * R; ++k) {
-      const int hh = h + k - R;
-      if (hh < 0 || hh >= H) continue;
-      const float gk = g[k];
-      const float* src = in + size_t(hh) * W;
-      float* dst = tmp + size_t(h) * W;
-      for (int w = 0; w < W; ++w) dst[w] = dst[w] + gk * src[w];
-    }
-  std::fill(out, out + size_t(H) * W, 0.0f);
+// Every output sums its taps in window order into a register (loops vectorise across pixels, never
+// across taps); the plane is first copied into ``pad``, (H+2R)×(W+2R) with R zeros on every side, so
+// no tap needs a bounds test (a padded tap adds +0). ``tmp`` holds H×(W+2R).
+static void blur(const float* in, float* out, float* pad, float* tmp, int H, int W, const float* g, int R) {
+  const int Wp = W + 2 * R;
+  std::fill(pad, pad + size_t(H + 2 * R) * Wp, 0.0f);
+  for (int h = 0; h < H; ++h) std::copy(in + size_t(h) * W, in + size_t(h + 1) * W, pad + size_t(h + R) * Wp + R);
+  constexpr int B = 16;  // lanes of VF
   for (int h = 0; h < H; ++h) {
-    const float* src = tmp + size_t(h) * W;
+    float* dst = tmp + size_t(h) * Wp;
+    int w = 0;
+    for (; w + B <= Wp; w += B) {
+      VF acc = vset(0.0f);
+      for (int k = 0; k <= 2 * R; ++k) acc = acc + vset(g[k]) * vloadu(pad + size_t(h + k) * Wp + w);
+      vstoreu(dst + w, acc);
+    }
+    for (; w < Wp; ++w) {
+      float acc = 0.0f;
+      for (int k = 0; k <= 2 * R; ++k) acc = acc + g[k] * pad[size_t(h + k) * Wp + w];
+      dst[w] = acc;
+    }
+  }
+  for (int h = 0; h < H; ++h) {
+    const float* src = tmp + size_t(h) * Wp;
     float* dst = out + size_t(h) * W;
-    for (int k = 0; k <= 2 * R; ++k) {
-      const int d = k - R, w0 = std::max(0, -d), w1 = std::min(W, W - d);
-      const float gk = g[k];
-      for (int w = w0; w < w1; ++w) dst[w] = dst[w] + gk * src[w + d];
+    int w = 0;
+    for (; w + B <= W; w += B) {
+      VF acc = vset(0.0f);
+      for (int k = 0; k <= 2 * R; ++k) acc = acc + vset(g[k]) * vloadu(src + w + k);
+      vstoreu(dst + w, acc);
+    }
+    for (; w < W; ++w) {
+      float acc = 0.0f;
+      for (int k = 0; k <= 2 * R; ++k) acc = acc + g[k] * src[w + k];
+      dst[w] = acc;
     }
   }
 }
@@ -1072,23 +1093,24 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
   const size_t n = size_t(H) * W;
   const float* xp = x.data_ptr<float>(); const float* yp = y.data_ptr<float>(); const float* g = window.data_ptr<float>();
   const float fc1 = float(c1), fc2 = float(c2);
-  std::vector<float> buf(n * 12);
-  float *a = buf.data(), *b = a + n, *tmp = b + n, *mx = tmp + n, *my = mx + n, *exx = my + n, *eyy = exx + n, *exy = eyy + n;
-  float *gm = exy + n, *ge = gm + n, *gxy = ge + n, *f = gxy + n;
+  const size_t np_ = size_t(H + 2 * R) * (W + 2 * R);
+  std::vector<float> buf(n * 11 + 2 * np_);
+  float *a = buf.data(), *b = a + n, *mx = b + n, *my = mx + n, *exx = my + n, *eyy = exx + n, *exy = eyy + n;
+  float *gm = exy + n, *ge = gm + n, *gxy = ge + n, *f = gxy + n, *pad = f + n, *tmp = pad + np_;
   at::Tensor gx = grad ? at::empty_like(x) : at::Tensor();
   float* gxp = grad ? gx.data_ptr<float>() : nullptr;
   const float scale = 1.0f / float(3 * n);
   double total = 0.0;
   for (int c = 0; c < 3; ++c) {
     for (size_t p = 0; p < n; ++p) { a[p] = xp[3 * p + c]; b[p] = yp[3 * p + c]; }
-    blur(a, mx, tmp, H, W, g, R);
-    blur(b, my, tmp, H, W, g, R);
+    blur(a, mx, pad, tmp, H, W, g, R);
+    blur(b, my, pad, tmp, H, W, g, R);
     for (size_t p = 0; p < n; ++p) f[p] = a[p] * a[p];
-    blur(f, exx, tmp, H, W, g, R);
+    blur(f, exx, pad, tmp, H, W, g, R);
     for (size_t p = 0; p < n; ++p) f[p] = b[p] * b[p];
-    blur(f, eyy, tmp, H, W, g, R);
+    blur(f, eyy, pad, tmp, H, W, g, R);
     for (size_t p = 0; p < n; ++p) f[p] = a[p] * b[p];
-    blur(f, exy, tmp, H, W, g, R);
+    blur(f, exy, pad, tmp, H, W, g, R);
     for (size_t p = 0; p < n; ++p) {
       const float ux = mx[p], uy = my[p];
       const float sxx = exx[p] - ux * ux, syy = eyy[p] - uy * uy, sxy = exy[p] - ux * uy;
@@ -1103,9 +1125,9 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
       }
     }
     if (!grad) continue;
-    blur(gm, mx, tmp, H, W, g, R);
-    blur(ge, exx, tmp, H, W, g, R);
-    blur(gxy, exy, tmp, H, W, g, R);
+    blur(gm, mx, pad, tmp, H, W, g, R);
+    blur(ge, exx, pad, tmp, H, W, g, R);
+    blur(gxy, exy, pad, tmp, H, W, g, R);
     for (size_t p = 0; p < n; ++p) gxp[3 * p + c] = mx[p] + 2.0f * a[p] * exx[p] + b[p] * exy[p];
   }
   at::Tensor out = at::empty({}, x.options());
@@ -1178,6 +1200,62 @@ std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at:
   return {out, g_depth, g_normal};
 }
 
+// One Adam step of the back-end's map (slam/gaussian_map.py adam_step, whose torch code is its reference):
+// a row takes the step when some parameter's gradient is nonzero there and every one is finite; each row
+// counts its own steps, so its bias corrections are its own. One pass over the rows, torch's float32
+// operations in torch's order (b^t by exact double products, so no libm pow), replacing ~15 gathers and
+// scatters per parameter. params, grads, m, v: per parameter (N, d) float32 (opacities (N,)), updated in
+// place with steps (N,). Returns the number of rows stepped.
+int64_t sparse_adam(std::vector<at::Tensor> params, std::vector<at::Tensor> grads, std::vector<at::Tensor> m,
+                    std::vector<at::Tensor> v, at::Tensor steps, std::vector<double> lrs, double b1, double b2,
+                    double eps) {
+  const size_t P = params.size();
+  const int64_t N = steps.size(0);
+  std::vector<float*> pp(P), mp(P), vp(P);
+  std::vector<const float*> gp(P);
+  std::vector<int64_t> width(P);
+  for (size_t i = 0; i < P; ++i) {
+    TORCH_CHECK(params[i].is_contiguous() && grads[i].is_contiguous() && m[i].is_contiguous() && v[i].is_contiguous(),
+                "sparse_adam: contiguous tensors only");
+    width[i] = N ? params[i].numel() / N : 0;
+    pp[i] = params[i].data_ptr<float>(); mp[i] = m[i].data_ptr<float>(); vp[i] = v[i].data_ptr<float>();
+    gp[i] = grads[i].data_ptr<float>();
+  }
+  float* st = steps.data_ptr<float>();
+  const float fb1 = float(b1), fb2 = float(b2), fc1 = float(1.0 - b1), fc2 = float(1.0 - b2), feps = float(eps);
+  int64_t stepped = 0;
+  for (int64_t r = 0; r < N; ++r) {
+    bool touched = false, finite = true;
+    for (size_t i = 0; i < P; ++i)
+      for (int64_t k = 0; k < width[i]; ++k) {
+        const float g = gp[i][r * width[i] + k];
+        touched = touched || g != 0.0f;
+        finite = finite && std::isfinite(g);
+      }
+    if (!touched || !finite) continue;
+    ++stepped;
+    const float t = st[r] + 1.0f;
+    st[r] = t;
+    double p1 = 1.0, p2 = 1.0, q1 = b1, q2 = b2;  // b^t by squaring (t is a small whole number)
+    for (int64_t e = int64_t(t); e > 0; e >>= 1) {
+      if (e & 1) { p1 *= q1; p2 *= q2; }
+      q1 *= q1; q2 *= q2;
+    }
+    const float bias1 = 1.0f - float(p1), bias2 = 1.0f - float(p2);
+    for (size_t i = 0; i < P; ++i) {
+      const float lr = float(lrs[i]);
+      for (int64_t k = 0; k < width[i]; ++k) {
+        const int64_t j = r * width[i] + k;
+        const float g = gp[i][j];
+        const float mj = mp[i][j] * fb1 + fc1 * g, vj = vp[i][j] * fb2 + (fc2 * g) * g;
+        mp[i][j] = mj; vp[i][j] = vj;
+        pp[i][j] = pp[i][j] - (lr * (mj / bias1)) / (std::sqrt(vj / bias2) + feps);
+      }
+    }
+  }
+  return stepped;
+}
+
 std::string simd() { return kSimd; }
 
 #if defined(GSLOG_FUSED)
@@ -1197,6 +1275,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
   m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
   m.def("normal_loss", &normal_loss, "the depth-normal consistency loss and its gradients (slam/losses.py mapping_loss)");
+  m.def("sparse_adam", &sparse_adam, "one Adam step on the map rows with a finite nonzero gradient (slam/gaussian_map.py)");
   m.def("simd", &simd, "the SIMD path compiled in");
   m.def("arith", &arith, "exact (unfused, divisions: the same bits on every path) or fused (FMA, reciprocal estimates)");
   m.def("set_threads", &set_threads, "threads of the kernel's own pool (0: torch's intra-op count)");
