@@ -1,28 +1,33 @@
-"""Lossless coding of map deltas against the map before them (run format versions 2 and 3).
+"""Lossless coding of map deltas against the map before them (run format versions 2, 3 and 4).
 
 Mapping nudges many splats it sees at every keyframe, so a delta's ``updated`` rows are much of
 the map, each a little different from its previous value. They are recorded as residuals against
-their *prediction*. Without grids (version 2, or a map published at full precision) a residual is
-the bits of each new value XOR the bits of its prediction, split into byte planes (all first bytes,
-then all second bytes, ...), so the high bytes that did not change become long runs of zeros that
-the MCAP chunk's zstd removes. A field no row changed is an empty array.
-
-When the back-end publishes its map on grids (version 3, ``slam.publish``; the delta states them in
-``grid_bits``), a float field is recorded as the whole number of grid quanta k by which each new
-value differs from its prediction (zigzag int64 byte planes: a move of a few quanta is one small
-byte), plus a ``_fix`` field: the bits of the new value XOR those of prediction + k quanta, all
-zero (an empty array) when both are on the grid, so the coding stays exact for any value.
-
-The prediction of a row is its value before the delta; after a loop correction, which moves every
-splat rigidly with its anchor keyframe t_c, it is that value moved by the keyframe's correction
+their *prediction*: the row's value before the delta; after a loop correction, which moves every
+splat rigidly with its anchor keyframe t_c, that value moved by the keyframe's correction
 ΔT = T_after · T_before⁻¹ (and back onto the grids), with the code that moved the published map
 (``slam.publish.follow``). The delta message carries the ΔT per keyframe, so it is decoded from the
 map before it alone. Decoding puts the residual back onto the same prediction: the map is rebuilt
 bit-exactly, whatever the prediction computed.
 
+Version 4 (:func:`encode_update`). The back-end re-publishes a parameter of a row only when it moved
+past a deadband (``slam.publish``), so in most rows most parameters equal their prediction. Per
+field, a row mask (packed bits) says which rows differ from the prediction, and only those rows carry
+anything: a float on a grid (``MapDelta.grid_bits``) the whole number of grid quanta k from the
+prediction, an integer the difference, a bool nothing (it flipped). Steps are zigzag-coded and packed
+two to a byte (a move of a few quanta is four bits, and a byte of two such steps is a symbol zstd's
+Huffman coder codes near its entropy, where a byte per step costs at least one bit even for a zero),
+15 standing for a larger step kept whole in ``escapes``. A float's ``_fix`` field holds the bits of
+the new value XOR those of prediction + k quanta (without grids: XOR those of the prediction), all
+zero, so empty, for a map on its grids: the coding stays exact for any value.
+
+Version 3 (:func:`encode_update_v3`, still read) recorded every updated row of every field: k as
+zigzag int64 byte planes, ``_fix`` likewise. Version 2 (no grids) recorded each field as the bits of
+the new values XOR those of their prediction, split into byte planes (all first bytes, then all
+second bytes, ...), so the high bytes that did not change became long runs of zeros.
+
 Added splats stay plain typed arrays (a ROS 2 tool reads them without gslog); ids of updated rows
-are written as steps (the first id, then the differences), which are small: in version 3 as uint64
-byte planes too, so the seven high planes are zero runs.
+are written as steps (the first id, then the differences), which are small: since version 3 as uint64
+byte planes, so the seven high planes are zero runs.
 """
 from __future__ import annotations
 
@@ -117,12 +122,144 @@ def _rows(state: SplatArrays, ids: np.ndarray, sequence: int) -> SplatArrays:
     return state.take(pos)
 
 
+def _planes(x: np.ndarray) -> np.ndarray:
+    """uint8 byte planes of uint64 values (every value's first byte, then every second byte, ...)."""
+    return np.ascontiguousarray(x.astype(np.uint64).view(np.uint8).reshape(-1, 8).T).reshape(-1)
+
+
+def _id_planes(ids: np.ndarray) -> np.ndarray:
+    """Sorted ids as steps (the first id, then the differences, mostly 1) in byte planes."""
+    return _planes(np.diff(ids, prepend=np.int64(0)).astype(np.uint64))
+
+
+def _ids_of(steps: np.ndarray) -> np.ndarray:
+    steps = np.asarray(steps)
+    if steps.dtype == np.uint8:  # versions 3 and 4: uint64 byte planes (version 2: plain int64)
+        if len(steps) % 8:
+            raise ValueError(f"id steps of {len(steps)} bytes")
+        steps = np.ascontiguousarray(steps.reshape(8, -1).T).view(np.uint64).reshape(-1).view(np.int64)
+    return np.cumsum(steps.astype(np.int64))
+
+
+# --- version 4 --------------------------------------------------------------------------------
+FLAGS = ("active",)  # bool fields: a changed row's value is its prediction's negation, nothing else is written
+ESCAPE = 15  # a four-bit step of 15: the step is the next of ``escapes``
+
+
+def _step_grid(name: str, grids: dict[str, int] | None) -> tuple[int, bool] | None:
+    """(bits, relative) of the quanta field ``name`` is coded in (None: no grid). A relative grid of b
+    significant bits has steps of the mantissa's (b-1)th fraction bit, the leading bit being one of
+    the b (``slam.publish.to_significant_bits``); format 3 coded them in half steps."""
+    if not grids or name not in GRIDS:
+        return None
+    return (grids[name] - 1, True) if name in RELATIVE else (grids[name], False)
+
+
+def _differs(value: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Per row: some value's bits differ from the prediction's (so -0.0 differs from 0.0)."""
+    d = _bits(value) != _bits(predicted)
+    return d.reshape(len(d), int(np.prod(d.shape[1:]))).any(axis=1)
+
+
+def _nibbles(k: np.ndarray, escapes: list[np.ndarray]) -> np.ndarray:
+    """Zigzag-coded int64 steps ``k``, two to a byte (the first in the high four bits), the ones of
+    :data:`ESCAPE` or more as ESCAPE with their zigzag value appended to ``escapes``; empty when all zero."""
+    k = k.reshape(-1).astype(np.int64)
+    if not k.any():
+        return np.zeros(0, np.uint8)
+    z = ((k << 1) ^ (k >> 63)).view(np.uint64)
+    escapes.append(z[z >= ESCAPE])
+    four = np.minimum(z, ESCAPE).astype(np.uint8)
+    if len(four) % 2:
+        four = np.append(four, np.uint8(0))
+    return (four[0::2] << 4) | four[1::2]
+
+
+def _steps(packed: np.ndarray, n: int, escapes: np.ndarray, used: int) -> tuple[np.ndarray, int]:
+    """(int64 steps, escapes used so far) of :func:`_nibbles` bytes holding ``n`` steps."""
+    if len(packed) == 0:
+        return np.zeros(n, np.int64), used
+    packed = np.asarray(packed, np.uint8)
+    if len(packed) != (n + 1) // 2:
+        raise ValueError(f"steps of {len(packed)} bytes for {n} values")
+    four = np.stack([packed >> 4, packed & 15], axis=1).reshape(-1)[:n]
+    z = four.astype(np.uint64)
+    big = np.flatnonzero(four == ESCAPE)
+    if used + len(big) > len(escapes):
+        raise ValueError(f"{used + len(big)} escaped steps, {len(escapes)} in the message")
+    z[big] = escapes[used:used + len(big)]
+    return ((z >> np.uint64(1)) ^ (np.uint64(0) - (z & np.uint64(1)))).view(np.int64), used + len(big)
+
+
 def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
                   sequence: int, grids: dict[str, int] | None = None) -> dict:
-    """gslog_msgs/SplatUpdate of ``updated`` (rows of ``state``) against their prediction."""
+    """Version 4 gslog_msgs/SplatUpdate of ``updated`` (rows of ``state``) against their prediction
+    (module docstring): per field the rows that differ from it, and only their steps and fix-ups."""
     predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
-    steps = np.diff(updated.ids, prepend=np.int64(0)).astype(np.uint64)
-    msg = {"id_steps": np.ascontiguousarray(steps.view(np.uint8).reshape(-1, 8).T).reshape(-1)}
+    msg, masks, escapes = {"id_steps": _id_planes(updated.ids)}, [], []
+    for name in RESIDUAL_FIELDS:
+        value, pred = getattr(updated, name), getattr(predicted, name)
+        rows = _differs(value, pred)
+        masks.append(np.packbits(rows))
+        value, pred = value[rows], pred[rows]
+        if name in FLAGS:
+            continue
+        if value.dtype.kind == "i":  # keyframe ids: the difference (int64 arithmetic wraps: mod 2^64)
+            msg[name] = _nibbles(value - pred, escapes)
+            continue
+        grid = _step_grid(name, grids)
+        k = quantum_steps(value, pred, *grid) if grid else np.zeros(pred.shape, np.int64)
+        msg[name] = _nibbles(k, escapes)
+        msg[name + "_fix"] = residual(value, from_steps(pred, k, *grid) if grid else pred)
+    changed = np.concatenate(masks)
+    msg["changed"] = changed if changed.any() else np.zeros(0, np.uint8)
+    msg["escapes"] = _planes(np.concatenate(escapes)) if escapes else np.zeros(0, np.uint8)
+    return msg
+
+
+def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None) -> dict[str, np.ndarray]:
+    """Each field's values: the prediction, but in the rows ``changed`` marks, plus their steps and fix-ups."""
+    n = len(predicted)
+    size = (n + 7) // 8
+    changed = np.asarray(msg.changed, np.uint8)
+    if len(changed) not in (0, size * len(RESIDUAL_FIELDS)):
+        raise ValueError(f"row masks of {len(changed)} bytes for {n} rows")
+    escaped = np.asarray(msg.escapes, np.uint8)
+    if len(escaped) % 8:
+        raise ValueError(f"escaped steps of {len(escaped)} bytes")
+    escapes = np.ascontiguousarray(escaped.reshape(8, -1).T).view(np.uint64).reshape(-1)
+    values, used = {}, 0
+    for i, name in enumerate(RESIDUAL_FIELDS):
+        pred = getattr(predicted, name)
+        out = pred.copy()
+        values[name] = out
+        if not len(changed):
+            continue
+        rows = np.unpackbits(changed[i * size:(i + 1) * size], count=n).astype(bool)
+        if name in FLAGS:
+            out[rows] = ~pred[rows]
+            continue
+        p = pred[rows]
+        k, used = _steps(getattr(msg, name), p.size, escapes, used)
+        k = k.reshape(p.shape)
+        if p.dtype.kind == "i":
+            out[rows] = p + k
+            continue
+        grid = _step_grid(name, grids)
+        out[rows] = apply_residual(getattr(msg, name + "_fix"), from_steps(p, k, *grid) if grid else p)
+    if used != len(escapes):
+        raise ValueError(f"{len(escapes)} escaped steps, {used} of them used")
+    return values
+
+
+# --- versions 2 and 3 ---------------------------------------------------------------------------
+def encode_update_v3(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
+                     sequence: int, grids: dict[str, int] | None = None) -> dict:
+    """Version 3 gslog_msgs/SplatUpdate (every row of every field; without grids: version 2's
+    coding, plus empty ``_fix`` fields), for writing files of that version to compare with (tests,
+    benchmarks/run_size.py)."""
+    predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
+    msg = {"id_steps": _id_planes(updated.ids)}
     for name in RESIDUAL_FIELDS:
         value, pred = getattr(updated, name), getattr(predicted, name)
         if grids and name in GRIDS:
@@ -136,14 +273,8 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
     return msg
 
 
-def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | None, sequence: int,
-                  grids: dict[str, int] | None = None) -> SplatArrays:
-    """The updated rows of a decoded gslog_msgs/SplatUpdate, given the map before the delta."""
-    steps = np.asarray(msg.id_steps)
-    if steps.dtype == np.uint8:  # version 3: uint64 byte planes (version 2: plain int64)
-        steps = np.ascontiguousarray(steps.reshape(8, -1).T).view(np.uint64).reshape(-1).view(np.int64)
-    ids = np.cumsum(steps.astype(np.int64))
-    predicted = predict(_rows(state, ids, sequence), correction, grids)
+def _decode_update_v3(predicted: SplatArrays, msg, grids: dict[str, int] | None) -> dict[str, np.ndarray]:
+    """Each field's values from every row's residual (versions 2 and 3)."""
     values = {}
     for name in RESIDUAL_FIELDS:
         pred = getattr(predicted, name)
@@ -153,7 +284,17 @@ def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | N
             values[name] = apply_residual(getattr(msg, name + "_fix"), approx)
         else:
             values[name] = apply_residual(getattr(msg, name), pred)
-    return SplatArrays(ids=ids, **values)
+    return values
+
+
+def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | None, sequence: int,
+                  grids: dict[str, int] | None = None) -> SplatArrays:
+    """The updated rows of a decoded gslog_msgs/SplatUpdate (of any version: a version 4 one has
+    ``changed``), given the map before the delta."""
+    ids = _ids_of(msg.id_steps)
+    predicted = predict(_rows(state, ids, sequence), correction, grids)
+    decode = _decode_update_v4 if hasattr(msg, "changed") else _decode_update_v3
+    return SplatArrays(ids=ids, **decode(predicted, msg, grids))
 
 
 def grid_fields(grids: dict[str, int] | None) -> dict:
@@ -191,9 +332,10 @@ class MapCoder:
     """The map as the run's deltas leave it, for coding the next delta against it (recorder and
     reader keep one each, fed the same deltas in sequence order)."""
 
-    def __init__(self, grids: dict[str, int] | None = None) -> None:
+    def __init__(self, grids: dict[str, int] | None = None, version: str = "4") -> None:
         self.state = SplatArrays.empty()
         self.grids = grids  # the recorder's: the grids the back-end publishes on (None: full precision)
+        self.encode_update = {"3": encode_update_v3, "4": encode_update}[version]  # "3": to write files to compare with
         self.correction: dict[int, np.ndarray] | None = None  # of the last applied pose graph, for the next delta
 
     def pose_graph(self, result: PoseGraphResult) -> None:
@@ -203,7 +345,7 @@ class MapCoder:
     def encode(self, delta: MapDelta) -> tuple[dict, dict]:
         """(SplatUpdate message, correction and grid fields) of ``delta``; then moves on to the map after it."""
         correction, self.correction = self.correction, None
-        update = encode_update(self.state, delta.updated, correction, delta.sequence, self.grids)
+        update = self.encode_update(self.state, delta.updated, correction, delta.sequence, self.grids)
         self.state = apply_map_delta(self.state, delta)
         return update, {**correction_fields(correction), **grid_fields(self.grids)}
 

@@ -50,8 +50,8 @@ class Context:
     the map is published on) and, when reading, the companion messages not yet claimed, by topic and
     header stamp."""
 
-    def __init__(self, grids: dict[str, int] | None = None) -> None:
-        self.coder = MapCoder(grids)
+    def __init__(self, grids: dict[str, int] | None = None, version: str = R.FORMAT_VERSION) -> None:
+        self.coder = MapCoder(grids, version)  # version: of the updated rows written ("3" for files to compare with)
         self.companions: dict[str, dict[int, Any]] = {}
 
 
@@ -173,8 +173,8 @@ float64[<=1] loss        # mean mapping loss over them; empty when there were no
             "n_splats": e.n_splats, "n_active": e.n_active, "iterations": e.iterations, "loss": R.optional(e.loss)}
 
     def read(self, m, ctx: Context) -> MapDelta:
-        """Version 2 updated rows are decoded against the context's map (every delta before this one,
-        in order); version 1 rows are plain."""
+        """Updated rows of versions 2 to 4 are decoded against the context's map (every delta before
+        this one, in order; the message's own fields say which version coded them); version 1 rows are plain."""
         plain = hasattr(m.updated, "ids")  # version 1: a SplatArray
         d = MapDelta(
             stamp_ns=_stamp(m), frame_index=m.frame_index, keyframe_id=m.keyframe_id,
@@ -361,6 +361,13 @@ def map_delta_v1_schema() -> str:
     main = "\n".join(line for line in main.splitlines()
                      if not line.startswith(("int32[] correction", "float64[] correction", "uint8[] grid_bits")))
     return main + "\n" + "".join(sep + d for d in deps if not d.startswith("MSG: gslog_msgs/SplatUpdate"))
+
+
+def map_delta_v3_schema() -> str:
+    """gslog_msgs/MapDelta as format version 3 defined it (its SplatUpdate: every row of every
+    field), for writing version-3 files to compare with (tests, benchmarks/run_size.py; their
+    updated rows from ``Context(grids, version="3")``)."""
+    return SCHEMAS[Delta.schema].replace(R.SPLAT_UPDATE_DEFINITION.rstrip("\n"), R.SPLAT_UPDATE_V3_DEFINITION.rstrip("\n"))
 
 
 def map_delta_v1_message(message: dict, updated) -> dict:

@@ -39,10 +39,11 @@ MAP_FRAME = "map"  # the SLAM's own frame (its first camera): every estimate and
 CAMERA_FRAME = "slam_camera"  # the estimated camera (child of map in /tf)
 
 # --- metadata records -----------------------------------------------------------------------
-# 3: the map published on grids, updated rows in grid quanta; 2: updated map rows coded against their
+# 4: updated rows only where they differ from their prediction, steps four bits each; 3: the map
+# published on grids, updated rows in grid quanta; 2: updated map rows coded against their
 # prediction (gslog.map_codec); 1: plain rows
-FORMAT_VERSION = "3"
-READABLE_VERSIONS = ("1", "2", "3")
+FORMAT_VERSION = "4"
+READABLE_VERSIONS = ("1", "2", "3", "4")
 RUN_METADATA = "gslog.run"  # provenance: session hash, versions, platform, seed
 CONFIG_METADATA = "gslog.config"  # the fully resolved config, dotted keys -> JSON values
 SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
@@ -78,6 +79,37 @@ int64[] t_l              # N: last observing keyframe id
 SPLAT_UPDATE_DEFINITION = """\
 # N rows of the map overwritten by a delta, coded against the values they are predicted to have
 # (gslog.map_codec): their values before the delta, moved by the delta's correction when it has
+# one (and back onto the delta's grids). Per field, only the rows whose value differs from the
+# prediction (in its bits) carry anything, and `changed` marks them. Such a row's value is the
+# prediction plus its steps: for a float field on a grid (MapDelta.grid_bits) whole grid quanta, and
+# its _fix field the bits of the new values XOR those of prediction + steps (without grids: no steps,
+# the _fix field XOR the prediction's bits); for an integer field the difference (mod 2^64); a bool
+# field is the prediction negated. Steps are zigzag-coded (0, -1, 1, ... -> 0, 1, 2, ...), row-major,
+# two to a byte (the first in the high four bits, a last odd one padded with 0), 15 meaning the step
+# is the next one in escapes. Any field is empty when all its values are zero.
+uint8[] id_steps         # N uint64 as byte planes: the first row's id, then each id minus the previous one (sorted)
+uint8[] changed          # a mask per field, in the order means quats scales colors opacities active t_c d_c t_l: N bits in ceil(N/8) bytes (most significant bit first), set for a row that differs from its prediction
+uint8[] means            # steps of the changed rows, 3 each (quanta: 2^-means_bits m)
+uint8[] quats            # 4 each (quanta: 2^-quats_bits)
+uint8[] scales           # 2 each (quanta: the last of scales_bits significant bits, the leading bit counted)
+uint8[] colors           # 3 each (quanta: 2^-colors_bits)
+uint8[] opacities        # 1 each (quanta: 2^-opacities_bits)
+uint8[] t_c              # 1 each, int64
+uint8[] d_c              # 1 each (quanta: 2^-d_c_bits m)
+uint8[] t_l              # 1 each, int64
+uint8[] escapes          # the zigzag steps written as 15 above, in field order, as uint64 byte planes
+uint8[] means_fix        # float32 XOR byte planes of the changed rows' values; empty when exact
+uint8[] quats_fix
+uint8[] scales_fix
+uint8[] colors_fix
+uint8[] opacities_fix
+uint8[] d_c_fix
+"""
+
+# gslog_msgs/SplatUpdate of format version 3 (still read; gslog.run_events.map_delta_v3_schema)
+SPLAT_UPDATE_V3_DEFINITION = """\
+# N rows of the map overwritten by a delta, coded against the values they are predicted to have
+# (gslog.map_codec): their values before the delta, moved by the delta's correction when it has
 # one (and back onto the delta's grids). Without grids (MapDelta.grid_bits empty) each field holds
 # the bits of the new values XOR bits of the predicted ones (row-major, as in SplatArray), as byte
 # planes (every value's first byte, then every second byte, ...). With grids, the float fields marked
@@ -87,7 +119,7 @@ SPLAT_UPDATE_DEFINITION = """\
 uint8[] id_steps         # N uint64 as byte planes: the first row's id, then each id minus the previous one (sorted)
 uint8[] means            # N*3 float32 (quanta: 2^-means_bits m)
 uint8[] quats            # N*4 float32 (quanta: 2^-quats_bits)
-uint8[] scales           # N*2 float32 (quanta: the last of scales_bits significant bits)
+uint8[] scales           # N*2 float32 (in halves of the last of scales_bits significant bits)
 uint8[] colors           # N*3 float32 (quanta: 2^-colors_bits)
 uint8[] opacities        # N float32 (quanta: 2^-opacities_bits)
 uint8[] active           # N bool

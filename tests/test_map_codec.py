@@ -1,6 +1,7 @@
-"""Run formats 2 and 3: map deltas coded against the map before them (in grid quanta when the map is
-published on grids) rebuild it bit-exactly, a loop correction costs little, version 1 and 2 files
-still read and unknown versions fail in one line."""
+"""Run formats 2 to 4: map deltas coded against the map before them (in grid quanta when the map is
+published on grids; in format 4 only the rows that differ from their prediction) rebuild it
+bit-exactly, a loop correction costs little, version 1, 2 and 3 files still read and unknown versions
+fail in one line."""
 from __future__ import annotations
 
 import numpy as np
@@ -14,7 +15,9 @@ from gslog.mcap_io import McapWriter
 from gslog.recorder import RunRecorder, event_messages
 from gslog.run_events import map_delta_v1_message, map_delta_v1_schema, splat_array
 from gslog.run_reader import open_run
+from slam.config import PublishConfig
 from slam.events import MapDelta, PoseGraphResult, SplatArrays, apply_map_delta, diff_maps
+from slam.publish import rounded
 from helpers import rigid, splats
 
 RNG = np.random.default_rng(11)
@@ -112,11 +115,11 @@ def test_version_2_run_files_still_read(tmp_path):
     residual is XOR planes."""
     old = splats(40)
     deltas = [_delta(0, "init", SplatArrays.empty(), old), _delta(1, "keyframe", old, _nudged(old))]
-    v2 = "\n".join(line.replace("uint8[] id_steps", "int64[] id_steps") for line in E.SCHEMAS[E.Delta.schema].splitlines()
+    v2 = "\n".join(line.replace("uint8[] id_steps", "int64[] id_steps") for line in E.map_delta_v3_schema().splitlines()
                    if not line.startswith("uint8[] grid_bits") and "_fix" not in line.split("#")[0])
     path = tmp_path / "v2.mcap"
     with McapWriter(path, {R.RUN_METADATA: {"format_version": "2"}}, schemas={E.Delta.schema: v2}) as w:
-        ctx = E.Context()  # no grids: the coding version 2 wrote
+        ctx = E.Context(version="3")  # format 3's coding without grids: the coding version 2 wrote
         for d in deltas:
             (topic, msg), = event_messages(d, ctx)
             msg = {k: v for k, v in msg.items() if k != "grid_bits"}
@@ -130,7 +133,7 @@ def test_version_2_run_files_still_read(tmp_path):
     assert len(rebuilt) == 2 and all(a.equals(b) for a, b in zip(rebuilt, states))
 
 
-def test_grid_quanta_are_exact_for_any_value_and_cheap_on_the_grid():
+def test_version_3_grid_quanta_are_exact_for_any_value_and_cheap_on_the_grid():
     q = 2.0 ** -12
     before = SplatArrays.concat([splats(300)])
     for name in ("means", "quats", "colors", "opacities", "d_c"):
@@ -140,14 +143,14 @@ def test_grid_quanta_are_exact_for_any_value_and_cheap_on_the_grid():
     after = before.take(np.arange(len(before)))
     after.means += (RNG.integers(-5, 6, after.means.shape) * q).astype(np.float32)  # a few quanta each
     after.scales[:] = np.ldexp(np.frexp(after.scales)[0] + np.float32(1 / 64), np.frexp(after.scales)[1])
-    msg = C.encode_update(before, after, None, 1, grids)
+    msg = C.encode_update_v3(before, after, None, 1, grids)
     assert all(len(msg[f + "_fix"]) == 0 for f in C.GRIDS)  # on the grid: no fix-up bytes
     assert len(msg["means"]) == after.means.size * 8 and not msg["means"][after.means.size:].any()  # one byte plane
     off = after.take(np.arange(len(after)))
     off.means[0, 0] = np.float32(0.1234567)  # off the grid
     off.colors[1, 2] = np.float32(np.nan)
     off.scales[2, 0] = np.float32(1e-30)
-    m2 = C.encode_update(before, off, None, 1, grids)
+    m2 = C.encode_update_v3(before, off, None, 1, grids)
     decoded = C.decode_update(before, type("M", (), m2), None, 1, grids)
     assert all(getattr(decoded, f).tobytes() == getattr(off, f).tobytes() for f in C.RESIDUAL_FIELDS)
     assert len(m2["means_fix"]) > 0
@@ -155,9 +158,139 @@ def test_grid_quanta_are_exact_for_any_value_and_cheap_on_the_grid():
 
 def test_a_newer_format_version_is_a_one_line_error(tmp_path, gslog_cli):
     path = tmp_path / "future.mcap"
-    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "4"}}) as rec:
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "5"}}) as rec:
         rec.record([_delta(0, "init", SplatArrays.empty(), splats(3))])
-    with pytest.raises(InputError, match="run format version 4; this gslog reads versions 1, 2, 3"):
+    with pytest.raises(InputError, match="run format version 5; this gslog reads versions 1, 2, 3, 4"):
         open_run(path)
     r = gslog_cli("export", path, "--ply", tmp_path / "m.ply")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 4" in r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 5" in r.stderr
+
+
+# --- format 4 -----------------------------------------------------------------------------------
+CFG = PublishConfig()
+GRIDS = {g: getattr(CFG, f"{g}_bits") for g in C.GRIDS}
+
+
+def _same_bits(a: SplatArrays, b: SplatArrays) -> bool:
+    return all(getattr(a, f).tobytes() == getattr(b, f).tobytes() for f in E.SPLAT_FIELDS)
+
+
+def _round_trip(state: SplatArrays, updated: SplatArrays, correction=None, grids=GRIDS) -> dict:
+    msg = C.encode_update(state, updated, correction, 1, grids)
+    data = E.encode(R.SPLAT_UPDATE, msg, R.SPLAT_UPDATE_DEFINITION)  # through CDR, as the file holds it
+    decoded = C.decode_update(state, E.decode(R.SPLAT_UPDATE, data, R.SPLAT_UPDATE_DEFINITION), correction, 1, grids)
+    assert _same_bits(decoded, updated)
+    return msg
+
+
+def _masks(msg: dict, n: int) -> dict[str, np.ndarray]:
+    size = (n + 7) // 8
+    return {f: np.unpackbits(msg["changed"][i * size:(i + 1) * size], count=n).astype(bool)
+            for i, f in enumerate(C.RESIDUAL_FIELDS)}
+
+
+def test_format_4_writes_only_the_rows_that_differ_from_their_prediction():
+    before = rounded(splats(200), CFG)
+    after = before.take(np.arange(len(before)))
+    q = 2.0 ** -CFG.means_bits
+    after.means[10:20] += np.float32(3 * q)  # three quanta: one four-bit step each
+    after.colors[15:25, 1] -= np.float32(2.0 ** -CFG.colors_bits)
+    m, e = np.frexp(after.scales[30, 0])
+    after.scales[30, 0] = np.ldexp(m + np.float32(2.0 ** -CFG.scales_bits), e)  # one quantum of significant bits
+    after.active[40:43] = ~after.active[40:43]
+    after.t_c[50] += 1
+    msg = _round_trip(before, after)
+    rows = _masks(msg, len(after))
+    assert np.flatnonzero(rows["means"]).tolist() == list(range(10, 20))
+    assert np.flatnonzero(rows["colors"]).tolist() == list(range(15, 25))
+    assert np.flatnonzero(rows["scales"]).tolist() == [30] and np.flatnonzero(rows["t_c"]).tolist() == [50]
+    assert np.flatnonzero(rows["active"]).tolist() == [40, 41, 42]
+    assert not rows["quats"].any() and not rows["opacities"].any()
+    # 10 rows x 3 steps of +3 quanta (zigzag 6), two to a byte; one scale step of one quantum (the last of
+    # 6 significant bits: zigzag 2); nothing escaped, nothing to fix, fields nothing changed in empty
+    assert msg["means"].tolist() == [0x66] * 15
+    assert msg["scales"].tolist() == [0x20] and msg["t_c"].tolist() == [0x20]
+    assert len(msg["escapes"]) == 0 and all(len(msg[f + "_fix"]) == 0 for f in C.GRIDS)
+    assert len(msg["quats"]) == len(msg["opacities"]) == len(msg["d_c"]) == 0
+
+
+def test_format_4_escapes_large_steps_and_fixes_values_off_the_grid():
+    before = rounded(splats(64), CFG)
+    after = before.take(np.arange(len(before)))
+    after.means[0] += np.float32(1000 * 2.0 ** -CFG.means_bits)  # zigzag 2000: escaped
+    after.means[1, 2] = np.float32(0.1234567)  # off the grid
+    after.means[2, 0] = -0.0  # differs from +0.0 only in its bits
+    after.colors[3] = [np.nan, np.inf, -np.inf]
+    after.quats[4] = [2.0 ** 60, -(2.0 ** 60), 1e-40, 0.5]  # a step past int64 range of quanta is clipped, then fixed
+    after.scales[5] = [1e-30, 3e38]
+    after.opacities[6] = np.array([0x7FC00005], np.uint32).view(np.float32)[0]  # a NaN with a payload
+    after.t_c[7], after.t_l[7] = np.iinfo(np.int64).max, np.iinfo(np.int64).min  # differences mod 2^64
+    msg = _round_trip(before, after)
+    assert len(msg["escapes"]) > 0 and len(msg["escapes"]) % 8 == 0
+    assert len(msg["means_fix"]) > 0 and len(msg["colors_fix"]) > 0
+    assert len(msg["means_fix"]) == 4 * 3 * _masks(msg, len(after))["means"].sum()  # planes of the changed rows only
+
+
+def test_format_4_of_rows_equal_to_their_prediction_and_of_no_rows_is_empty():
+    state = rounded(splats(50), CFG)
+    ids = np.arange(5)
+    before = np.stack([rigid(RNG) for _ in ids])
+    correction = C.correction_of(PoseGraphResult(1, 1.0, 0.1, 3, ids, before, np.stack([rigid(RNG) @ T for T in before]), True))
+    moved = C.predict(state, correction, GRIDS)  # a loop sync: every row moved, exactly as predicted
+    assert not moved.means.tobytes() == state.means.tobytes()
+    msg = _round_trip(state, moved, correction)
+    assert all(len(v) == 0 for k, v in msg.items() if k != "id_steps")
+    nothing = _round_trip(state, SplatArrays.empty())
+    assert all(len(v) == 0 for v in nothing.values())
+    _round_trip(SplatArrays.empty(), SplatArrays.empty(), grids=None)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_format_4_round_trips_random_values_with_and_without_grids_and_loops(seed):
+    rng = np.random.default_rng(seed)
+    state = splats(300)
+    if seed % 2:
+        state = rounded(state, CFG)
+    updated = state.take(np.flatnonzero(rng.uniform(size=len(state)) < 0.7))
+    for name in ("means", "quats", "scales", "colors", "opacities", "d_c"):
+        a = getattr(updated, name)
+        rows = rng.uniform(size=len(a)) < 0.5
+        steps = rng.integers(-40, 41, a.shape).astype(np.float32) * np.float32(2.0 ** -7)
+        a[rows] += steps[rows] * a.dtype.type(rng.choice([1.0, 1.001]))  # on the grid and off it
+        bits = a.view(np.uint32)
+        wild = rng.uniform(size=a.shape) < 0.01
+        bits[wild] = rng.integers(0, 2 ** 32, wild.sum(), dtype=np.uint64).astype(np.uint32)  # any bits, NaNs included
+    updated.active[rng.uniform(size=len(updated)) < 0.2] ^= True
+    updated.t_c[:] = rng.integers(np.iinfo(np.int64).min, np.iinfo(np.int64).max, len(updated))
+    updated.t_l[rng.uniform(size=len(updated)) < 0.3] += 3
+    correction = None
+    if seed >= 2:
+        ids = np.unique(state.t_c)
+        before = np.stack([rigid(rng) for _ in ids])
+        correction = C.correction_of(PoseGraphResult(1, 1.0, 0.1, 3, ids, before, np.stack([rigid(rng) @ T for T in before]), True))
+    _round_trip(state, updated, correction)
+    _round_trip(state, updated, correction, grids=None)
+
+
+def test_version_3_run_files_still_read(tmp_path):
+    """Format 3: every updated row of every field, k as int64 zigzag planes (scales in half quanta)."""
+    states = [rounded(splats(60), CFG)]
+    states.append(rounded(_nudged(states[0]), CFG))
+    ids = np.unique(states[1].t_c)
+    before = np.stack([rigid(RNG) for _ in ids])
+    pgo = PoseGraphResult(25, 1.0, 0.1, 4, ids, before, np.stack([rigid(RNG) @ T for T in before]), True)
+    states.append(C.predict(states[1], C.correction_of(pgo), GRIDS))
+    events = [_delta(0, "init", SplatArrays.empty(), states[0]), _delta(1, "keyframe", states[0], states[1]),
+              pgo, _delta(2, "loop", states[1], states[2])]
+    path = tmp_path / "v3.mcap"
+    with McapWriter(path, {R.RUN_METADATA: {"format_version": "3"}},
+                    schemas={**E.SCHEMAS, E.Delta.schema: E.map_delta_v3_schema()}) as w:
+        ctx = E.Context(GRIDS, version="3")
+        for e in events:
+            for topic, msg in event_messages(e, ctx):
+                if topic == R.MAP_DELTA_TOPIC:
+                    assert "changed" not in msg["updated"] and len(msg["updated"]["means"]) % 8 == 0
+                w.write(topic, E.TOPIC_SCHEMAS[topic], e.stamp_ns, msg)
+    with open_run(path) as run:
+        rebuilt = [s for _, _, s in run.map_states()]
+    assert len(rebuilt) == 3 and all(_same_bits(a, b) for a, b in zip(rebuilt, states))
