@@ -9,9 +9,9 @@ updated rows) for the same events, and where format 4's bytes go.
         --set record.snapshot_every=10 --set record.final_snapshot=false   # the defaults before issue 11's item 4
 
 Each run is replayed once (recorded in format 4 by gslog run: "file", with the final trajectory and
-point cloud; its chunks closed about every half second, so about one map delta each); its events are
-then read back and recorded again in each format at once (chunks of up to 4 MiB, so a little smaller
-than "file"), so the sizes and the recorder times are for the same events.
+point cloud; its chunks are closed every half second, so about one map delta each); its events are
+then read back and recorded again in each format, a chunk closed after each map delta (so the sizes
+do not depend on the machine's load), so the sizes and the recorder times are for the same events.
 Timings are wall-clock: read them with the load average printed.
 
 "where" splits the format-4 file by what it carries, each part zstd-compressed on its own (so the
@@ -57,7 +57,7 @@ def _record_as(version: str, events, meta: dict, gt, path: Path) -> float:
                                              "1": E.map_delta_v1_schema()}[version]}
     run_meta = {**meta, R.RUN_METADATA: {**meta[R.RUN_METADATA], "format_version": version}}
     t0 = time.perf_counter()
-    with McapWriter(path, run_meta, schemas=schemas, flush_interval_s=0.5) as w:
+    with McapWriter(path, run_meta, schemas=schemas, flush_interval_s=None) as w:
         if gt is not None:
             for s, T in zip(gt.stamps_ns, gt.poses):
                 w.write(R.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, int(s), M.pose_stamped(int(s), M.WORLD_FRAME, T))
@@ -68,6 +68,8 @@ def _record_as(version: str, events, meta: dict, gt, path: Path) -> float:
                     msg = E.map_delta_v1_message(msg, E.splat_array(e.updated))
                 schema = E.TOPIC_SCHEMAS[topic]
                 w.write_encoded(topic, schema, e.stamp_ns, E.encode(schema, msg, schemas[schema]))
+            if isinstance(e, MapDelta):
+                w.flush()  # a chunk a map delta, as gslog run's half-second chunks about are, whatever the load
     return time.perf_counter() - t0
 
 
