@@ -16,9 +16,13 @@ anything: a float on a grid (``MapDelta.grid_bits``) the whole number of grid qu
 prediction, an integer the difference, a bool nothing (it flipped). Steps are zigzag-coded and packed
 two to a byte (a move of a few quanta is four bits, and a byte of two such steps is a symbol zstd's
 Huffman coder codes near its entropy, where a byte per step costs at least one bit even for a zero),
-15 standing for a larger step kept whole in ``escapes``. A float's ``_fix`` field holds the bits of
-the new value XOR those of prediction + k quanta (without grids: XOR those of the prediction), all
-zero, so empty, for a map on its grids: the coding stays exact for any value.
+15 standing for a larger step kept whole in ``escapes``. A float's steps are written along its
+*trend*, the sign of its last move in the run (negated when that was down): Adam's momentum keeps
+most values moving the way they last moved, so the steps come out mostly positive, which the
+Huffman coder codes in fewer bits (the reader keeps the same trend, :class:`MapCoder`). A float's
+``_fix`` field holds the bits of the new value XOR those of prediction + k quanta (without grids: XOR
+those of the prediction), all zero, so empty, for a map on its grids: the coding stays exact for any
+value.
 
 Version 3 (:func:`encode_update_v3`, still read) recorded every updated row of every field: k as
 zigzag int64 byte planes, ``_fix`` likewise. Version 2 (no grids) recorded each field as the bits of
@@ -32,6 +36,7 @@ byte planes, so the seven high planes are zero runs.
 from __future__ import annotations
 
 import json
+from typing import Callable
 
 import numpy as np
 
@@ -42,6 +47,7 @@ RESIDUAL_FIELDS = ("means", "quats", "scales", "colors", "opacities", "active", 
 GRIDS = ("means", "quats", "scales", "colors", "opacities", "d_c")  # float fields coded in quanta, in the order of MapDelta.grid_bits
 RELATIVE = ("scales",)  # grids of significant bits (the others: multiples of 2^-bits)
 _UINT = {1: np.uint8, 4: np.uint32, 8: np.uint64}
+TrendOf = Callable[[np.ndarray], dict[str, np.ndarray]]  # ids -> per float field, the sign of each value's last move
 
 
 def _bits(a: np.ndarray) -> np.ndarray:
@@ -192,10 +198,12 @@ def _steps(packed: np.ndarray, n: int, escapes: np.ndarray, used: int) -> tuple[
 
 
 def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
-                  sequence: int, grids: dict[str, int] | None = None) -> dict:
+                  sequence: int, grids: dict[str, int] | None = None, trend_of: TrendOf | None = None) -> dict:
     """Version 4 gslog_msgs/SplatUpdate of ``updated`` (rows of ``state``) against their prediction
-    (module docstring): per field the rows that differ from it, and only their steps and fix-ups."""
+    (module docstring): per field the rows that differ from it, and only their steps and fix-ups;
+    ``trend_of``: the trend of rows by id (:meth:`MapCoder.trend_of`; None: none)."""
     predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
+    trend = trend_of(updated.ids) if trend_of else None
     msg, masks, escapes = {"id_steps": _id_planes(updated.ids)}, [], []
     for name in RESIDUAL_FIELDS:
         value, pred = getattr(updated, name), getattr(predicted, name)
@@ -209,7 +217,7 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
             continue
         grid = _step_grid(name, grids)
         k = quantum_steps(value, pred, *grid) if grid else np.zeros(pred.shape, np.int64)
-        msg[name] = _nibbles(k, escapes)
+        msg[name] = _nibbles(_along(k, trend, name, rows), escapes)
         msg[name + "_fix"] = residual(value, from_steps(pred, k, *grid) if grid else pred)
     changed = np.concatenate(masks)
     msg["changed"] = changed if changed.any() else np.zeros(0, np.uint8)
@@ -217,7 +225,15 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
     return msg
 
 
-def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None) -> dict[str, np.ndarray]:
+def _along(k: np.ndarray, trend: dict[str, np.ndarray] | None, name: str, rows: np.ndarray) -> np.ndarray:
+    """Steps ``k`` of the ``rows`` of a field negated where the value's trend is down (its own inverse)."""
+    if trend is None or name not in trend:
+        return k
+    return np.where(trend[name][rows].reshape(k.shape) < 0, -k, k)
+
+
+def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None,
+                      trend: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Each field's values: the prediction, but in the rows ``changed`` marks, plus their steps and fix-ups."""
     n = len(predicted)
     size = (n + 7) // 8
@@ -241,7 +257,7 @@ def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None)
             continue
         p = pred[rows]
         k, used = _steps(getattr(msg, name), p.size, escapes, used)
-        k = k.reshape(p.shape)
+        k = _along(k.reshape(p.shape), trend, name, rows)
         if p.dtype.kind == "i":
             out[rows] = p + k
             continue
@@ -254,10 +270,10 @@ def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None)
 
 # --- versions 2 and 3 ---------------------------------------------------------------------------
 def encode_update_v3(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
-                     sequence: int, grids: dict[str, int] | None = None) -> dict:
+                     sequence: int, grids: dict[str, int] | None = None, trend_of: TrendOf | None = None) -> dict:
     """Version 3 gslog_msgs/SplatUpdate (every row of every field; without grids: version 2's
-    coding, plus empty ``_fix`` fields), for writing files of that version to compare with (tests,
-    benchmarks/run_size.py)."""
+    coding, plus empty ``_fix`` fields; no trend), for writing files of that version to compare with
+    (tests, benchmarks/run_size.py)."""
     predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
     msg = {"id_steps": _id_planes(updated.ids)}
     for name in RESIDUAL_FIELDS:
@@ -288,13 +304,16 @@ def _decode_update_v3(predicted: SplatArrays, msg, grids: dict[str, int] | None)
 
 
 def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | None, sequence: int,
-                  grids: dict[str, int] | None = None) -> SplatArrays:
+                  grids: dict[str, int] | None = None, trend_of: TrendOf | None = None) -> SplatArrays:
     """The updated rows of a decoded gslog_msgs/SplatUpdate (of any version: a version 4 one has
-    ``changed``), given the map before the delta."""
+    ``changed``), given the map before the delta (and for version 4 the trend its encoder had)."""
     ids = _ids_of(msg.id_steps)
     predicted = predict(_rows(state, ids, sequence), correction, grids)
-    decode = _decode_update_v4 if hasattr(msg, "changed") else _decode_update_v3
-    return SplatArrays(ids=ids, **decode(predicted, msg, grids))
+    if hasattr(msg, "changed"):
+        values = _decode_update_v4(predicted, msg, grids, trend_of(ids) if trend_of else None)
+    else:
+        values = _decode_update_v3(predicted, msg, grids)
+    return SplatArrays(ids=ids, **values)
 
 
 def grid_fields(grids: dict[str, int] | None) -> dict:
@@ -328,6 +347,15 @@ def correction_from(msg) -> dict[int, np.ndarray] | None:
     return dict(zip(keys.tolist(), np.asarray(msg.correction, np.float64).reshape(-1, 4, 4)))
 
 
+def _by_id(ids: np.ndarray, values: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """The rows of ``values`` (one per sorted id of ``ids``) of ids ``wanted``; zeros for ids not there."""
+    pos = np.minimum(np.searchsorted(ids, wanted), max(len(ids) - 1, 0))
+    known = ids[pos] == wanted if len(ids) else np.zeros(len(wanted), bool)
+    out = np.zeros((len(wanted), *values.shape[1:]), values.dtype)
+    out[known] = values[pos[known]]
+    return out
+
+
 class MapCoder:
     """The map as the run's deltas leave it, for coding the next delta against it (recorder and
     reader keep one each, fed the same deltas in sequence order)."""
@@ -337,21 +365,41 @@ class MapCoder:
         self.grids = grids  # the recorder's: the grids the back-end publishes on (None: full precision)
         self.encode_update = {"3": encode_update_v3, "4": encode_update}[version]  # "3": to write files to compare with
         self.correction: dict[int, np.ndarray] | None = None  # of the last applied pose graph, for the next delta
+        # the sign of each value's last move (0: none yet), per float field: int8 like its values, a row per id of trend_ids
+        self.trend_ids = np.zeros(0, np.int64)
+        self.trend = {g: np.zeros(getattr(self.state, g).shape, np.int8) for g in GRIDS}
 
     def pose_graph(self, result: PoseGraphResult) -> None:
         if result.applied:
             self.correction = correction_of(result)
 
+    def trend_of(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        """The trend of rows ``ids``."""
+        return {g: _by_id(self.trend_ids, t, ids) for g, t in self.trend.items()}
+
+    def _advance(self, delta: MapDelta) -> None:
+        """On to the map after ``delta``; the trend of its updated values that moved is the sign of
+        new minus old value (after a loop correction, that of the correction's move)."""
+        state = apply_map_delta(self.state, delta)
+        trend = self.trend_of(state.ids)  # removed rows leave, added rows have none yet
+        rows = np.searchsorted(state.ids, delta.updated.ids)
+        old = _rows(self.state, delta.updated.ids, delta.sequence)
+        for g in GRIDS:
+            new, was = getattr(delta.updated, g), getattr(old, g)
+            sign = (new > was).astype(np.int8) - (new < was).astype(np.int8)  # NaN: no move
+            trend[g][rows] = np.where(sign != 0, sign, trend[g][rows])
+        self.state, self.trend_ids, self.trend = state, state.ids, trend
+
     def encode(self, delta: MapDelta) -> tuple[dict, dict]:
         """(SplatUpdate message, correction and grid fields) of ``delta``; then moves on to the map after it."""
         correction, self.correction = self.correction, None
-        update = self.encode_update(self.state, delta.updated, correction, delta.sequence, self.grids)
-        self.state = apply_map_delta(self.state, delta)
+        update = self.encode_update(self.state, delta.updated, correction, delta.sequence, self.grids, self.trend_of)
+        self._advance(delta)
         return update, {**correction_fields(correction), **grid_fields(self.grids)}
 
     def decode(self, delta: MapDelta, update_msg, correction: dict[int, np.ndarray] | None,
                grids: dict[str, int] | None = None) -> MapDelta:
         """``delta`` (everything but its updated rows decoded) with its updated rows; moves on."""
-        delta.updated = decode_update(self.state, update_msg, correction, delta.sequence, grids)
-        self.state = apply_map_delta(self.state, delta)
+        delta.updated = decode_update(self.state, update_msg, correction, delta.sequence, grids, self.trend_of)
+        self._advance(delta)
         return delta

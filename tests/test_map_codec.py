@@ -294,3 +294,27 @@ def test_version_3_run_files_still_read(tmp_path):
     with open_run(path) as run:
         rebuilt = [s for _, _, s in run.map_states()]
     assert len(rebuilt) == 3 and all(_same_bits(a, b) for a, b in zip(rebuilt, states))
+
+
+def test_format_4_codes_steps_along_each_values_last_move_and_a_recorded_run_rebuilds_bit_exactly(tmp_path):
+    q = np.float32(2.0 ** -CFG.means_bits)
+    states = [rounded(splats(100), CFG)]
+    for i in range(3):  # the same rows keep moving down; rows removed and added between
+        s = states[-1].take(np.arange(len(states[-1])))
+        s.means[(s.ids >= 5) & (s.ids < 25)] -= 3 * q
+        s.colors[30:40] = rounded(_nudged(s), CFG).colors[30:40]  # and some move any way
+        states.append(SplatArrays.concat([s.take(np.arange(1 if i else 0, len(s))), rounded(splats(5, 100 + 5 * i), CFG)]))
+    events = [_delta(0, "init", SplatArrays.empty(), states[0])]
+    events += [_delta(i, "keyframe", states[i - 1], states[i]) for i in range(1, len(states))]
+    path = tmp_path / "run.mcap"
+    config = {"publish.enabled": "true", **{f"publish.{g}_bits": str(b) for g, b in GRIDS.items()}}
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}, R.CONFIG_METADATA: config}) as rec:
+        rec.record(events)
+    with open_run(path) as run:
+        rebuilt = [s for _, _, s in run.map_states()]
+        updates = [E.decode(m.schema.name, m.data, m.schema.data.decode()).updated
+                   for m in run.raw_messages([R.MAP_DELTA_TOPIC])]
+    assert len(rebuilt) == len(states) and all(_same_bits(a, b) for a, b in zip(rebuilt, states))
+    # -3 quanta is zigzag 5 the first time; then the values' trend is down, and the same move is coded as +3 (6)
+    means = [u.means.tolist() for u in updates[1:]]
+    assert means[0] == [0x55] * 30 and means[1] == means[2] == [0x66] * 30
