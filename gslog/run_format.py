@@ -86,9 +86,9 @@ SPLAT_UPDATE_DEFINITION = """\
 # the _fix field XOR the prediction's bits); for an integer field the difference (mod 2^64); a bool
 # field is the prediction negated. A float's step is written negated when the value's trend is down:
 # the sign of its last move in the run (new minus old value in the last delta that moved it; none
-# before any, and NaN is no move). Steps are zigzag-coded (0, -1, 1, ... -> 0, 1, 2, ...), row-major, two to a byte (the
-# first in the high four bits, a last odd one padded with 0), 15 meaning the step is the next one in
-# escapes. Any field is empty when all its values are zero.
+# before any, and NaN is no move). Steps are zigzag-coded (0, -1, 1, ... -> 0, 1, 2, ...), row-major,
+# two to a byte (the first in the high four bits, a last odd one padded with 0), 15 meaning the step
+# is the next one in escapes. Any field is empty when all its values are zero.
 uint8[] id_steps         # N uint64 as byte planes: the first row's id, then each id minus the previous one (sorted)
 uint8[] changed          # a mask per field, in the order means quats scales colors opacities active t_c d_c t_l: N bits in ceil(N/8) bytes (most significant bit first), set for a row that differs from its prediction
 uint8[] means            # steps of the changed rows, 3 each (quanta: 2^-means_bits m)
