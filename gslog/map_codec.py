@@ -1,32 +1,42 @@
-"""Lossless coding of map deltas against the map before them (run format versions 2 and 3).
+"""Lossless coding of map deltas against the map before them (run format versions 2, 3 and 4).
 
 Mapping nudges many splats it sees at every keyframe, so a delta's ``updated`` rows are much of
 the map, each a little different from its previous value. They are recorded as residuals against
-their *prediction*. Without grids (version 2, or a map published at full precision) a residual is
-the bits of each new value XOR the bits of its prediction, split into byte planes (all first bytes,
-then all second bytes, ...), so the high bytes that did not change become long runs of zeros that
-the MCAP chunk's zstd removes. A field no row changed is an empty array.
-
-When the back-end publishes its map on grids (version 3, ``slam.publish``; the delta states them in
-``grid_bits``), a float field is recorded as the whole number of grid quanta k by which each new
-value differs from its prediction (zigzag int64 byte planes: a move of a few quanta is one small
-byte), plus a ``_fix`` field: the bits of the new value XOR those of prediction + k quanta, all
-zero (an empty array) when both are on the grid, so the coding stays exact for any value.
-
-The prediction of a row is its value before the delta; after a loop correction, which moves every
-splat rigidly with its anchor keyframe t_c, it is that value moved by the keyframe's correction
+their *prediction*: the row's value before the delta; after a loop correction, which moves every
+splat rigidly with its anchor keyframe t_c, that value moved by the keyframe's correction
 ΔT = T_after · T_before⁻¹ (and back onto the grids), with the code that moved the published map
 (``slam.publish.follow``). The delta message carries the ΔT per keyframe, so it is decoded from the
 map before it alone. Decoding puts the residual back onto the same prediction: the map is rebuilt
 bit-exactly, whatever the prediction computed.
 
+Version 4 (:func:`encode_update`). The back-end re-publishes a parameter of a row only when it moved
+past a deadband (``slam.publish``), so in most rows most parameters equal their prediction. Per
+field, a row mask (packed bits) says which rows differ from the prediction, and only those rows carry
+anything: a float on a grid (``MapDelta.grid_bits``) the whole number of grid quanta k from the
+prediction, an integer the difference, a bool nothing (it flipped). Steps are zigzag-coded and packed
+two to a byte (a move of a few quanta is four bits, and a byte of two such steps is a symbol zstd's
+Huffman coder codes near its entropy, where a byte per step costs at least one bit even for a zero),
+15 standing for a larger step kept whole in ``escapes``. A float's steps are written along its
+*trend*, the sign of its last move in the run (negated when that was down): Adam's momentum keeps
+most values moving the way they last moved, so the steps come out mostly positive, which the
+Huffman coder codes in fewer bits (the reader keeps the same trend, :class:`MapCoder`). A float's
+``_fix`` field holds the bits of the new value XOR those of prediction + k quanta (without grids: XOR
+those of the prediction), all zero, so empty, for a map on its grids: the coding stays exact for any
+value.
+
+Version 3 (:func:`encode_update_v3`, still read) recorded every updated row of every field: k as
+zigzag int64 byte planes, ``_fix`` likewise. Version 2 (no grids) recorded each field as the bits of
+the new values XOR those of their prediction, split into byte planes (all first bytes, then all
+second bytes, ...), so the high bytes that did not change became long runs of zeros.
+
 Added splats stay plain typed arrays (a ROS 2 tool reads them without gslog); ids of updated rows
-are written as steps (the first id, then the differences), which are small: in version 3 as uint64
-byte planes too, so the seven high planes are zero runs.
+are written as steps (the first id, then the differences), which are small: since version 3 as uint64
+byte planes, so the seven high planes are zero runs.
 """
 from __future__ import annotations
 
 import json
+from typing import Callable
 
 import numpy as np
 
@@ -37,6 +47,7 @@ RESIDUAL_FIELDS = ("means", "quats", "scales", "colors", "opacities", "active", 
 GRIDS = ("means", "quats", "scales", "colors", "opacities", "d_c")  # float fields coded in quanta, in the order of MapDelta.grid_bits
 RELATIVE = ("scales",)  # grids of significant bits (the others: multiples of 2^-bits)
 _UINT = {1: np.uint8, 4: np.uint32, 8: np.uint64}
+TrendOf = Callable[[np.ndarray], dict[str, np.ndarray]]  # ids -> per float field, the sign of each value's last move
 
 
 def _bits(a: np.ndarray) -> np.ndarray:
@@ -117,12 +128,154 @@ def _rows(state: SplatArrays, ids: np.ndarray, sequence: int) -> SplatArrays:
     return state.take(pos)
 
 
+def _planes(x: np.ndarray) -> np.ndarray:
+    """uint8 byte planes of uint64 values (every value's first byte, then every second byte, ...)."""
+    return np.ascontiguousarray(x.astype(np.uint64).view(np.uint8).reshape(-1, 8).T).reshape(-1)
+
+
+def _id_planes(ids: np.ndarray) -> np.ndarray:
+    """Sorted ids as steps (the first id, then the differences, mostly 1) in byte planes."""
+    return _planes(np.diff(ids, prepend=np.int64(0)).astype(np.uint64))
+
+
+def _ids_of(steps: np.ndarray) -> np.ndarray:
+    steps = np.asarray(steps)
+    if steps.dtype == np.uint8:  # versions 3 and 4: uint64 byte planes (version 2: plain int64)
+        if len(steps) % 8:
+            raise ValueError(f"id steps of {len(steps)} bytes")
+        steps = np.ascontiguousarray(steps.reshape(8, -1).T).view(np.uint64).reshape(-1).view(np.int64)
+    return np.cumsum(steps.astype(np.int64))
+
+
+# --- version 4 --------------------------------------------------------------------------------
+FLAGS = ("active",)  # bool fields: a changed row's value is its prediction's negation, nothing else is written
+ESCAPE = 15  # a four-bit step of 15: the step is the next of ``escapes``
+
+
+def _step_grid(name: str, grids: dict[str, int] | None) -> tuple[int, bool] | None:
+    """(bits, relative) of the quanta field ``name`` is coded in (None: no grid). A relative grid of b
+    significant bits has steps of the mantissa's (b-1)th fraction bit, the leading bit being one of
+    the b (``slam.publish.to_significant_bits``); format 3 coded them in half steps."""
+    if not grids or name not in GRIDS:
+        return None
+    return (grids[name] - 1, True) if name in RELATIVE else (grids[name], False)
+
+
+def _differs(value: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Per row: some value's bits differ from the prediction's (so -0.0 differs from 0.0)."""
+    d = _bits(value) != _bits(predicted)
+    return d.reshape(len(d), int(np.prod(d.shape[1:]))).any(axis=1)
+
+
+def _nibbles(k: np.ndarray, escapes: list[np.ndarray]) -> np.ndarray:
+    """Zigzag-coded int64 steps ``k``, two to a byte (the first in the high four bits), the ones of
+    :data:`ESCAPE` or more as ESCAPE with their zigzag value appended to ``escapes``; empty when all zero."""
+    k = k.reshape(-1).astype(np.int64)
+    if not k.any():
+        return np.zeros(0, np.uint8)
+    z = ((k << 1) ^ (k >> 63)).view(np.uint64)
+    escapes.append(z[z >= ESCAPE])
+    four = np.minimum(z, ESCAPE).astype(np.uint8)
+    if len(four) % 2:
+        four = np.append(four, np.uint8(0))
+    return (four[0::2] << 4) | four[1::2]
+
+
+def _steps(packed: np.ndarray, n: int, escapes: np.ndarray, used: int) -> tuple[np.ndarray, int]:
+    """(int64 steps, escapes used so far) of :func:`_nibbles` bytes holding ``n`` steps."""
+    if len(packed) == 0:
+        return np.zeros(n, np.int64), used
+    packed = np.asarray(packed, np.uint8)
+    if len(packed) != (n + 1) // 2:
+        raise ValueError(f"steps of {len(packed)} bytes for {n} values")
+    four = np.stack([packed >> 4, packed & 15], axis=1).reshape(-1)[:n]
+    z = four.astype(np.uint64)
+    big = np.flatnonzero(four == ESCAPE)
+    if used + len(big) > len(escapes):
+        raise ValueError(f"{used + len(big)} escaped steps, {len(escapes)} in the message")
+    z[big] = escapes[used:used + len(big)]
+    return ((z >> np.uint64(1)) ^ (np.uint64(0) - (z & np.uint64(1)))).view(np.int64), used + len(big)
+
+
 def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
-                  sequence: int, grids: dict[str, int] | None = None) -> dict:
-    """gslog_msgs/SplatUpdate of ``updated`` (rows of ``state``) against their prediction."""
+                  sequence: int, grids: dict[str, int] | None = None, trend_of: TrendOf | None = None) -> dict:
+    """Version 4 gslog_msgs/SplatUpdate of ``updated`` (rows of ``state``) against their prediction
+    (module docstring): per field the rows that differ from it, and only their steps and fix-ups;
+    ``trend_of``: the trend of rows by id (:meth:`MapCoder.trend_of`; None: none)."""
     predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
-    steps = np.diff(updated.ids, prepend=np.int64(0)).astype(np.uint64)
-    msg = {"id_steps": np.ascontiguousarray(steps.view(np.uint8).reshape(-1, 8).T).reshape(-1)}
+    trend = trend_of(updated.ids) if trend_of else None
+    msg, masks, escapes = {"id_steps": _id_planes(updated.ids)}, [], []
+    for name in RESIDUAL_FIELDS:
+        value, pred = getattr(updated, name), getattr(predicted, name)
+        rows = _differs(value, pred)
+        masks.append(np.packbits(rows))
+        value, pred = value[rows], pred[rows]
+        if name in FLAGS:
+            continue
+        if value.dtype.kind == "i":  # keyframe ids: the difference (int64 arithmetic wraps: mod 2^64)
+            msg[name] = _nibbles(value - pred, escapes)
+            continue
+        grid = _step_grid(name, grids)
+        k = quantum_steps(value, pred, *grid) if grid else np.zeros(pred.shape, np.int64)
+        msg[name] = _nibbles(_along(k, trend, name, rows), escapes)
+        msg[name + "_fix"] = residual(value, from_steps(pred, k, *grid) if grid else pred)
+    changed = np.concatenate(masks)
+    msg["changed"] = changed if changed.any() else np.zeros(0, np.uint8)
+    msg["escapes"] = _planes(np.concatenate(escapes)) if escapes else np.zeros(0, np.uint8)
+    return msg
+
+
+def _along(k: np.ndarray, trend: dict[str, np.ndarray] | None, name: str, rows: np.ndarray) -> np.ndarray:
+    """Steps ``k`` of the ``rows`` of a field negated where the value's trend is down (its own inverse)."""
+    if trend is None or name not in trend:
+        return k
+    return np.where(trend[name][rows].reshape(k.shape) < 0, -k, k)
+
+
+def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None,
+                      trend: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """Each field's values: the prediction, but in the rows ``changed`` marks, plus their steps and fix-ups."""
+    n = len(predicted)
+    size = (n + 7) // 8
+    changed = np.asarray(msg.changed, np.uint8)
+    if len(changed) not in (0, size * len(RESIDUAL_FIELDS)):
+        raise ValueError(f"row masks of {len(changed)} bytes for {n} rows")
+    escaped = np.asarray(msg.escapes, np.uint8)
+    if len(escaped) % 8:
+        raise ValueError(f"escaped steps of {len(escaped)} bytes")
+    escapes = np.ascontiguousarray(escaped.reshape(8, -1).T).view(np.uint64).reshape(-1)
+    values, used = {}, 0
+    for i, name in enumerate(RESIDUAL_FIELDS):
+        pred = getattr(predicted, name)
+        out = pred.copy()
+        values[name] = out
+        if not len(changed):
+            continue
+        rows = np.unpackbits(changed[i * size:(i + 1) * size], count=n).astype(bool)
+        if name in FLAGS:
+            out[rows] = ~pred[rows]
+            continue
+        p = pred[rows]
+        k, used = _steps(getattr(msg, name), p.size, escapes, used)
+        k = _along(k.reshape(p.shape), trend, name, rows)
+        if p.dtype.kind == "i":
+            out[rows] = p + k
+            continue
+        grid = _step_grid(name, grids)
+        out[rows] = apply_residual(getattr(msg, name + "_fix"), from_steps(p, k, *grid) if grid else p)
+    if used != len(escapes):
+        raise ValueError(f"{len(escapes)} escaped steps, {used} of them used")
+    return values
+
+
+# --- versions 2 and 3 ---------------------------------------------------------------------------
+def encode_update_v3(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
+                     sequence: int, grids: dict[str, int] | None = None, trend_of: TrendOf | None = None) -> dict:
+    """Version 3 gslog_msgs/SplatUpdate (every row of every field; without grids: version 2's
+    coding, plus empty ``_fix`` fields; no trend), for writing files of that version to compare with
+    (tests, benchmarks/run_size.py)."""
+    predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
+    msg = {"id_steps": _id_planes(updated.ids)}
     for name in RESIDUAL_FIELDS:
         value, pred = getattr(updated, name), getattr(predicted, name)
         if grids and name in GRIDS:
@@ -136,14 +289,8 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
     return msg
 
 
-def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | None, sequence: int,
-                  grids: dict[str, int] | None = None) -> SplatArrays:
-    """The updated rows of a decoded gslog_msgs/SplatUpdate, given the map before the delta."""
-    steps = np.asarray(msg.id_steps)
-    if steps.dtype == np.uint8:  # version 3: uint64 byte planes (version 2: plain int64)
-        steps = np.ascontiguousarray(steps.reshape(8, -1).T).view(np.uint64).reshape(-1).view(np.int64)
-    ids = np.cumsum(steps.astype(np.int64))
-    predicted = predict(_rows(state, ids, sequence), correction, grids)
+def _decode_update_v3(predicted: SplatArrays, msg, grids: dict[str, int] | None) -> dict[str, np.ndarray]:
+    """Each field's values from every row's residual (versions 2 and 3)."""
     values = {}
     for name in RESIDUAL_FIELDS:
         pred = getattr(predicted, name)
@@ -153,6 +300,19 @@ def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | N
             values[name] = apply_residual(getattr(msg, name + "_fix"), approx)
         else:
             values[name] = apply_residual(getattr(msg, name), pred)
+    return values
+
+
+def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | None, sequence: int,
+                  grids: dict[str, int] | None = None, trend_of: TrendOf | None = None) -> SplatArrays:
+    """The updated rows of a decoded gslog_msgs/SplatUpdate (of any version: a version 4 one has
+    ``changed``), given the map before the delta (and for version 4 the trend its encoder had)."""
+    ids = _ids_of(msg.id_steps)
+    predicted = predict(_rows(state, ids, sequence), correction, grids)
+    if hasattr(msg, "changed"):
+        values = _decode_update_v4(predicted, msg, grids, trend_of(ids) if trend_of else None)
+    else:
+        values = _decode_update_v3(predicted, msg, grids)
     return SplatArrays(ids=ids, **values)
 
 
@@ -187,29 +347,59 @@ def correction_from(msg) -> dict[int, np.ndarray] | None:
     return dict(zip(keys.tolist(), np.asarray(msg.correction, np.float64).reshape(-1, 4, 4)))
 
 
+def _by_id(ids: np.ndarray, values: np.ndarray, wanted: np.ndarray) -> np.ndarray:
+    """The rows of ``values`` (one per sorted id of ``ids``) of ids ``wanted``; zeros for ids not there."""
+    pos = np.minimum(np.searchsorted(ids, wanted), max(len(ids) - 1, 0))
+    known = ids[pos] == wanted if len(ids) else np.zeros(len(wanted), bool)
+    out = np.zeros((len(wanted), *values.shape[1:]), values.dtype)
+    out[known] = values[pos[known]]
+    return out
+
+
 class MapCoder:
     """The map as the run's deltas leave it, for coding the next delta against it (recorder and
     reader keep one each, fed the same deltas in sequence order)."""
 
-    def __init__(self, grids: dict[str, int] | None = None) -> None:
+    def __init__(self, grids: dict[str, int] | None = None, version: str = "4") -> None:
         self.state = SplatArrays.empty()
         self.grids = grids  # the recorder's: the grids the back-end publishes on (None: full precision)
+        self.encode_update = {"3": encode_update_v3, "4": encode_update}[version]  # "3": to write files to compare with
         self.correction: dict[int, np.ndarray] | None = None  # of the last applied pose graph, for the next delta
+        # the sign of each value's last move (0: none yet), per float field: int8 like its values, a row per id of trend_ids
+        self.trend_ids = np.zeros(0, np.int64)
+        self.trend = {g: np.zeros(getattr(self.state, g).shape, np.int8) for g in GRIDS}
 
     def pose_graph(self, result: PoseGraphResult) -> None:
         if result.applied:
             self.correction = correction_of(result)
 
+    def trend_of(self, ids: np.ndarray) -> dict[str, np.ndarray]:
+        """The trend of rows ``ids``."""
+        return {g: _by_id(self.trend_ids, t, ids) for g, t in self.trend.items()}
+
+    def _advance(self, delta: MapDelta) -> None:
+        """On to the map after ``delta``; the trend of its updated values that moved is the sign of
+        new minus old value (after a loop correction, that of the correction's move)."""
+        state = apply_map_delta(self.state, delta)
+        trend = self.trend_of(state.ids)  # removed rows leave, added rows have none yet
+        rows = np.searchsorted(state.ids, delta.updated.ids)
+        old = _rows(self.state, delta.updated.ids, delta.sequence)
+        for g in GRIDS:
+            new, was = getattr(delta.updated, g), getattr(old, g)
+            sign = (new > was).astype(np.int8) - (new < was).astype(np.int8)  # NaN: no move
+            trend[g][rows] = np.where(sign != 0, sign, trend[g][rows])
+        self.state, self.trend_ids, self.trend = state, state.ids, trend
+
     def encode(self, delta: MapDelta) -> tuple[dict, dict]:
         """(SplatUpdate message, correction and grid fields) of ``delta``; then moves on to the map after it."""
         correction, self.correction = self.correction, None
-        update = encode_update(self.state, delta.updated, correction, delta.sequence, self.grids)
-        self.state = apply_map_delta(self.state, delta)
+        update = self.encode_update(self.state, delta.updated, correction, delta.sequence, self.grids, self.trend_of)
+        self._advance(delta)
         return update, {**correction_fields(correction), **grid_fields(self.grids)}
 
     def decode(self, delta: MapDelta, update_msg, correction: dict[int, np.ndarray] | None,
                grids: dict[str, int] | None = None) -> MapDelta:
         """``delta`` (everything but its updated rows decoded) with its updated rows; moves on."""
-        delta.updated = decode_update(self.state, update_msg, correction, delta.sequence, grids)
-        self.state = apply_map_delta(self.state, delta)
+        delta.updated = decode_update(self.state, update_msg, correction, delta.sequence, grids, self.trend_of)
+        self._advance(delta)
         return delta
