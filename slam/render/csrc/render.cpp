@@ -507,6 +507,38 @@ std::vector<at::Tensor> cull(at::Tensor means, at::Tensor quats, at::Tensor scal
   return {idx, z};
 }
 
+// The visible splats (records rp, V of them) in depth order, ties in index order: what a stable sort of
+// 0..V-1 by centre depth gives. The depths are positive (each passed the near plane), so their float
+// bits order as unsigned integers, and a stable LSD radix sort on those bits (four passes of 8 bits)
+// gives that order in linear time (a comparison sort over the 80-byte records cost most of the binning).
+static std::vector<int32_t> depth_order(const float* rp, int64_t V) {
+  std::vector<uint32_t> key(V), key2(V);
+  std::vector<int32_t> order(V), order2(V);
+  for (int64_t v = 0; v < V; ++v) {
+    const float z = rp[REC * v + 12];
+    if (!(z > 0.0f) || !std::isfinite(z)) {  // not a visible splat's depth: the plain stable sort
+      std::iota(order.begin(), order.end(), 0);
+      std::stable_sort(order.begin(), order.end(), [&](int32_t a, int32_t b) { return rp[REC * a + 12] < rp[REC * b + 12]; });
+      return order;
+    }
+    std::memcpy(&key[v], &z, sizeof z);
+    order[v] = int32_t(v);
+  }
+  for (int shift = 0; shift < 32; shift += 8) {
+    size_t count[257] = {0};
+    for (int64_t v = 0; v < V; ++v) ++count[((key[v] >> shift) & 0xFFu) + 1];
+    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
+    for (int64_t v = 0; v < V; ++v) {
+      const size_t at = count[(key[v] >> shift) & 0xFFu]++;
+      key2[at] = key[v];
+      order2[at] = order[v];
+    }
+    key.swap(key2);
+    order.swap(order2);
+  }
+  return order;
+}
+
 std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor colors,
                                 at::Tensor opacities, at::Tensor viewmat, double fx, double fy, double cx, double cy,
                                 int64_t W, int64_t H, double near, double amax, double amin, double tmin,
@@ -563,10 +595,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
     eoff[v + 1] = eoff[v] + (b[1] / TS - b[0] / TS + 1) * (b[3] / TS - b[2] / TS + 1);
   }
   const int64_t E = eoff[V];
-  std::vector<int32_t> by_depth(V);
-  std::iota(by_depth.begin(), by_depth.end(), 0);
-  std::stable_sort(by_depth.begin(), by_depth.end(),
-                   [&](int32_t a, int32_t b) { return rp[REC * a + 12] < rp[REC * b + 12]; });
+  const std::vector<int32_t> by_depth = depth_order(rp, V);
   at::Tensor tile_off = at::zeros({ntiles + 1}, iopt), tile_entries = at::empty({E}, iopt);
   at::Tensor entry_splat = at::empty({E}, iopt);
   int32_t* toff = tile_off.data_ptr<int32_t>(); int32_t* tent = tile_entries.data_ptr<int32_t>();
