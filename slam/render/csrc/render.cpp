@@ -465,6 +465,10 @@ static inline double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 }
 
+// A buffer left uninitialised (std::vector would zero it: ~0.3 ms a call for the backward's partials).
+template <class T>
+static std::unique_ptr<T[]> uninit(size_t n) { return std::unique_ptr<T[]>(new T[n]); }
+
 // A tile is 16 blocks of 8×2 pixels, one 16-lane vector each: lane l of block (h, k) is the pixel
 // (8h + l % 8, 2k + l / 8). Small splats fill 8×2 blocks better than 16-pixel rows.
 static inline int tile_slot(int i, int j) { return ((i >> 3) * 8 + (j >> 1)) * 16 + (j & 1) * 8 + (i & 7); }
@@ -555,19 +559,19 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
 
   // 1. fused projection and culling, per splat
   auto t0 = Clock::now();
-  std::vector<float> rec_all(size_t(N) * REC);
-  std::vector<int32_t> box_all(size_t(N) * 4);
+  const auto rec_all = uninit<float>(size_t(N) * REC);  // read back for the visible splats only
+  const auto box_all = uninit<int32_t>(size_t(N) * 4);
   at::Tensor visible = at::empty({N}, fopt.dtype(at::kBool));
   bool* vis = visible.data_ptr<bool>();
   for_blocks(N, [&](int64_t, int64_t k0, int64_t k1) {
     for (int64_t k = k0; k < k1; ++k) {
       Geo g;
       geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, g);
-      int32_t* b = box_all.data() + 4 * k;
+      int32_t* b = box_all.get() + 4 * k;
       vis[k] = support_box(P, g, op[k], b);
       if (!vis[k]) continue;
       const V3 A = cross(g.r1, g.r2), B = cross(g.r2, g.r0), C = cross(g.r0, g.r1);
-      float* r = rec_all.data() + REC * k;
+      float* r = rec_all.get() + REC * k;
       r[0] = A.x; r[1] = A.y; r[2] = A.z; r[3] = B.x; r[4] = B.y; r[5] = B.z; r[6] = C.x; r[7] = C.y; r[8] = C.z;
       r[9] = dot(g.r0, A);
       r[10] = g.r0.z / g.r2.z; r[11] = g.r1.z / g.r2.z; r[12] = g.r2.z; r[13] = op[k];
@@ -589,8 +593,8 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
   eoff[0] = 0;
   for (int64_t v = 0; v < V; ++v) {
     const int64_t k = vis_idx[v];
-    std::memcpy(rp + REC * v, rec_all.data() + REC * k, sizeof(float) * REC);
-    std::memcpy(bp + 4 * v, box_all.data() + 4 * k, sizeof(int32_t) * 4);
+    std::memcpy(rp + REC * v, rec_all.get() + REC * k, sizeof(float) * REC);
+    std::memcpy(bp + 4 * v, box_all.get() + 4 * k, sizeof(int32_t) * 4);
     const int32_t* b = bp + 4 * v;
     eoff[v + 1] = eoff[v] + (b[1] / TS - b[0] / TS + 1) * (b[3] / TS - b[2] / TS + 1);
   }
@@ -904,14 +908,14 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   const int32_t* bp = box.data_ptr<int32_t>();
   const int32_t* vidx = vis_idx.data_ptr<int32_t>();
   auto t0 = Clock::now();
-  std::vector<float> part(static_cast<size_t>(E) * GREC);
+  const auto part = uninit<float>(static_cast<size_t>(E) * GREC);  // raster_backward writes every entry
   const bool normals = g_normal.numel() > 0;
   auto raster = need_splats ? (normals ? raster_backward<true, true> : raster_backward<true, false>)
                             : (normals ? raster_backward<false, true> : raster_backward<false, false>);
   raster(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
                   entry_splat.data_ptr<int32_t>(), t_final.data_ptr<float>(), last.data_ptr<int32_t>(),
                   opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color, g_depth, g_normal, g_opacity,
-                  part.data());
+                  part.get());
 
   g_phase_ms[3] = ms_since(t0);
   t0 = Clock::now();
@@ -934,7 +938,7 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
       const int tx0 = b[0] / TS, ntxs = b[1] / TS - tx0 + 1, ty0 = b[2] / TS;
       double gA[3] = {0, 0, 0}, gB[3] = {0, 0, 0}, gC[3] = {0, 0, 0}, sc[11] = {0};
       for (int32_t e = eoff[v]; e < eoff[v + 1]; ++e) {
-        const float* g = part.data() + size_t(GREC) * e;
+        const float* g = part.get() + size_t(GREC) * e;
         const int jj = e - eoff[v];
         const double X0 = double((tx0 + jj % ntxs) * TS), Y0 = double((ty0 + jj / ntxs) * TS);
         for (int c = 0; c < 3; ++c) {
