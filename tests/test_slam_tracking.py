@@ -185,3 +185,33 @@ def test_the_direct_pose_raster_gives_autograds_pose_gradient():
         grads.append(raster.pose_gradient(g_c, g_d))
     assert np.abs(grads[0]).max() > 0
     assert np.array_equal(grads[0], grads[1])
+
+
+def test_prepared_splats_render_the_same_bits_at_each_alpha_threshold():
+    """PoseRaster derives each splat's rotation and support log once per α threshold (the kernel's
+    ``prepare``); renders alternating thresholds give the same images and pose gradients as the kernel
+    deriving them at every call."""
+    from slam.render import build, cpu
+    from slam.render.reference import ALPHA_MAX, ALPHA_MIN, FILTER_INV_SQUARE, NEAR, T_MIN
+
+    if not cpu.available():
+        pytest.skip("the compiled renderer is not built")
+    K, splats, T_true, color, depth = _scene()
+    T = (se3_exp(torch.tensor([0.01, 0.0, -0.01, 0.005, 0.0, 0.004], dtype=torch.float64)) @ T_true).numpy()
+    cam = Camera.from_intrinsics(K, torch.eye(4))
+    raster = cpu.PoseRaster(splats)
+    tensors = [t.detach().contiguous() for t in (splats.means, splats.quats, splats.scales, splats.colors, splats.opacities)]
+    view = torch.from_numpy(T.astype(np.float32))
+    args = (float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), int(cam.width), int(cam.height))
+    for amin in (0.05, ALPHA_MIN, 0.05):
+        out = raster.render(cam, T, amin)
+        plain = build.get().forward(*tensors, view, *args, NEAR, ALPHA_MAX, amin, T_MIN, FILTER_INV_SQUARE,
+                                    torch.empty(0, dtype=torch.float64))
+        for got, want in zip((out.color, out.depth, out.normal, out.opacity, out.contribution), plain[:5]):
+            assert torch.equal(got, want)
+        g_c, g_d = torch.full_like(out.color, 1e-3), torch.full_like(out.depth, -1e-3)
+        empty = tensors[0].new_empty(0)
+        *_, g_plain = build.get().backward(tensors[0], tensors[1], tensors[2], view, *args, NEAR, ALPHA_MAX, amin,
+                                           T_MIN, FILTER_INV_SQUARE, *plain[6:], plain[3], plain[1], g_c, g_d,
+                                           empty, empty, False, True, empty.double())
+        assert np.array_equal(raster.pose_gradient(g_c, g_d), g_plain.double().numpy())

@@ -23,7 +23,7 @@ class _Rasterize(torch.autograd.Function):
     def forward(ctx, means, quats, scales, colors, opacities, viewmat, camera_args):
         ext = build.get()
         outs = ext.forward(means.detach(), quats.detach(), scales.detach(), colors.detach(), opacities.detach(),
-                           viewmat.detach(), *camera_args, *_CONSTANTS)
+                           viewmat.detach(), *camera_args, *_CONSTANTS, means.new_empty(0, dtype=torch.float64))
         color, depth, normal, opacity, contribution, visible, *state = outs
         ctx.camera_args = camera_args
         ctx.save_for_backward(means.detach(), quats.detach(), scales.detach(), viewmat.detach(), opacity, depth, *state)
@@ -39,7 +39,7 @@ class _Rasterize(torch.autograd.Function):
         grads = [empty if g is None else g for g in (g_color, g_depth, g_normal, g_opacity)]
         gm, gq, gs, gc, go, gv = build.get().backward(
             means, quats, scales, viewmat, *ctx.camera_args, *_CONSTANTS, *state, opacity, depth, *grads,
-            any(need[:5]), need[5])
+            any(need[:5]), need[5], empty.double())
         return (gm if need[0] else None, gq if need[1] else None, gs if need[2] else None,
                 gc if need[3] else None, go if need[4] else None, gv if need[5] else None, None)
 
@@ -63,7 +63,8 @@ class PoseRaster:
     """Renders fixed float32 CPU splats at changing poses and gives ∂L/∂T_cw of the last render from the
     loss's colour and depth gradients: the kernel's forward and pose-only backward without autograd's
     Function, graph and leaf tensors (a tracking step's overhead). The same calls as ``render_cpu`` and
-    ``backward()`` with only the pose asking for a gradient, so the same bits."""
+    ``backward()`` with only the pose asking for a gradient, so the same bits. What does not depend on the
+    pose (each splat's rotation and support log, the kernel's ``prepare``) is derived once per α threshold."""
 
     def __init__(self, splats: Splats):
         if build.get() is None:
@@ -71,6 +72,12 @@ class PoseRaster:
         self._tensors = [t.detach().contiguous() for t in (splats.means, splats.quats, splats.scales, splats.colors,
                                                          splats.opacities)]
         self._saved = None
+        self._prepared: dict[float, torch.Tensor] = {}
+
+    def _prepare(self, alpha_min: float) -> torch.Tensor:
+        if alpha_min not in self._prepared:
+            self._prepared[alpha_min] = build.get().prepare(self._tensors[1], self._tensors[4], alpha_min)
+        return self._prepared[alpha_min]
 
     def render(self, camera: Camera, world_to_camera: np.ndarray, alpha_min: float = ALPHA_MIN) -> RenderOutput:
         """Render at ``world_to_camera`` ((4,4) float64 array, taken to float32 as render_cpu does);
@@ -81,19 +88,20 @@ class PoseRaster:
                 int(camera.height))
         view = torch.from_numpy(np.ascontiguousarray(world_to_camera, dtype=np.float32))
         constants = (NEAR, ALPHA_MAX, float(alpha_min), T_MIN, FILTER_INV_SQUARE)
+        prepared = self._prepare(float(alpha_min))
         color, depth, normal, opacity, contribution, visible, *state = build.get().forward(
-            means, quats, scales, colors, opacities, view, *args, *constants)
-        self._saved = (view, args + constants, opacity, depth, state)
+            means, quats, scales, colors, opacities, view, *args, *constants, prepared)
+        self._saved = (view, args + constants, opacity, depth, state, prepared)
         return RenderOutput(color=color, depth=depth, normal=normal, opacity=opacity, contribution=contribution,
                             visible=visible)
 
     def pose_gradient(self, g_color: torch.Tensor, g_depth: torch.Tensor) -> np.ndarray:
         """∂L/∂T_cw (4,4 float64) of the last render, given ∂L/∂colour and ∂L/∂depth."""
-        view, args, opacity, depth, state = self._saved
+        view, args, opacity, depth, state, prepared = self._saved
         means, quats, scales = self._tensors[:3]
         empty = means.new_empty(0)
         *_, g_view = build.get().backward(means, quats, scales, view, *args, *state, opacity, depth,
-                                          g_color, g_depth, empty, empty, False, True)
+                                          g_color, g_depth, empty, empty, False, True, prepared)
         return g_view.double().numpy()
 
     def subset(self, index: torch.Tensor) -> "PoseRaster":

@@ -269,7 +269,8 @@ struct Geo {
   V3 r0, r1, r2;        // rows of T = K·[s_u t_uc, s_v t_vc, μ_c]
 };
 
-static inline void geometry(const Params& P, const float* mean, const float* quat, const float* scale, Geo& g) {
+// The pose-independent part: the unit quaternion, its norm and the splat's world rotation.
+static inline void rotation(const float* quat, Geo& g) {
   double w = quat[0], x = quat[1], y = quat[2], z = quat[3];
   g.qnorm = std::sqrt(w * w + x * x + y * y + z * z);
   double inv = g.qnorm > 0 ? 1.0 / g.qnorm : 0.0;
@@ -279,6 +280,15 @@ static inline void geometry(const Params& P, const float* mean, const float* qua
   R[0] = 1 - 2 * (y * y + z * z); R[1] = 2 * (x * y - w * z); R[2] = 2 * (x * z + w * y);
   R[3] = 2 * (x * y + w * z); R[4] = 1 - 2 * (x * x + z * z); R[5] = 2 * (y * z - w * x);
   R[6] = 2 * (x * z - w * y); R[7] = 2 * (y * z + w * x); R[8] = 1 - 2 * (x * x + y * y);
+}
+
+// Per splat, what rendering at any pose starts from (``prepare``): qn(4), |q|, R(9), then
+// ln(o / amin) of the support box. A tracker renders the same splats at many poses.
+constexpr int PREP = 16;  // ... and the amin it was prepared for
+
+// The camera-space part, given rotation()'s (or the prepared) qn, |q| and R in g.
+static inline void placement(const Params& P, const float* mean, const float* scale, Geo& g) {
+  const double* R = g.R;
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j)
       g.Rc[3 * i + j] = P.Rcw[3 * i] * R[j] + P.Rcw[3 * i + 1] * R[3 + j] + P.Rcw[3 * i + 2] * R[6 + j];
@@ -295,10 +305,27 @@ static inline void geometry(const Params& P, const float* mean, const float* qua
   g.r2 = {tu.z, tv.z, m.z};
 }
 
+static inline void geometry(const Params& P, const float* mean, const float* quat, const float* scale, Geo& g) {
+  rotation(quat, g);
+  placement(P, mean, scale, g);
+}
+
+// geometry() from a prepared row (PREP doubles) when there is one: the same values, fewer operations.
+static inline void geometry(const Params& P, const float* mean, const float* quat, const float* scale,
+                            const double* prep, Geo& g) {
+  if (prep == nullptr) return geometry(P, mean, quat, scale, g);
+  std::memcpy(g.qn, prep, sizeof(double) * 4);
+  g.qnorm = prep[4];
+  std::memcpy(g.R, prep + 5, sizeof(double) * 9);
+  placement(P, mean, scale, g);
+}
+
 // Frustum culling and the pixel box of the α ≥ amin support; mirrors reference.support_box (amin = 1/255,
 // whose reciprocal is 255 exactly; a coarse tracking level may ask for a larger amin, a smaller box).
-static inline bool support_box(const Params& P, const Geo& g, double o, int32_t* box) {
-  const double lnv = ln_fixed((1.0 / P.amin) * o);
+// Its ln(o / amin) comes from log_support (or a prepared row).
+static inline double log_support(const Params& P, double o) { return ln_fixed((1.0 / P.amin) * o); }
+
+static inline bool support_box_ln(const Params& P, const Geo& g, double lnv, int32_t* box) {
   const double Tw2 = g.r2.z;
   if (!(Tw2 > P.near) || !(lnv > 0)) return false;
   const double r3 = 2.0 * lnv;
@@ -325,6 +352,10 @@ static inline bool support_box(const Params& P, const Geo& g, double o, int32_t*
     if (box[2 * axis] > box[2 * axis + 1]) return false;
   }
   return true;
+}
+
+static inline bool support_box(const Params& P, const Geo& g, double o, int32_t* box) {
+  return support_box_ln(P, g, log_support(P, o), box);
 }
 
 static Params make_params(const at::Tensor& viewmat, double fx, double fy, double cx, double cy, int64_t W,
@@ -543,10 +574,42 @@ static std::vector<int32_t> depth_order(const float* rp, int64_t V) {
   return order;
 }
 
+// The PREP doubles per splat that forward() and backward() otherwise derive at every call (rotation()
+// and log_support() for amin): a tracker passes them back for each of a frame's renders.
+at::Tensor prepare(at::Tensor quats, at::Tensor opacities, double amin) {
+  quats = quats.contiguous(); opacities = opacities.contiguous();
+  const int64_t N = quats.size(0);
+  const float* qp = quats.data_ptr<float>(); const float* op = opacities.data_ptr<float>();
+  at::Tensor out = at::empty({N, PREP}, quats.options().dtype(at::kDouble));
+  double* o = out.data_ptr<double>();
+  Params P{};
+  P.amin = amin;
+  for (int64_t k = 0; k < N; ++k) {
+    Geo g;
+    rotation(qp + 4 * k, g);
+    double* r = o + PREP * k;
+    std::memcpy(r, g.qn, sizeof(double) * 4);
+    r[4] = g.qnorm;
+    std::memcpy(r + 5, g.R, sizeof(double) * 9);
+    r[14] = log_support(P, op[k]);
+    r[15] = amin;
+  }
+  return out;
+}
+
+static const double* prepared_rows(const at::Tensor& prepared, int64_t N, double amin) {
+  if (prepared.numel() == 0) return nullptr;
+  TORCH_CHECK(prepared.dim() == 2 && prepared.size(0) == N && prepared.size(1) == PREP &&
+              prepared.scalar_type() == at::kDouble && prepared.is_contiguous(), "prepared: (N, 16) float64 from prepare()");
+  const double* p = prepared.data_ptr<double>();
+  TORCH_CHECK(N == 0 || p[15] == amin, "prepared for another amin");
+  return p;
+}
+
 std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor colors,
                                 at::Tensor opacities, at::Tensor viewmat, double fx, double fy, double cx, double cy,
                                 int64_t W, int64_t H, double near, double amax, double amin, double tmin,
-                                double filt) {
+                                double filt, at::Tensor prepared) {
   const Params P = make_params(viewmat, fx, fy, cx, cy, W, H, near, amax, amin, tmin, filt);
   means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous();
   colors = colors.contiguous(); opacities = opacities.contiguous();
@@ -556,6 +619,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
   const float* op = opacities.data_ptr<float>();
   const auto fopt = means.options();
   const auto iopt = fopt.dtype(at::kInt);
+  const double* prep = prepared_rows(prepared, N, amin);
 
   // 1. fused projection and culling, per splat
   auto t0 = Clock::now();
@@ -566,9 +630,10 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
   for_blocks(N, [&](int64_t, int64_t k0, int64_t k1) {
     for (int64_t k = k0; k < k1; ++k) {
       Geo g;
-      geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, g);
+      const double* pr = prep ? prep + PREP * k : nullptr;
+      geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, pr, g);
       int32_t* b = box_all.get() + 4 * k;
-      vis[k] = support_box(P, g, op[k], b);
+      vis[k] = support_box_ln(P, g, pr ? pr[14] : log_support(P, op[k]), b);
       if (!vis[k]) continue;
       const V3 A = cross(g.r1, g.r2), B = cross(g.r2, g.r0), C = cross(g.r0, g.r1);
       float* r = rec_all.get() + REC * k;
@@ -897,13 +962,14 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
                                  at::Tensor tile_entries, at::Tensor entry_splat, at::Tensor t_final,
                                  at::Tensor last, at::Tensor opacity, at::Tensor depth, at::Tensor g_color,
                                  at::Tensor g_depth, at::Tensor g_normal, at::Tensor g_opacity, bool need_splats,
-                                 bool need_pose) {
+                                 bool need_pose, at::Tensor prepared) {
   const Params P = make_params(viewmat, fx, fy, cx, cy, W, H, near, amax, amin, tmin, filt);
   means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous();
   g_color = g_color.contiguous(); g_depth = g_depth.contiguous();
   g_normal = g_normal.contiguous(); g_opacity = g_opacity.contiguous();
   const int64_t N = means.size(0), V = vis_idx.size(0), E = tile_entries.size(0);
   const auto fopt = means.options();
+  const double* prep = prepared_rows(prepared, N, amin);
   const int32_t* eoff = entry_off.data_ptr<int32_t>();
   const int32_t* bp = box.data_ptr<int32_t>();
   const int32_t* vidx = vis_idx.data_ptr<int32_t>();
@@ -950,7 +1016,7 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
       }
       const double gdet = sc[0], gzc = sc[1], gcx = -2.0 * P.filt * sc[2], gcy = -2.0 * P.filt * sc[3];
       Geo geo;
-      geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, geo);
+      geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, prep ? prep + PREP * k : nullptr, geo);
       const V3 r0 = geo.r0, r1 = geo.r1, r2 = geo.r2;
       const V3 GA = {gA[0], gA[1], gA[2]}, GB = {gB[0], gB[1], gB[2]}, GC = {gC[0], gC[1], gC[2]};
       // A = r1×r2, B = r2×r0, C = r0×r1, det = r0·(r1×r2)
@@ -1302,6 +1368,7 @@ std::vector<double> phase_ms() { return std::vector<double>(g_phase_ms, g_phase_
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("prepare", &prepare, "per-splat rotation and support log of a tracker's renders (forward/backward's prepared)");
   m.def("forward", &forward, "2DGS raster forward (CPU)");
   m.def("backward", &backward, "2DGS raster backward (CPU)");
   m.def("cull", &cull, "indices of the splats whose support meets the image grown by a margin (tracking's subset)");
