@@ -133,11 +133,12 @@ def rigid(rng) -> np.ndarray:
     return T
 
 
-def splats(n: int, first_id: int = 0):
-    """``n`` random splats (slam.events.SplatArrays) with ids from ``first_id``."""
+def splats(n: int, first_id: int = 0, seed: int | None = None):
+    """``n`` random splats (slam.events.SplatArrays) with ids from ``first_id``; from the shared generator
+    unless ``seed`` is given (a test whose values must not depend on which tests ran before it)."""
     from slam.events import SplatArrays
 
-    r = _SPLAT_RNG
+    r = _SPLAT_RNG if seed is None else np.random.default_rng(seed)
     q = r.normal(size=(n, 4))
     return SplatArrays(ids=np.arange(first_id, first_id + n), means=r.normal(size=(n, 3)),
                        quats=q / np.linalg.norm(q, axis=1, keepdims=True), scales=r.uniform(0.001, 0.05, (n, 2)),

@@ -49,7 +49,7 @@ def test_published_values_lie_on_their_grids():
 
 def test_a_row_is_re_published_only_past_the_deadband():
     pub = Publisher(CFG)
-    full = splats(100)
+    full = splats(100, seed=11)  # its own values: with the shared generator they depended on which files were collected
     first = _copy(pub.publish(full))
     q = 2.0 ** -CFG.means_bits
     later = _copy(full)
@@ -62,7 +62,7 @@ def test_a_row_is_re_published_only_past_the_deadband():
     later.d_c[:] = 0.5
     later.t_c[50:60] = 8 + (later.t_c[50:60] == 8)  # a new anchor is (a loop correction follows it)
     later.active[90:] = False  # the active flag is always current
-    added = splats(7, 100)
+    added = splats(7, 100, seed=12)
     later = SplatArrays.concat([later.take(np.arange(5, 100)), added])  # 5 removed, 7 added
     second = pub.publish(later)
     old = first.take(np.arange(5, 100))
