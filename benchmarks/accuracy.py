@@ -17,7 +17,6 @@ A run with loop closure on is followed by the ratio of its ATE to the run withou
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
 
 from gslog import metrics  # noqa: E402
 from gslog import run_format as R  # noqa: E402

@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
 
 from gslog import run_format as R  # noqa: E402
 from gslog.evaluation import loop_truth  # noqa: E402

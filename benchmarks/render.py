@@ -15,12 +15,9 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
-# run as a script, this folder comes first on sys.path, where benchmarks/slam.py would shadow the slam package
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
 
 import torch  # noqa: E402
 

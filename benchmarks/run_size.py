@@ -24,17 +24,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import zstandard
 
-# measure the checkout this file lives in (its repository first on the import path, not whichever gslog
-# is installed), and keep this folder (benchmarks/slam.py shares its name with the slam package) off it
-sys.path[:] = [str(Path(__file__).resolve().parents[1])] + [
-    p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
 
 from gslog import messages as M  # noqa: E402
 from gslog import run_events as E  # noqa: E402

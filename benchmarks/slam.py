@@ -20,14 +20,10 @@ from __future__ import annotations
 
 import argparse
 import resource
-import sys
 import tempfile
 from pathlib import Path
 
-# this script shares its name with the slam package: keep its own folder off the import path, and put
-# its checkout first, so it measures the code beside it and not whichever gslog is installed
-sys.path[:] = [str(Path(__file__).resolve().parents[1])] + [
-    p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
 
 import numpy as np  # noqa: E402
 

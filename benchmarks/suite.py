@@ -15,7 +15,6 @@ machine: read them with the load average printed beside them.
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 import yaml
 
 # keep this script's folder off the import path (benchmarks/slam.py shares its name with a package)
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
 
 from converters.record import record  # noqa: E402
 from converters.synthetic import SyntheticOptions  # noqa: E402
