@@ -1302,8 +1302,8 @@ std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at:
 // One Adam step of the back-end's map (slam/gaussian_map.py adam_step, whose torch code is its reference):
 // a row takes the step when some parameter's gradient is nonzero there and every one is finite; each row
 // counts its own steps, so its bias corrections are its own. One pass over the rows, torch's float32
-// operations in torch's order (b^t by exact double products, so no libm pow), replacing ~15 gathers and
-// scatters per parameter. params, grads, m, v: per parameter (N, d) float32 (opacities (N,)), updated in
+// operations in torch's order (b^t by double products in a fixed order, not libm's pow, which differs
+// between CPUs), replacing ~15 gathers and scatters per parameter. params, grads, m, v: per parameter (N, d) float32 (opacities (N,)), updated in
 // place with steps (N,). Returns the number of rows stepped.
 int64_t sparse_adam(std::vector<at::Tensor> params, std::vector<at::Tensor> grads, std::vector<at::Tensor> m,
                     std::vector<at::Tensor> v, at::Tensor steps, std::vector<double> lrs, double b1, double b2,
