@@ -1,9 +1,10 @@
 """Imported first by every benchmark script (this folder is sys.path[0] when one runs): puts the checkout the
 script lives in first on the import path, so a benchmark measures the code beside it and not whichever gslog
-is installed (a worktree's benchmark otherwise runs the editable install's code), and takes this folder off
-it (benchmarks/slam.py would shadow the slam package)."""
+is installed (a worktree's benchmark otherwise runs the editable install's code), and
+moves this folder to the end of it: benchmarks/slam.py must not shadow the slam package, and a spawned
+back-end process, which re-imports the script with the parent's path, must still find this module."""
 import sys
 from pathlib import Path
 
 _HERE = Path(__file__).resolve().parent
-sys.path[:] = [str(_HERE.parent)] + [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path[:] = [str(_HERE.parent)] + [p for p in sys.path if Path(p or ".").resolve() != _HERE] + [str(_HERE)]

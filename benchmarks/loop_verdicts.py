@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
 
 from gslog import run_format as R  # noqa: E402
 from gslog.evaluation import loop_truth  # noqa: E402

@@ -17,7 +17,7 @@ import os
 import statistics
 import time
 
-import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
 
 import torch  # noqa: E402
 

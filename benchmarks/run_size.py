@@ -30,7 +30,7 @@ from pathlib import Path
 
 import zstandard
 
-import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
 
 from gslog import messages as M  # noqa: E402
 from gslog import run_events as E  # noqa: E402

@@ -23,7 +23,7 @@ import resource
 import tempfile
 from pathlib import Path
 
-import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
 
 import numpy as np  # noqa: E402
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import yaml
 
 # keep this script's folder off the import path (benchmarks/slam.py shares its name with a package)
-import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder off it)
+import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
 
 from converters.record import record  # noqa: E402
 from converters.synthetic import SyntheticOptions  # noqa: E402
