@@ -129,14 +129,14 @@ class FramePreparer:
             mx, my = self._maps
             color = cv2.remap(color, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             depth = cv2.remap(depth, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        full = None
-        if self.scale != 1.0:
-            full = np.ascontiguousarray(color)  # loop features are computed on the session's own resolution
+        full = full_depth = None
+        if self.scale != 1.0:  # loop features are computed and lifted to 3D at the session's own resolution
+            full, full_depth = np.ascontiguousarray(color), np.ascontiguousarray(depth, dtype=np.float32)
             size = (self.intrinsics.width, self.intrinsics.height)
             color = cv2.resize(color, size, interpolation=cv2.INTER_AREA if self.scale < 1 else cv2.INTER_LINEAR)
             depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST_EXACT)
         return Frame(f.index, f.stamp_ns, np.ascontiguousarray(color), np.ascontiguousarray(depth, dtype=np.float32),
-                     self.intrinsics, full)
+                     self.intrinsics, full, full_depth)
 
 
 # --- provenance -----------------------------------------------------------------------------

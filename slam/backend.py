@@ -36,6 +36,7 @@ class KeyframeMessage:
     T_wc: np.ndarray  # (4,4) float64 tracked pose
     answers_applied: int = 0  # keyframe answers the front-end had applied when it tracked this pose
     loop_color: np.ndarray | None = None  # the session-resolution colour for loop features (None: color)
+    loop_depth: np.ndarray | None = None  # and depth, that lifts them to 3D (None: depth)
 
 
 @dataclass
@@ -99,7 +100,7 @@ class BackEnd:
         loop_events, corrected = [], False
         if self.loop is not None:
             t1 = time.perf_counter()
-            loop_events, corrected = self.loop.process(kf, msg.color if msg.loop_color is None else msg.loop_color)
+            loop_events, corrected = self.loop.process(kf, msg.loop_color, msg.loop_depth)
             loop_events.append(Timing(msg.stamp_ns, msg.frame_index, "loop", (time.perf_counter() - t1) * 1e3))
         if corrected:
             applied = [e for e in loop_events if isinstance(e, PoseGraphResult) and e.applied]

@@ -71,13 +71,17 @@ class LoopCloser:
 
     # --- per keyframe ----------------------------------------------------------------------
 
-    def process(self, kf: Keyframe, loop_color: np.ndarray | None = None) -> tuple[list, bool]:
+    def process(self, kf: Keyframe, loop_color: np.ndarray | None = None, loop_depth: np.ndarray | None = None
+                ) -> tuple[list, bool]:
         """Loop closure for the just integrated keyframe ``kf``; returns (events, map corrected).
 
-        ``loop_color``: the keyframe's colour at the session's resolution (default: ``kf.color_u8``).
+        ``loop_color``, ``loop_depth``: the keyframe's colour and depth at the session's resolution
+        (default: ``kf.color_u8``, ``kf.depth_np``); the features are computed on the one, lifted on the other.
         """
         color = kf.color_u8 if loop_color is None else loop_color
-        feats = loop_features(color, (self.mapper.K.width, self.mapper.K.height), self.features)
+        depth = kf.depth_np if loop_depth is None else loop_depth
+        feats = loop_features(color, (self.mapper.K.width, self.mapper.K.height), self.features, depth,
+                              self.reloc.depth_edge)
         self._add_to_graph(kf)
         candidates = self._candidates(kf, feats)
         self.detector.add_features(kf.keyframe_id, feats)

@@ -121,7 +121,7 @@ class SlamPipeline:
         if decision.is_keyframe:
             self._link.send(KeyframeMessage(decision.keyframe_id, frame.index, frame.stamp_ns,
                                             frame.color, frame.depth, tracked[0].T_wc, self._answered,
-                                            frame.loop_color))
+                                            frame.loop_color, frame.loop_depth))
             self._outstanding += 1
             if not self.frontend.has_map:
                 events += self._drain(block=True)

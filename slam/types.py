@@ -40,8 +40,9 @@ class Frame:
     """One undistorted, depth-aligned RGB-D frame.
 
     color: HxWx3 uint8 RGB. depth: HxW float32 metres, 0 where invalid.
-    loop_color: the same view's colour at the session's own resolution (before ``input.scale``), which
-    loop features are computed on; None: ``color`` is that image.
+    loop_color, loop_depth: the same view's colour and depth at the session's own resolution (before
+    ``input.scale``), which loop features are computed and lifted to 3D on; None: ``color`` and
+    ``depth`` are those images.
     """
 
     index: int
@@ -50,3 +51,4 @@ class Frame:
     depth: np.ndarray
     intrinsics: Intrinsics
     loop_color: np.ndarray | None = None
+    loop_depth: np.ndarray | None = None

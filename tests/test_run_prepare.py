@@ -65,7 +65,9 @@ def test_scale_resizes_frames_and_intrinsics():
     assert f.intrinsics == k.scaled(0.5) == prep.intrinsics
     assert np.isin(f.depth, sf.depth).all()  # no depth invented between surfaces
     np.testing.assert_array_equal(f.loop_color, sf.color)  # loop features see the session's own resolution
-    assert FramePreparer(Calibration(k))(sf).loop_color is None  # unscaled: the colour itself
+    np.testing.assert_array_equal(f.loop_depth, sf.depth)  # and are lifted to 3D with its depth
+    unscaled = FramePreparer(Calibration(k))(sf)
+    assert unscaled.loop_color is None and unscaled.loop_depth is None  # unscaled: the images themselves
 
 
 def test_unsupported_distortion_model_is_bad_input():

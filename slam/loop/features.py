@@ -12,9 +12,13 @@ contrast, halving from ``fast_threshold`` until ``min_keypoints`` corners are fo
 first). A fixed working width also keeps the retrieval score's scale: the selective match kernel
 is normalised by both images' self-similarity, and with the same image size the images bring
 about the same number of descriptors, so s_r means the same whatever the SLAM's resolution.
-The keypoints are then expressed in the SLAM image's pixels (where the depth is), their pyramid
-scales (localisation uncertainty) in SLAM pixels too, but never below one: a keypoint is lifted to 3D with the depth of its SLAM pixel, so its 3D point is not
-known more finely than that pixel, however sharp the corner in the larger image.
+The keypoints are then expressed in the SLAM image's pixels, their pyramid scales (localisation
+uncertainty) in SLAM pixels too. Given the session's own depth image, each keypoint also takes its
+depth there (``FrameFeatures.depths``, at the session pixel under the corner, 0 on a depth edge or
+where invalid), so its 3D point is as fine as the session, not the SLAM image: at ``--scale`` 0.25
+a SLAM pixel's depth is one sample of a 4×4 block, whose spread on a slanted surface moved
+relocalized poses by centimetres. A scale is then never below one session pixel; without that depth
+it is never below one SLAM pixel (the keypoint is lifted with its SLAM pixel's depth).
 """
 from __future__ import annotations
 
@@ -50,12 +54,14 @@ class FrameFeatures:
 
     keypoints: (N, 2) float64 pixel coordinates (x, y); descriptors: (N, 32) uint8 (256-bit ORB);
     scales: (N,) float64 pyramid scale of each keypoint (scale_factor**octave), its localisation
-    uncertainty in pixels relative to a level-0 keypoint.
+    uncertainty in pixels relative to a level-0 keypoint; depths: (N,) float64 metres of each keypoint
+    from a finer depth image than the one its pixels refer to (0: none), or None (lift from that image).
     """
 
     keypoints: np.ndarray
     descriptors: np.ndarray
     scales: np.ndarray
+    depths: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
@@ -82,11 +88,15 @@ def extract_orb(color: np.ndarray, params: OrbParams = OrbParams()) -> FrameFeat
     )
 
 
-def loop_features(color: np.ndarray, size: tuple[int, int], params: LoopFeatureParams = LoopFeatureParams()
-                  ) -> FrameFeatures:
+def loop_features(color: np.ndarray, size: tuple[int, int], params: LoopFeatureParams = LoopFeatureParams(),
+                  depth: np.ndarray | None = None, depth_edge: float = 0.05) -> FrameFeatures:
     """ORB features of the colour image ``color`` (any resolution of the session's view) in the pixel
-    frame of a ``size`` = (width, height) image of the same view (the SLAM's input)."""
+    frame of a ``size`` = (width, height) image of the same view (the SLAM's input). ``depth``: the
+    depth image aligned with ``color`` (metres, 0 invalid) that gives each keypoint its ``depths``
+    (``lift_depth`` with ``depth_edge``)."""
     h, w = color.shape[:2]
+    if depth is not None and depth.shape != (h, w):
+        raise ValueError(f"loop depth {depth.shape} and colour {color.shape[:2]} differ in size")
     work_w = params.working_width
     work_h = max(round(h * work_w / w), 1)
     if (w, h) != (work_w, work_h):
@@ -99,4 +109,28 @@ def loop_features(color: np.ndarray, size: tuple[int, int], params: LoopFeatureP
         threshold = max(threshold // 2, params.min_fast_threshold)
     sx, sy = size[0] / work_w, size[1] / work_h
     uv = np.stack([(feats.keypoints[:, 0] + 0.5) * sx - 0.5, (feats.keypoints[:, 1] + 0.5) * sy - 0.5], axis=1)
-    return FrameFeatures(uv.reshape(-1, 2), feats.descriptors, np.maximum(feats.scales * max(sx, sy), 1.0))
+    if depth is None:
+        return FrameFeatures(uv.reshape(-1, 2), feats.descriptors, np.maximum(feats.scales * max(sx, sy), 1.0))
+    at = np.stack([(feats.keypoints[:, 0] + 0.5) * w / work_w - 0.5, (feats.keypoints[:, 1] + 0.5) * h / work_h - 0.5],
+                  axis=1).reshape(-1, 2)
+    session_px = max(size[0] / w, size[1] / h)  # one session pixel in SLAM pixels
+    return FrameFeatures(uv.reshape(-1, 2), feats.descriptors, np.maximum(feats.scales * max(sx, sy), session_px),
+                         lift_depth(depth, at, depth_edge))
+
+
+def lift_depth(depth: np.ndarray, uv: np.ndarray, depth_edge: float, depth_min: float = 0.1,
+               depth_max: float = 10.0) -> np.ndarray:
+    """Depth (float64 metres) at each of the (N, 2) pixels ``uv``' nearest pixel; 0 where invalid, outside
+    [depth_min, depth_max] or on a depth edge (its 3×3 neighbourhood spans more than ``depth_edge`` of its
+    depth: ORB corners sit on object boundaries, where the depth mixes fore- and background)."""
+    d = depth.astype(np.float32)
+    valid = (d >= depth_min) & (d <= depth_max)
+    kernel = np.ones((3, 3), np.uint8)
+    lo = cv2.erode(np.where(valid, d, np.inf).astype(np.float32), kernel)
+    hi = cv2.dilate(np.where(valid, d, 0).astype(np.float32), kernel)
+    h, w = d.shape
+    x = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
+    y = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
+    z = d[y, x]
+    ok = valid[y, x] & ((hi[y, x] - lo[y, x]) <= depth_edge * z)
+    return np.where(ok, z, 0.0).astype(np.float64)

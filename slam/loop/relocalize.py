@@ -4,7 +4,8 @@ Pipeline (gslog's replacement for the paper's MASt3R step, PAPER.md "Loop detect
 
 1. ORB features in both images, matched by Hamming distance with Lowe's ratio test and a mutual
    (cross) check.
-2. Both ends of every match are lifted to 3D with their own measured depth. Keypoints on a depth
+2. Both ends of every match are lifted to 3D with their own measured depth (the features' own, from
+   the session's full-resolution depth, when they carry it: slam.loop.features). Keypoints on a depth
    edge (their 3×3 depth neighbourhood spans more than ``depth_edge`` of their depth) are dropped:
    ORB corners sit on object boundaries, where the depth at the keypoint mixes fore- and background.
 3. RANSAC over 3-point Kabsch (3D–3D) hypotheses — metric because both sides are measured depth —
@@ -36,7 +37,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from slam.loop.features import FrameFeatures, OrbParams, extract_orb
+from slam.loop.features import FrameFeatures, OrbParams, extract_orb, lift_depth
 from slam.types import Intrinsics
 
 
@@ -141,8 +142,8 @@ def relocalize(
         return res
 
     uv_c, uv_k = fc.keypoints[qi], fk.keypoints[ti]
-    z_c = _lift_depth(current_depth, uv_c, params)
-    z_k = _lift_depth(candidate_depth, uv_k, params)
+    z_c = _keypoint_depths(fc, qi, current_depth, params)
+    z_k = _keypoint_depths(fk, ti, candidate_depth, params)
     ok = (z_c > 0) & (z_k > 0)
     uv_c, uv_k, z_c, z_k = uv_c[ok], uv_k[ok], z_c[ok], z_k[ok]
     s_c, s_k = fc.scales[qi][ok], fk.scales[ti][ok]
@@ -254,19 +255,14 @@ def _check_frame(name: str, color: np.ndarray, depth: np.ndarray, intrinsics: In
                          f"the images are {depth.shape[1]}x{depth.shape[0]}")
 
 
-def _lift_depth(depth: np.ndarray, uv: np.ndarray, p: RelocalizationParams) -> np.ndarray:
-    """Depth at each keypoint's nearest pixel, 0 where invalid, out of range or on a depth edge."""
-    d = depth.astype(np.float32)
-    valid = (d >= p.depth_min) & (d <= p.depth_max)
-    kernel = np.ones((3, 3), np.uint8)
-    lo = cv2.erode(np.where(valid, d, np.inf).astype(np.float32), kernel)
-    hi = cv2.dilate(np.where(valid, d, 0).astype(np.float32), kernel)
-    h, w = d.shape
-    x = np.clip(np.rint(uv[:, 0]).astype(int), 0, w - 1)
-    y = np.clip(np.rint(uv[:, 1]).astype(int), 0, h - 1)
-    z = d[y, x]
-    ok = valid[y, x] & ((hi[y, x] - lo[y, x]) <= p.depth_edge * z)
-    return np.where(ok, z, 0.0).astype(np.float64)
+def _keypoint_depths(feats: FrameFeatures, index: np.ndarray, depth: np.ndarray, p: RelocalizationParams
+                     ) -> np.ndarray:
+    """Depth of the keypoints at ``index``: the features' own (from the session's finer depth) when they
+    carry it, else lifted from ``depth`` at their pixels."""
+    if feats.depths is not None:
+        z = feats.depths[index]
+        return np.where((z >= p.depth_min) & (z <= p.depth_max), z, 0.0)
+    return lift_depth(depth, feats.keypoints[index], p.depth_edge, p.depth_min, p.depth_max)
 
 
 def _backproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
