@@ -63,7 +63,7 @@ class LoopCloser:
         self.detector = OrbBowDetector(RetrievalParams(orb=orb, exclude_recent=lc.min_keyframe_gap, seed=cfg.seed))
         self.graph = PoseGraph(PoseGraphParams.from_config(lc))
         self.reloc = RelocalizationParams(orb=orb, overlap_depth=lc.overlap_depth, overlap_ratio=lc.overlap_ratio,
-                                          min_inliers=lc.min_inliers, seed=cfg.seed,
+                                          min_inliers=lc.min_inliers, min_inlier_ratio=lc.min_inlier_ratio, seed=cfg.seed,
                                           max_sigma_translation=lc.max_sigma_translation,
                                           max_sigma_rotation_deg=lc.max_sigma_rotation_deg)
         self._previous: Keyframe | None = None
