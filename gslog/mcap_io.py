@@ -13,6 +13,10 @@ Writer (``McapWriter``)
   time (default 0.5 s, by a background thread even while nothing is written), so a SIGKILLed
   file keeps every message written more than a second before the kill. ``flush_interval_s=None``
   turns this off (chunk boundaries then depend only on sizes).
+- ``compact_level=N``: once finished, the file is rewritten with its messages in size-bound chunks
+  (``chunk_size``) compressed at zstd level N (``compact``): the twice-a-second chunks a live
+  recording needs compress worse and index at about 20 bytes per topic each. A file that cannot be
+  rewritten (a full disk) is kept as written.
 - The file is written under a temporary name beside ``path`` (``NAME.<random>.partial``,
   :mod:`gslog.outputs`) and renamed to ``path`` when finished, so ``path`` keeps its old content
   until then; a SIGKILLed writer leaves the ``.partial`` file, readable and recoverable.
@@ -53,7 +57,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from mcap.reader import make_reader
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import MCAP0_MAGIC as MCAP_MAGIC
@@ -63,7 +67,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from gslog.errors import InputError
 from gslog import cdr
-from gslog.library_internals import finalize_chunk
+from gslog.library_internals import finalize_chunk, zstd_level
 from gslog.messages import SCHEMAS as STANDARD_SCHEMAS
 from gslog.outputs import check_outputs, commit, partial_path, write_error, writes_in_place
 
@@ -132,9 +136,11 @@ class McapWriter:
         flush_interval_s: float | None = 0.5,
         chunk_size: int = 4 * 1024 * 1024,
         compression: str = "zstd",
+        compact_level: int | None = None,
     ):
         self.path = Path(path)
         self.keep_on_error = keep_on_error
+        self._chunk_size, self._compact_level = chunk_size, compact_level
         if compression not in _COMPRESSION:
             raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}")
         # written under partial_path until finished (gslog.outputs); devices and pipes directly
@@ -267,7 +273,23 @@ class McapWriter:
                 raise write_error(self.path, e) from None
             self._closed = True
             if self.partial_path != self.path:
-                commit(self.partial_path, self.path)
+                commit(self._compacted(), self.path)
+
+    def _compacted(self) -> Path:
+        """The finished partial file, rewritten by ``compact`` when asked for and possible."""
+        if self._compact_level is None:
+            return self.partial_path
+        try:
+            target = partial_path(self.path)
+        except InputError:
+            return self.partial_path
+        try:
+            compact(self.partial_path, target, self._compact_level, self._chunk_size)
+        except OSError:
+            target.unlink(missing_ok=True)
+            return self.partial_path
+        self.partial_path.unlink()
+        return target
 
     def discard(self) -> None:
         """Stop writing and remove what was written (``path`` keeps its old content, if any)."""
@@ -644,6 +666,35 @@ class _Scan:
         msgs += [m for m in self.loose if wanted(m)]
         for m in sorted(msgs, key=lambda m: m.log_time):
             yield self._raw(m)
+
+
+def compact(src: str | os.PathLike, dst: str | os.PathLike, level: int = 19,
+            chunk_size: int = 4 * 1024 * 1024) -> None:
+    """Copy the finished MCAP ``src`` record for record into ``dst`` (a new file): the same schemas,
+    channels, metadata, attachments and messages (data, times, sequence) in the same order, in chunks
+    closed by size only and compressed at zstd ``level``."""
+    with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+        w = _RawWriter(f_out, chunk_size=chunk_size, compression=CompressionType.ZSTD, enable_data_crcs=True)
+        schemas: dict[int, int] = {0: 0}
+        channels: dict[int, int] = {}
+        with zstd_level(level):
+            for rec in StreamReader(f_in, skip_magic=False).records:
+                if isinstance(rec, Header):
+                    w.start(profile=rec.profile, library=rec.library)
+                elif isinstance(rec, DataEnd):
+                    break  # the summary that follows is the writer's to make
+                elif isinstance(rec, Schema) and rec.id not in schemas:
+                    schemas[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+                elif isinstance(rec, Channel) and rec.id not in channels:
+                    channels[rec.id] = w.register_channel(rec.topic, rec.message_encoding, schemas[rec.schema_id],
+                                                          dict(rec.metadata))
+                elif isinstance(rec, Message):
+                    w.add_message(channels[rec.channel_id], rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                elif isinstance(rec, Metadata):
+                    w.add_metadata(rec.name, dict(rec.metadata))
+                elif isinstance(rec, Attachment):
+                    w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            w.finish()
 
 
 def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict:

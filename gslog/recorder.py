@@ -21,6 +21,10 @@ from gslog.map_codec import grids_of_config
 from gslog.mcap_io import McapWriter, sigint_held
 from slam.events import Timing
 
+# zstd level of the finished run file (gslog.mcap_io.compact; the sample at 320x240: 3 -> 19 in one
+# size-bound chunk instead of twice-a-second ones cost about a second at the end of a run)
+COMPACT_LEVEL = 19
+
 
 def event_messages(event, ctx: E.Context | None = None) -> list[tuple[str, dict]]:
     """The (topic, message dict) pairs that record ``event`` (:mod:`gslog.run_events`); ``ctx``: the
@@ -36,9 +40,11 @@ class RunRecorder:
     ``poses`` the pose estimates written (counted by the writer with each write: what the summary calls frames)."""
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, dict[str, str]]):
-        self._w = McapWriter(path, metadata, schemas=E.SCHEMAS, keep_on_error=True, flush_interval_s=0.5)
+        self._w = McapWriter(path, metadata, schemas=E.SCHEMAS, keep_on_error=True, flush_interval_s=0.5,
+                             compact_level=COMPACT_LEVEL)
         self.path = self._w.path
         self.seconds = 0.0
+        self.finish_seconds = 0.0  # finishing the file (its rewrite at COMPACT_LEVEL), after the summary was written
         config = metadata.get(R.CONFIG_METADATA) or {}
         self._ctx = E.Context(grids_of_config(config))  # the grids the back-end publishes its map on
         self._final_points = json.loads(config.get("record.final_points", "false")) is True
@@ -90,10 +96,14 @@ class RunRecorder:
         self._w.add_metadata(name, data)
 
     def close(self) -> None:
+        t0 = time.perf_counter()
         self._w.close()
+        self.finish_seconds = time.perf_counter() - t0
 
     def __enter__(self) -> "RunRecorder":
         return self
 
     def __exit__(self, *exc) -> None:
+        t0 = time.perf_counter()
         self._w.__exit__(*exc)
+        self.finish_seconds = time.perf_counter() - t0

@@ -334,6 +334,8 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 rec.final_estimate(stamps, poses, np.eye(4) if result.ate is None else result.ate.alignment.matrix())
                 rec.add_metadata(R.SUMMARY_METADATA, result.summary_metadata())
                 rec.add_metadata(R.RESOURCES_METADATA, result.resources_metadata())
+    result.wall_s += rec.finish_seconds  # the file's rewrite: the summary inside it was written before
+    result.stage_s["recording"] += rec.finish_seconds
     return result
 
 

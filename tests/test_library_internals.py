@@ -34,3 +34,30 @@ def test_finalize_chunk_writes_the_open_chunk_now():
     buf.seek(0)
     assert [m.log_time for _, _, m in make_reader(buf).iter_messages()] == [1, 2]
     assert len(make_reader(io.BytesIO(buf.getvalue())).get_summary().chunk_indexes) == 2
+
+
+def _file(level: int | None) -> bytes:
+    import numpy as np
+
+    buf = io.BytesIO()
+    w = Writer(buf, chunk_size=1 << 22)
+    w.start(profile="ros2", library="test")
+    sid = w.register_schema(M.POSE_STAMPED, SchemaEncoding.ROS2, M.SCHEMAS[M.POSE_STAMPED].encode())
+    cid = w.register_channel("/p", MessageEncoding.CDR, sid)
+    rng = np.random.default_rng(0)
+    for i in range(400):  # compressible, not trivially: small ints in float32
+        w.add_message(cid, log_time=i, data=rng.integers(0, 40, 256).astype(np.float32).tobytes(), publish_time=i)
+    if level is None:
+        w.finish()
+    else:
+        with L.zstd_level(level):
+            w.finish()
+    return buf.getvalue()
+
+
+def test_zstd_level_sets_the_chunk_compression_level_of_mcap_writers():
+    default, strong = _file(None), _file(19)
+    assert len(strong) < 0.97 * len(default), (len(strong), len(default))
+    read = [[(m.log_time, m.data) for _, _, m in make_reader(io.BytesIO(b)).iter_messages()] for b in (default, strong)]
+    assert read[0] == read[1] and len(read[0]) == 400
+    assert _file(None) == default  # the level is back to mcap's own after the block

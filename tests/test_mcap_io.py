@@ -214,3 +214,54 @@ def test_ctrl_c_while_a_frame_is_recorded_writes_the_whole_frame_and_counts_it(t
     assert rec.poses == 3  # what the run's summary counts as frames is what the file holds
     with McapReader(path) as r:
         assert not r.truncated and r.topic_counts()[R.POSE_TOPIC] == 3
+
+
+def _records(path):
+    """Everything a reader sees of a file but its chunking: header, schemas, channels and messages in file
+    order, then metadata and attachments in file order (they stand outside chunks, so between them and
+    the messages the order is the chunking's)."""
+    from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    out, loose = [], []
+    with open(path, "rb") as f:
+        for rec in StreamReader(f).records:
+            if isinstance(rec, DataEnd):
+                break
+            if isinstance(rec, (Metadata, Attachment)):
+                loose.append(rec)
+            elif isinstance(rec, (Header, Schema, Channel)):
+                out.append(rec)
+            elif isinstance(rec, Message):
+                out.append((rec.channel_id, rec.sequence, rec.log_time, rec.publish_time, rec.data))
+    with open(path, "rb") as f:
+        from mcap.reader import make_reader
+
+        chunks = len(make_reader(f).get_summary().chunk_indexes)
+    return out + loose, chunks
+
+
+def test_compact_level_rewrites_a_finished_file_smaller_with_every_record_kept(tmp_path):
+    """A run is written in small chunks (flushed as it goes); finished with ``compact_level`` it is
+    rewritten in size-bound chunks at that zstd level: the same records in the same order, fewer
+    bytes, and no temporary file left."""
+    plain, compacted = tmp_path / "plain.mcap", tmp_path / "compact.mcap"
+    for path, level in ((plain, None), (compacted, 19)):
+        with McapWriter(path, {"test": {"k": "v"}}, schemas={DELTA: DELTA_TEXT}, flush_interval_s=None,
+                        compact_level=level) as w:
+            rng = np.random.default_rng(1)
+            for i in range(60):
+                w.write("/delta", DELTA, 1000 + i, {"frame": i, "values": rng.integers(0, 9, 200).astype(np.float32),
+                                                     "items": [{"name": f"n{i}", "v": i / 2}]})
+                w.write(M.COLOR_TOPIC, M.IMAGE, 999 + i, M.image(999 + i, "cam", np.full((8, 8, 3), i, np.uint8)))
+                if i % 5 == 4:
+                    w.flush()  # what the recorder's timer does twice a second
+            w.add_metadata("summary", {"frames": "60"})
+    (a, chunks_a), (b, chunks_b) = _records(plain), _records(compacted)
+    assert a == b and len(a) > 120
+    assert chunks_a == 12 and chunks_b == 1
+    assert compacted.stat().st_size < 0.8 * plain.stat().st_size
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["compact.mcap", "plain.mcap"]
+    with McapReader(compacted) as r:
+        assert r.metadata == {"test": {"k": "v"}, "summary": {"frames": "60"}}
+        assert r.topic_counts() == {M.COLOR_TOPIC: 60, "/delta": 60}

@@ -196,13 +196,17 @@ def _rerun(*args, **kw) -> subprocess.Popen:
 
 
 def _stop(proc: subprocess.Popen) -> str:
+    """Stop the viewer (Ctrl-C: `rerun --save` finishes its file and exits) and return its stderr. One that
+    has not exited 30 s after the Ctrl-C (seen once on a loaded machine, after it had written everything)
+    is killed: the callers check the file's content themselves."""
     if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)  # Ctrl-C: `rerun --save` finishes its file and exits
+        proc.send_signal(signal.SIGINT)
     try:
         _, err = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        err = b"(killed 30 s after Ctrl-C) " + err
     return err.decode(errors="replace")
 
 
