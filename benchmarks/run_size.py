@@ -1,6 +1,7 @@
 """Run file size on the sample session: run KiB/frame, its share of the session, recorder time,
-format 4 (gslog.map_codec) against format 3 (every updated row in grid quanta) and format 1 (plain
-updated rows) for the same events, and where format 4's bytes go.
+format 5 (gslog.map_codec: added rows in grid quanta too) against format 4 (added rows plain), format 3
+(every updated row in grid quanta) and format 1 (plain updated rows) for the same events, and where
+format 5's bytes go.
 
     .venv/bin/python benchmarks/run_size.py                       # 160x120 and 320x240, 30 frames
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 160x120
@@ -8,10 +9,10 @@ updated rows) for the same events, and where format 4's bytes go.
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 320x240 --set publish.enabled=false \
         --set record.snapshot_every=10 --set record.final_snapshot=false   # the defaults before issue 11's item 4
 
-Each run is replayed once (recorded in format 4 by gslog run: "file", with the final trajectory and
-point cloud; its chunks are closed every half second, so about one map delta each); its events are
-then read back and recorded again in each format, a chunk closed after each map delta (so the sizes
-do not depend on the machine's load), so the sizes and the recorder times are for the same events.
+Each run is replayed once (recorded in format 5 by gslog run: "file", with the final trajectory and
+point cloud); its events are then read back and recorded again in each format, each file finished as
+gslog run finishes its own (rewritten in size-bound chunks at zstd level 19, so the sizes do not depend
+on the machine's load), so the sizes and the recorder times are for the same events.
 Timings are wall-clock: read them with the load average printed.
 
 "where" splits the format-4 file by what it carries, each part zstd-compressed on its own (so the
@@ -37,41 +38,39 @@ from gslog import run_events as E  # noqa: E402
 from gslog import run_format as R  # noqa: E402
 from gslog.map_codec import GRIDS, RESIDUAL_FIELDS, grids_of_config  # noqa: E402
 from gslog.mcap_io import McapWriter  # noqa: E402
-from gslog.recorder import event_messages  # noqa: E402
+from gslog.recorder import COMPACT_LEVEL, event_messages  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
 from slam.events import MapDelta  # noqa: E402
 
-FORMATS = ("4", "3", "1")
+FORMATS = ("5", "4", "3", "1")
 UPDATE_FIELDS = ("id_steps", "changed", *RESIDUAL_FIELDS, "escapes", *(f"{g}_fix" for g in GRIDS))  # of any version
 SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 
 
 def _record_as(version: str, events, meta: dict, gt, path: Path) -> float:
-    """``events`` recorded as format ``version`` ("4": the recorder; "3", "1": the older MapDelta
+    """``events`` recorded as format ``version`` ("5": the recorder; "4", "3", "1": the older MapDelta
     schemas and codings), returning the recorder's seconds."""
-    schemas = {**E.SCHEMAS, E.Delta.schema: {"4": E.SCHEMAS[E.Delta.schema], "3": E.map_delta_v3_schema(),
-                                             "1": E.map_delta_v1_schema()}[version]}
+    schemas = {**E.SCHEMAS, E.Delta.schema: {"5": E.SCHEMAS[E.Delta.schema], "4": E.map_delta_v4_schema(),
+                                             "3": E.map_delta_v3_schema(), "1": E.map_delta_v1_schema()}[version]}
     run_meta = {**meta, R.RUN_METADATA: {**meta[R.RUN_METADATA], "format_version": version}}
     t0 = time.perf_counter()
-    with McapWriter(path, run_meta, schemas=schemas, flush_interval_s=None) as w:
+    with McapWriter(path, run_meta, schemas=schemas, flush_interval_s=None, compact_level=COMPACT_LEVEL) as w:
         if gt is not None:
             for s, T in zip(gt.stamps_ns, gt.poses):
                 w.write(R.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, int(s), M.pose_stamped(int(s), M.WORLD_FRAME, T))
-        ctx = E.Context(grids_of_config(meta.get(R.CONFIG_METADATA)), "3" if version == "3" else R.FORMAT_VERSION)
+        ctx = E.Context(grids_of_config(meta.get(R.CONFIG_METADATA)), version if version in ("3", "4") else R.FORMAT_VERSION)
         for e in events:
             for topic, msg in event_messages(e, ctx):
                 if isinstance(e, MapDelta) and version == "1":
                     msg = E.map_delta_v1_message(msg, E.splat_array(e.updated))
                 schema = E.TOPIC_SCHEMAS[topic]
                 w.write_encoded(topic, schema, e.stamp_ns, E.encode(schema, msg, schemas[schema]))
-            if isinstance(e, MapDelta):
-                w.flush()  # a chunk a map delta, as gslog run's half-second chunks about are, whatever the load
     return time.perf_counter() - t0
 
 
 def record_all(run_path: Path, out_dir: Path) -> dict[str, tuple[int, float]]:
-    """The run's events recorded in formats 4, 3 and 1: {format: (bytes, recorder seconds)}; the
-    three rebuild the same map, bit for bit, at every delta."""
+    """The run's events recorded in formats 5, 4, 3 and 1: {format: (bytes, recorder seconds)}; all
+    rebuild the same map, bit for bit, at every delta."""
     with open_run(run_path) as run:
         meta = {k: v for k, v in run.metadata.items() if k != R.SUMMARY_METADATA}
         gt = run.ground_truth()
@@ -170,7 +169,7 @@ def main() -> None:
                   + " ".join(f"{sizes[v][1]:>8.2f}" for v in FORMATS)
                   + f" {ate * 1e3:>7.2f} {path.stat().st_size / 1e6:>8.3f} "
                   f"{path.stat().st_size / frames / session_per_frame:>15.1%}", flush=True)
-            print(breakdown(d / "v4.mcap", frames, session_per_frame), flush=True)
+            print(breakdown(d / "v5.mcap", frames, session_per_frame), flush=True)
             print(breakdown(d / "v3.mcap", frames, session_per_frame).replace("where:", "v3 where:"), flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
 

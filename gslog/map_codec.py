@@ -1,4 +1,4 @@
-"""Lossless coding of map deltas against the map before them (run format versions 2, 3 and 4).
+"""Lossless coding of map deltas against the map before them (run format versions 2 to 5).
 
 Mapping nudges many splats it sees at every keyframe, so a delta's ``updated`` rows are much of
 the map, each a little different from its previous value. They are recorded as residuals against
@@ -29,9 +29,15 @@ zigzag int64 byte planes, ``_fix`` likewise. Version 2 (no grids) recorded each 
 the new values XOR those of their prediction, split into byte planes (all first bytes, then all
 second bytes, ...), so the high bytes that did not change became long runs of zeros.
 
-Added splats stay plain typed arrays (a ROS 2 tool reads them without gslog); ids of updated rows
-are written as steps (the first id, then the differences), which are small: since version 3 as uint64
-byte planes, so the seven high planes are zero runs.
+Version 5 (:func:`encode_added`) codes a delta's added splats too, when the map is on grids: each
+float as its whole grid quanta q, as zigzag int64 byte planes; centres and d_c as q minus the previous
+row's (a keyframe's splats are added in pixel order, so neighbours lie close), the other floats as q
+itself (neighbours' rotations and colours differ about as much as they vary: measured, q alone
+compresses best), integers as the difference from the previous row, ``_fix`` fields as above. On the
+sample at 320×240 the added rows took 223 KB as plain arrays and 152 KB so (zstd level 19). Before
+version 5, and without grids, they are plain typed arrays (a ROS 2 tool reads those without gslog).
+Ids of updated (and added) rows are written as steps (the first id, then the differences), which are
+small: since version 3 as uint64 byte planes, so the seven high planes are zero runs.
 """
 from __future__ import annotations
 
@@ -316,6 +322,50 @@ def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | N
     return SplatArrays(ids=ids, **values)
 
 
+# --- version 5: added rows --------------------------------------------------------------------
+ROW_DELTA = ("means", "d_c")  # floats coded as their quanta minus the previous row's (the others: quanta)
+ROW_INTS = ("t_c", "t_l")
+_WIDTHS = {"means": 3, "quats": 4, "scales": 2, "colors": 3}
+
+
+def _along_rows(k: np.ndarray) -> np.ndarray:
+    return np.diff(k, axis=0, prepend=np.zeros((1,) + k.shape[1:], np.int64))
+
+
+def encode_added(added: SplatArrays, grids: dict[str, int]) -> dict:
+    """Version 5 gslog_msgs/SplatRows of ``added`` (module docstring); all fields empty for no rows."""
+    if len(added) == 0:
+        return {name: np.zeros(0, np.uint8) for name in ("id_steps", *GRIDS, *(g + "_fix" for g in GRIDS), *ROW_INTS)} \
+            | {"active": np.zeros(0, bool)}
+    msg = {"id_steps": _id_planes(added.ids), "active": added.active}
+    for name in GRIDS:
+        value = getattr(added, name)
+        zero = np.zeros_like(value)
+        grid = _step_grid(name, grids)
+        q = quantum_steps(value, zero, *grid)
+        msg[name] = _zigzag_planes(_along_rows(q) if name in ROW_DELTA else q)
+        msg[name + "_fix"] = residual(value, from_steps(zero, q, *grid))
+    for name in ROW_INTS:
+        msg[name] = _zigzag_planes(_along_rows(getattr(added, name)))
+    return msg
+
+
+def decode_added(msg, grids: dict[str, int]) -> SplatArrays:
+    """The added splats of a decoded gslog_msgs/SplatRows."""
+    ids = _ids_of(msg.id_steps)
+    n = len(ids)
+    values = {"ids": ids, "active": np.asarray(msg.active, bool)}
+    for name in GRIDS:
+        shape = (n, _WIDTHS[name]) if name in _WIDTHS else (n,)
+        k = _zigzag_values(getattr(msg, name), shape)
+        q = np.cumsum(k, axis=0) if name in ROW_DELTA else k
+        zero = np.zeros(shape, np.float32)
+        values[name] = apply_residual(getattr(msg, name + "_fix"), from_steps(zero, q, *_step_grid(name, grids)))
+    for name in ROW_INTS:
+        values[name] = np.cumsum(_zigzag_values(getattr(msg, name), (n,)))
+    return SplatArrays(**values)
+
+
 def grid_fields(grids: dict[str, int] | None) -> dict:
     """MapDelta.grid_bits of the grids the map is published on (empty: full precision)."""
     return {"grid_bits": np.array([grids[g] for g in GRIDS] if grids else [], np.uint8)}
@@ -360,10 +410,12 @@ class MapCoder:
     """The map as the run's deltas leave it, for coding the next delta against it (recorder and
     reader keep one each, fed the same deltas in sequence order)."""
 
-    def __init__(self, grids: dict[str, int] | None = None, version: str = "4") -> None:
+    def __init__(self, grids: dict[str, int] | None = None, version: str = "5") -> None:
         self.state = SplatArrays.empty()
         self.grids = grids  # the recorder's: the grids the back-end publishes on (None: full precision)
-        self.encode_update = {"3": encode_update_v3, "4": encode_update}[version]  # "3": to write files to compare with
+        # "3" and "4": to write files to compare with
+        self.encode_update = {"3": encode_update_v3, "4": encode_update, "5": encode_update}[version]
+        self.code_added = version == "5" and bool(grids)  # added rows as SplatRows (else plain)
         self.correction: dict[int, np.ndarray] | None = None  # of the last applied pose graph, for the next delta
         # the sign of each value's last move (0: none yet), per float field: int8 like its values, a row per id of trend_ids
         self.trend_ids = np.zeros(0, np.int64)

@@ -17,7 +17,7 @@ import numpy as np
 from gslog import cdr
 from gslog import messages as M
 from gslog import run_format as R
-from gslog.map_codec import MapCoder, correction_from, grids_from
+from gslog.map_codec import MapCoder, correction_from, decode_added, encode_added, grids_from
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
     PoseGraphResult, SplatArrays, Timing, apply_map_delta,
@@ -139,15 +139,16 @@ class Delta(EventSpec):
     event, topic, schema = MapDelta, R.MAP_DELTA_TOPIC, "gslog_msgs/msg/MapDelta"
     definition = """\
 # A change of the back-end map. Apply in sequence order: drop removed_ids, overwrite the rows of
-# updated (all fields; decoded against the map before this delta), append added, then set active
-# for activated_ids / deactivated_ids.
+# updated (all fields; decoded against the map before this delta), append added (added_rows when
+# the map is on grids, added otherwise), then set active for activated_ids / deactivated_ids.
 std_msgs/Header header   # stamp: the sensor time of the keyframe that caused it
 uint32 frame_index
 int32 keyframe_id
 uint32 sequence          # 0, 1, 2, ... over the run
 bool synced              # the front-end tracks against this map from now on
 string reason            # init, keyframe, loop, refine, iteration
-SplatArray added
+SplatArray added         # plain, when the map is published at full precision (grid_bits empty)
+SplatRows added_rows     # coded in grid quanta, when it is on grids
 int64[] removed_ids
 SplatUpdate updated
 int64[] activated_ids
@@ -160,25 +161,32 @@ uint32 n_active
 uint32 iterations        # mapping iterations since the previous delta
 float64[<=1] loss        # mean mapping loss over them; empty when there were none
 """
-    deps = (("gslog_msgs/SplatArray", R.SPLAT_ARRAY_DEFINITION), ("gslog_msgs/SplatUpdate", R.SPLAT_UPDATE_DEFINITION), *R.HEADER_DEPS)
+    deps = (("gslog_msgs/SplatArray", R.SPLAT_ARRAY_DEFINITION), ("gslog_msgs/SplatRows", R.SPLAT_ROWS_DEFINITION),
+            ("gslog_msgs/SplatUpdate", R.SPLAT_UPDATE_DEFINITION), *R.HEADER_DEPS)
 
     def write(self, e: MapDelta, ctx: Context) -> dict:
-        """Its updated rows coded against the context's map (which moves on to the map after it)."""
+        """Its updated rows coded against the context's map (which moves on to the map after it), its
+        added rows in grid quanta when the map is on grids."""
+        coded = ctx.coder.code_added
         update, correction = ctx.coder.encode(e)
+        added = {"added": splat_array(SplatArrays.empty() if coded else e.added),  # (older schemas: no added_rows)
+                 "added_rows": encode_added(e.added if coded else SplatArrays.empty(), ctx.coder.grids or {})}
         return {
             "header": _header(e.stamp_ns), "frame_index": e.frame_index, "keyframe_id": e.keyframe_id,
             "sequence": e.sequence, "synced": bool(e.synced), "reason": e.reason,
-            "added": splat_array(e.added), "removed_ids": e.removed_ids, "updated": update,
+            **added, "removed_ids": e.removed_ids, "updated": update,
             "activated_ids": e.activated_ids, "deactivated_ids": e.deactivated_ids, **correction,
             "n_splats": e.n_splats, "n_active": e.n_active, "iterations": e.iterations, "loss": R.optional(e.loss)}
 
     def read(self, m, ctx: Context) -> MapDelta:
-        """Updated rows of versions 2 to 4 are decoded against the context's map (every delta before
+        """Added rows of version 5 are decoded from their quanta; updated rows of versions 2 to 5 against the context's map (every delta before
         this one, in order; the message's own fields say which version coded them); version 1 rows are plain."""
         plain = hasattr(m.updated, "ids")  # version 1: a SplatArray
+        coded = hasattr(m, "added_rows") and len(m.added_rows.id_steps) > 0  # version 5, on grids
         d = MapDelta(
             stamp_ns=_stamp(m), frame_index=m.frame_index, keyframe_id=m.keyframe_id,
-            sequence=m.sequence, synced=m.synced, reason=m.reason, added=splats_of(m.added),
+            sequence=m.sequence, synced=m.synced, reason=m.reason,
+            added=decode_added(m.added_rows, grids_from(m)) if coded else splats_of(m.added),
             removed_ids=m.removed_ids, updated=splats_of(m.updated) if plain else SplatArrays.empty(),
             activated_ids=m.activated_ids, deactivated_ids=m.deactivated_ids, n_splats=m.n_splats,
             n_active=m.n_active, iterations=m.iterations, loss=R.optional_value(m.loss))
@@ -352,11 +360,22 @@ def decode(schema_name: str, data: bytes, text: str | None = None):
     return cdr.decode(schema_name, data, SCHEMAS[schema_name] if text is None else text)
 
 
+_SEP = M.msgdef("", ("x", "")).splitlines()[1] + "\n"  # between a definition and each dependency's
+
+
+def map_delta_v4_schema() -> str:
+    """gslog_msgs/MapDelta as format version 4 defined it (added rows plain only), for writing version-4
+    files to compare with (tests, benchmarks/run_size.py; ``Context(grids, version="4")``)."""
+    main, *deps = SCHEMAS[Delta.schema].split(_SEP)
+    main = "\n".join(line for line in main.splitlines() if not line.startswith("SplatRows added_rows")) + "\n"
+    return main + "".join(_SEP + d for d in deps if not d.startswith("MSG: gslog_msgs/SplatRows"))
+
+
 def map_delta_v1_schema() -> str:
     """gslog_msgs/MapDelta as format version 1 defined it (updated rows as a plain SplatArray, no
     correction), for writing version-1 files to compare with (tests, benchmarks/run_size.py)."""
-    sep = M.msgdef("", ("x", "")).splitlines()[1] + "\n"
-    main, *deps = SCHEMAS[Delta.schema].split(sep)
+    sep = _SEP
+    main, *deps = map_delta_v4_schema().split(sep)
     main = main.replace("SplatUpdate updated", "SplatArray updated")
     main = "\n".join(line for line in main.splitlines()
                      if not line.startswith(("int32[] correction", "float64[] correction", "uint8[] grid_bits")))
@@ -367,7 +386,7 @@ def map_delta_v3_schema() -> str:
     """gslog_msgs/MapDelta as format version 3 defined it (its SplatUpdate: every row of every
     field), for writing version-3 files to compare with (tests, benchmarks/run_size.py; their
     updated rows from ``Context(grids, version="3")``)."""
-    return SCHEMAS[Delta.schema].replace(R.SPLAT_UPDATE_DEFINITION.rstrip("\n"), R.SPLAT_UPDATE_V3_DEFINITION.rstrip("\n"))
+    return map_delta_v4_schema().replace(R.SPLAT_UPDATE_DEFINITION.rstrip("\n"), R.SPLAT_UPDATE_V3_DEFINITION.rstrip("\n"))
 
 
 def map_delta_v1_message(message: dict, updated) -> dict:

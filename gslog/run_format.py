@@ -39,11 +39,11 @@ MAP_FRAME = "map"  # the SLAM's own frame (its first camera): every estimate and
 CAMERA_FRAME = "slam_camera"  # the estimated camera (child of map in /tf)
 
 # --- metadata records -----------------------------------------------------------------------
-# 4: updated rows only where they differ from their prediction, steps four bits each; 3: the map
+# 5: added rows on grids coded in quanta (gslog_msgs/SplatRows); 4: updated rows only where they differ from their prediction, steps four bits each; 3: the map
 # published on grids, updated rows in grid quanta; 2: updated map rows coded against their
 # prediction (gslog.map_codec); 1: plain rows
-FORMAT_VERSION = "4"
-READABLE_VERSIONS = ("1", "2", "3", "4")
+FORMAT_VERSION = "5"
+READABLE_VERSIONS = ("1", "2", "3", "4", "5")
 RUN_METADATA = "gslog.run"  # provenance: session hash, versions, platform, seed
 CONFIG_METADATA = "gslog.config"  # the fully resolved config, dotted keys -> JSON values
 SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
@@ -74,6 +74,33 @@ bool[] active            # N: in the active map M_A
 int64[] t_c              # N: closest observing keyframe id (the anchor in map correction)
 float32[] d_c            # N: distance to that keyframe's camera centre (m)
 int64[] t_l              # N: last observing keyframe id
+"""
+
+SPLAT_ROWS_DEFINITION = """\
+# N splats a map delta adds (format 5, the map on grids: MapDelta.grid_bits), sorted by id, coded in
+# grid quanta (gslog.map_codec.encode_added): each float's q = its value in whole quanta (absolute
+# grids: value * 2^bits rounded; scales: the float's bits shifted down to the last of its significant
+# bits, the leading bit counted). means and d_c carry each row's q minus the previous row's (the first
+# row's minus 0), the other floats q itself; t_c and t_l each row's value minus the previous row's. All
+# zigzag-coded (0, -1, 1, ... -> 0, 1, 2, ...) int64, row-major, as byte planes (every value's first
+# byte, then every second byte, ...). A _fix field holds the bits of the values XOR those of their q's
+# value (empty: all on the grid). Any field is empty when all its values are zero.
+uint8[] id_steps         # N uint64 as byte planes: the first row's id, then each id minus the previous one
+uint8[] means            # N*3 (quanta: 2^-means_bits m)
+uint8[] means_fix
+uint8[] quats            # N*4 (quanta: 2^-quats_bits)
+uint8[] quats_fix
+uint8[] scales           # N*2 (quanta: the last of scales_bits significant bits)
+uint8[] scales_fix
+uint8[] colors           # N*3 (quanta: 2^-colors_bits)
+uint8[] colors_fix
+uint8[] opacities        # N (quanta: 2^-opacities_bits)
+uint8[] opacities_fix
+uint8[] d_c              # N (quanta: 2^-d_c_bits m)
+uint8[] d_c_fix
+bool[] active            # N, plain
+uint8[] t_c              # N
+uint8[] t_l              # N
 """
 
 SPLAT_UPDATE_DEFINITION = """\

@@ -158,12 +158,12 @@ def test_version_3_grid_quanta_are_exact_for_any_value_and_cheap_on_the_grid():
 
 def test_a_newer_format_version_is_a_one_line_error(tmp_path, gslog_cli):
     path = tmp_path / "future.mcap"
-    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "5"}}) as rec:
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "6"}}) as rec:
         rec.record([_delta(0, "init", SplatArrays.empty(), splats(3))])
-    with pytest.raises(InputError, match="run format version 5; this gslog reads versions 1, 2, 3, 4"):
+    with pytest.raises(InputError, match="run format version 6; this gslog reads versions 1, 2, 3, 4, 5"):
         open_run(path)
     r = gslog_cli("export", path, "--ply", tmp_path / "m.ply")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 5" in r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 6" in r.stderr
 
 
 # --- format 4 -----------------------------------------------------------------------------------
@@ -318,3 +318,56 @@ def test_format_4_codes_steps_along_each_values_last_move_and_a_recorded_run_reb
     # -3 quanta is zigzag 5 the first time; then the values' trend is down, and the same move is coded as +3 (6)
     means = [u.means.tolist() for u in updates[1:]]
     assert means[0] == [0x55] * 30 and means[1] == means[2] == [0x66] * 30
+
+
+def _added_round_trip(added: SplatArrays, grids=GRIDS) -> dict:
+    msg = C.encode_added(added, grids)
+    text = R.SPLAT_ROWS_DEFINITION
+    decoded = C.decode_added(E.decode("gslog_msgs/msg/SplatRows", E.encode("gslog_msgs/msg/SplatRows", msg, text), text),
+                             grids)
+    assert _same_bits(decoded, added)
+    return msg
+
+
+def test_format_5_codes_added_rows_in_quanta_exactly_and_small_on_the_grid():
+    on_grid = rounded(splats(300, seed=5), CFG)
+    msg = _added_round_trip(on_grid)
+    assert all(len(msg[g + "_fix"]) == 0 for g in C.GRIDS)  # on the grids: no fix-up bytes
+    plain = sum(np.asarray(v).nbytes for v in splat_array(on_grid).values())
+    import zstandard
+    z = zstandard.ZstdCompressor(level=19)
+    coded = b"".join(np.asarray(v).tobytes() for v in msg.values())
+    assert len(z.compress(coded)) < 0.9 * len(z.compress(b"".join(np.asarray(v).tobytes()
+                                                                   for v in splat_array(on_grid).values()))), plain
+    off = on_grid.take(np.arange(len(on_grid)))  # off the grids, -0.0, NaN, infinities: still exact
+    off.means[0] = [-0.0, np.nan, np.inf]
+    off.scales[1, 0] = np.float32(3.3e-5)
+    off.colors[2] = [-np.inf, 1e-30, 0.123456]
+    off.d_c[3] = np.nan
+    off.t_c[4] = np.iinfo(np.int64).min
+    msg = _added_round_trip(off)
+    assert len(msg["means_fix"]) and len(msg["scales_fix"])
+    assert all(len(v) == 0 for v in _added_round_trip(SplatArrays.empty()).values())
+
+
+def test_version_4_run_files_still_read_and_format_5_rebuilds_the_same_maps(tmp_path):
+    """Format 4 wrote added rows as plain arrays; format 5 on grids codes them in quanta (the plain
+    field left empty). Both files rebuild every state bit for bit."""
+    states = [rounded(splats(80, seed=7), CFG)]
+    states.append(SplatArrays.concat([rounded(_nudged(states[0]), CFG), rounded(splats(40, 1000, seed=8), CFG)]))
+    events = [_delta(0, "init", SplatArrays.empty(), states[0]), _delta(1, "keyframe", states[0], states[1])]
+    rebuilt = {}
+    for version, text in (("4", E.map_delta_v4_schema()), ("5", E.SCHEMAS[E.Delta.schema])):
+        path = tmp_path / f"v{version}.mcap"
+        with McapWriter(path, {R.RUN_METADATA: {"format_version": version}},
+                        schemas={**E.SCHEMAS, E.Delta.schema: text}) as w:
+            ctx = E.Context(GRIDS, version=version)
+            for e in events:
+                for topic, msg in event_messages(e, ctx):
+                    if version == "5":
+                        assert len(msg["added"]["ids"]) == 0 and len(msg["added_rows"]["id_steps"]) > 0
+                    w.write(topic, E.TOPIC_SCHEMAS[topic], e.stamp_ns, msg)
+        with open_run(path) as run:
+            rebuilt[version] = [s for _, _, s in run.map_states()]
+    for version in ("4", "5"):
+        assert len(rebuilt[version]) == 2 and all(_same_bits(a, b) for a, b in zip(rebuilt[version], states))
