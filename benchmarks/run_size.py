@@ -58,7 +58,8 @@ def _record_as(version: str, events, meta: dict, gt, path: Path) -> float:
         if gt is not None:
             for s, T in zip(gt.stamps_ns, gt.poses):
                 w.write(R.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, int(s), M.pose_stamped(int(s), M.WORLD_FRAME, T))
-        ctx = E.Context(grids_of_config(meta.get(R.CONFIG_METADATA)), version if version in ("3", "4") else R.FORMAT_VERSION)
+        coding = {"5": "5", "4": "4", "3": "3", "1": "4"}[version]  # format 1: plain added rows, plain updated rows below
+        ctx = E.Context(grids_of_config(meta.get(R.CONFIG_METADATA)), coding)
         for e in events:
             for topic, msg in event_messages(e, ctx):
                 if isinstance(e, MapDelta) and version == "1":
