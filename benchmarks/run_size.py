@@ -29,6 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import zstandard
 
 import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
@@ -107,9 +108,14 @@ def breakdown(path: Path, frames: int, session_per_frame: float) -> str:
                 for f, b in arrays.items():
                     fields.setdefault(f, []).append(b)
                 parts["updated"] += arrays.values()
-                parts["added"] += [getattr(d.added, f).tobytes() for f in E.SPLAT_FIELDS]
+                coded = getattr(d, "added_rows", None)  # format 5 on grids: the added rows in quanta
+                if coded is not None and len(coded.id_steps):
+                    parts["added"] += [np.asarray(getattr(coded, f)).tobytes() for f in coded.__dataclass_fields__]
+                    rows["added"] += len(coded.id_steps) // 8
+                else:
+                    parts["added"] += [getattr(d.added, f).tobytes() for f in E.SPLAT_FIELDS]
+                    rows["added"] += len(d.added.ids)
                 rows["updated"] += len(d.updated.id_steps) // (8 if d.updated.id_steps.dtype == "uint8" else 1)
-                rows["added"] += len(d.added.ids)
             elif m.topic in (R.MAP_SNAPSHOT_TOPIC, R.MAP_POINTS_TOPIC):
                 parts["snapshots"].append(bytes(m.data))
             else:
