@@ -119,6 +119,8 @@ class LoopConfig:
     tracking_error: float = 0.045  # epsilon_t metres, per dataset: depth error of a render at the relocalized pose
     min_inliers: int = 30  # RANSAC inliers needed for a relocalization
     min_inlier_ratio: float = 0.3  # ... and their share of the matches lifted to 3D
+    icp: bool = True  # refine a relocalized pose by point-to-plane ICP of the two depth images (slam.loop.icp)
+    icp_max_move: float = 0.05  # metres (and degrees / 100 m): a refinement moving the pose further keeps the keypoints' pose
     max_sigma_translation: float = 0.0075  # metres: relocalized poses less certain than this are rejected ...
     max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
     orb_fast_threshold: int = 20  # ORB corner threshold to start from; halved (to 1) until ...
@@ -335,7 +337,7 @@ LIMITS: dict[str, Range | Choice] = {
     "mapping.prune_min_opacity": FRACTION, "mapping.prune_keyframes": Range(0, 1000),
     "loop.similarity_threshold": FRACTION, "loop.revisit_area": FRACTION, "loop.revisit_opacity": FRACTION,
     "loop.overlap_depth": POSITIVE, "loop.overlap_ratio": FRACTION, "loop.tracking_error": POSITIVE,
-    "loop.min_inliers": Range(3, 1_000_000), "loop.min_inlier_ratio": Range(0.0, 1.0), "loop.max_sigma_translation": POSITIVE,
+    "loop.min_inliers": Range(3, 1_000_000), "loop.min_inlier_ratio": Range(0.0, 1.0), "loop.icp_max_move": POSITIVE, "loop.max_sigma_translation": POSITIVE,
     "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
     "loop.orb_min_keypoints": Range(0, 100_000), "loop.orb_working_width": Range(32, 4096),
     "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE,
