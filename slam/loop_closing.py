@@ -22,8 +22,8 @@ Run once per keyframe message, after the keyframe was integrated (so it is deter
    view only in part and carries the drift the loop is to remove), and then rejected them, so the
    check is on the pose the loop will use.
 3. The loop edge is the relocalized pose (RANSAC + Gauss–Newton on measured depth of both images),
-   refined by point-to-plane ICP between the two depth images (slam.loop.icp, ``loop.icp``): the
-   keypoints fix the pose to a few millimetres, the surfaces to a fraction of one. A refinement that
+   with ``loop.icp`` (off by default) refined by point-to-plane ICP between the two depth images
+   (slam.loop.icp): the keypoints fix the pose to a few millimetres, the surfaces to a fraction of one. A refinement that
    lost its pairs or moved the pose further than ``loop.icp_max_move`` keeps the keypoints' pose.
    The edge goes into the GTSAM pose graph (slam.pose_graph,
    whose consistency guard may still reject it); every splat then moves with its anchor keyframe

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from converters.synthetic import SyntheticSource
-from slam.loop.icp import IcpParams, _exp, refine_icp
+from slam.loop.icp import IcpParams, refine_icp
+from slam.render.se3 import se3_exp_np
 
 PAIR = (125, 6)  # a 1.25-lap tour of 150 frames: frame 125 revisits frame 6's place
 
@@ -28,7 +29,7 @@ def _error(T: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 @pytest.mark.parametrize("noise, tolerance_m, tolerance_deg", [("none", 5e-4, 0.02), ("kinect", 3e-3, 0.05)])
 def test_icp_brings_a_relocalized_pose_closer_to_the_truth(noise, tolerance_m, tolerance_deg):
     current, candidate, K, truth = _pair(noise)
-    start = _exp(np.array([0.003, -0.003, 0.002, 0.001, -0.0008, 0.0005])) @ truth  # as far as relocalization errs
+    start = se3_exp_np(np.array([0.003, -0.003, 0.002, 0.001, -0.0008, 0.0005])) @ truth  # as far as relocalization errs
     assert _error(start, truth)[0] > 0.0045 and _error(start, truth)[1] > 0.07
     res = refine_icp(current, candidate, K, start)
     t, r = _error(res.T, truth)

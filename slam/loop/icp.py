@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from slam.render.se3 import se3_exp_np
 from slam.types import Intrinsics
 
 
@@ -83,22 +84,6 @@ def _normals(P: np.ndarray, depth: np.ndarray, edge: float) -> tuple[np.ndarray,
     return n, valid
 
 
-def _exp(xi: np.ndarray) -> np.ndarray:
-    """SE(3) exponential of (ρ, φ), translation first (Rodrigues)."""
-    rho, phi = xi[:3], xi[3:]
-    theta = float(np.linalg.norm(phi))
-    W = np.array([[0.0, -phi[2], phi[1]], [phi[2], 0.0, -phi[0]], [-phi[1], phi[0], 0.0]])
-    if theta < 1e-12:
-        R, V = np.eye(3) + W, np.eye(3) + 0.5 * W
-    else:
-        a, b = np.sin(theta) / theta, (1 - np.cos(theta)) / theta**2
-        R = np.eye(3) + a * W + b * W @ W
-        V = np.eye(3) + b * W + (1 - a) / theta**2 * W @ W
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, V @ rho
-    return T
-
-
 def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrinsics, T_candidate_current: np.ndarray,
                params: IcpParams = IcpParams()) -> IcpResult:
     """``T_candidate_current`` (current camera -> candidate camera) refined by aligning the current depth
@@ -145,7 +130,7 @@ def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrin
         H = J.T @ (J * wgt[:, None])
         g = J.T @ (wgt * r)
         xi = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
-        T = _exp(xi) @ T
+        T = se3_exp_np(xi) @ T
         rms = float(np.sqrt(np.mean(r * r)))
         if np.linalg.norm(xi) < 1e-7:
             break
