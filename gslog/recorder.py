@@ -3,7 +3,8 @@
 Each event is written at its sensor time (log time = header stamp = ``event.stamp_ns``) on the
 topic of its kind (:mod:`gslog.run_events`). The file is flushed at least twice a second, so a
 killed run keeps what it recorded up to half a second before; a Ctrl-C or an error finishes the
-file with what was recorded (``gslog.mcap_io.McapWriter`` with ``keep_on_error``).
+file with what was recorded (``gslog.mcap_io.McapWriter`` with ``keep_on_error``). A finished file
+is rewritten once in size-bound chunks at zstd level ``COMPACT_LEVEL`` (``gslog.mcap_io.compact``).
 """
 from __future__ import annotations
 
