@@ -352,6 +352,8 @@ def encode_added(added: SplatArrays, grids: dict[str, int]) -> dict:
 
 def decode_added(msg, grids: dict[str, int]) -> SplatArrays:
     """The added splats of a decoded gslog_msgs/SplatRows."""
+    if not grids:
+        raise ValueError("added rows in grid quanta without the delta's grid_bits")
     ids = _ids_of(msg.id_steps)
     n = len(ids)
     values = {"ids": ids, "active": np.asarray(msg.active, bool)}

@@ -179,8 +179,9 @@ float64[<=1] loss        # mean mapping loss over them; empty when there were no
             "n_splats": e.n_splats, "n_active": e.n_active, "iterations": e.iterations, "loss": R.optional(e.loss)}
 
     def read(self, m, ctx: Context) -> MapDelta:
-        """Added rows of version 5 are decoded from their quanta; updated rows of versions 2 to 5 against the context's map (every delta before
-        this one, in order; the message's own fields say which version coded them); version 1 rows are plain."""
+        """Added rows of version 5 are decoded from their quanta; updated rows of versions 2 to 5 against
+        the context's map (every delta before this one, in order; the message's own fields say which
+        version coded them); version 1 rows are plain."""
         plain = hasattr(m.updated, "ids")  # version 1: a SplatArray
         coded = hasattr(m, "added_rows") and len(m.added_rows.id_steps) > 0  # version 5, on grids
         d = MapDelta(
