@@ -325,7 +325,6 @@ def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | N
 # --- version 5: added rows --------------------------------------------------------------------
 ROW_DELTA = ("means", "d_c")  # floats coded as their quanta minus the previous row's (the others: quanta)
 ROW_INTS = ("t_c", "t_l")
-_WIDTHS = {"means": 3, "quats": 4, "scales": 2, "colors": 3}
 
 
 def _along_rows(k: np.ndarray) -> np.ndarray:
@@ -358,7 +357,7 @@ def decode_added(msg, grids: dict[str, int]) -> SplatArrays:
     n = len(ids)
     values = {"ids": ids, "active": np.asarray(msg.active, bool)}
     for name in GRIDS:
-        shape = (n, _WIDTHS[name]) if name in _WIDTHS else (n,)
+        shape = (n,) + getattr(SplatArrays.empty(), name).shape[1:]
         k = _zigzag_values(getattr(msg, name), shape)
         q = np.cumsum(k, axis=0) if name in ROW_DELTA else k
         zero = np.zeros(shape, np.float32)

@@ -97,9 +97,7 @@ class RunRecorder:
         self._w.add_metadata(name, data)
 
     def close(self) -> None:
-        t0 = time.perf_counter()
-        self._w.close()
-        self.finish_seconds = time.perf_counter() - t0
+        self.__exit__(None, None, None)
 
     def __enter__(self) -> "RunRecorder":
         return self

@@ -214,9 +214,10 @@ class LoopCloser:
             return T
         res = refine_icp(kf.depth_np, cand.depth_np, self.mapper.K, T)
         D = res.T @ np.linalg.inv(T)
-        angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(D[:3, :3])) - 1.0) / 2.0))))
-        moved = max(float(np.linalg.norm(D[:3, 3])) / self.cfg.loop.icp_max_move, angle / (100.0 * self.cfg.loop.icp_max_move))
-        return res.T if res.converged and moved <= 1.0 else T
+        angle_deg = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(D[:3, :3])) - 1.0) / 2.0))))
+        limit = self.cfg.loop.icp_max_move
+        near = float(np.linalg.norm(D[:3, 3])) <= limit and angle_deg <= 100.0 * limit
+        return res.T if res.converged and near else T
 
     def _correct_map(self, poses: dict[int, np.ndarray]) -> None:
         """Every splat follows its anchor keyframe t_c; keyframe poses take the optimised values."""

@@ -220,6 +220,7 @@ def _records(path):
     """Everything a reader sees of a file but its chunking: header, schemas, channels and messages in file
     order, then metadata and attachments in file order (they stand outside chunks, so between them and
     the messages the order is the chunking's)."""
+    from mcap.reader import make_reader
     from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
     from mcap.stream_reader import StreamReader
 
@@ -235,8 +236,6 @@ def _records(path):
             elif isinstance(rec, Message):
                 out.append((rec.channel_id, rec.sequence, rec.log_time, rec.publish_time, rec.data))
     with open(path, "rb") as f:
-        from mcap.reader import make_reader
-
         chunks = len(make_reader(f).get_summary().chunk_indexes)
     return out + loose, chunks
 
