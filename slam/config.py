@@ -34,6 +34,8 @@ class TrackingConfig:
     coarse_iterations: int = 30  # most steps at each coarse level (sample at 320x240: 30 -> ATE 2.97 mm, 25 -> 3.63)
     fine_iterations: int = 12  # most steps at full resolution after coarse levels (sample at 320x240, side by side:
     # 8 -> 3.31 mm, 10 -> 3.13, 12 -> 2.87, 16 -> 2.61; front-end CPU s 43-46, 47, 48-54, 57; back-end ~40 each)
+    coarse_sparse: bool = True  # coarse steps render half the pixels (alternate halves of a checkerboard of 8x2
+    # blocks: half the raster work); an image without a coarser level (160x120) takes them at its own resolution
     converge_threshold: float = 1e-4  # a level stops when ||mean tau of its last converge_window steps|| < this
     # (2e-4 with the exposure also in the test: 320x240 37.9 steps as 1e-4, 160x120 40.4 -> 27.2 but ATE 2.68 -> 3.97
     # mm; 2e-4 on the pose alone: 320x240 37.9 -> 34.3, 2.99 mm, but a darker frame keeps gain -0.07 of -0.22)

@@ -78,14 +78,19 @@ def track(
     """Refine ``T_cw`` (float64, 4×4) so the rendering of ``splats`` matches ``color`` (H,W,3 in [0,1]) and ``depth``.
 
     Coarse to fine: up to ``cfg.coarse_iterations`` steps at each of ``cfg.coarse_levels`` halved
-    resolutions, then up to ``cfg.fine_iterations`` at full resolution (all of them there when the
-    image has no coarse level), ``max_iterations`` (default ``cfg.max_iterations``) steps at most in all.
+    resolutions (or at full resolution on half the pixels where the image has none and
+    ``cfg.coarse_sparse`` is on), then up to ``cfg.fine_iterations`` at full resolution on every pixel
+    (all ``max_iterations`` there when the image has no coarse stage), ``max_iterations`` (default
+    ``cfg.max_iterations``) steps at most in all, of which the coarse stages leave ``cfg.fine_iterations``
+    to the last one (its renders give the splats' contributions, which keyframe selection reads).
     A level stops early once the mean of its last ``cfg.converge_window`` steps moves the pose less
     than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not), or
     once ``cfg.lr_decay``, applied after every step that did not lower the level's loss, has taken the
     learning rates below ``cfg.converge_lr_scale`` of their start. The optimiser's moments carry over
-    from level to level. Coarse levels render with the compiled kernel's α threshold
-    ``cfg.coarse_alpha_min`` (the renderer's 1/255 by default). Splats get no gradient (pose-only backward). With ``cfg.cull`` the steps
+    from level to level. Coarse steps render with the compiled kernel's α threshold
+    ``cfg.coarse_alpha_min`` (the renderer's 1/255 by default) and, with ``cfg.coarse_sparse``, on
+    alternating halves of the pixels (a checkerboard of 8×2 blocks, the half chosen by the step's
+    parity), taken at full resolution where the image has no coarser level (see ``_stages``). Splats get no gradient (pose-only backward). With ``cfg.cull`` the steps
     render only the splats whose support meets the image grown by ``cfg.cull_margin`` pixels at the
     start pose, culled again whenever the pose has moved enough that a splat outside could have come
     in: the same images as rendering every splat, without projecting the others at every step.
@@ -103,22 +108,24 @@ def track(
     subset = _Subset(raster, K, cfg) if cfg.cull else None
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
-    for level, (K_l, color_l, depth_l) in enumerate(levels):
-        full = level == len(levels) - 1
-        rays_l = rays if full else pixel_rays(K_l, device)
+    reserve = min(cfg.fine_iterations, n_max)  # coarse stages leave these to the full one: its renders give the contributions
+    for K_l, color_l, depth_l, full, sparse, n_level in _stages(levels, cfg, n_max):
+        rays_l = rays if K_l is K else pixel_rays(K_l, device)
         camera = Camera.from_intrinsics(K_l, torch.eye(4))  # its pose is the T given to each render
         converged, recent = False, []
-        n_level = cfg.coarse_iterations if not full else cfg.fine_iterations if len(levels) > 1 else n_max
         opt.lr_scale, level_best = 1.0, math.inf
-        for _ in range(max(0, min(n_level, n_max - it))):
+        for _ in range(max(0, min(n_level, n_max - it - (0 if full else reserve)))):
             it += 1
             step_raster = subset.at(T) if subset is not None else raster
-            out = step_raster.render(camera, T, ALPHA_MIN if full else cfg.coarse_alpha_min)
+            out = step_raster.render(camera, T, ALPHA_MIN if full else cfg.coarse_alpha_min,
+                                     (it & 1) if sparse else -1)
             value, g_color, g_depth, g_expo = tracking_loss_and_grads(
                 out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
                 cfg.depth_weight, cfg.opacity_mask)
             if not math.isfinite(value):  # the pose T (or the exposure) this loss was rendered with diverged
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
+            if sparse:  # a mean over every pixel, half of them empty: as a mean over the rendered half
+                value *= 2.0
             loss_value = value
             if full:  # contributions of coarser levels are in other pixel units
                 contribution = subset.scatter(out.contribution, len(splats)) if subset is not None else out.contribution
@@ -150,6 +157,21 @@ def track(
         exposure=params[6:].copy(),
         contribution=contribution,
     )
+
+
+def _stages(levels: list, cfg: TrackingConfig, n_max: int) -> list[tuple]:
+    """(intrinsics, colour, depth, full, sparse, most steps) of each stage: the coarse levels, then the
+    frame; ``full`` marks the last stage, whose renders give the contributions. With ``cfg.coarse_sparse``
+    the coarse steps render half the pixels, and an image without a coarser level gets them at its own
+    resolution (then ``cfg.fine_iterations`` on every pixel); without, such an image gets all its steps
+    on every pixel."""
+    *coarse, (K, color, depth) = levels
+    sparse = cfg.coarse_sparse
+    out = [(k, c, d, False, sparse, cfg.coarse_iterations) for k, c, d in coarse]
+    if sparse and not coarse:
+        out.append((K, color, depth, False, True, cfg.coarse_iterations))
+    out.append((K, color, depth, True, False, cfg.fine_iterations if out else n_max))
+    return out
 
 
 def _mean_norm(steps: list[np.ndarray]) -> float:

@@ -2,7 +2,7 @@
 
 The session is the synthetic "tour" (a 0.8 m circle looking ahead, 1.25 laps, 128x96). The odometry
 drifts honestly, through the tracker alone: started from the last pose (no motion prior), fewer
-tracking iterations (40 instead of 120, the one-step convergence test) with a slower rotation step
+tracking iterations (40 instead of 120, every one on every pixel, the one-step convergence test) with a slower rotation step
 leave every frame's rotation a little short of converged, so the heading drifts
 by tens of degrees over a lap (translation steps are large enough to keep up). Nothing edits poses,
 and nothing in ``loop.*`` is changed: the loop has to be found and verified by the defaults.

@@ -42,16 +42,21 @@ def _pose_error(A, B):
     return float(D[:3, 3].norm()), float(ang)
 
 
-def test_tracking_recovers_a_perturbed_pose():
+@pytest.mark.parametrize("sparse,max_deg", [(False, 0.1), (True, 0.15)])
+def test_tracking_recovers_a_perturbed_pose(sparse, max_deg):
+    """From 2 cm and 1° off (many frames' motion) on a 48×36 frame; with the coarse steps on half the
+    pixels (864 of them here) the result is a little less exact (0.11° where every pixel gives 0.05°)."""
     K, splats, T_true, color, depth = _scene()
     cfg = Config().tracking
     cfg.depth_weight = 10.0
+    cfg.coarse_sparse = sparse
+    cfg.coarse_iterations, cfg.fine_iterations = 50, 30  # a start this far off needs more than a frame's budget
     start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
     t0, r0 = _pose_error(start, T_true)
     assert t0 > 0.02 and r0 > 0.8
     res = track(splats, K, start, color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=80)
     t1, r1 = _pose_error(res.T_cw, T_true)
-    assert t1 < 0.002 and r1 < 0.1, (t1, r1, res.iterations)
+    assert t1 < 0.002 and r1 < max_deg, (t1, r1, res.iterations)
     assert 1 <= res.iterations <= 80
     assert np.abs(res.exposure).max() < 0.05  # the same exposure: the gain/offset stay near identity
 
@@ -100,9 +105,9 @@ def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where):
         def __init__(self, raster):
             self._raster = raster
 
-        def render(self, camera, T, alpha_min):
+        def render(self, camera, T, alpha_min, sparse=-1):
             calls.append(1)
-            out = self._raster.render(camera, T, alpha_min)
+            out = self._raster.render(camera, T, alpha_min, sparse)
             return dataclasses.replace(out, color=out.color * float("nan")) if len(calls) > 3 else out
 
         def pose_gradient(self, g_color, g_depth):
@@ -206,12 +211,73 @@ def test_prepared_splats_render_the_same_bits_at_each_alpha_threshold():
     for amin in (0.05, ALPHA_MIN, 0.05):
         out = raster.render(cam, T, amin)
         plain = build.get().forward(*tensors, view, *args, NEAR, ALPHA_MAX, amin, T_MIN, FILTER_INV_SQUARE,
-                                    torch.empty(0, dtype=torch.float64))
+                                    torch.empty(0, dtype=torch.float64), -1)
         for got, want in zip((out.color, out.depth, out.normal, out.opacity, out.contribution), plain[:5]):
             assert torch.equal(got, want)
         g_c, g_d = torch.full_like(out.color, 1e-3), torch.full_like(out.depth, -1e-3)
         empty = tensors[0].new_empty(0)
         *_, g_plain = build.get().backward(tensors[0], tensors[1], tensors[2], view, *args, NEAR, ALPHA_MAX, amin,
                                            T_MIN, FILTER_INV_SQUARE, *plain[6:], plain[3], plain[1], g_c, g_d,
-                                           empty, empty, False, True, empty.double())
+                                           empty, empty, False, True, empty.double(), -1)
         assert np.array_equal(raster.pose_gradient(g_c, g_d), g_plain.double().numpy())
+
+
+@pytest.mark.parametrize("colour", [0, 1])
+def test_a_sparse_render_is_the_full_render_on_its_half_of_the_pixels(colour):
+    """The kernel's sparse render draws one colour of the checkerboard of 8×2-pixel blocks with the bits
+    of the full render and leaves the other empty; its pose gradient is the full render's with the loss
+    gradient of the other half zeroed, and the autograd raster's masked render gives the same bits."""
+    from slam.render import cpu
+    from slam.render.api import AutogradPoseRaster, checkerboard
+
+    if not cpu.available():
+        pytest.skip("the compiled renderer is not built")
+    K, splats, T_true, color, depth = _scene(width=64, height=40)
+    T = (se3_exp(torch.tensor([0.01, 0.0, -0.01, 0.005, 0.0, 0.004], dtype=torch.float64)) @ T_true).numpy()
+    cam = Camera.from_intrinsics(K, torch.eye(4))
+    keep = checkerboard(K.height, K.width, colour)
+    assert keep.sum() * 2 == keep.numel() and keep[0, 8 * colour] and not keep[2, 8 * colour] and not keep[0, 8 * (1 - colour)]
+    raster = cpu.PoseRaster(splats)
+    full = raster.render(cam, T)
+    g_c = torch.linspace(-1e-3, 1e-3, full.color.numel()).reshape(full.color.shape)
+    g_d = torch.full_like(full.depth, -1e-3)
+    masked = raster.pose_gradient(g_c * keep[..., None], g_d * keep)
+    for r in (raster, AutogradPoseRaster(splats, "cpu")):
+        out = r.render(cam, T, sparse=colour)
+        for got, want in ((out.color, full.color), (out.depth, full.depth), (out.opacity, full.opacity),
+                          (out.normal, full.normal)):
+            assert torch.equal(got[keep], want[keep]) and not got[~keep].any()
+        assert full.opacity[~keep].max() > 0.5  # the other half had something to leave out
+        assert np.array_equal(r.pose_gradient(g_c, g_d), masked)
+
+
+def test_coarse_steps_render_half_the_pixels_at_the_coarsest_level_there_is():
+    """Stages of coarse-to-fine tracking: a 320×240 frame takes its coarse steps sparse at 160×120; a
+    160×120 frame, with no coarser level, at its own resolution; both end on every pixel."""
+    from slam.tracking import _stages, pyramid
+    from slam.types import Intrinsics
+
+    cfg = Config().tracking
+    for w, h, coarse_width in ((320, 240, 160), (160, 120, 160)):
+        K = Intrinsics(fx=w, fy=w, cx=w / 2, cy=h / 2, width=w, height=h)
+        levels = pyramid(K, torch.zeros(h, w, 3), torch.zeros(h, w), cfg.coarse_levels)
+        stages = _stages(levels, cfg, cfg.max_iterations)
+        assert [(s[0].width, s[3], s[4], s[5]) for s in stages] == [
+            (coarse_width, False, True, cfg.coarse_iterations), (w, True, False, cfg.fine_iterations)]
+    cfg.coarse_sparse = False  # without: every step on every pixel, all of them at 160x120's own resolution
+    stages = _stages(levels, cfg, cfg.max_iterations)
+    assert [(s[0].width, s[3], s[4], s[5]) for s in stages] == [(160, True, False, cfg.max_iterations)]
+
+
+def test_the_coarse_steps_leave_the_last_stage_its_steps():
+    """With fewer steps in all than one coarse stage takes, the coarse steps stop short so that the
+    full-resolution stage still takes its ``fine_iterations``: its renders give the contributions that
+    keyframe selection reads (all zero had it never run)."""
+    K, splats, T_true, color, depth = _scene()
+    cfg = Config().tracking
+    cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 100  # no early stop
+    res = track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=20)
+    assert res.iterations == 20 and res.contribution.sum() > 0
+    cfg.fine_iterations = 40  # more than there are: every step at full resolution
+    res = track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=20)
+    assert res.iterations == 20 and res.contribution.sum() > 0

@@ -47,12 +47,19 @@ class AutogradPoseRaster:
         self._splats, self._backend = splats, backend
         self._last = None
 
-    def render(self, camera: Camera, world_to_camera: np.ndarray, alpha_min: float | None = None) -> RenderOutput:
-        """render() at ``world_to_camera``; ``alpha_min`` is the compiled kernel's alone and ignored here."""
+    def render(self, camera: Camera, world_to_camera: np.ndarray, alpha_min: float | None = None,
+               sparse: int = -1) -> RenderOutput:
+        """render() at ``world_to_camera``; ``alpha_min`` is the compiled kernel's alone and ignored here;
+        ``sparse`` empties the other colour of the block checkerboard as the kernel does (the images and
+        gradients the tracker sees; every pixel is still rendered, and counted in the contributions)."""
         s = self._splats
         view = torch.as_tensor(world_to_camera, dtype=s.means.dtype, device=s.means.device).requires_grad_(True)
         cam = Camera(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, view)
         out = render(s, cam, backend=self._backend)
+        if sparse >= 0:
+            keep = checkerboard(camera.height, camera.width, sparse, out.depth.device).to(out.depth.dtype)
+            out = RenderOutput(color=out.color * keep[..., None], depth=out.depth * keep, normal=out.normal * keep[..., None],
+                               opacity=out.opacity * keep, contribution=out.contribution, visible=out.visible)
         self._last = (view, out)
         return out
 
@@ -63,6 +70,14 @@ class AutogradPoseRaster:
 
     def cull(self, camera: Camera, world_to_camera: np.ndarray, margin: float):
         return None, math.inf
+
+
+def checkerboard(height: int, width: int, colour: int, device=None) -> torch.Tensor:
+    """(H, W) bool: the pixels of the 8×2-pixel blocks (x // 8 + y // 2) % 2 == ``colour`` (the
+    compiled kernel's ``sparse`` render)."""
+    y = torch.arange(height, device=device)[:, None] // 2
+    x = torch.arange(width, device=device)[None, :] // 8
+    return (x + y) % 2 == colour
 
 
 def pose_raster(splats: Splats, backend: str = "auto"):

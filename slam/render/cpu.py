@@ -23,7 +23,7 @@ class _Rasterize(torch.autograd.Function):
     def forward(ctx, means, quats, scales, colors, opacities, viewmat, camera_args):
         ext = build.get()
         outs = ext.forward(means.detach(), quats.detach(), scales.detach(), colors.detach(), opacities.detach(),
-                           viewmat.detach(), *camera_args, *_CONSTANTS, means.new_empty(0, dtype=torch.float64))
+                           viewmat.detach(), *camera_args, *_CONSTANTS, means.new_empty(0, dtype=torch.float64), -1)
         color, depth, normal, opacity, contribution, visible, *state = outs
         ctx.camera_args = camera_args
         ctx.save_for_backward(means.detach(), quats.detach(), scales.detach(), viewmat.detach(), opacity, depth, *state)
@@ -39,7 +39,7 @@ class _Rasterize(torch.autograd.Function):
         grads = [empty if g is None else g for g in (g_color, g_depth, g_normal, g_opacity)]
         gm, gq, gs, gc, go, gv = build.get().backward(
             means, quats, scales, viewmat, *ctx.camera_args, *_CONSTANTS, *state, opacity, depth, *grads,
-            any(need[:5]), need[5], empty.double())
+            any(need[:5]), need[5], empty.double(), -1)
         return (gm if need[0] else None, gq if need[1] else None, gs if need[2] else None,
                 gc if need[3] else None, go if need[4] else None, gv if need[5] else None, None)
 
@@ -79,10 +79,12 @@ class PoseRaster:
             self._prepared[alpha_min] = build.get().prepare(self._tensors[1], self._tensors[4], alpha_min)
         return self._prepared[alpha_min]
 
-    def render(self, camera: Camera, world_to_camera: np.ndarray, alpha_min: float = ALPHA_MIN) -> RenderOutput:
+    def render(self, camera: Camera, world_to_camera: np.ndarray, alpha_min: float = ALPHA_MIN,
+               sparse: int = -1) -> RenderOutput:
         """Render at ``world_to_camera`` ((4,4) float64 array, taken to float32 as render_cpu does);
         ``alpha_min`` above the renderer's 1/255 drops the fainter splat-pixel pairs (smaller boxes: cheaper,
-        coarser)."""
+        coarser); ``sparse`` 0 or 1 renders one colour of a checkerboard of 8×2-pixel blocks (half the raster
+        work), the other pixels coming out empty (opacity 0, no contribution, no gradient); -1 every pixel."""
         means, quats, scales, colors, opacities = self._tensors
         args = (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy), int(camera.width),
                 int(camera.height))
@@ -90,18 +92,18 @@ class PoseRaster:
         constants = (NEAR, ALPHA_MAX, float(alpha_min), T_MIN, FILTER_INV_SQUARE)
         prepared = self._prepare(float(alpha_min))
         color, depth, normal, opacity, contribution, visible, *state = build.get().forward(
-            means, quats, scales, colors, opacities, view, *args, *constants, prepared)
-        self._saved = (view, args + constants, opacity, depth, state, prepared)
+            means, quats, scales, colors, opacities, view, *args, *constants, prepared, int(sparse))
+        self._saved = (view, args + constants, opacity, depth, state, prepared, int(sparse))
         return RenderOutput(color=color, depth=depth, normal=normal, opacity=opacity, contribution=contribution,
                             visible=visible)
 
     def pose_gradient(self, g_color: torch.Tensor, g_depth: torch.Tensor) -> np.ndarray:
         """∂L/∂T_cw (4,4 float64) of the last render, given ∂L/∂colour and ∂L/∂depth."""
-        view, args, opacity, depth, state, prepared = self._saved
+        view, args, opacity, depth, state, prepared, sparse = self._saved
         means, quats, scales = self._tensors[:3]
         empty = means.new_empty(0)
         *_, g_view = build.get().backward(means, quats, scales, view, *args, *state, opacity, depth,
-                                          g_color, g_depth, empty, empty, False, True, prepared)
+                                          g_color, g_depth, empty, empty, False, True, prepared, sparse)
         return g_view.double().numpy()
 
     def subset(self, index: torch.Tensor) -> "PoseRaster":

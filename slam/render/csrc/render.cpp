@@ -503,6 +503,12 @@ static std::unique_ptr<T[]> uninit(size_t n) { return std::unique_ptr<T[]>(new T
 // A tile is 16 blocks of 8×2 pixels, one 16-lane vector each: lane l of block (h, k) is the pixel
 // (8h + l % 8, 2k + l / 8). Small splats fill 8×2 blocks better than 16-pixel rows.
 static inline int tile_slot(int i, int j) { return ((i >> 3) * 8 + (j >> 1)) * 16 + (j & 1) * 8 + (i & 7); }
+// The first block row k >= y0 / 2 of block column h that a sparse render (0 or 1: one colour of the
+// checkerboard (h + k) % 2 == sparse) draws; its rows then step by 2 (by 1 when sparse is -1).
+static inline int first_block_row(int h, int y0, int64_t sparse) {
+  const int k = y0 >> 1;
+  return k + int(sparse >= 0 && ((h + k + sparse) & 1));
+}
 
 struct alignas(64) TileState {
   float T[256], a0[256], a1[256], a2[256], a3[256], a4[256], a5[256], a6[256], a7[256], tfin[256];
@@ -609,8 +615,9 @@ static const double* prepared_rows(const at::Tensor& prepared, int64_t N, double
 std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor scales, at::Tensor colors,
                                 at::Tensor opacities, at::Tensor viewmat, double fx, double fy, double cx, double cy,
                                 int64_t W, int64_t H, double near, double amax, double amin, double tmin,
-                                double filt, at::Tensor prepared) {
+                                double filt, at::Tensor prepared, int64_t sparse) {
   const Params P = make_params(viewmat, fx, fy, cx, cy, W, H, near, amax, amin, tmin, filt);
+  TORCH_CHECK(sparse >= -1 && sparse <= 1, "sparse: -1 (every pixel), 0 or 1 (one colour of the block checkerboard)");
   means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous();
   colors = colors.contiguous(); opacities = opacities.contiguous();
   const int64_t N = means.size(0);
@@ -706,12 +713,18 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
     TileState s;
     const int X0 = (t % ntx) * TS, Y0 = (t / ntx) * TS;
     const int tw = std::min<int>(TS, W - X0), th = std::min<int>(TS, H - Y0);
+    int alive = 0;
     for (int q = 0; q < 256; ++q) {
-      s.T[q] = 1.0f; s.a0[q] = s.a1[q] = s.a2[q] = s.a3[q] = s.a4[q] = s.a5[q] = s.a6[q] = 0.0f;
-      s.tfin[q] = -1.0f; s.last[q] = -1;
+      // a pixel of a skipped block starts terminated with nothing in front (T = 0 stops the raster there,
+      // tfin = 1 gives it opacity 0), so the backward, which walks only pixels with a last splat, skips it too
+      const int blk = q >> 4, h = blk >> 3, k = blk & 7, i = 8 * h + (q & 7), j = 2 * k + ((q >> 3) & 1);
+      const bool skip = sparse >= 0 && ((h + k + sparse) & 1);
+      s.T[q] = skip ? 0.0f : 1.0f; s.a0[q] = s.a1[q] = s.a2[q] = s.a3[q] = s.a4[q] = s.a5[q] = s.a6[q] = 0.0f;
+      s.tfin[q] = skip ? 1.0f : -1.0f; s.last[q] = -1;
+      alive += !skip && i < tw && j < th;
     }
-    int alive = tw * th;
     const VF LX = lane_x(), LY = lane_y(), zero = vset(0.0f);
+    const int row_step = sparse >= 0 ? 2 : 1;
     const int begin = toff[t], end = toff[t + 1];
     int li = begin;
     for (; li < end && alive > 0; ++li) {
@@ -731,7 +744,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
       const int32_t idx = li - begin;
       VF acc = zero;
       for (int h = x0 >> 3; h <= x1 >> 3; ++h)
-      for (int k = y0 >> 1; k <= y1 >> 1; ++k) {
+      for (int k = first_block_row(h, y0, sparse); k <= y1 >> 1; k += row_step) {
         const int q = (h * 8 + k) * 16;
         const VF Tv = vload(s.T + q);
         MK m = block_mask(std::max(x0 - 8 * h, 0), std::min(x1 - 8 * h, 7), std::max(y0 - 2 * k, 0),
@@ -817,7 +830,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
                             const int32_t* tent, const int32_t* esplat, const float* tfp, const int32_t* lop,
                             const float* opp, const float* dep, const at::Tensor& g_color,
                             const at::Tensor& g_depth, const at::Tensor& g_normal, const at::Tensor& g_opacity,
-                            float* part) {
+                            int64_t sparse, float* part) {
   const int W = P.W, H = P.H, ntx = (W + TS - 1) / TS, nty = (H + TS - 1) / TS, ntiles = ntx * nty;
   auto ptr = [](const at::Tensor& g) { return g.numel() > 0 ? g.data_ptr<float>() : nullptr; };
   const float* gcp = ptr(g_color);
@@ -857,6 +870,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
     const int begin = toff[t], end = toff[t + 1];
     for (int li = begin + maxlast + 1; li < end; ++li) std::memset(part + size_t(GREC) * tent[li], 0, sizeof(float) * GREC);
     const VF LX = lane_x(), LY = lane_y(), zero = vset(0.0f), one = vset(1.0f);
+    const int row_step = sparse >= 0 ? 2 : 1;
     for (int li = begin + maxlast; li >= begin; --li) {
       const int32_t e = tent[li];
       const float* r = rp + REC * esplat[e];
@@ -876,7 +890,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
       VF gdet = zero, gzc = zero, gcx = zero, gcy = zero, gop_ = zero;
       VF gc0 = zero, gc1 = zero, gc2 = zero, gn0 = zero, gn1 = zero, gn2 = zero;
       for (int h = x0 >> 3; h <= x1 >> 3; ++h)
-      for (int k = y0 >> 1; k <= y1 >> 1; ++k) {
+      for (int k = first_block_row(h, y0, sparse); k <= y1 >> 1; k += row_step) {
         const int q = (h * 8 + k) * 16;
         MK m = block_mask(std::max(x0 - 8 * h, 0), std::min(x1 - 8 * h, 7), std::max(y0 - 2 * k, 0),
                           std::min(y1 - 2 * k, 1)) & ile(idx, viload(s.last + q));
@@ -962,8 +976,9 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
                                  at::Tensor tile_entries, at::Tensor entry_splat, at::Tensor t_final,
                                  at::Tensor last, at::Tensor opacity, at::Tensor depth, at::Tensor g_color,
                                  at::Tensor g_depth, at::Tensor g_normal, at::Tensor g_opacity, bool need_splats,
-                                 bool need_pose, at::Tensor prepared) {
+                                 bool need_pose, at::Tensor prepared, int64_t sparse) {
   const Params P = make_params(viewmat, fx, fy, cx, cy, W, H, near, amax, amin, tmin, filt);
+  TORCH_CHECK(sparse >= -1 && sparse <= 1, "sparse: the forward's");
   means = means.contiguous(); quats = quats.contiguous(); scales = scales.contiguous();
   g_color = g_color.contiguous(); g_depth = g_depth.contiguous();
   g_normal = g_normal.contiguous(); g_opacity = g_opacity.contiguous();
@@ -981,7 +996,7 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   raster(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
                   entry_splat.data_ptr<int32_t>(), t_final.data_ptr<float>(), last.data_ptr<int32_t>(),
                   opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color, g_depth, g_normal, g_opacity,
-                  part.get());
+                  sparse, part.get());
 
   g_phase_ms[3] = ms_since(t0);
   t0 = Clock::now();
