@@ -74,6 +74,8 @@ class _ProcessLink:
         if self._proc.is_alive():
             self._proc.terminate()
         self._proc.join(timeout=10)
+        # requests the back-end never read stay in the pipe: without this, exiting would wait forever to flush them
+        self._requests.cancel_join_thread()
         self._requests.close()
         self._replies.close()
 

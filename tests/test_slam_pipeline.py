@@ -84,6 +84,38 @@ def test_two_process_equals_in_process_and_is_deterministic(short, two_process_r
     assert not (len(d) == len(b) and all(_same(x, y) for x, y in zip(d, b)))
 
 
+_KILLED_BACK_END = """
+import os, signal, sys
+sys.path[:0] = [{root!r}, {tests!r}]
+from test_slam_pipeline import FAST, _frames
+from slam.config import load_config
+from slam.pipeline import SlamPipeline
+K, frames = _frames(3, width=160, height=120)  # a keyframe message larger than a pipe holds
+with SlamPipeline(load_config("synthetic", overrides=FAST + ["backend_process=true"]), K) as slam:
+    os.kill(slam._link._proc.pid, signal.SIGKILL)
+    slam._link._proc.join(5)
+    try:
+        slam.process(frames[0][0])
+    except RuntimeError as e:
+        print(e)
+"""
+
+
+def test_a_back_end_that_dies_is_reported_and_the_process_exits():
+    """A back-end process that exits (killed, out of memory) makes the front-end raise within seconds,
+    and the front-end's process then exits: it does not wait forever to flush the keyframe message
+    nobody will read."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    here = Path(__file__).resolve().parent
+    script = _KILLED_BACK_END.format(root=str(here.parent), tests=str(here))
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "SLAM back-end process exited with code -9" in out.stdout
+
+
 def test_events_and_map_syncs(short, two_process_run):
     K, frames = short
     events, slam = two_process_run
