@@ -40,6 +40,9 @@ class TrackingConfig:
     # (2e-4 with the exposure also in the test: 320x240 37.9 steps as 1e-4, 160x120 40.4 -> 27.2 but ATE 2.68 -> 3.97
     # mm; 2e-4 on the pose alone: 320x240 37.9 -> 34.3, 2.99 mm, but a darker frame keeps gain -0.07 of -0.22)
     converge_window: int = 5  # steps averaged by that test
+    coarse_converge_threshold: float = 3e-4  # the same test's bound in the coarse stages, whose pose the fine steps
+    # refine anyway (sample, ATE mm over seeds 0-3 at 160x120 / seeds 0-1 at 320x240, steps a frame: 1e-4 2.61 / 2.22,
+    # 40.2 / 41.9; 3e-4 2.47 / 2.31, 28.5 / 32.7; 4e-4 2.90 / 2.35, 23.9 / 28.4)
     lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
     # (1: off; sample at 320x240: 0.9 with converge_lr_scale 0.3 gave 27.6 steps but ATE 4.74 mm, 0.8/0.1 7.64 mm)
     converge_lr_scale: float = 0.0  # a level stops once that decay has brought its lrs below this share
@@ -319,7 +322,7 @@ LIMITS: dict[str, Range | Choice] = {
     "mode": Choice(("deterministic", "realtime")),  # "preset": the names of PRESETS, added below them
     "input.scale": Range(0, 4, low_open=True),  # past 4x the source resolution only allocates memory
     "sync_lag": Range(0, 1000),
-    "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE,
+    "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE, "tracking.coarse_converge_threshold": NON_NEGATIVE,
     "tracking.coarse_levels": Range(0, 8), "tracking.coarse_iterations": STEPS, "tracking.fine_iterations": STEPS,
     "tracking.converge_window": Range(1, 1000),
     "tracking.lr_decay": Range(0.0, 1.0), "tracking.cull_margin": NON_NEGATIVE,

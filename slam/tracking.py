@@ -146,7 +146,8 @@ def track(
             if not (np.isfinite(T).all() and np.isfinite(params).all()):
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             recent = (recent + [step])[-cfg.converge_window:]
-            if len(recent) == cfg.converge_window and _mean_norm(recent) < cfg.converge_threshold:
+            if len(recent) == cfg.converge_window and _mean_norm(recent) < (
+                    cfg.converge_threshold if full else cfg.coarse_converge_threshold):
                 converged = True
                 break
     return TrackingResult(

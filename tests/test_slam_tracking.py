@@ -281,3 +281,17 @@ def test_the_coarse_steps_leave_the_last_stage_its_steps():
     cfg.fine_iterations = 40  # more than there are: every step at full resolution
     res = track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=20)
     assert res.iterations == 20 and res.contribution.sum() > 0
+
+
+def test_the_coarse_stages_stop_on_their_own_bound():
+    """``coarse_converge_threshold`` decides when a coarse stage stops, ``converge_threshold`` when the
+    full-resolution one does: each bound, set so that it always or never fires, gives the step count
+    that follows from it."""
+    K, splats, T_true, color, depth = _scene()
+    cfg = Config().tracking
+    cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 5
+    counts = []
+    for coarse, fine in ((1.0, 0.0), (0.0, 1.0)):
+        cfg.coarse_converge_threshold, cfg.converge_threshold = coarse, fine
+        counts.append(track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND).iterations)
+    assert counts == [5 + 12, 30 + 5]
