@@ -201,6 +201,9 @@ def config_presets(as_json) -> None:
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 def run(session, output, preset, config_path, overrides, scale, seed, realtime, frames, as_json, no_progress):
     """Replay SESSION through 2DGS-SLAM and record every pose, keyframe and map delta into a run .mcap."""
+    from slam.process_start import start_early
+
+    start_early()  # the back-end's fork server imports on the other core while this process imports below
     from gslog.replay import format_summary, run as run_session, to_json
 
     sets = _config_sets(overrides, scale, seed, realtime)

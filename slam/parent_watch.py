@@ -50,7 +50,9 @@ def exit_with_parent(pdeathsig: bool = True) -> None:
     if pdeathsig:
         set_pdeathsig()
     parent = multiprocessing.parent_process()  # None when not started by multiprocessing: watch the pid only
-    parent_pid = parent.pid if parent is not None and parent.pid is not None else os.getppid()
+    # the process that forked this one: the parent, or a fork server (its parent's death ends the server, and
+    # the parent's sentinel says so at once); a parent already gone shows as a closed sentinel
+    parent_pid = os.getppid()
     sentinel = parent.sentinel if parent is not None else None
     # a parent that died before prctl took effect is caught by the first getppid() check of the watch
     threading.Thread(target=_watch, args=(parent_pid, sentinel), name="parent-watch", daemon=True).start()

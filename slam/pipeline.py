@@ -1,4 +1,4 @@
-"""The SLAM system: front-end in the caller's process, back-end in a spawned one, exchanging messages.
+"""The SLAM system: front-end in the caller's process, back-end in a process of its own, exchanging messages.
 
     with SlamPipeline(config, intrinsics) as slam:
         for frame in frames:
@@ -12,6 +12,7 @@ keyframe k while the front-end tracks the next frames, and every frame is tracke
 fixed by the input and config alone (docs/architecture.md, "Sync rule"). Realtime mode: frames
 are paced by their stamps, the back-end answers (and keeps refining) when it can, and frames that
 arrive while tracking lags behind the clock are dropped.
+The back-end's process forks from a fork server on Linux and is spawned elsewhere (slam/process_start.py).
 ``config.backend_process = False`` runs the same back-end code in the caller's process (it then
 works only when a message arrives, so realtime mode has no idle refinement there).
 """
@@ -20,7 +21,9 @@ from __future__ import annotations
 import queue
 import time
 
-import torch.multiprocessing as mp
+import torch.multiprocessing  # noqa: F401  (torch's reductions for tensors sent through the queues)
+
+from slam import process_start
 
 from slam.backend import BackEnd, KeyframeMessage, Reply, StopMessage, backend_main, configure_process
 from slam.config import Config
@@ -47,10 +50,10 @@ class _InProcessLink:
 
 
 class _ProcessLink:
-    """The back-end in a spawned process, talking through two queues."""
+    """The back-end in a process of its own (``slam.process_start``), talking through two queues."""
 
     def __init__(self, cfg: Config, K: Intrinsics):
-        ctx = mp.get_context("spawn")
+        ctx = process_start.context()
         self._requests = ctx.Queue()
         self._replies = ctx.Queue()
         self._proc = ctx.Process(target=backend_main, args=(cfg.to_dict(), K, self._requests, self._replies),

@@ -30,7 +30,7 @@ def child(q, mode, watch):
         q.get()
 
 if __name__ == "__main__":
-    ctx = mp.get_context("spawn")
+    ctx = mp.get_context(sys.argv[3])
     q = ctx.Queue()
     p = ctx.Process(target=child, args=(q, sys.argv[1], sys.argv[2]))
     p.start()
@@ -47,9 +47,9 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def _kill_parent(script: Path, mode: str, watch: str) -> tuple[int, float | None]:
+def _kill_parent(script: Path, mode: str, watch: str, start: str) -> tuple[int, float | None]:
     """SIGKILL the parent once its child is running; (child pid, seconds until the child was gone or None)."""
-    parent = subprocess.Popen([sys.executable, str(script), mode, watch], stdout=subprocess.PIPE, text=True)
+    parent = subprocess.Popen([sys.executable, str(script), mode, watch, start], stdout=subprocess.PIPE, text=True)
     try:
         lines = {parent.stdout.readline().strip(), parent.stdout.readline().strip()}
         assert "ready" in lines, lines
@@ -67,15 +67,16 @@ def _kill_parent(script: Path, mode: str, watch: str) -> tuple[int, float | None
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc")
-def test_child_is_gone_within_two_seconds_of_every_parent_kill(tmp_path):
+@pytest.mark.parametrize("start", ["spawn", "forkserver"])  # forkserver: the child's parent process is the server
+def test_child_is_gone_within_two_seconds_of_every_parent_kill(tmp_path, start):
     script = tmp_path / "parent.py"
     script.write_text(PARENT)
     for mode, watch in [("busy", "pdeathsig"), ("blocked_put", "pdeathsig"), ("get", "pdeathsig"),
                         ("busy", "watchdog"), ("blocked_put", "watchdog")]:
-        child, gone_after = _kill_parent(script, mode, watch)
+        child, gone_after = _kill_parent(script, mode, watch, start)
         assert gone_after is not None and gone_after < 2.0, f"{mode}/{watch}: child {child} outlived its parent"
     # without the watch the same child outlives its parent (the orphan this guards against)
-    child, gone_after = _kill_parent(script, "blocked_put", "none")
+    child, gone_after = _kill_parent(script, "blocked_put", "none", start)
     try:
         assert gone_after is None
     finally:
