@@ -12,7 +12,7 @@ machine in the same minute) and prints per run: frames/s (wall clock), ATE RMSE,
 iterations per frame, mapping ms per keyframe, each process's busy share of the wall clock (front-end:
 tracking + recording; back-end: mapping + loop closure), and the run file's KiB per frame with its
 share of the session's, and the CPU seconds each process used (less sensitive to a busy machine than
-the wall clock; the back-end's is counted when its process ends). Targets on 2 cores (issue 10): >= 2 frames/s
+the wall clock; the back-end's as its process reports it at its end). Targets on 2 cores (issue 10): >= 2 frames/s
 at 320x240, >= 4 at 160x120, >= 0.5 at 640x480.
 Timings are wall-clock: on a shared machine read them with the load averages printed before and after.
 """
@@ -52,7 +52,7 @@ def loadavg() -> str:
 
 def measure(session: Path, res: str, scale: float, frames: int | None, overrides: list[str]) -> dict:
     """One `gslog run` of the session and the figures read back from its run file."""
-    cpu0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "run.mcap"
         r = run(session, out, overrides=[f"input.scale={scale!r}", *overrides], frames=frames, progress=True)
@@ -62,8 +62,7 @@ def measure(session: Path, res: str, scale: float, frames: int | None, overrides
             timing: dict[str, list[float]] = {}
             for _, e in rr.events(R.TIMING_TOPIC):
                 timing.setdefault(e.stage, []).append(e.wall_ms)
-    cpu1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = [(b.ru_utime + b.ru_stime) - (a.ru_utime + a.ru_stime) for a, b in zip(cpu0, cpu1)]
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
     total = {k: sum(v) / 1e3 for k, v in timing.items()}
     return {
         "res": res, "frames": r.frames, "keyframes": r.keyframes, "fps": r.fps, "wall": r.wall_s,
@@ -74,7 +73,9 @@ def measure(session: Path, res: str, scale: float, frames: int | None, overrides
         "front": (total.get("tracking", 0) + r.stage_s["recording"]) / r.wall_s,
         "back": (total.get("mapping", 0) + total.get("loop", 0)) / r.wall_s,
         "kib": size / max(r.frames, 1) / 1024,
-        "cpu_front": cpu[0], "cpu_back": cpu[1],  # CPU seconds (the back-end's once its process ended)
+        # CPU seconds: this process's (the front-end), and the back-end process's as it reported at its end
+        "cpu_front": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+        "cpu_back": r.backend_cpu_s if r.backend_cpu_s is not None else float("nan"),
     }
 
 

@@ -216,6 +216,7 @@ class RunResult:
     error: str | None = None  # why the run stopped early, other than Ctrl-C
     final_map: SplatArrays | None = None
     backend_peak_rss_mb: float | None = None
+    backend_cpu_s: float | None = None  # CPU seconds of the back-end's process, when it ran in one and finished
 
     @property
     def fps(self) -> float:
@@ -296,7 +297,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                 tqdm(total=total, unit="frame", desc=f"run {out.name}", disable=not progress, file=sys.stderr) as bar:
             try:
                 with SlamPipeline(cfg, prep.intrinsics) as slam:
-                    children = ChildrenPeakMemory()
+                    backend_memory = BackendPeakMemory(slam.backend_pid)
                     for sf in session.frames():
                         if sf.index >= total:
                             break
@@ -308,8 +309,8 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                             rec.record_frame(sf.index, sf.stamp_ns, events)
                             result._tally(events)
                             estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
-                        children.update()
-                        result.backend_peak_rss_mb = children.peak_mb
+                        backend_memory.update()
+                        result.backend_peak_rss_mb = backend_memory.peak_mb
                         bar.update(1)
                         bar.set_postfix(keyframes=result.keyframes, splats=result.splats, refresh=False)
                     events = slam.finish()
@@ -317,7 +318,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
                         rec.record(events)
                         result._tally(events)
                         estimates += [e for e in events if isinstance(e, TRAJECTORY_EVENTS)]
-                    result.final_map = slam.backend_map
+                    result.final_map, result.backend_cpu_s = slam.backend_map, slam.backend_cpu_s
             except KeyboardInterrupt:
                 result.interrupted = True
                 raise
@@ -339,34 +340,25 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
     return result
 
 
-class ChildrenPeakMemory:
-    """The largest peak resident memory (VmHWM, MB) of this process's children — the back-end
-    process — read from /proc while they live: call :meth:`update` after each frame; ``peak_mb`` is
-    None where there are none (back-end in this process) or /proc cannot tell."""
+class BackendPeakMemory:
+    """The peak resident memory (VmHWM, MB) of the back-end process, read from /proc while it lives:
+    call :meth:`update` after each frame; ``peak_mb`` is None where there is none (back-end in this
+    process) or /proc cannot tell."""
 
-    def __init__(self) -> None:
-        self._pids: list[Path] | None = None
+    def __init__(self, pid: int | None) -> None:
+        self._status = Path(f"/proc/{pid}/status") if pid is not None else None
         self.peak_mb: float | None = None
 
     def update(self) -> None:
-        if self._pids is None:  # the children are started with the pipeline and live until it stops
-            me = os.getpid()
-            self._pids = [p for p in Path("/proc").glob("[0-9]*") if _ppid(p) == me]
-        for proc in self._pids:
-            try:
-                status = (proc / "status").read_text()
-            except OSError:
-                continue
-            for line in status.splitlines():
-                if line.startswith("VmHWM:"):
-                    self.peak_mb = max(self.peak_mb or 0.0, int(line.split()[1]) / 1024.0)
-
-
-def _ppid(proc: Path) -> int | None:
-    try:
-        return int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
-    except (OSError, ValueError, IndexError):
-        return None
+        if self._status is None:
+            return
+        try:
+            status = self._status.read_text()
+        except OSError:
+            return
+        for line in status.splitlines():
+            if line.startswith("VmHWM:"):
+                self.peak_mb = max(self.peak_mb or 0.0, int(line.split()[1]) / 1024.0)
 
 
 def _ate(stamps: np.ndarray, poses: np.ndarray, gt: list) -> tuple[metrics.AteResult | None, str | None]:

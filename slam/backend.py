@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import multiprocessing
 import queue
+import resource
 import time
 import traceback
 from dataclasses import dataclass
@@ -50,6 +51,7 @@ class Reply:
     answers_keyframe: bool = False  # the answer to a KeyframeMessage (ends in its map sync)
     final_map: SplatArrays | None = None
     error: str | None = None
+    cpu_s: float | None = None  # the back-end process's CPU seconds, in its answer to StopMessage (for benchmarks)
 
 
 def configure_process(cfg: Config) -> None:
@@ -199,6 +201,9 @@ def backend_main(cfg_dict: dict, K: Intrinsics, requests, replies) -> None:
         except Exception:  # reported to the front-end, which raises it
             replies.put(Reply([], error=traceback.format_exc()))
             return
+        if isinstance(msg, StopMessage):
+            usage = resource.getrusage(resource.RUSAGE_SELF)
+            reply.cpu_s = usage.ru_utime + usage.ru_stime
         replies.put(reply)
         if isinstance(msg, StopMessage):
             return

@@ -96,6 +96,7 @@ class SlamPipeline:
         self._answered = 0  # keyframe answers applied
         self._clock0: tuple[float, int] | None = None  # (wall time, stamp_ns) of the first frame
         self.backend_map: SplatArrays | None = None
+        self.backend_cpu_s: float | None = None  # CPU seconds of the back-end's process (None in-process)
         self._finished = False
 
     def __enter__(self) -> "SlamPipeline":
@@ -103,6 +104,11 @@ class SlamPipeline:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    @property
+    def backend_pid(self) -> int | None:
+        """The back-end process's pid; None when it runs in this process."""
+        return self._link._proc.pid if isinstance(self._link, _ProcessLink) else None
 
     @property
     def frontend_map(self) -> SplatArrays:
@@ -144,7 +150,7 @@ class SlamPipeline:
             reply = self._recv(block=True)
             events += reply.events
             if reply.final_map is not None:
-                self.backend_map = reply.final_map
+                self.backend_map, self.backend_cpu_s = reply.final_map, reply.cpu_s
                 break
         self._finished = True
         self.close()

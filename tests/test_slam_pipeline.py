@@ -214,3 +214,26 @@ def test_overlapped_mode_syncs_by_keyframe_count_and_is_deterministic(lag):
     if lag:
         c = _payload(_run(K, frames, more + ["backend_process=false", "sync_lag=0"])[0])
         assert not (len(c) == len(b) and all(_same(x, y) for x, y in zip(c, b)))
+
+
+def test_the_back_end_process_reports_its_cpu_time_and_memory(short, two_process_run):
+    """The back-end's CPU seconds come in its last answer (its process is not this one's child when it
+    forks from the fork server, so RUSAGE_CHILDREN would not count it); its peak memory is read from
+    its own /proc entry while it lives."""
+    from gslog.replay import BackendPeakMemory
+
+    _, slam = two_process_run
+    assert slam.backend_cpu_s is not None and slam.backend_cpu_s > 0.1
+    K, frames = short
+    cfg = load_config("synthetic", overrides=FAST + ["backend_process=true"])
+    with SlamPipeline(cfg, K) as live:
+        memory = BackendPeakMemory(live.backend_pid)
+        live.process(frames[0][0])
+        memory.update()
+        live.finish()
+    assert memory.peak_mb is not None and memory.peak_mb > 50  # torch alone is more
+    in_process = _run(K, frames[:2], ["backend_process=false"])[1]
+    assert in_process.backend_pid is None and in_process.backend_cpu_s is None
+    nothing = BackendPeakMemory(None)
+    nothing.update()
+    assert nothing.peak_mb is None
