@@ -24,7 +24,6 @@ import time
 import torch.multiprocessing  # noqa: F401  (torch's reductions for tensors sent through the queues)
 
 from slam import process_start
-
 from slam.backend import BackEnd, KeyframeMessage, Reply, StopMessage, backend_main, configure_process
 from slam.config import Config
 from slam.events import DroppedFrame, MapDelta, PoseGraphResult, SplatArrays
