@@ -35,5 +35,5 @@ def start_early() -> None:
     if method() == "forkserver":
         from multiprocessing import forkserver
 
-        context()
+        context()  # the server's preload list, which must be set before it starts
         forkserver.ensure_running()

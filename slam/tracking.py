@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -90,7 +91,8 @@ def track(
     from level to level. Coarse steps render with the compiled kernel's α threshold
     ``cfg.coarse_alpha_min`` (the renderer's 1/255 by default) and, with ``cfg.coarse_sparse``, on
     alternating halves of the pixels (a checkerboard of 8×2 blocks, the half chosen by the step's
-    parity), taken at full resolution where the image has no coarser level (see ``_stages``). Splats get no gradient (pose-only backward). With ``cfg.cull`` the steps
+    parity), taken at full resolution where the image has no coarser level (see ``_stages``), and stop
+    on ``cfg.coarse_converge_threshold``. Splats get no gradient (pose-only backward). With ``cfg.cull`` the steps
     render only the splats whose support meets the image grown by ``cfg.cull_margin`` pixels at the
     start pose, culled again whenever the pose has moved enough that a splat outside could have come
     in: the same images as rendering every splat, without projecting the others at every step.
@@ -109,7 +111,7 @@ def track(
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     reserve = min(cfg.fine_iterations, n_max)  # coarse stages leave these to the full one: its renders give the contributions
-    for K_l, color_l, depth_l, full, sparse, n_level in _stages(levels, cfg, n_max):
+    for K_l, color_l, depth_l, full, sparse, n_level, threshold in _stages(levels, cfg, n_max):
         rays_l = rays if K_l is K else pixel_rays(K_l, device)
         camera = Camera.from_intrinsics(K_l, torch.eye(4))  # its pose is the T given to each render
         converged, recent = False, []
@@ -146,8 +148,7 @@ def track(
             if not (np.isfinite(T).all() and np.isfinite(params).all()):
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             recent = (recent + [step])[-cfg.converge_window:]
-            if len(recent) == cfg.converge_window and _mean_norm(recent) < (
-                    cfg.converge_threshold if full else cfg.coarse_converge_threshold):
+            if len(recent) == cfg.converge_window and _mean_norm(recent) < threshold:
                 converged = True
                 break
     return TrackingResult(
@@ -160,18 +161,27 @@ def track(
     )
 
 
-def _stages(levels: list, cfg: TrackingConfig, n_max: int) -> list[tuple]:
-    """(intrinsics, colour, depth, full, sparse, most steps) of each stage: the coarse levels, then the
-    frame; ``full`` marks the last stage, whose renders give the contributions. With ``cfg.coarse_sparse``
+class _Stage(NamedTuple):
+    K: object  # Intrinsics of the stage's image
+    color: torch.Tensor
+    depth: torch.Tensor
+    full: bool  # the last stage: every pixel at full resolution, its renders give the contributions
+    sparse: bool  # renders alternate halves of the block checkerboard
+    steps: int  # most steps
+    threshold: float  # the convergence test's bound
+
+
+def _stages(levels: list, cfg: TrackingConfig, n_max: int) -> list[_Stage]:
+    """The stages of coarse-to-fine tracking: the coarse levels, then the frame. With ``cfg.coarse_sparse``
     the coarse steps render half the pixels, and an image without a coarser level gets them at its own
     resolution (then ``cfg.fine_iterations`` on every pixel); without, such an image gets all its steps
-    on every pixel."""
+    on every pixel. Coarse stages stop on ``cfg.coarse_converge_threshold``, the last on ``cfg.converge_threshold``."""
     *coarse, (K, color, depth) = levels
-    sparse = cfg.coarse_sparse
-    out = [(k, c, d, False, sparse, cfg.coarse_iterations) for k, c, d in coarse]
+    sparse, loose = cfg.coarse_sparse, cfg.coarse_converge_threshold
+    out = [_Stage(k, c, d, False, sparse, cfg.coarse_iterations, loose) for k, c, d in coarse]
     if sparse and not coarse:
-        out.append((K, color, depth, False, True, cfg.coarse_iterations))
-    out.append((K, color, depth, True, False, cfg.fine_iterations if out else n_max))
+        out.append(_Stage(K, color, depth, False, True, cfg.coarse_iterations, loose))
+    out.append(_Stage(K, color, depth, True, False, cfg.fine_iterations if out else n_max, cfg.converge_threshold))
     return out
 
 
