@@ -2,7 +2,8 @@
 
 A spawned interpreter re-imports torch, GTSAM and OpenCV for every run (about 2.5 s on two cores) while
 the front-end waits for the first keyframe's map. On Linux the back-end forks instead from
-multiprocessing's fork server: a clean, single-threaded process that imports ``slam.backend`` once.
+multiprocessing's fork server: a clean, single-threaded process that imports ``slam.backend`` once
+(``slam.fork_server``, which also lets the server exit at once when its parent is gone).
 ``gslog run`` starts it before its own imports (``start_early``), so both import at once on the two
 cores, and each back-end then starts in milliseconds. Forking the caller itself would be quicker still,
 but the child would inherit whatever the caller holds: threads, locks, objects such as librealsense's
@@ -14,7 +15,7 @@ from __future__ import annotations
 import multiprocessing
 import sys
 
-PRELOAD = ["slam.backend"]
+PRELOAD = ["slam.fork_server"]
 
 
 def method() -> str:

@@ -64,16 +64,20 @@ def _state(pid: int) -> str:
         return "X"
 
 
-def _children(pid: int) -> list[int]:
-    """Processes whose parent is ``pid`` (Linux /proc)."""
-    out = []
+def _descendants(pid: int) -> dict[int, int]:
+    """Processes below ``pid`` (Linux /proc), each with its depth: 1 for children, 2 for theirs."""
+    parents = {}
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
             try:
-                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(d.name))
+                parents[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
             except (OSError, IndexError, ValueError):
                 pass
+    out, frontier, depth = {}, {pid}, 0
+    while frontier:
+        depth += 1
+        frontier = {c for c, p in parents.items() if p in frontier}
+        out.update(dict.fromkeys(frontier, depth))
     return out
 
 
@@ -81,7 +85,7 @@ def test_sigkill_keeps_everything_older_than_one_second(tmp_path):
     proc, out, seen, watcher, _ = _start_run(tmp_path)
     try:
         _wait_mid_run(proc, seen)
-        children = _children(proc.pid)
+        children = list(_descendants(proc.pid))
         killed_at = time.monotonic()
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
@@ -144,11 +148,11 @@ def _sigkill_run_with_back_end(tmp_path, delay_s: float) -> float:
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
-        while not (kids := [c for c in _children(proc.pid) if "slam-backend" in _cmdline(c) or _is_python(c)]):
+        while not _has_backend(proc.pid):
             assert proc.poll() is None and time.monotonic() < deadline, "no back-end process started"
             time.sleep(0.05)
         time.sleep(delay_s)
-        kids = _children(proc.pid)
+        kids = list(_descendants(proc.pid))  # the back-end, the fork server it came from, the resource tracker
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
@@ -169,8 +173,9 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
-def _is_python(pid: int) -> bool:
-    return "multiprocessing" in _cmdline(pid)
+def _has_backend(pid: int) -> bool:
+    """Whether the back-end runs below ``pid``: forked by the fork server (depth 2) or spawned (depth 1)."""
+    return any(depth == 2 or "spawn_main" in _cmdline(c) for c, depth in _descendants(pid).items())
 
 
 def test_sigkill_leaves_no_back_end_within_two_seconds(tmp_path):
