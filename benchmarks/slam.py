@@ -40,7 +40,7 @@ BASELINE = [
     "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.coarse_sparse=false",
     "tracking.motion_prior=false",
     "tracking.converge_window=1", "tracking.cull=false",
-    "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300",
+    "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300", "mapping.iterations=15",
     # and before issue 11's published map: full-precision deltas, a snapshot every 10 syncs
     "publish.enabled=false", "record.snapshot_every=10",
 ]

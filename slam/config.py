@@ -87,7 +87,9 @@ class MappingConfig:
     """Back-end optimisation, pruning and the active/inactive state update."""
 
     first_iterations: int = 150  # on the first keyframe
-    iterations: int = 15  # per keyframe message
+    # per keyframe message; 15 before: ATE over seeds 0-3 of the sample at 160x120 2.47 -> 2.47 mm, at 320x240
+    # 2.34 -> 2.37 mm (10: 2.91 and 2.40), a fifth of the mapping work less
+    iterations: int = 12
     pixel_fraction: float = 0.5  # share of a view's pixels (a seeded random window) each iteration's loss uses
     ssim_weight: float = 0.125  # colour loss (1-w)·L1 + w·(1-SSIM)
     depth_weight: float = 0.5  # w_d

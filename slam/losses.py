@@ -1,6 +1,8 @@
 """Losses of tracking and mapping (paper Eqs. tracking loss, L_c, L_D, L_n, L_m) and their masks."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -78,6 +80,7 @@ def masked_depth_error(depth_r, depth, opacity, normal, rays, opacity_threshold:
     return float(torch.where(m, (depth_r - depth).abs(), torch.zeros_like(depth)).mean())
 
 
+@functools.lru_cache(maxsize=8)  # the same window for every call: nobody writes to it
 def _gaussian_1d(size: int = 11, sigma: float = 1.5, device=None, dtype=torch.float32) -> torch.Tensor:
     x = torch.arange(size, dtype=dtype, device=device) - (size - 1) / 2
     g = torch.exp(-(x * x) / (2 * sigma * sigma))
@@ -167,11 +170,35 @@ def mapping_loss(
     depth_weight: float,
     normal_weight: float,
 ) -> torch.Tensor:
-    """L_m = (1−w)·L1 + w·(1−SSIM) + w_d·L_D + w_n·L_n, each a mean over the image."""
+    """L_m = (1−w)·L1 + w·(1−SSIM) + w_d·L_D + w_n·L_n, each a mean over the image. Float32 CPU images
+    whose targets need no gradient go through the compiled kernel (value and gradients in one call); the
+    torch code below is its reference."""
+    if (depth_r.device.type == "cpu" and color_r.dtype == depth_r.dtype == normal_r.dtype == torch.float32
+            and not (color.requires_grad or depth.requires_grad) and _kernel() is not None):
+        return _CompiledMappingLoss.apply(color_r, depth_r, normal_r, opacity_r.detach(), color, depth, K,
+                                          (ssim_weight, depth_weight, normal_weight))
     l_c = (1 - ssim_weight) * (color_r - color).abs().mean() + ssim_weight * (1 - ssim(color_r, color))
     has_depth = (depth > 0) & (opacity_r.detach() > 1e-3)
     l_d = torch.where(has_depth, (depth_r - depth).abs(), torch.zeros_like(depth)).mean()
     return l_c + depth_weight * l_d + normal_weight * normal_loss(depth_r, normal_r, has_depth, K)
+
+
+class _CompiledMappingLoss(torch.autograd.Function):
+    """L_m and its gradients in the rendered colour, depth and normal from the compiled kernel, in one call."""
+
+    @staticmethod
+    def forward(ctx, color_r, depth_r, normal_r, opacity_r, color, depth, K, weights):
+        want = any(ctx.needs_input_grad[:3])
+        value, g_color, g_depth, g_normal = _kernel().mapping_loss(
+            color_r.detach(), depth_r.detach(), normal_r.detach(), opacity_r, color, depth,
+            _gaussian_1d(dtype=color_r.dtype), SSIM_C1, SSIM_C2, K.fx, K.fy, K.cx, K.cy, *weights, want)
+        ctx.save_for_backward(g_color, g_depth, g_normal)
+        return value
+
+    @staticmethod
+    def backward(ctx, g):
+        g_color, g_depth, g_normal = ctx.saved_tensors
+        return g * g_color, g * g_depth, g * g_normal, None, None, None, None, None
 
 
 class _CompiledNormalLoss(torch.autograd.Function):

@@ -84,6 +84,37 @@ def test_compiled_ssim_and_normal_loss_equal_the_autograd_graphs(monkeypatch):
             assert torch.allclose(x, y, rtol=1e-4, atol=1e-5 * float(y.abs().max()))
 
 
+def test_compiled_mapping_loss_equals_the_autograd_graph(monkeypatch):
+    """The kernel's whole mapping loss of a view (value, gradients in colour, depth and normal) against the
+    torch definition, with holes in the target depth, transparent pixels and an exact colour match."""
+    import slam.losses as L
+    from slam.render import cpu
+
+    if not cpu.available():
+        import pytest
+        pytest.skip("compiled renderer unavailable")
+    torch.manual_seed(1)
+    color = torch.rand(30, 40, 3)
+    color_r = (color * 0.8 + 0.1 * torch.rand(30, 40, 3)).clamp(0, 1)
+    color_r[0, :5] = color[0, :5]  # no L1 gradient where the colours agree
+    depth = 1 + 0.3 * torch.rand(30, 40)
+    depth[5:9, 10:14] = 0
+    depth_r = depth + 0.02 * torch.randn(30, 40)
+    normal_r = torch.randn(30, 40, 3)
+    opacity = torch.rand(30, 40)
+    opacity[20:, :6] = 0  # no depth or normal loss there
+
+    def loss(c, d, nr):
+        return L.mapping_loss(c, d, nr, opacity, color, depth, K, 0.2, 0.5, 0.05)
+
+    compiled = _grads(loss, color_r, depth_r, normal_r)
+    monkeypatch.setattr(L, "_kernel", lambda: None)
+    graph = _grads(loss, color_r, depth_r, normal_r)
+    assert abs(compiled[0] - graph[0]) < 1e-6
+    for x, y in zip(compiled[1], graph[1]):
+        assert torch.allclose(x, y, rtol=1e-4, atol=1e-5 * float(y.abs().max()))
+
+
 def test_compiled_tracking_loss_and_tangent_gradient_equal_autograd(monkeypatch):
     """The tracker's hand-made gradients: the kernel's tracking loss against autograd's, and
     ∂L/∂τ at τ = 0 from ∂L/∂T_cw against autograd through Exp(τ)·T_cw."""

@@ -1159,26 +1159,28 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
   return {out_loss, g_color, g_depth, g_expo};
 }
 
-// Separable "same" filter of an H×W plane with the odd 1-D window g (zero padding): rows, then columns.
-// Every output sums its taps in window order into a register (loops vectorise across pixels, never
-// across taps); the plane is first copied into ``pad``, (H+2R)×(W+2R) with R zeros on every side, so
-// no tap needs a bounds test (a padded tap adds +0). ``tmp`` holds H×(W+2R).
+// Separable "same" filter of an H×W plane with the odd, symmetric 1-D window g (zero padding): rows, then
+// columns. Every output is g[R]·x[R] plus, for k < R in order, g[k]·(x[k] + x[2R−k]), summed into a register
+// (loops vectorise across pixels, never across taps): the symmetry halves the multiplications. ``pad`` holds the
+// plane, (H+2R)×(W+2R), whose R-wide border of zeros the caller writes once (so no tap needs a bounds test:
+// a padded tap adds +0); ``tmp`` holds H×(W+2R) with its border columns zero, which the column pass reads.
 static void blur(const float* in, float* out, float* pad, float* tmp, int H, int W, const float* g, int R) {
   const int Wp = W + 2 * R;
-  std::fill(pad, pad + size_t(H + 2 * R) * Wp, 0.0f);
   for (int h = 0; h < H; ++h) std::copy(in + size_t(h) * W, in + size_t(h + 1) * W, pad + size_t(h + R) * Wp + R);
   constexpr int B = 16;  // lanes of VF
-  for (int h = 0; h < H; ++h) {
-    float* dst = tmp + size_t(h) * Wp;
+  for (int h = 0; h < H; ++h) {  // rows of the padded plane: only its W inner columns are nonzero
+    const float* src = pad + size_t(h) * Wp + R;
+    float* dst = tmp + size_t(h) * Wp + R;
     int w = 0;
-    for (; w + B <= Wp; w += B) {
-      VF acc = vset(0.0f);
-      for (int k = 0; k <= 2 * R; ++k) acc = acc + vset(g[k]) * vloadu(pad + size_t(h + k) * Wp + w);
+    for (; w + B <= W; w += B) {
+      VF acc = vset(g[R]) * vloadu(src + size_t(R) * Wp + w);
+      for (int k = 0; k < R; ++k)
+        acc = acc + vset(g[k]) * (vloadu(src + size_t(k) * Wp + w) + vloadu(src + size_t(2 * R - k) * Wp + w));
       vstoreu(dst + w, acc);
     }
-    for (; w < Wp; ++w) {
-      float acc = 0.0f;
-      for (int k = 0; k <= 2 * R; ++k) acc = acc + g[k] * pad[size_t(h + k) * Wp + w];
+    for (; w < W; ++w) {
+      float acc = g[R] * src[size_t(R) * Wp + w];
+      for (int k = 0; k < R; ++k) acc = acc + g[k] * (src[size_t(k) * Wp + w] + src[size_t(2 * R - k) * Wp + w]);
       dst[w] = acc;
     }
   }
@@ -1187,13 +1189,13 @@ static void blur(const float* in, float* out, float* pad, float* tmp, int H, int
     float* dst = out + size_t(h) * W;
     int w = 0;
     for (; w + B <= W; w += B) {
-      VF acc = vset(0.0f);
-      for (int k = 0; k <= 2 * R; ++k) acc = acc + vset(g[k]) * vloadu(src + w + k);
+      VF acc = vset(g[R]) * vloadu(src + w + R);
+      for (int k = 0; k < R; ++k) acc = acc + vset(g[k]) * (vloadu(src + w + k) + vloadu(src + w + 2 * R - k));
       vstoreu(dst + w, acc);
     }
     for (; w < W; ++w) {
-      float acc = 0.0f;
-      for (int k = 0; k <= 2 * R; ++k) acc = acc + g[k] * src[w + k];
+      float acc = g[R] * src[w + R];
+      for (int k = 0; k < R; ++k) acc = acc + g[k] * (src[w + k] + src[w + 2 * R - k]);
       dst[w] = acc;
     }
   }
@@ -1206,6 +1208,7 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
   const int H = int(x.size(0)), W = int(x.size(1)), R = int(window.size(0)) / 2;
   const size_t n = size_t(H) * W;
   const float* xp = x.data_ptr<float>(); const float* yp = y.data_ptr<float>(); const float* g = window.data_ptr<float>();
+  for (int k = 0; k < R; ++k) TORCH_CHECK(g[k] == g[2 * R - k], "ssim: the window must be symmetric");
   const float fc1 = float(c1), fc2 = float(c2);
   const size_t np_ = size_t(H + 2 * R) * (W + 2 * R);
   std::vector<float> buf(n * 11 + 2 * np_);
@@ -1231,13 +1234,14 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
       const float A1 = 2.0f * ux * uy + fc1, A2 = 2.0f * sxy + fc2;
       const float B1 = ux * ux + uy * uy + fc1, B2 = sxx + syy + fc2;
       const float B = B1 * B2, S = (A1 * A2) / B;
-      total += double(S);
+      f[p] = S;  // summed below, in pixel order: this loop has no reduction, so it vectorises
       if (grad) {  // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], times 1/(3HW)
         gm[p] = scale * ((2.0f * uy * (A2 - A1)) / B - (2.0f * ux * S * (B2 - B1)) / B);
         ge[p] = scale * (-S / B2);
         gxy[p] = scale * ((2.0f * A1) / B);
       }
     }
+    for (size_t p = 0; p < n; ++p) total += double(f[p]);
     if (!grad) continue;
     blur(gm, mx, pad, tmp, H, W, g, R);
     blur(ge, exx, pad, tmp, H, W, g, R);
@@ -1312,6 +1316,47 @@ std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at:
   at::Tensor out = at::empty({}, depth_r.options());
   out.data_ptr<float>()[0] = float(total / double(size_t(H) * W));
   return {out, g_depth, g_normal};
+}
+
+// The mapping loss L_m = (1−w)·L1 + w·(1−SSIM) + w_d·L_D + w_n·L_n of one view (slam/losses.py mapping_loss,
+// whose torch code is its reference), value and gradients in the rendered colour, depth and normal in one call:
+// the ~20 small torch operations and autograd nodes it replaces cost about as much as the arithmetic at
+// 160×120. L_D counts pixels with depth whose rendered opacity exceeds 1e-3 (has_depth, which L_n uses too).
+// Sums are doubles in pixel order. Returns {L_m, ∂/∂color_r, ∂/∂depth_r, ∂/∂normal_r}.
+std::vector<at::Tensor> mapping_loss(at::Tensor color_r, at::Tensor depth_r, at::Tensor normal_r, at::Tensor opacity_r,
+                                     at::Tensor color, at::Tensor depth, at::Tensor window, double c1, double c2,
+                                     double fx, double fy, double cx, double cy, double ssim_weight,
+                                     double depth_weight, double normal_weight, bool grad) {
+  color_r = color_r.contiguous(); depth_r = depth_r.contiguous(); opacity_r = opacity_r.contiguous();
+  color = color.contiguous(); depth = depth.contiguous();
+  const size_t n = size_t(depth_r.numel());
+  const float* cr = color_r.data_ptr<float>(); const float* c = color.data_ptr<float>();
+  const float* dr = depth_r.data_ptr<float>(); const float* d = depth.data_ptr<float>();
+  const float* op = opacity_r.data_ptr<float>();
+  at::Tensor has_depth = at::empty(depth_r.sizes(), depth_r.options().dtype(at::kBool));
+  bool* hd = has_depth.data_ptr<bool>();
+  for (size_t p = 0; p < n; ++p) hd[p] = d[p] > 0.0f && op[p] > 1e-3f;
+  const auto s = ssim(color_r, color, window, c1, c2, grad);
+  const auto nl = normal_loss(depth_r, normal_r, has_depth, fx, fy, cx, cy, grad);
+  const float w = float(ssim_weight), wd = float(depth_weight), wn = float(normal_weight);
+  const float gc_l1 = (1.0f - w) / float(3 * n), gd_l1 = wd / float(n);
+  auto sgn = [](float x) { return x > 0.0f ? 1.0f : x < 0.0f ? -1.0f : x; };  // NaN stays NaN, as torch's sign
+  at::Tensor g_color = grad ? at::empty_like(color_r) : at::Tensor();
+  at::Tensor g_depth = grad ? at::empty_like(depth_r) : at::Tensor();
+  double l1 = 0.0, ld = 0.0;
+  for (size_t i = 0; i < 3 * n; ++i) l1 += double(std::fabs(cr[i] - c[i]));
+  for (size_t p = 0; p < n; ++p) ld += hd[p] ? double(std::fabs(dr[p] - d[p])) : 0.0;
+  if (grad) {
+    const float* gs = s[1].data_ptr<float>(); const float* gnd = nl[1].data_ptr<float>();
+    float* gc = g_color.data_ptr<float>(); float* gd = g_depth.data_ptr<float>();
+    for (size_t i = 0; i < 3 * n; ++i) gc[i] = gc_l1 * sgn(cr[i] - c[i]) - w * gs[i];
+    for (size_t p = 0; p < n; ++p) gd[p] = gd_l1 * sgn(hd[p] ? dr[p] - d[p] : 0.0f) + wn * gnd[p];
+  }
+  const double value = double(1.0f - w) * (l1 / double(3 * n)) + double(w) * (1.0 - double(s[0].item<float>()))
+                       + double(wd) * (ld / double(n)) + double(wn) * double(nl[0].item<float>());
+  at::Tensor out = at::empty({}, depth_r.options());
+  out.data_ptr<float>()[0] = float(value);
+  return {out, g_color, g_depth, grad ? nl[2] * wn : at::Tensor()};
 }
 
 // One Adam step of the back-end's map (slam/gaussian_map.py adam_step, whose torch code is its reference):
@@ -1389,6 +1434,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("cull", &cull, "indices of the splats whose support meets the image grown by a margin (tracking's subset)");
   m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
   m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
+  m.def("mapping_loss", &mapping_loss, "the mapping loss of one view and its gradients (slam/losses.py mapping_loss)");
   m.def("normal_loss", &normal_loss, "the depth-normal consistency loss and its gradients (slam/losses.py mapping_loss)");
   m.def("sparse_adam", &sparse_adam, "one Adam step on the map rows with a finite nonzero gradient (slam/gaussian_map.py)");
   m.def("simd", &simd, "the SIMD path compiled in");
