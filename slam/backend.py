@@ -204,6 +204,6 @@ def backend_main(cfg_dict: dict, K: Intrinsics, requests, replies) -> None:
         if isinstance(msg, StopMessage):
             usage = resource.getrusage(resource.RUSAGE_SELF)
             reply.cpu_s = usage.ru_utime + usage.ru_stime
-        replies.put(reply)
-        if isinstance(msg, StopMessage):
+            replies.put(reply)
             return
+        replies.put(reply)

@@ -90,21 +90,6 @@ def _gaussian_1d(size: int = 11, sigma: float = 1.5, device=None, dtype=torch.fl
 SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2
 
 
-class _CompiledSsim(torch.autograd.Function):
-    """SSIM and its gradient in ``a`` from the compiled kernel, in one pass (``b`` is the target)."""
-
-    @staticmethod
-    def forward(ctx, a, b, window):
-        value, grad = _kernel().ssim(a.detach(), b.detach(), window, SSIM_C1, SSIM_C2, ctx.needs_input_grad[0])
-        ctx.save_for_backward(grad if ctx.needs_input_grad[0] else None)
-        return value
-
-    @staticmethod
-    def backward(ctx, g):
-        (grad,) = ctx.saved_tensors
-        return (g * grad if grad is not None else None), None, None
-
-
 def _kernel():
     from slam.render import build
 
@@ -114,13 +99,9 @@ def _kernel():
 def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean SSIM of two (H,W,3) images in [0,1] (11×11 Gaussian window, σ = 1.5, zero padding).
 
-    The window is separable. Float32 CPU images with no gradient wanted for ``b`` go through the compiled
-    kernel (forward and gradient in one pass, ~10× cheaper than the autograd graph of the convolutions);
-    otherwise one batched pair of 1-D convolutions filters all five moments.
+    The window is separable: one batched pair of 1-D convolutions filters all five moments. The reference
+    of the compiled kernel's ``ssim`` (which ``mapping_loss`` calls there).
     """
-    if (a.device.type == "cpu" and a.dtype == b.dtype == torch.float32 and not b.requires_grad
-            and _kernel() is not None):
-        return _CompiledSsim.apply(a, b, _gaussian_1d(dtype=a.dtype))
     x = a.permute(2, 0, 1).unsqueeze(0)
     y = b.permute(2, 0, 1).unsqueeze(0)
     g = _gaussian_1d(device=a.device, dtype=a.dtype)
@@ -201,29 +182,10 @@ class _CompiledMappingLoss(torch.autograd.Function):
         return g * g_color, g * g_depth, g * g_normal, None, None, None, None, None
 
 
-class _CompiledNormalLoss(torch.autograd.Function):
-    """L_n and its gradients in depth and normal from the compiled kernel, in one pass."""
-
-    @staticmethod
-    def forward(ctx, depth_r, normal_r, has_depth, K):
-        want = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
-        value, g_depth, g_normal = _kernel().normal_loss(depth_r.detach(), normal_r.detach(), has_depth,
-                                                         K.fx, K.fy, K.cx, K.cy, want)
-        ctx.save_for_backward(g_depth, g_normal)
-        return value
-
-    @staticmethod
-    def backward(ctx, g):
-        g_depth, g_normal = ctx.saved_tensors
-        return g * g_depth, g * g_normal, None, None
-
-
 def normal_loss(depth_r: torch.Tensor, normal_r: torch.Tensor, has_depth: torch.Tensor, K: Intrinsics) -> torch.Tensor:
     """L_n = mean_p ok·(1 − N_D·N̂_r): the rendered normal against the normal of the rendered depth
-    (``ok``: N_D is defined and ``has_depth``). Float32 CPU images go through the compiled kernel
-    (value and gradients in one pass, ~10× cheaper than this autograd graph)."""
-    if depth_r.device.type == "cpu" and depth_r.dtype == normal_r.dtype == torch.float32 and _kernel() is not None:
-        return _CompiledNormalLoss.apply(depth_r, normal_r, has_depth, K)
+    (``ok``: N_D is defined and ``has_depth``). The reference of the compiled kernel's ``normal_loss``
+    (which ``mapping_loss`` calls there)."""
     n_d, ok = depth_to_normals(depth_r, K)
     ok = ok & has_depth
     n_r = normal_r / normal_r.norm(dim=-1, keepdim=True).clamp_min(1e-12)

@@ -60,14 +60,16 @@ def _grads(fn, *tensors):
     return float(value.detach()), [t.grad for t in leaves]
 
 
-def test_compiled_ssim_and_normal_loss_equal_the_autograd_graphs(monkeypatch):
-    """The kernel's SSIM and normal loss (value and gradients) against the torch definitions."""
+def test_compiled_ssim_and_normal_loss_equal_the_autograd_graphs():
+    """The kernel's SSIM and normal loss (value and gradients, the parts of its mapping loss) against the
+    torch definitions."""
     import slam.losses as L
-    from slam.render import cpu
+    from slam.render import build, cpu
 
     if not cpu.available():
         import pytest
         pytest.skip("compiled renderer unavailable")
+    kernel = build.get()
     torch.manual_seed(0)
     a = torch.rand(30, 40, 3)
     b = (a * 0.8 + 0.1 * torch.rand(30, 40, 3)).clamp(0, 1)
@@ -75,8 +77,9 @@ def test_compiled_ssim_and_normal_loss_equal_the_autograd_graphs(monkeypatch):
     depth[5:9, 10:14] = 0
     normal = torch.randn(30, 40, 3)
     has = torch.rand(30, 40) > 0.1
-    compiled = [_grads(lambda x: L.ssim(x, b), a), _grads(lambda d, n: L.normal_loss(d, n, has, K), depth, normal)]
-    monkeypatch.setattr(L, "_kernel", lambda: None)
+    value, grad = kernel.ssim(a, b, L._gaussian_1d(), L.SSIM_C1, L.SSIM_C2, True)
+    n_value, g_depth, g_normal = kernel.normal_loss(depth, normal, has, K.fx, K.fy, K.cx, K.cy, True)
+    compiled = [(float(value), [grad]), (float(n_value), [g_depth, g_normal])]
     graph = [_grads(lambda x: L.ssim(x, b), a), _grads(lambda d, n: L.normal_loss(d, n, has, K), depth, normal)]
     for (v1, g1), (v2, g2) in zip(compiled, graph):
         assert abs(v1 - v2) < 1e-6
