@@ -124,10 +124,14 @@ class LoopConfig:
     overlap_depth: float = 0.05  # tau_d metres
     overlap_ratio: float = 0.5  # delta_o
     tracking_error: float = 0.045  # epsilon_t metres, per dataset: depth error of a render at the relocalized pose
-    min_inliers: int = 30  # RANSAC inliers needed for a relocalization
-    min_inlier_ratio: float = 0.3  # ... and their share of the matches lifted to 3D
-    icp: bool = False  # refine a relocalized pose by point-to-plane ICP of the two depth images (slam.loop.icp);
-    # off by default: Kinect tour1.25 at 160x120 4.47 -> 4.24 cm (off: 6.14), but the loop-closure test's ratio 0.495 -> 0.5001
+    min_inliers: int = 30  # inliers needed for a relocalization (of the guided matches, when guided_rounds > 0)
+    # ... and the share of the ratio-test matches lifted to 3D that the final pose keeps: guided matching finds
+    # the inliers, this only keeps out a pose that few appearance matches support (true revisits of the
+    # benchmark's loop at 160x120: 0.14-0.24; wrong RANSAC poses: 0.03-0.11)
+    min_inlier_ratio: float = 0.1
+    guided_rounds: int = 2  # search-by-projection rounds after RANSAC (slam.loop.relocalize, step 5; 0: none)
+    icp: bool = True  # refine a relocalized pose by point-to-plane ICP of the two depth images (slam.loop.icp):
+    # keypoints leave a loop edge 1-3 cm off at 160x120, the surfaces about 1 mm (benchmark's loop, noise-free)
     icp_max_move: float = 0.05  # metres (and degrees / 100 m): a refinement moving the pose further keeps the keypoints' pose
     max_sigma_translation: float = 0.0075  # metres: relocalized poses less certain than this are rejected ...
     max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
@@ -345,7 +349,7 @@ LIMITS: dict[str, Range | Choice] = {
     "mapping.prune_min_opacity": FRACTION, "mapping.prune_keyframes": Range(0, 1000),
     "loop.similarity_threshold": FRACTION, "loop.revisit_area": FRACTION, "loop.revisit_opacity": FRACTION,
     "loop.overlap_depth": POSITIVE, "loop.overlap_ratio": FRACTION, "loop.tracking_error": POSITIVE,
-    "loop.min_inliers": Range(3, 1_000_000), "loop.min_inlier_ratio": Range(0.0, 1.0), "loop.icp_max_move": POSITIVE, "loop.max_sigma_translation": POSITIVE,
+    "loop.min_inliers": Range(3, 1_000_000), "loop.min_inlier_ratio": Range(0.0, 1.0), "loop.guided_rounds": Range(0, 100), "loop.icp_max_move": POSITIVE, "loop.max_sigma_translation": POSITIVE,
     "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
     "loop.orb_min_keypoints": Range(0, 100_000), "loop.orb_working_width": Range(32, 4096),
     "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE,

@@ -68,6 +68,7 @@ class LoopCloser:
         self.graph = PoseGraph(PoseGraphParams.from_config(lc))
         self.reloc = RelocalizationParams(orb=orb, overlap_depth=lc.overlap_depth, overlap_ratio=lc.overlap_ratio,
                                           min_inliers=lc.min_inliers, min_inlier_ratio=lc.min_inlier_ratio, seed=cfg.seed,
+                                          guided_rounds=lc.guided_rounds,
                                           max_sigma_translation=lc.max_sigma_translation,
                                           max_sigma_rotation_deg=lc.max_sigma_rotation_deg)
         self._previous: Keyframe | None = None

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from slam.loop import RelocalizationParams, extract_orb, overlap_scores, relocalize
+from slam.loop.features import lift_depth
+from slam.loop.relocalize import guided_matches
 from slam.types import Intrinsics
 from helpers import SHARED_REAL
 
@@ -125,6 +127,40 @@ def test_seed_changes_only_the_sampling(kinect):
     for r in (a, b):
         t, ang = _error(r.T_candidate_current, truth)
         assert t < 0.02 and ang < 1.0
+
+
+def test_guided_matching_finds_the_matches_the_ratio_test_drops(kinect):
+    """Pairs 8-10 deg apart: from the RANSAC pose of the ratio-test matches, search by projection
+    finds more true matches and a better pose (ratio test alone: 3.9-8.8 cm off)."""
+    colors, depths, poses = kinect
+    for candidate, current in ((1, 3), (3, 1), (4, 1)):
+        truth = np.linalg.inv(poses[candidate]) @ poses[current]
+        args = (colors[current], depths[current], KINECT, colors[candidate], depths[candidate], KINECT)
+        plain = relocalize(*args, RelocalizationParams(guided_rounds=0))
+        guided = relocalize(*args)
+        t_plain, _ = _error(plain.T_candidate_current, truth)
+        t, a = _error(guided.T_candidate_current, truth)
+        print(candidate + 1, current + 1, "inliers", plain.n_inliers, "->", guided.n_inliers, "error", t_plain, "->", t)
+        assert guided.n_inliers > 1.5 * plain.n_inliers, (candidate + 1, current + 1)
+        assert t < 0.03 and a < 1.0 and t < 0.7 * t_plain, (candidate + 1, current + 1, t, t_plain)
+
+
+def test_guided_matching_from_a_wrong_pose_finds_few_matches(kinect):
+    colors, depths, poses = kinect
+    p = RelocalizationParams()
+    fc, fk = extract_orb(colors[4], p.orb), extract_orb(colors[3], p.orb)
+    z_c = lift_depth(depths[4], fc.keypoints, p.depth_edge)
+    z_k = lift_depth(depths[3], fk.keypoints, p.depth_edge)
+    truth = np.linalg.inv(poses[3]) @ poses[4]
+    K = KINECT.matrix()
+    right = guided_matches(fc, fk, z_c, z_k, truth, K, K, p)
+    off = truth.copy()
+    off[0, 3] += 0.15
+    wrong = guided_matches(fc, fk, z_c, z_k, off, K, K, p)
+    print("guided matches at the true pose", len(right[0]), "15 cm off", len(wrong[0]))
+    assert len(right[0]) > 200 and len(wrong[0]) < 0.1 * len(right[0])
+    for ia, ib in (right, wrong):  # one-to-one
+        assert len(set(ia.tolist())) == len(ia) and len(set(ib.tolist())) == len(ib)
 
 
 def test_mismatched_color_and_depth_is_an_error(kinect):

@@ -15,10 +15,19 @@ Pipeline (gslog's replacement for the paper's MASt3R step, PAPER.md "Loop detect
    roughly (Kinect-class noise grows with z²). Reprojection errors are in units of the keypoint's
    pyramid scale (an ORB keypoint found at octave o is localised to about 1.2^o pixels).
 4. Gauss–Newton refinement of the symmetric reprojection error (Huber) over the inliers, inliers
-   re-selected with the refined pose, until they settle (``refine_rounds``). Its Gauss–Newton
-   covariance gives the pose uncertainty, used as a check and usable as the loop edge's information.
-5. Verification, in this order; the first failing check is the reason of a rejection:
-   matches, inliers, inlier ratio, image coverage of the inliers (a pose from one small patch is
+   re-selected with the refined pose, until they settle (``refine_rounds``).
+5. Guided matching (``guided_rounds``, ORB-SLAM's search by projection): every lifted keypoint of
+   the current image is moved into the candidate with the pose, and matched to the nearest
+   descriptor (Hamming ≤ ``guided_max_hamming``, each candidate keypoint at most once) among the
+   candidate's keypoints that lie within the inlier window there; the pose is refined on these
+   matches as in step 4. The ratio test of step 1 throws away most true matches of a view seen
+   10–30° apart (similar corners elsewhere in the image make the second neighbour close); once a
+   pose is known, where to look settles that, and a wrong pose finds few matches. The Gauss–Newton
+   covariance of the final refinement gives the pose uncertainty, used as a check and usable as
+   the loop edge's information.
+6. Verification, in this order; the first failing check is the reason of a rejection:
+   matches, inliers (of the guided matches), inlier ratio (of the ratio-test matches, against the
+   final pose), image coverage of the inliers (a pose from one small patch is
    ill-conditioned), inlier RMS reprojection error, pose uncertainty, the paper's overlap ratio
    O_lc (τ_d = 0.05 m, δ_o = 0.5) and photometric agreement of the overlap (normalised
    cross-correlation of grey values: a pose shifted along a flat, textured wall passes the depth
@@ -55,9 +64,11 @@ class RelocalizationParams:
     depth_tolerance: float = 0.05  # inlier threshold on depth disagreement, share of depth
     seed: int = 0
     refine_rounds: int = 3  # refine on the inliers, re-select them, until they no longer change
+    guided_rounds: int = 2  # search-by-projection rounds after RANSAC (0: the ratio-test matches only)
+    guided_max_hamming: int = 50  # descriptor distance a guided match may have (ORB-SLAM's TH_LOW, of 256 bits)
     min_matches: int = 30
     min_inliers: int = 30
-    min_inlier_ratio: float = 0.3  # inliers / lifted matches
+    min_inlier_ratio: float = 0.1  # ratio-test matches with depth that the final pose keeps, their share
     min_coverage: float = 0.1  # share of a 8x8 image grid with at least one inlier (current image)
     max_rms_px: float = 1.5  # RMS symmetric reprojection error of the inliers after refinement
     max_sigma_translation: float = 0.03  # metres, 1-sigma along the worst direction
@@ -141,39 +152,31 @@ def relocalize(
         res.reason = f"too few matches: {res.n_matches} < {params.min_matches}"
         return res
 
-    uv_c, uv_k = fc.keypoints[qi], fk.keypoints[ti]
-    z_c = _keypoint_depths(fc, qi, current_depth, params)
-    z_k = _keypoint_depths(fk, ti, candidate_depth, params)
-    ok = (z_c > 0) & (z_k > 0)
-    uv_c, uv_k, z_c, z_k = uv_c[ok], uv_k[ok], z_c[ok], z_k[ok]
-    s_c, s_k = fc.scales[qi][ok], fk.scales[ti][ok]
-    res.n_lifted = int(ok.sum())
+    z_c_all = _keypoint_depths(fc, np.arange(len(fc)), current_depth, params)
+    z_k_all = _keypoint_depths(fk, np.arange(len(fk)), candidate_depth, params)
+    Kc, Kk = current_intrinsics.matrix(), candidate_intrinsics.matrix()
+    geo = _correspondences(fc, fk, qi, ti, z_c_all, z_k_all, Kc, Kk)
+    res.n_lifted = len(geo.X_c)
     if res.n_lifted < params.min_inliers:
         res.reason = f"too few matches with valid depth: {res.n_lifted} < {params.min_inliers}"
         return res
-
-    Kc, Kk = current_intrinsics.matrix(), candidate_intrinsics.matrix()
-    X_c = _backproject(uv_c, z_c, Kc)
-    X_k = _backproject(uv_k, z_k, Kk)
-    geo = _Correspondences(uv_c, uv_k, X_c, X_k, s_c, s_k, Kc, Kk)
 
     T = _ransac_kabsch(geo, params)
     if T is None:
         res.reason = "RANSAC found no hypothesis"
         return res
-    inl = _inliers(geo, T[None], params)[0]
-    for _ in range(params.refine_rounds):
-        if inl.sum() < params.min_inliers:
+    ratio_geo = geo
+    T, inl = _settle(geo, T, params)
+    for _ in range(params.guided_rounds):
+        gi, gk = guided_matches(fc, fk, z_c_all, z_k_all, T, Kc, Kk, params)
+        guided = _correspondences(fc, fk, gi, gk, z_c_all, z_k_all, Kc, Kk)
+        T_g, inl_g = _settle(guided, T, params)
+        if inl_g.sum() <= inl.sum():
             break
-        T, _, _ = _refine(geo, inl, T, params.reprojection_px)
-        updated = _inliers(geo, T[None], params)[0]
-        converged = np.array_equal(updated, inl)
-        inl = updated
-        if converged:
-            break
+        geo, T, inl = guided, T_g, inl_g
     res.T_candidate_current = T
     res.n_inliers = int(inl.sum())
-    res.inlier_ratio = res.n_inliers / res.n_lifted
+    res.inlier_ratio = float(_inliers(ratio_geo, T[None], params)[0].sum()) / res.n_lifted
     if res.n_inliers < params.min_inliers:
         res.reason = f"too few inliers: {res.n_inliers} < {params.min_inliers}"
         return res
@@ -181,11 +184,11 @@ def relocalize(
     res.T_candidate_current = T
     res.covariance = cov
     res.rms_reprojection_px = rms
-    pred = X_c[inl] @ T[:3, :3].T + T[:3, 3]
-    res.median_depth_residual = float(np.median(np.abs(pred[:, 2] - X_k[inl, 2])))
+    pred = geo.X_c[inl] @ T[:3, :3].T + T[:3, 3]
+    res.median_depth_residual = float(np.median(np.abs(pred[:, 2] - geo.X_k[inl, 2])))
     res.sigma_translation = float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3])[-1], 0.0)))
     res.sigma_rotation_deg = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:])[-1], 0.0))))
-    res.coverage = _coverage(uv_c[inl], current_depth.shape)
+    res.coverage = _coverage(geo.uv_c[inl], current_depth.shape)
     res.overlap, res.overlap_of_frame, res.photometric_ncc = overlap_scores(
         candidate_depth, candidate_color, candidate_intrinsics,
         current_depth, current_color, current_intrinsics, np.linalg.inv(T), params,
@@ -233,6 +236,66 @@ def match_orb(a: FrameFeatures, b: FrameFeatures, ratio: float) -> tuple[np.ndar
             ia.append(m.queryIdx)
             ib.append(m.trainIdx)
     return np.array(ia, int), np.array(ib, int)
+
+
+def guided_matches(fc: FrameFeatures, fk: FrameFeatures, z_c: np.ndarray, z_k: np.ndarray, T: np.ndarray,
+                   Kc: np.ndarray, Kk: np.ndarray, p: RelocalizationParams) -> tuple[np.ndarray, np.ndarray]:
+    """Search by projection (module docstring, step 5): index pairs (current, candidate) of keypoints
+    with depth whose current point lands, moved by ``T``, within the inlier window of a candidate
+    keypoint (reprojection and depth) and whose descriptors are the nearest there, at most
+    ``guided_max_hamming`` apart; each candidate keypoint keeps its nearest current one (ties: the
+    lower index), so the pairs are a one-to-one matching."""
+    ci, ki = np.flatnonzero(z_c > 0), np.flatnonzero(z_k > 0)
+    if not len(ci) or not len(ki):
+        return np.zeros(0, int), np.zeros(0, int)
+    X = _backproject(fc.keypoints[ci], z_c[ci], Kc) @ T[:3, :3].T + T[:3, 3]
+    uv = _project(X, Kk)
+    d_uv = np.linalg.norm(uv[:, None, :] - fk.keypoints[ki][None], axis=-1) / fk.scales[ki][None]
+    window = (d_uv < p.reprojection_px) & (np.abs(X[:, None, 2] - z_k[ki][None]) < p.depth_tolerance * z_k[ki][None])
+    window &= X[:, None, 2] > 0
+    a, b = np.nonzero(window)
+    if not len(a):
+        return np.zeros(0, int), np.zeros(0, int)
+    ham = np.bitwise_count(fc.descriptors[ci[a]] ^ fk.descriptors[ki[b]]).sum(axis=1, dtype=np.int64)
+    keep = ham <= p.guided_max_hamming
+    a, b, ham = a[keep], b[keep], ham[keep]
+    best = _nearest(a, b, ham)  # the nearest candidate of each current keypoint ...
+    a, b, ham = a[best], b[best], ham[best]
+    best = _nearest(b, a, ham)  # ... and the nearest of those current keypoints per candidate one
+    a, b = a[best], b[best]
+    order = np.argsort(a, kind="stable")
+    return ci[a[order]], ki[b[order]]
+
+
+def _nearest(owner: np.ndarray, other: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """Per value of ``owner``, the index of its pair of least ``distance`` (ties: the lower ``other``)."""
+    order = np.lexsort((other, distance, owner))
+    return order[np.r_[True, owner[order][1:] != owner[order][:-1]]]
+
+
+def _correspondences(fc: FrameFeatures, fk: FrameFeatures, qi: np.ndarray, ti: np.ndarray, z_c_all: np.ndarray,
+                     z_k_all: np.ndarray, Kc: np.ndarray, Kk: np.ndarray) -> "_Correspondences":
+    """The matches (qi, ti) whose two keypoints have depth, lifted to 3D."""
+    ok = (z_c_all[qi] > 0) & (z_k_all[ti] > 0)
+    qi, ti = qi[ok], ti[ok]
+    uv_c, uv_k = fc.keypoints[qi], fk.keypoints[ti]
+    return _Correspondences(uv_c, uv_k, _backproject(uv_c, z_c_all[qi], Kc), _backproject(uv_k, z_k_all[ti], Kk),
+                            fc.scales[qi], fk.scales[ti], Kc, Kk)
+
+
+def _settle(geo: "_Correspondences", T: np.ndarray, p: RelocalizationParams) -> tuple[np.ndarray, np.ndarray]:
+    """Refine ``T`` on its inliers and re-select them until they no longer change (``refine_rounds``)."""
+    inl = _inliers(geo, T[None], p)[0]
+    for _ in range(p.refine_rounds):
+        if inl.sum() < p.min_inliers:
+            break
+        T, _, _ = _refine(geo, inl, T, p.reprojection_px)
+        updated = _inliers(geo, T[None], p)[0]
+        converged = np.array_equal(updated, inl)
+        inl = updated
+        if converged:
+            break
+    return T, inl
 
 
 @dataclass
