@@ -125,7 +125,7 @@ def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrin
             converged = False
             break
         # Huber, over the depth noise's variance: a Kinect-class sensor's sigma grows with z^2
-        wgt = np.where(np.abs(r) <= params.huber, 1.0, params.huber / np.abs(r)) / (y[:, 2] * y[:, 2]) ** 2
+        wgt = params.huber / np.maximum(np.abs(r), params.huber) / (y[:, 2] * y[:, 2]) ** 2
         J = np.concatenate([n, np.cross(y, n)], axis=1)
         H = J.T @ (J * wgt[:, None])
         g = J.T @ (wgt * r)
