@@ -8,11 +8,14 @@ The set (``SEQUENCES``): the synthetic room's closed "loop", "tour"s of 1, 1.25 
 "open" path that never comes back, each noise-free and with the Kinect model (``--noise kinect``,
 converters.kinect_noise), at 160x120 and 320x240. Every sequence is recorded once and run twice with
 the default config (the "synthetic" preset): loop closure on and ``loop.enabled=false``.
-One row per run: ATE RMSE (cm) and rotation RMSE (deg) after SE(3) alignment (the open path, a straight line: after aligning the first poses, marked *), the keyframe count,
+One row per run: ATE RMSE (cm) and rotation RMSE (deg) after SE(3) alignment (the open path, a straight line: after aligning the first poses, marked *),
+the drift: ATE RMSE after aligning the first poses (evo's --align_origin; an SE(3) alignment turns a
+smoothly drifting path onto the truth, so a loop correction that removes drift can raise the ATE and
+still lower this), the keyframe count,
 loops accepted and rejected (LoopCandidate verdicts), false loops — accepted loops whose relative
 pose T_candidate_current is wrong by more than 5 cm or 2 deg against ground truth — the worst
 accepted loop's error, and frames/s (wall clock; read it with the load averages printed).
-A run with loop closure on is followed by the ratio of its ATE to the run without.
+A run with loop closure on is followed by the ratios of its ATE and of its drift to the run without.
 """
 from __future__ import annotations
 
@@ -72,9 +75,15 @@ def trajectory_error(estimate: Trajectory, reference: Trajectory) -> tuple[metri
     except ValueError as e:
         if "degenerate" not in str(e):
             raise
+    return origin_error(estimate, reference), "origin"
+
+
+def origin_error(estimate: Trajectory, reference: Trajectory) -> metrics.AteResult:
+    """ATE after aligning the first poses (evo's --align_origin): the drift from the start, which an
+    SE(3) alignment partly hides (it turns a smoothly drifting path onto the truth)."""
     at = dict(zip(reference.stamps_ns.tolist(), reference.poses))
     first = at[int(estimate.stamps_ns[0])] @ np.linalg.inv(estimate.poses[0])
-    return metrics.ate(Trajectory(estimate.stamps_ns, first @ estimate.poses), reference, align="none"), "origin"
+    return metrics.ate(Trajectory(estimate.stamps_ns, first @ estimate.poses), reference, align="none")
 
 
 def measure(session: Path, overrides: list[str], keep: Path | None = None, label: str = "on") -> dict:
@@ -86,12 +95,13 @@ def measure(session: Path, overrides: list[str], keep: Path | None = None, label
         wall = time.perf_counter() - t0
         with open_run(out) as r:
             a, align = trajectory_error(r.trajectory(), r.ground_truth())
+            drift = origin_error(r.trajectory(), r.ground_truth())
             verdicts = [c for _, c in r.events(R.LOOP_CANDIDATE_TOPIC)]
             keyframe_of = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
             loops = [x for x in loop_truth(verdicts, keyframe_of, r.ground_truth()) if x.candidate.accepted]
             frames = len(r.trajectory())
     worst = max(loops, key=lambda x: x.pose_error_m, default=None)
-    return dict(ate_cm=100 * a.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=len(keyframe_of),
+    return dict(ate_cm=100 * a.rmse, drift_cm=100 * drift.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=len(keyframe_of),
                 accepted=len(loops), rejected=len(verdicts) - len(loops), false=sum(x.false for x in loops),
                 worst=f"{100 * worst.pose_error_m:.1f}cm/{worst.pose_error_deg:.2f}d" if worst else "-",
                 fps=frames / wall, splats=result.splats)
@@ -113,8 +123,8 @@ def main() -> None:
     seqs = [s for s in SEQUENCES if args.only is None or s.name in args.only]
     print(f"load average before: {loadavg()}")
     print(f"overrides: {args.overrides or 'none (defaults)'}")
-    head = f"{'sequence':<10} {'res':<8} {'noise':<7} {'loops':<5} {'ATE cm':>7} {'rot deg':>7} {'kf':>4} " \
-           f"{'acc':>4} {'rej':>4} {'false':>5} {'worst loop':>14} {'fps':>6} {'on/off':>7}"
+    head = f"{'sequence':<10} {'res':<8} {'noise':<7} {'loops':<5} {'ATE cm':>7} {'rot deg':>7} {'drift cm':>8} " \
+           f"{'kf':>4} {'acc':>4} {'rej':>4} {'false':>5} {'worst loop':>14} {'fps':>6} {'on/off':>7} {'drift on/off':>12}"
     print(head)
     print("-" * len(head))
     totals = dict(false=0, missed=[], origin=False)
@@ -136,11 +146,12 @@ def main() -> None:
                         if m is None:
                             continue
                         ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if label == "on" and off else ""
+                        drift_ratio = f"{on['drift_cm'] / off['drift_cm']:.2f}" if label == "on" and off else ""
                         origin = "*" if m["align"] == "origin" else " "
                         totals["origin"] |= m["align"] == "origin"
                         print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:6.2f}{origin} {m['rot_deg']:7.2f} "
-                              f"{m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} {m['false']:5d} "
-                              f"{m['worst']:>14} {m['fps']:6.2f} {ratio:>7}", flush=True)
+                              f"{m['drift_cm']:8.2f} {m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} "
+                              f"{m['false']:5d} {m['worst']:>14} {m['fps']:6.2f} {ratio:>7} {drift_ratio:>12}", flush=True)
                     if on is None:
                         continue
                     totals["false"] += on["false"]

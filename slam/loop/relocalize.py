@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from slam.loop.features import FrameFeatures, OrbParams, extract_orb, lift_depth
 from slam.types import Intrinsics
@@ -249,11 +250,17 @@ def guided_matches(fc: FrameFeatures, fk: FrameFeatures, z_c: np.ndarray, z_k: n
     if not len(ci) or not len(ki):
         return np.zeros(0, int), np.zeros(0, int)
     X = _backproject(fc.keypoints[ci], z_c[ci], Kc) @ T[:3, :3].T + T[:3, 3]
+    ahead = np.flatnonzero(X[:, 2] > 0)
+    ci, X = ci[ahead], X[ahead]
     uv = _project(X, Kk)
-    d_uv = np.linalg.norm(uv[:, None, :] - fk.keypoints[ki][None], axis=-1) / fk.scales[ki][None]
-    window = (d_uv < p.reprojection_px) & (np.abs(X[:, None, 2] - z_k[ki][None]) < p.depth_tolerance * z_k[ki][None])
-    window &= X[:, None, 2] > 0
-    a, b = np.nonzero(window)
+    # pairs within the widest window (the coarsest octave's), then each candidate keypoint's own
+    near = cKDTree(uv).sparse_distance_matrix(cKDTree(fk.keypoints[ki]), p.reprojection_px * float(fk.scales[ki].max()),
+                                              output_type="ndarray")
+    near = np.sort(near, order=("i", "j"))
+    a, b = near["i"].astype(np.int64), near["j"].astype(np.int64)
+    window = (near["v"] / fk.scales[ki][b] < p.reprojection_px) & \
+        (np.abs(X[a, 2] - z_k[ki][b]) < p.depth_tolerance * z_k[ki][b])
+    a, b = a[window], b[window]
     if not len(a):
         return np.zeros(0, int), np.zeros(0, int)
     ham = np.bitwise_count(fc.descriptors[ci[a]] ^ fk.descriptors[ki[b]]).sum(axis=1, dtype=np.int64)
