@@ -129,7 +129,7 @@ def read_run(run_path: Path, time_ns: int | None) -> RunState:
     end = END if time_ns is None else int(time_ns)
     with open_run(run_path) as run:
         events = [e for _, t, e in run.iter_events([R.TRACKING_TOPIC, R.KEYFRAME_TOPIC, R.POSE_GRAPH_TOPIC,
-                                                     R.LOOP_CANDIDATE_TOPIC]) if t <= end]
+                                                     R.LOOP_CANDIDATE_TOPIC], written_order=True) if t <= end]
         index, stamps, poses = corrected_trajectory(events)
         if not len(stamps):
             raise InputError(run_path, "the run has no tracked poses" + ("" if time_ns is None else " up to --time"))

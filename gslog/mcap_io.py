@@ -211,13 +211,14 @@ class McapWriter:
             self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
 
     def write_encoded(self, topic: str, schema_name: str, log_time_ns: int, data: bytes,
-                      publish_time_ns: int | None = None) -> None:
-        """Add an already CDR-encoded message (used by ``recover`` to copy without re-encoding)."""
+                      publish_time_ns: int | None = None, sequence: int | None = None) -> None:
+        """Add an already CDR-encoded message (used by ``recover`` to copy without re-encoding, with
+        the ``sequence`` the message had)."""
         with sigint_held(), self._lock:
             self._channel(topic, schema_name)
-            self._add(topic, schema_name, log_time_ns, data, publish_time_ns)
+            self._add(topic, schema_name, log_time_ns, data, publish_time_ns, sequence)
 
-    def _add(self, topic, schema_name, log_time_ns, data, publish_time_ns):
+    def _add(self, topic, schema_name, log_time_ns, data, publish_time_ns, sequence=None):
         if self._closed:
             raise ValueError(f"{self.path}: writer is closed")
         if self._write_failed is not None:
@@ -225,7 +226,9 @@ class McapWriter:
         cid = self._channels[topic][0]
         log_time_ns = int(log_time_ns)
         pub = log_time_ns if publish_time_ns is None else int(publish_time_ns)
-        self._w.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=pub)
+        # the MCAP sequence: the message's place in the order written (1, 2, ...), which log-time order loses
+        seq = self.message_count + 1 if sequence is None else int(sequence)
+        self._w.add_message(channel_id=cid, log_time=log_time_ns, data=data, publish_time=pub, sequence=seq)
         self._pending = True
         self.message_count += 1
         self.topic_counts[topic] += 1
@@ -338,6 +341,7 @@ class RawMessage:
     log_time_ns: int
     publish_time_ns: int
     data: bytes
+    sequence: int = 0  # MCAP sequence: gslog's writers number messages in the order written (0: not numbered)
 
 
 class McapReader:
@@ -465,7 +469,8 @@ class McapReader:
             for schema, channel, message in self._reader.iter_messages(
                 topics=None if topics is None else list(topics), log_time_order=True
             ):
-                yield RawMessage(channel.topic, schema, message.log_time, message.publish_time, message.data)
+                yield RawMessage(channel.topic, schema, message.log_time, message.publish_time, message.data,
+                                 message.sequence)
         except Exception as e:  # a chunk whose CRC does not match, an index pointing at garbage
             raise self._damaged(e) from None
 
@@ -642,7 +647,7 @@ class _Scan:
 
     def _raw(self, m: Message) -> RawMessage:
         ch = self.channels[m.channel_id]
-        return RawMessage(ch.topic, self.schemas[ch.schema_id], m.log_time, m.publish_time, bytes(m.data))
+        return RawMessage(ch.topic, self.schemas[ch.schema_id], m.log_time, m.publish_time, bytes(m.data), m.sequence)
 
     def topic_schema(self) -> dict[str, str]:
         return {ch.topic: self.schemas[ch.schema_id].name for ch in self.channels.values()
@@ -722,6 +727,6 @@ def recover(src: str | os.PathLike, dst: str | os.PathLike) -> dict:
             if m.schema.name not in texts:
                 texts[m.schema.name] = m.schema.data.decode()
                 w.register_schema(m.schema.name, texts[m.schema.name])
-            w.write_encoded(m.topic, m.schema.name, m.log_time_ns, m.data, m.publish_time_ns)
+            w.write_encoded(m.topic, m.schema.name, m.log_time_ns, m.data, m.publish_time_ns, m.sequence)
     return {"counts": dict(scan.counts), "kept": kept, "damaged_chunks": scan.damaged_chunks,
             "cut_bytes": scan.cut_bytes}

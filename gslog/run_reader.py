@@ -72,12 +72,22 @@ class RunReader:
 
     def decoded(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
         """``(topic, log_time_ns, msg)`` with the run format's codec (primitive arrays as numpy)."""
-        for m in self.raw_messages(topics):
-            yield m.topic, m.log_time_ns, E.decode(m.schema.name, m.data, m.schema.data.decode())
+        for topic, t, _, msg in self._decoded(topics):
+            yield topic, t, msg
 
-    def iter_events(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, Any]]:
+    def _decoded(self, topics: Iterable[str] | None) -> Iterator[tuple[str, int, int, Any]]:
+        for m in self.raw_messages(topics):
+            yield m.topic, m.log_time_ns, m.sequence, E.decode(m.schema.name, m.data, m.schema.data.decode())
+
+    def iter_events(self, topics: Iterable[str] | None = None, written_order: bool = False
+                    ) -> Iterator[tuple[str, int, Any]]:
         """``(topic, log_time_ns, event)`` as slam.events dataclasses, in log-time order (ties in
         file order). ``topics``: a subset of :data:`EVENT_TOPICS` (default: all of them).
+
+        ``written_order``: in the order the SLAM gave them instead (the messages' MCAP sequence; runs
+        before gslog numbered messages keep log-time order). A loop's pose-graph result is stamped with
+        its keyframe but reaches the front-end frames later; which frames it corrects follows from when
+        it came (:func:`slam.events.corrected_trajectory`), so the trajectory is rebuilt in this order.
 
         A frame's PoseEstimate comes from its TRACKING_TOPIC message with the pose from POSE_TOPIC
         (a spec's ``needs``: :mod:`gslog.run_events`).
@@ -87,13 +97,20 @@ class RunReader:
         if unknown:
             raise ValueError(f"topics {sorted(unknown)} do not hold SLAM events")
         needed = {t for topic in wanted for t in E.BY_TOPIC[topic].needs}
+        events = self._events(wanted, needed)
+        if written_order:
+            yield from (x[1:] for x in sorted(events, key=lambda x: x[0]))  # stable: unnumbered runs keep log order
+        else:
+            yield from (x[1:] for x in events)
+
+    def _events(self, wanted: set[str], needed: set[str]) -> Iterator[tuple[int, str, int, Any]]:
         ctx = E.Context()
-        for topic, t, m in self.decoded(wanted | needed):
+        for topic, t, seq, m in self._decoded(wanted | needed):
             if topic not in wanted:  # a companion message, taken back by the event at its stamp
                 ctx.companions.setdefault(topic, {})[M.stamp_ns(m.header.stamp)] = m
                 continue
             try:
-                yield topic, t, E.BY_TOPIC[topic].read(m, ctx)
+                yield seq, topic, t, E.BY_TOPIC[topic].read(m, ctx)
             except ValueError as e:  # a message that does not fit the ones before it
                 raise InputError(self.path, f"{topic}: {e}") from None
 
@@ -116,7 +133,8 @@ class RunReader:
         """
         if not corrected or not self.topic_counts.get(R.POSE_GRAPH_TOPIC):
             return self._poses(R.POSE_TOPIC)
-        events = (e for _, _, e in self.iter_events([R.TRACKING_TOPIC, R.KEYFRAME_TOPIC, R.POSE_GRAPH_TOPIC]))
+        events = (e for _, _, e in self.iter_events([R.TRACKING_TOPIC, R.KEYFRAME_TOPIC, R.POSE_GRAPH_TOPIC],
+                                                    written_order=True))
         _, stamps, poses = corrected_trajectory(events)
         return Trajectory(stamps, poses)
 

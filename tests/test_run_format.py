@@ -11,14 +11,14 @@ from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from gslog import messages as M
 from gslog import run_events as E
 from gslog import run_format as R
-from gslog.mcap_io import McapReader
+from gslog.mcap_io import McapReader, recover
 from gslog.recorder import RunRecorder, event_messages
 from gslog.run_events import splat_array
 from gslog.run_reader import EVENT_TOPICS, open_run
 from helpers import has_nan, rigid, splats
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
-    PoseGraphResult, SplatArrays, Timing,
+    PoseGraphResult, SplatArrays, Timing, corrected_trajectory,
 )
 
 RNG = np.random.default_rng(7)
@@ -184,3 +184,31 @@ def test_trajectory_follows_applied_pose_graph_corrections(tmp_path):
     # frames anchored to keyframe 0 moved with it, once (the first result was not applied); keyframe 1 is
     # newer than the graph (decided while the back-end worked, sync_lag > 0): its frames move with keyframe 0
     np.testing.assert_allclose(final.poses, [dT @ T[0], dT @ T[1], dT @ T[2], dT @ T[2]], atol=1e-12)
+
+
+def test_a_correction_that_came_frames_after_its_keyframe_moves_the_frames_tracked_before_it(tmp_path):
+    """A loop's result is stamped with its keyframe (log time 10) but reached the front-end after frame
+    3: frames 2 and 3, tracked against the uncorrected map, move with it too. In log-time order the
+    result would sit before them, so the reader rebuilds the trajectory in the order written."""
+    T = [rigid(RNG) for _ in range(4)]
+    dT = rigid(RNG)
+    z = np.zeros(2)
+    events = [PoseEstimate(0, 0, T[0], 0, math.nan, False, z), KeyframeDecision(0, 0, True, 0, math.nan, math.nan, "first"),
+              PoseEstimate(10, 1, T[1], 5, 0.1, True, z), KeyframeDecision(10, 1, True, 1, 0.5, 0.2, "covisibility"),
+              PoseEstimate(20, 2, T[2], 5, 0.1, True, z), KeyframeDecision(20, 2, False, -1, 0.95, 0.01, ""),
+              PoseEstimate(30, 3, T[3], 5, 0.1, True, z), KeyframeDecision(30, 3, False, -1, 0.95, 0.01, ""),
+              PoseGraphResult(10, 1.0, 0.1, 3, np.array([0, 1]), np.stack([T[0], T[1]]),
+                              np.stack([T[0], dT @ T[1]]), True)]
+    path = tmp_path / "run.mcap"
+    with RunRecorder(path, {R.RUN_METADATA: {}}) as rec:
+        for i in range(4):
+            rec.record_frame(i, 10 * i, events[2 * i: 2 * i + 2] + (events[8:] if i == 3 else []))
+    expected = [T[0], dT @ T[1], dT @ T[2], dT @ T[3]]
+    np.testing.assert_allclose(corrected_trajectory(events)[2], expected, atol=1e-12)  # what the library reports
+    recover(path, tmp_path / "copy.mcap")  # a recovered copy is written in log-time order, numbered as before
+    for f in (path, tmp_path / "copy.mcap"):
+        with open_run(f) as run:
+            np.testing.assert_allclose(run.trajectory().poses, expected, atol=1e-12)
+    with open_run(path) as run:
+        logged = [e for _, _, e in run.iter_events([R.TRACKING_TOPIC, R.KEYFRAME_TOPIC, R.POSE_GRAPH_TOPIC])]
+    assert not np.allclose(corrected_trajectory(logged)[2][2:], expected[2:])  # log-time order would not move them
