@@ -281,7 +281,7 @@ def _nearest(owner: np.ndarray, other: np.ndarray, distance: np.ndarray) -> np.n
 
 
 def _correspondences(fc: FrameFeatures, fk: FrameFeatures, qi: np.ndarray, ti: np.ndarray, z_c_all: np.ndarray,
-                     z_k_all: np.ndarray, Kc: np.ndarray, Kk: np.ndarray) -> "_Correspondences":
+                     z_k_all: np.ndarray, Kc: np.ndarray, Kk: np.ndarray) -> _Correspondences:
     """The matches (qi, ti) whose two keypoints have depth, lifted to 3D."""
     ok = (z_c_all[qi] > 0) & (z_k_all[ti] > 0)
     qi, ti = qi[ok], ti[ok]
@@ -290,7 +290,7 @@ def _correspondences(fc: FrameFeatures, fk: FrameFeatures, qi: np.ndarray, ti: n
                             fc.scales[qi], fk.scales[ti], Kc, Kk)
 
 
-def _settle(geo: "_Correspondences", T: np.ndarray, p: RelocalizationParams) -> tuple[np.ndarray, np.ndarray]:
+def _settle(geo: _Correspondences, T: np.ndarray, p: RelocalizationParams) -> tuple[np.ndarray, np.ndarray]:
     """Refine ``T`` on its inliers and re-select them until they no longer change (``refine_rounds``)."""
     inl = _inliers(geo, T[None], p)[0]
     for _ in range(p.refine_rounds):
