@@ -94,12 +94,13 @@ def measure(session: Path, overrides: list[str], keep: Path | None = None, label
         result = run(session, out, overrides=overrides, progress=False)
         wall = time.perf_counter() - t0
         with open_run(out) as r:
-            a, align = trajectory_error(r.trajectory(), r.ground_truth())
-            drift = origin_error(r.trajectory(), r.ground_truth())
+            estimate, truth = r.trajectory(), r.ground_truth()
+            a, align = trajectory_error(estimate, truth)
+            drift = origin_error(estimate, truth)
             verdicts = [c for _, c in r.events(R.LOOP_CANDIDATE_TOPIC)]
             keyframe_of = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
-            loops = [x for x in loop_truth(verdicts, keyframe_of, r.ground_truth()) if x.candidate.accepted]
-            frames = len(r.trajectory())
+            loops = [x for x in loop_truth(verdicts, keyframe_of, truth) if x.candidate.accepted]
+            frames = len(estimate)
     worst = max(loops, key=lambda x: x.pose_error_m, default=None)
     return dict(ate_cm=100 * a.rmse, drift_cm=100 * drift.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=len(keyframe_of),
                 accepted=len(loops), rejected=len(verdicts) - len(loops), false=sum(x.false for x in loops),
