@@ -12,6 +12,9 @@ through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the
 default suite's revisit test). Measured with the published map's default grids (issue 11): ATE 0.112 m with
 loop closure, 0.227 m without (0.495; on the coarser grids first proposed 0.51, on full precision before the
 merge 0.103 / 0.238 m); the three runs take ~5 minutes on a quiet 2-core machine.
+And with the default config throughout, the accuracy benchmark's closed "loop" at 160x120 (40 s): its
+revisits are views 10-28 deg apart, which relocalization closes through guided matching and makes
+exact through ICP.
 """
 from __future__ import annotations
 
@@ -150,3 +153,31 @@ def test_runs_with_loop_closure_are_deterministic(tour_runs):
     assert R.LOOP_CANDIDATE_TOPIC in sa and R.POSE_GRAPH_TOPIC in sa
     for topic, diff in compare_streams(sa, sb).items():
         assert diff["first_difference"] is None, (topic, diff)
+
+
+@pytest.fixture(scope="module")
+def closed_loop_run(tmp_path_factory):
+    """benchmarks/accuracy.py's "loop" at 160x120, noise-free, the default config: the camera comes back
+    0.2-0.6 m and 10-28 deg from where it started, views the ratio test alone matched too thinly."""
+    from converters.record import record
+    from converters.synthetic import SyntheticOptions
+    from gslog.replay import run
+
+    d = tmp_path_factory.mktemp("closed_loop")
+    session = d / "loop.mcap"
+    record("synthetic", session, options=SyntheticOptions(frames=120, width=160, height=120, trajectory="loop"),
+           progress=False)
+    run(session, d / "on.mcap", progress=False)
+    return d / "on.mcap"
+
+
+def test_a_closed_loop_closes_with_the_default_config_and_exact_edges(closed_loop_run):
+    with open_run(closed_loop_run) as run:
+        kf = _keyframes(run)
+        verdicts = [c for _, c in run.events(R.LOOP_CANDIDATE_TOPIC)]
+        truth = loop_truth([c for c in verdicts if c.accepted], {k: s for k, (_, s) in kf.items()}, run.ground_truth())
+    print("\n".join(f"{c.candidate_keyframe_id}->{c.keyframe_id} {c.trigger} sim {c.similarity:.3f}: {c.reason}"
+                    for c in verdicts))
+    assert truth, "no loop was accepted"
+    for x in truth:  # guided matching finds the pose, ICP makes it exact (ratio-test matches alone: none accepted)
+        assert x.pose_error_m < 0.005 and x.pose_error_deg < 0.1, (x.candidate.keyframe_id, x.pose_error_m, x.pose_error_deg)
