@@ -156,17 +156,17 @@ def relocalize(
     z_c_all = _keypoint_depths(fc, np.arange(len(fc)), current_depth, params)
     z_k_all = _keypoint_depths(fk, np.arange(len(fk)), candidate_depth, params)
     Kc, Kk = current_intrinsics.matrix(), candidate_intrinsics.matrix()
-    geo = _correspondences(fc, fk, qi, ti, z_c_all, z_k_all, Kc, Kk)
-    res.n_lifted = len(geo.X_c)
+    matched = _correspondences(fc, fk, qi, ti, z_c_all, z_k_all, Kc, Kk)  # the ratio-test matches
+    res.n_lifted = len(matched.X_c)
     if res.n_lifted < params.min_inliers:
         res.reason = f"too few matches with valid depth: {res.n_lifted} < {params.min_inliers}"
         return res
 
-    T = _ransac_kabsch(geo, params)
+    T = _ransac_kabsch(matched, params)
     if T is None:
         res.reason = "RANSAC found no hypothesis"
         return res
-    ratio_geo = geo
+    geo = matched
     T, inl = _settle(geo, T, params)
     for _ in range(params.guided_rounds):
         gi, gk = guided_matches(fc, fk, z_c_all, z_k_all, T, Kc, Kk, params)
@@ -177,7 +177,7 @@ def relocalize(
         geo, T, inl = guided, T_g, inl_g
     res.T_candidate_current = T
     res.n_inliers = int(inl.sum())
-    res.inlier_ratio = float(_inliers(ratio_geo, T[None], params)[0].sum()) / res.n_lifted
+    res.inlier_ratio = float(_inliers(matched, T[None], params)[0].sum()) / res.n_lifted
     if res.n_inliers < params.min_inliers:
         res.reason = f"too few inliers: {res.n_inliers} < {params.min_inliers}"
         return res
@@ -258,8 +258,8 @@ def guided_matches(fc: FrameFeatures, fk: FrameFeatures, z_c: np.ndarray, z_k: n
                                               output_type="ndarray")
     near = np.sort(near, order=("i", "j"))
     a, b = near["i"].astype(np.int64), near["j"].astype(np.int64)
-    window = (near["v"] / fk.scales[ki][b] < p.reprojection_px) & \
-        (np.abs(X[a, 2] - z_k[ki][b]) < p.depth_tolerance * z_k[ki][b])
+    z_b = z_k[ki][b]
+    window = (near["v"] / fk.scales[ki][b] < p.reprojection_px) & (np.abs(X[a, 2] - z_b) < p.depth_tolerance * z_b)
     a, b = a[window], b[window]
     if not len(a):
         return np.zeros(0, int), np.zeros(0, int)
