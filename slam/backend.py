@@ -77,7 +77,7 @@ class BackEnd:
         if isinstance(msg, KeyframeMessage):
             return Reply(self.keyframe(msg), answers_keyframe=True)
         if isinstance(msg, StopMessage):
-            return Reply([], final_map=self._last)
+            return Reply(self._final(), final_map=self._last)
         raise TypeError(f"unknown back-end message {type(msg).__name__}")
 
     def keyframe(self, msg: KeyframeMessage) -> list:
@@ -150,9 +150,18 @@ class BackEnd:
             return [MapSnapshot(msg.stamp_ns, synced.sequence, self._last)]
         return []
 
-    def _delta(self, msg: KeyframeMessage, reason: str, synced: bool, n_iter: int, loss: float) -> MapDelta:
+    def _final(self) -> list:
+        """The run's last delta: the rows the publisher held while inactive, at the optimiser's values
+        (none when nothing is held), so the final map is the optimiser's within the grids' deadband."""
+        if self._last_kf is None or not (self.cfg.publish.enabled and self.cfg.publish.hold_inactive):
+            return []
+        delta = self._delta(self._last_kf, "final", True, 0, float("nan"), hold=False)
+        return [delta] if len(delta.updated) else []
+
+    def _delta(self, msg: KeyframeMessage, reason: str, synced: bool, n_iter: int, loss: float,
+               hold: bool = True) -> MapDelta:
         """The change of the published map since the last delta (the optimiser's state published now)."""
-        new = self.publisher.publish(self.mapper.map.export())
+        new = self.publisher.publish(self.mapper.map.export(), hold)
         added, removed, updated, activated, deactivated = diff_maps(self._last, new)
         self._last = new
         d = MapDelta(

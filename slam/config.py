@@ -178,6 +178,7 @@ class PublishConfig:
     opacities_bits: int = 7  # opacities on a 2^-7 grid, inside [2^-7, 1 - 2^-7]
     d_c_bits: int = 4  # the bookkeeping distance d_c on a 2^-4 m grid (the back-end keeps its own)
     deadband: float = 2.0  # a parameter is re-sent when it moved this many quanta (<= 1: any change)
+    hold_inactive: bool = True  # an inactive row keeps its published values until it is active again or the run ends
 
 
 @dataclass

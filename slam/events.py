@@ -121,7 +121,7 @@ class MapDelta:
     keyframe_id: int
     sequence: int  # 0, 1, 2, ... over the run
     synced: bool  # the front-end takes this map now (False: a debug per-iteration delta)
-    reason: str  # "init", "keyframe", "loop", "iteration"
+    reason: str  # "init", "keyframe", "loop", "iteration", "refine" (realtime idle work), "final" (slam.publish: the held rows)
     added: SplatArrays
     removed_ids: np.ndarray  # int64
     updated: SplatArrays

@@ -147,6 +147,9 @@ class SlamPipeline:
         self._link.send(StopMessage())
         while True:
             reply = self._recv(block=True)
+            for e in reply.events:  # the back-end's last delta (slam.publish: the held rows): the front-end's map stays the run's
+                if isinstance(e, MapDelta):
+                    self.frontend.apply(e)
             events += reply.events
             if reply.final_map is not None:
                 self.backend_map, self.backend_cpu_s = reply.final_map, reply.cpu_s

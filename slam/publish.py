@@ -6,7 +6,12 @@ The optimiser keeps its full-precision state. At every map delta the back-end de
 (``PublishConfig``), and a parameter of a row already published (its centre, rotation, extents,
 colour or opacity) re-published only when its rounded value moved by at least ``deadband`` quanta
 from the published one; otherwise it keeps its published value, so the published map is within
-(deadband + ½) quanta of the optimiser's. The front-end tracks against exactly this map and the run records exactly it,
+(deadband + ½) quanta of the optimiser's. A row inactive before and after (``hold_inactive``) keeps
+every published value: the tracker renders only active rows, while mapping goes on refining the
+inactive map from other keyframes (the paper's N_i frames), so re-sending those rows would record
+nearly half of every delta for a map nobody renders. A held row is published anew when it is active
+again, and the back-end's last delta (reason "final", :meth:`Publisher.publish` with
+``hold=False``) brings every row to the optimiser's values. The front-end tracks against exactly this map and the run records exactly it,
 so the run rebuilds the map the SLAM used. Rounded values have their low mantissa bits zero, which
 is what makes them cheap on disk.
 
@@ -110,8 +115,9 @@ class Publisher:
         self.cfg = cfg
         self.map = SplatArrays.empty()
 
-    def publish(self, full: SplatArrays) -> SplatArrays:
-        """The published map after the optimiser reached ``full`` (its export, rows sorted by id)."""
+    def publish(self, full: SplatArrays, hold: bool = True) -> SplatArrays:
+        """The published map after the optimiser reached ``full`` (its export, rows sorted by id);
+        ``hold=False``: inactive rows too are published as they moved (the run's last delta)."""
         if not self.cfg.enabled:
             self.map = full
             return full
@@ -120,6 +126,9 @@ class Publisher:
         rows = np.flatnonzero(known)
         old = self.map.take(np.searchsorted(self.map.ids, new.ids[rows]))
         moves = moved(new.take(rows), old, self.cfg)
+        if hold and self.cfg.hold_inactive:
+            held = ~old.active & ~new.active[rows]
+            moves = {name: m & ~held for name, m in moves.items()}
         for name, m in moves.items():
             getattr(new, name)[rows[~m]] = getattr(old, name)[~m]
         for name in ("d_c", "t_l"):  # as published when the row was added

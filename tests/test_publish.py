@@ -50,6 +50,7 @@ def test_published_values_lie_on_their_grids():
 def test_a_row_is_re_published_only_past_the_deadband():
     pub = Publisher(CFG)
     full = splats(100, seed=11)  # its own values: with the shared generator they depended on which files were collected
+    full.active[:] = True  # (an inactive row is held: the next test)
     first = _copy(pub.publish(full))
     q = 2.0 ** -CFG.means_bits
     later = _copy(full)
@@ -99,6 +100,26 @@ def test_a_loop_correction_moves_the_published_rows_with_their_keyframes():
     assert pub.map.equals(moved)
 
 
+def test_an_inactive_row_is_held_until_it_is_active_again_or_the_run_ends():
+    pub = Publisher(CFG)
+    full = splats(40, seed=13)
+    full.active[:] = np.arange(40) < 20
+    first = _copy(pub.publish(full))
+    later = _copy(full)
+    later.means[:, 0] += np.float32((CFG.deadband + 1) * 2.0 ** -CFG.means_bits)  # every row moved past the deadband
+    later.active[10:15] = False  # deactivated now: published one last time
+    later.active[30:35] = True  # reactivated: published anew
+    second = _copy(pub.publish(later))
+    resent = np.flatnonzero(second.means[:, 0] != first.means[:, 0])
+    assert set(resent.tolist()) == set(range(20)) | set(range(30, 35))
+    assert np.array_equal(second.active, later.active)  # the flag is current, held or not
+    final = pub.publish(later, hold=False)  # the run's last delta: the held rows too
+    assert np.array_equal(final.means, rounded(later, CFG).means)
+    unheld = Publisher(PublishConfig(hold_inactive=False))
+    unheld.publish(full)
+    assert np.array_equal(unheld.publish(later).means, rounded(later, CFG).means)
+
+
 def test_disabled_publishes_the_full_precision_map():
     pub = Publisher(PublishConfig(enabled=False))
     full = splats(30)
@@ -108,6 +129,7 @@ def test_disabled_publishes_the_full_precision_map():
 # --- the SLAM publishing, end to end --------------------------------------------------------
 FAST = ["backend_process=false", "threads=1", "tracking.max_iterations=30", "mapping.first_iterations=30",
         "mapping.iterations=5", "splat_init.sample_fraction=0.2", "splat_init.first_sample_fraction=0.3"]
+HOLDING = ["mapping.inactive_after=2"]  # splats turn inactive within the walk, so the publisher holds some
 
 
 @pytest.fixture(scope="module")
@@ -118,14 +140,14 @@ def slam_runs():
     from slam.types import Frame
 
     src = SyntheticSource(frames=60, width=48, height=36)
-    frames = [Frame(i, sf.stamp_ns, sf.color, sf.depth, src.intrinsics) for i, sf in zip(range(12), src.frames())]
+    frames = [Frame(i, sf.stamp_ns, sf.color, sf.depth, src.intrinsics) for i, sf in zip(range(20), src.frames())]
     runs = {}
-    for name, extra in (("published", []), ("exact", ["publish.enabled=false"])):
+    for name, extra in (("published", HOLDING), ("exact", ["publish.enabled=false"])):
         pairs = []
         original = Publisher.publish
 
-        def spy(self, full, pairs=pairs, original=original):
-            out = original(self, full)
+        def spy(self, full, hold=True, pairs=pairs, original=original):
+            out = original(self, full, hold)
             pairs.append((full, _copy(out)))
             return out
 
@@ -148,15 +170,17 @@ def test_the_front_end_tracks_the_published_map_and_it_stays_near_the_optimiser(
     events, pairs, final, frontend, _ = slam_runs["published"]
     deltas = [e for e in events if isinstance(e, MapDelta)]
     assert len(deltas) == len(pairs) >= 4
+    assert deltas[-1].reason == "final" and len(deltas[-1].updated)  # the rows held while inactive
     state = SplatArrays.empty()
     for d, (full, published) in zip(deltas, pairs):
         state = apply_map_delta(state, d)
         assert state.equals(published)  # the deltas carry exactly the published map
         assert np.array_equal(state.ids, full.ids) and np.array_equal(state.active, full.active)
         band = CFG.deadband + 0.5  # a kept row is within the deadband of the optimiser, plus rounding
-        assert np.abs(state.means - full.means).max() <= band * 2.0 ** -CFG.means_bits
-        assert np.abs(state.colors - full.colors).max() <= band * 2.0 ** -CFG.colors_bits
-        assert np.abs(np.log2(state.scales / full.scales)).max() <= band * 2.0 ** -CFG.scales_bits
+        rows = state.active | (d.reason == "final")  # inactive rows are held until the run's last delta
+        assert np.abs(state.means - full.means)[rows].max() <= band * 2.0 ** -CFG.means_bits
+        assert np.abs(state.colors - full.colors)[rows].max() <= band * 2.0 ** -CFG.colors_bits
+        assert np.abs(np.log2(state.scales / full.scales))[rows].max() <= band * 2.0 ** -CFG.scales_bits
         assert _on_grid(state.means, CFG.means_bits)  # no loop in this walk: every value on its grid
     assert state.equals(final) and frontend.equals(final)  # the back-end's final map is the published one
     assert not [e for e in events if isinstance(e, MapSnapshot)]  # record.snapshot_every: 0 by default
