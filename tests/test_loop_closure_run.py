@@ -141,7 +141,11 @@ def test_the_map_rebuilt_after_the_loop_is_the_back_ends_corrected_map(tour_runs
     expect = np.einsum("nij,nj->ni", moved[:, :3, :3], before.means) + moved[:, :3, 3]
     q, band = 2.0 ** -json.loads(config["publish.means_bits"]), json.loads(config["publish.deadband"])
     error = np.abs(after.means - expect).max(axis=1)
-    assert error.max() <= (2 * band + 1) * q + 1e-4
+    # a row held while inactive (slam.publish) and active again at this sync is published anew, at the
+    # optimiser's value, which mapping may have moved far while the row was held
+    kept = before.active | ~after.active
+    assert error[kept].max() <= (2 * band + 1) * q + 1e-4
+    assert error[~before.active & ~after.active].max(initial=0) <= 0.5 * q + 1e-5  # held rows only follow
     followed = error <= 0.5 * q + 1e-5  # moved and rounded, not re-published
     assert followed.mean() > 0.5, followed.mean()
     assert np.abs(after.means - before.means).max() > 0.01, "the correction moved the map"
