@@ -55,7 +55,9 @@ class TrackingConfig:
     lr_exposure: float = 0.01  # per-frame gain/offset
     weight_decay: float = 0.01  # AdamW
     depth_weight: float = 5.0  # lambda_d, per dataset
-    opacity_mask: float = 0.95  # M_o = [O > this]
+    opacity_mask: float = 0.5  # M_o = [O > this] (also loop closing's e_t). The paper's 0.95 drops the
+    # partly covered pixels of a map made of one splat per ten pixels, and with them most of what fixes the
+    # pose: synthetic loop at 160x120, noise-free ATE 0.22 -> 0.14 cm, Kinect 0.86 -> 0.51 (benchmarks/accuracy.py)
     exposure: bool = True  # optimise per-frame exposure gain/offset
 
 
