@@ -43,6 +43,8 @@ BASELINE = [
     "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300", "mapping.iterations=15",
     # and before issue 11's published map: full-precision deltas, a snapshot every 10 syncs
     "publish.enabled=false", "record.snapshot_every=10",
+    # and before issue 18's tracking mask (the paper's)
+    "tracking.opacity_mask=0.95",
 ]
 
 

@@ -1,7 +1,9 @@
 """Frame-to-map tracking: AdamW on the pose tangent τ (and exposure), splats frozen (paper Sec. Tracking).
 
 Each step renders the active map at T_cw, takes the masked loss
-mean_p M_n·M_o·(|a·I_r + b − I| + λ_d |D_r − D|), steps AdamW, folds τ into the pose
+mean_p M_n·M_o·(|a·I_r + b − I| + λ_d |D_r − D|) (M_o = [O > ``opacity_mask``], 0.5 where the paper
+has 0.95: the rendered depth is normalised by opacity, so a partly covered pixel's depth is sound, and
+at one splat per ten pixels those pixels carry much of what fixes the pose), steps AdamW, folds τ into the pose
 (T_cw ← Exp(τ)·T_cw) and resets τ to zero; it stops when the mean τ of the last few steps is below a
 threshold or after n_iter steps. The loss and its image gradients come from one compiled pass, the
 renderer's backward gives only ∂L/∂T_cw (no splat gradients), and ∂L/∂τ at τ = 0 follows in closed
