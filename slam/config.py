@@ -55,9 +55,12 @@ class TrackingConfig:
     lr_exposure: float = 0.01  # per-frame gain/offset
     weight_decay: float = 0.01  # AdamW
     depth_weight: float = 5.0  # lambda_d, per dataset
-    opacity_mask: float = 0.5  # M_o = [O > this] (also loop closing's e_t). The paper's 0.95 drops the
-    # partly covered pixels of a map made of one splat per ten pixels, and with them most of what fixes the
-    # pose: synthetic loop at 160x120, noise-free ATE 0.22 -> 0.14 cm, Kinect 0.86 -> 0.51 (benchmarks/accuracy.py)
+    opacity_mask: float = 0.5  # M_o = [O > this] of the depth term (and of loop closing's e_t). The paper's
+    # single mask, 0.95, drops the partly covered pixels of a map of one splat per ten pixels, whose rendered depth
+    # (normalised by opacity) is sound and fixes much of the pose: benchmarks/accuracy.py, loop at 320x240 without
+    # loop closure, noise-free ATE 0.27 -> 0.12 cm (README, "Accuracy")
+    color_opacity_mask: float = 0.95  # M_c = [O > this] of the colour term, the paper's: the rendered colour is not
+    # normalised, a partly covered pixel renders darker (at 0.5 for both the drifting test walk drifted 10 -> 25 cm)
     exposure: bool = True  # optimise per-frame exposure gain/offset
 
 
@@ -337,7 +340,7 @@ LIMITS: dict[str, Range | Choice] = {
     "tracking.lr_decay": Range(0.0, 1.0), "tracking.cull_margin": NON_NEGATIVE,
     "tracking.coarse_alpha_min": Range(1.0 / 255.0, 0.99), "tracking.converge_lr_scale": Range(0.0, 1.0),
     "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
-    "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION,
+    "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION, "tracking.color_opacity_mask": FRACTION,
     "keyframes.covisibility": FRACTION, "keyframes.distance": NON_NEGATIVE, "keyframes.visibility": NON_NEGATIVE,
     "splat_init.sample_fraction": SHARE, "splat_init.first_sample_fraction": SHARE,
     "splat_init.depth_min": NON_NEGATIVE, "splat_init.depth_max": POSITIVE,

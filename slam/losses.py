@@ -36,25 +36,27 @@ def tracking_residual(
     depth_r: torch.Tensor,
     color: torch.Tensor,
     depth: torch.Tensor,
-    depth_weight: float,
-) -> torch.Tensor:
-    """Per-pixel L_I + λ_d·L_D (depth term only where the measured depth is valid)."""
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per pixel (L_I, L_D), the depth term only where the measured depth is valid."""
     l_i = (color_r - color).abs().mean(-1)
     l_d = torch.where(depth > 0, (depth_r - depth).abs(), torch.zeros_like(depth))
-    return l_i + depth_weight * l_d
+    return l_i, l_d
 
 
 def tracking_mask(opacity: torch.Tensor, normal: torch.Tensor, rays: torch.Tensor, opacity_threshold: float) -> torch.Tensor:
-    """M_n · M_o (no gradient)."""
+    """M_n · [O > opacity_threshold] (no gradient)."""
     with torch.no_grad():
         return normal_mask(normal, rays) & (opacity > opacity_threshold)
 
 
 def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth, rays, exposure: tuple[float, float],
-                            depth_weight: float, opacity_threshold: float):
-    """The tracking loss mean_p M_n·M_o·(|e^a·I_r + b − I| + λ_d·L_D) with, computed by hand, its gradients:
-    (loss, ∂/∂I_r, ∂/∂D_r, ∂/∂(a, b) as a float64 (2,) array). The compiled kernel does it in one pass for
-    float32 CPU images (no autograd graph); other images go through torch's autograd."""
+                            depth_weight: float, opacity_threshold: float, color_opacity_threshold: float):
+    """The tracking loss mean_p M_n·(M_c·|e^a·I_r + b − I| + λ_d·M_o·L_D) with, computed by hand, its gradients:
+    (loss, ∂/∂I_r, ∂/∂D_r, ∂/∂(a, b) as a float64 (2,) array). M_o = [O > opacity_threshold] and
+    M_c = [O > color_opacity_threshold]: the rendered depth is normalised by opacity, the colour is not (a
+    partly covered pixel renders darker), so the colour term takes only pixels the map covers.
+    The compiled kernel does it in one pass for float32 CPU images (no autograd graph); other images go
+    through torch's autograd."""
     a, b = exposure
     if color_r.device.type == "cpu" and color_r.dtype == torch.float32:
         ext = _kernel()
@@ -62,14 +64,15 @@ def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth,
             gain = float(torch.exp(torch.tensor(a, dtype=torch.float32)))
             loss, g_color, g_depth, g_expo = ext.tracking_loss(
                 color_r.detach(), depth_r.detach(), normal_r.detach(), opacity_r.detach(), color, depth, rays,
-                gain, b, depth_weight, opacity_threshold)
+                gain, b, depth_weight, opacity_threshold, color_opacity_threshold)
             return float(loss), g_color, g_depth, g_expo.numpy()
     c = color_r.detach().requires_grad_(True)
     d = depth_r.detach().requires_grad_(True)
     expo = torch.tensor([a, b], dtype=color_r.dtype, device=color_r.device, requires_grad=True)
-    mask = tracking_mask(opacity_r, normal_r, rays, opacity_threshold)
-    residual = tracking_residual(torch.exp(expo[0]) * c + expo[1], d, color, depth, depth_weight)
-    loss = torch.where(mask, residual, torch.zeros_like(residual)).mean()
+    l_i, l_d = tracking_residual(torch.exp(expo[0]) * c + expo[1], d, color, depth)
+    residual = torch.where(tracking_mask(opacity_r, normal_r, rays, color_opacity_threshold), l_i, torch.zeros_like(l_i)) \
+        + depth_weight * torch.where(tracking_mask(opacity_r, normal_r, rays, opacity_threshold), l_d, torch.zeros_like(l_d))
+    loss = residual.mean()
     g_color, g_depth, g_expo = torch.autograd.grad(loss, [c, d, expo])
     return float(loss.detach()), g_color, g_depth, g_expo.detach().cpu().numpy().astype(np.float64)
 

@@ -1,9 +1,7 @@
 """Frame-to-map tracking: AdamW on the pose tangent τ (and exposure), splats frozen (paper Sec. Tracking).
 
 Each step renders the active map at T_cw, takes the masked loss
-mean_p M_n·M_o·(|a·I_r + b − I| + λ_d |D_r − D|) (M_o = [O > ``opacity_mask``], 0.5 where the paper
-has 0.95: the rendered depth is normalised by opacity, so a partly covered pixel's depth is sound, and
-at one splat per ten pixels those pixels carry much of what fixes the pose), steps AdamW, folds τ into the pose
+mean_p M_n·(M_c·|a·I_r + b − I| + λ_d·M_o·|D_r − D|), steps AdamW, folds τ into the pose
 (T_cw ← Exp(τ)·T_cw) and resets τ to zero; it stops when the mean τ of the last few steps is below a
 threshold or after n_iter steps. The loss and its image gradients come from one compiled pass, the
 renderer's backward gives only ∂L/∂T_cw (no splat gradients), and ∂L/∂τ at τ = 0 follows in closed
@@ -125,7 +123,7 @@ def track(
                                      (it & 1) if sparse else -1)
             value, g_color, g_depth, g_expo = tracking_loss_and_grads(
                 out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
-                cfg.depth_weight, cfg.opacity_mask)
+                cfg.depth_weight, cfg.opacity_mask, cfg.color_opacity_mask)
             if not math.isfinite(value):  # the pose T (or the exposure) this loss was rendered with diverged
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             if sparse:  # a mean over every pixel, half of them empty: as a mean over the rendered half

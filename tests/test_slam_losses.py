@@ -130,7 +130,7 @@ def test_compiled_tracking_loss_and_tangent_gradient_equal_autograd(monkeypatch)
     depth_r, depth = 1 + torch.rand(30, 40), 1 + torch.rand(30, 40)
     depth[0] = 0
     normal, opacity, rays = -torch.rand(30, 40, 3), torch.rand(30, 40), pixel_rays(K)
-    args = (color_r, depth_r, normal, opacity, color, depth, rays, (0.05, -0.02), 10.0, 0.5)
+    args = (color_r, depth_r, normal, opacity, color, depth, rays, (0.05, -0.02), 10.0, 0.3, 0.7)  # depth, colour masks
     fused = L.tracking_loss_and_grads(*args)
     monkeypatch.setattr(L, "_kernel", lambda: None)
     graph = L.tracking_loss_and_grads(*args)

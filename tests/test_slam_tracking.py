@@ -68,10 +68,10 @@ def test_exposure_gain_is_estimated():
     darker = (color * 0.8).clamp(0, 1)
     res = track(splats, K, T_true, darker, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=40)
     t1, r1 = _pose_error(res.T_cw, T_true)
-    # log-gain toward log(0.8) = -0.22 (the offset takes part of it). Pixels the map covers only partly
-    # (opacity > tracking.opacity_mask, 0.5) render darker, which holds the gain back a little: -0.098 here
-    # against -0.120 with the paper's mask of 0.95, for a pose 1.4 mm off against 1.6
-    assert res.exposure[0] < -0.09
+    # log-gain toward log(0.8) = -0.22, the offset taking part of it. The stop test watches the pose only: with
+    # the depth term on partly covered pixels too (tracking.opacity_mask 0.5) the pose converges in 23 steps
+    # instead of 31 (1.5 mm off against 1.6), and the gain gets to -0.083 where it got to -0.120
+    assert res.exposure[0] < -0.07
     assert t1 < 0.003 and r1 < 0.15
 
 
@@ -189,7 +189,7 @@ def test_the_direct_pose_raster_gives_autograds_pose_gradient():
     for raster in (cpu.PoseRaster(splats), __import__("slam.render.api", fromlist=["x"]).AutogradPoseRaster(splats, "cpu")):
         out = raster.render(cam, T)
         _, g_c, g_d, _ = tracking_loss_and_grads(out.color, out.depth, out.normal, out.opacity, color, depth,
-                                                 pixel_rays(K), (0.0, 0.0), 5.0, 0.95)
+                                                 pixel_rays(K), (0.0, 0.0), 5.0, 0.5, 0.95)
         grads.append(raster.pose_gradient(g_c, g_d))
     assert np.abs(grads[0]).max() > 0
     assert np.array_equal(grads[0], grads[1])

@@ -1101,13 +1101,15 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   return {g_means, g_quats, g_scales, g_colors, g_opac, g_view};
 }
 
-// The tracking loss mean_p M·(|g·C_r + b − C|₁/3 + λ_d·[D > 0]·|D_r − D|), M = [N_r·r < 0]·[O_r > o_min]
-// (slam/losses.py), with its gradients: per pixel for colour and depth, summed for log-gain and offset.
+// The tracking loss mean_p M_n·(M_c·|g·C_r + b − C|₁/3 + λ_d·M_d·[D > 0]·|D_r − D|), M_n = [N_r·r < 0],
+// M_c = [O_r > o_color], M_d = [O_r > o_min] (slam/losses.py), with its gradients: per pixel for colour and
+// depth, summed for log-gain and offset.
 // One pass in pixel order with double sums: the same bits at any thread count and on every -march.
 // Returns {loss (double), ∂colour (H,W,3), ∂depth (H,W), ∂(log-gain, offset) (2, double)}.
 std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at::Tensor normal_r,
                                       at::Tensor opacity_r, at::Tensor color, at::Tensor depth, at::Tensor rays,
-                                      double gain, double offset, double depth_weight, double opacity_min) {
+                                      double gain, double offset, double depth_weight, double opacity_min,
+                                      double color_opacity_min) {
   color_r = color_r.contiguous(); depth_r = depth_r.contiguous(); normal_r = normal_r.contiguous();
   opacity_r = opacity_r.contiguous(); color = color.contiguous(); depth = depth.contiguous(); rays = rays.contiguous();
   const int64_t n = depth_r.numel();
@@ -1118,20 +1120,20 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
   const float* c = color.data_ptr<float>(); const float* d = depth.data_ptr<float>(); const float* ry = rays.data_ptr<float>();
   float* gc = g_color.data_ptr<float>(); float* gd = g_depth.data_ptr<float>();
   const float fg = float(gain), fb = float(offset), fl = float(depth_weight), fo = float(opacity_min);
+  const float foc = float(color_opacity_min);
   const float third = 1.0f / 3.0f;
   const float gc_scale = fg * third / float(n), gd_scale = fl / float(n);
   auto sgn = [](float x) { return x > 0.0f ? 1.0f : x < 0.0f ? -1.0f : 0.0f; };
   double loss = 0.0, g_gain = 0.0, g_off = 0.0;
   for (int64_t p = 0; p < n; ++p) {
     const float* np_ = nr + 3 * p; const float* rp = ry + 3 * p;
-    const bool m = (np_[0] * rp[0] + np_[1] * rp[1] + np_[2] * rp[2]) < 0.0f && orp[p] > fo;
-    if (!m) {
-      gc[3 * p] = gc[3 * p + 1] = gc[3 * p + 2] = 0.0f;
-      gd[p] = 0.0f;
-      continue;
-    }
+    const bool front = (np_[0] * rp[0] + np_[1] * rp[1] + np_[2] * rp[2]) < 0.0f;
+    const bool mc = front && orp[p] > foc, md = front && orp[p] > fo;
+    gc[3 * p] = gc[3 * p + 1] = gc[3 * p + 2] = 0.0f;
+    gd[p] = 0.0f;
+    if (!mc && !md) continue;
     float li = 0.0f, sg = 0.0f, sgc = 0.0f;
-    for (int k = 0; k < 3; ++k) {
+    for (int k = 0; k < 3 && mc; ++k) {
       const float e = (fg * cr[3 * p + k] + fb) - c[3 * p + k];
       const float s = sgn(e);
       li = li + std::fabs(e);
@@ -1140,8 +1142,7 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
       gc[3 * p + k] = s * gc_scale;
     }
     float ld = 0.0f;
-    gd[p] = 0.0f;
-    if (d[p] > 0.0f) {
+    if (md && d[p] > 0.0f) {
       const float e = dr[p] - d[p];
       ld = std::fabs(e);
       gd[p] = sgn(e) * gd_scale;
