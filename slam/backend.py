@@ -153,7 +153,7 @@ class BackEnd:
     def _final(self) -> list:
         """The run's last delta: the rows the publisher held while inactive, at the optimiser's values
         (none when nothing is held), so the final map is the optimiser's within the grids' deadband."""
-        if self._last_kf is None or not (self.cfg.publish.enabled and self.cfg.publish.hold_inactive):
+        if self._last_kf is None or not self.publisher.holds:
             return []
         delta = self._delta(self._last_kf, "final", True, 0, float("nan"), hold=False)
         return [delta] if len(delta.updated) else []

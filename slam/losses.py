@@ -70,9 +70,10 @@ def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth,
     d = depth_r.detach().requires_grad_(True)
     expo = torch.tensor([a, b], dtype=color_r.dtype, device=color_r.device, requires_grad=True)
     l_i, l_d = tracking_residual(torch.exp(expo[0]) * c + expo[1], d, color, depth)
-    residual = torch.where(tracking_mask(opacity_r, normal_r, rays, color_opacity_threshold), l_i, torch.zeros_like(l_i)) \
-        + depth_weight * torch.where(tracking_mask(opacity_r, normal_r, rays, opacity_threshold), l_d, torch.zeros_like(l_d))
-    loss = residual.mean()
+    with torch.no_grad():
+        front = normal_mask(normal_r, rays)
+        m_c, m_o = front & (opacity_r > color_opacity_threshold), front & (opacity_r > opacity_threshold)
+    loss = (torch.where(m_c, l_i, torch.zeros_like(l_i)) + depth_weight * torch.where(m_o, l_d, torch.zeros_like(l_d))).mean()
     g_color, g_depth, g_expo = torch.autograd.grad(loss, [c, d, expo])
     return float(loss.detach()), g_color, g_depth, g_expo.detach().cpu().numpy().astype(np.float64)
 

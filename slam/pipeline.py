@@ -147,7 +147,7 @@ class SlamPipeline:
         self._link.send(StopMessage())
         while True:
             reply = self._recv(block=True)
-            for e in reply.events:  # the back-end's last delta (slam.publish: the held rows): the front-end's map stays the run's
+            for e in reply.events:  # the run's last delta (slam.publish: the held rows), so frontend_map is the run's final map
                 if isinstance(e, MapDelta):
                     self.frontend.apply(e)
             events += reply.events

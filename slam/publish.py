@@ -115,6 +115,11 @@ class Publisher:
         self.cfg = cfg
         self.map = SplatArrays.empty()
 
+    @property
+    def holds(self) -> bool:
+        """Whether inactive rows are held (so the run's last delta has rows to bring up to date)."""
+        return self.cfg.enabled and self.cfg.hold_inactive
+
     def publish(self, full: SplatArrays, hold: bool = True) -> SplatArrays:
         """The published map after the optimiser reached ``full`` (its export, rows sorted by id);
         ``hold=False``: inactive rows too are published as they moved (the run's last delta)."""
@@ -126,7 +131,7 @@ class Publisher:
         rows = np.flatnonzero(known)
         old = self.map.take(np.searchsorted(self.map.ids, new.ids[rows]))
         moves = moved(new.take(rows), old, self.cfg)
-        if hold and self.cfg.hold_inactive:
+        if hold and self.holds:
             held = ~old.active & ~new.active[rows]
             moves = {name: m & ~held for name, m in moves.items()}
         for name, m in moves.items():
