@@ -88,7 +88,10 @@ def track(
     than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not), or
     once ``cfg.lr_decay``, applied after every step that did not lower the level's loss, has taken the
     learning rates below ``cfg.converge_lr_scale`` of their start. The optimiser's moments carry over
-    from level to level. Coarse steps render with the compiled kernel's α threshold
+    from level to level, and the full-resolution stage after coarse ones takes ``cfg.fine_lr_scale`` times
+    the learning rates (at 1× no frame of the accuracy benchmark's sequences converged in its steps: they
+    ended short of the optimum, a noise-free error that grew with the speed of the camera).
+    Coarse steps render with the compiled kernel's α threshold
     ``cfg.coarse_alpha_min`` (the renderer's 1/255 by default) and, with ``cfg.coarse_sparse``, on
     alternating halves of the pixels (a checkerboard of 8×2 blocks, the half chosen by the step's
     parity), taken at full resolution where the image has no coarser level (see ``_stages``), and stop
@@ -115,7 +118,8 @@ def track(
         rays_l = rays if K_l is K else pixel_rays(K_l, device)
         camera = Camera.from_intrinsics(K_l, torch.eye(4))  # its pose is the T given to each render
         converged, recent = False, []
-        opt.lr_scale, level_best = 1.0, math.inf
+        start_scale = cfg.fine_lr_scale if full and it > 0 else 1.0  # the full stage after coarse ones: its own lrs
+        opt.lr_scale, level_best = start_scale, math.inf
         for _ in range(max(0, min(n_level, n_max - it - (0 if full else reserve)))):
             it += 1
             step_raster = subset.at(T) if subset is not None else raster
@@ -137,7 +141,7 @@ def track(
                 level_best = value
             else:  # the last step did not lower this level's loss: smaller steps from here on
                 opt.lr_scale *= cfg.lr_decay
-                if opt.lr_scale < cfg.converge_lr_scale:
+                if opt.lr_scale < cfg.converge_lr_scale * start_scale:
                     converged = True
                     break
             grad = np.concatenate([tangent_gradient(step_raster.pose_gradient(g_color, g_depth), T), g_expo])
