@@ -89,8 +89,8 @@ def track(
     once ``cfg.lr_decay``, applied after every step that did not lower the level's loss, has taken the
     learning rates below ``cfg.converge_lr_scale`` of their start. The optimiser's moments carry over
     from level to level, and the full-resolution stage after coarse ones takes ``cfg.fine_lr_scale`` times
-    the learning rates (at 1× no frame of the accuracy benchmark's sequences converged in its steps: they
-    ended short of the optimum, a noise-free error that grew with the speed of the camera).
+    the learning rates (at 1× the accuracy benchmark's frames at 320×240 ended its steps short of the
+    optimum, a noise-free error that grew with the speed of the camera).
     Coarse steps render with the compiled kernel's α threshold
     ``cfg.coarse_alpha_min`` (the renderer's 1/255 by default) and, with ``cfg.coarse_sparse``, on
     alternating halves of the pixels (a checkerboard of 8×2 blocks, the half chosen by the step's
