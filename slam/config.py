@@ -43,12 +43,13 @@ class TrackingConfig:
     coarse_converge_threshold: float = 3e-4  # the same test's bound in the coarse stages, whose pose the fine steps
     # refine anyway (sample, ATE mm over seeds 0-3 at 160x120 / seeds 0-1 at 320x240, steps a frame: 1e-4 2.61 / 2.22,
     # 40.2 / 41.9; 3e-4 2.47 / 2.31, 28.5 / 32.7; 4e-4 2.90 / 2.35, 23.9 / 28.4)
-    fine_lr_scale: float = 2.0  # the full-resolution stage after coarse ones takes the lrs times this: at 1 the frames
+    fine_lr_scale: float = 2.0  # the full-resolution stage after a coarser level takes the lrs times this: at 1 the frames
     # at 320x240 ended their fine steps short of converging (noise-free tour: frame-to-frame error 2.4 mm, growing with
     # the camera's speed). benchmarks/accuracy.py 320x240 noise-free ATE cm, loops on / off: loop 0.13 / 0.12 -> 0.10 / 0.12,
     # tour1.25 0.56 / 0.70 -> 0.34 / 0.43; Kinect tour1.25 1.74 / 2.11 -> 1.92 / 2.37 (README, "Accuracy"); sample
     # 320x240 ATE 1.46 -> 1.04 mm, steps a frame the same. 3 gave 0.14 / 0.56 (loops on); annealing 2 -> 0.25 over
-    # the fine steps, or fresh Adam moments there, was worse than 1
+    # the fine steps, or fresh Adam moments there, was worse than 1. A frame with no coarser level (160x120) keeps
+    # its rates: there 2 was mixed (Kinect loop 0.65 -> 0.58 cm, Kinect tour1.25 2.04 -> 2.16, noise-free 0.95 -> 1.01)
     lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
     # (1: off; sample at 320x240: 0.9 with converge_lr_scale 0.3 gave 27.6 steps but ATE 4.74 mm, 0.8/0.1 7.64 mm)
     converge_lr_scale: float = 0.0  # a level stops once that decay has brought its lrs below this share

@@ -88,9 +88,9 @@ def track(
     than ``cfg.converge_threshold`` (Adam's steps jitter around the optimum; their mean does not), or
     once ``cfg.lr_decay``, applied after every step that did not lower the level's loss, has taken the
     learning rates below ``cfg.converge_lr_scale`` of their start. The optimiser's moments carry over
-    from level to level, and the full-resolution stage after coarse ones takes ``cfg.fine_lr_scale`` times
+    from level to level, and the full-resolution stage after a coarser level takes ``cfg.fine_lr_scale`` times
     the learning rates (at 1× the accuracy benchmark's frames at 320×240 ended its steps short of the
-    optimum, a noise-free error that grew with the speed of the camera).
+    optimum, a noise-free error that grew with the speed of the camera; see ``_stages``).
     Coarse steps render with the compiled kernel's α threshold
     ``cfg.coarse_alpha_min`` (the renderer's 1/255 by default) and, with ``cfg.coarse_sparse``, on
     alternating halves of the pixels (a checkerboard of 8×2 blocks, the half chosen by the step's
@@ -114,11 +114,11 @@ def track(
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     reserve = min(cfg.fine_iterations, n_max)  # coarse stages leave these to the full one: its renders give the contributions
-    for K_l, color_l, depth_l, full, sparse, n_level, threshold in _stages(levels, cfg, n_max):
+    for K_l, color_l, depth_l, full, sparse, n_level, threshold, lr_scale in _stages(levels, cfg, n_max):
         rays_l = rays if K_l is K else pixel_rays(K_l, device)
         camera = Camera.from_intrinsics(K_l, torch.eye(4))  # its pose is the T given to each render
         converged, recent = False, []
-        start_scale = cfg.fine_lr_scale if full and it > 0 else 1.0  # the full stage after coarse ones: its own lrs
+        start_scale = lr_scale if it > 0 else 1.0  # a stage's own rates once steps came before it
         opt.lr_scale, level_best = start_scale, math.inf
         for _ in range(max(0, min(n_level, n_max - it - (0 if full else reserve)))):
             it += 1
@@ -173,19 +173,24 @@ class _Stage(NamedTuple):
     sparse: bool  # renders alternate halves of the block checkerboard
     steps: int  # most steps
     threshold: float  # the convergence test's bound
+    lr_scale: float  # the learning rates times this (after steps in an earlier stage)
 
 
 def _stages(levels: list, cfg: TrackingConfig, n_max: int) -> list[_Stage]:
     """The stages of coarse-to-fine tracking: the coarse levels, then the frame. With ``cfg.coarse_sparse``
     the coarse steps render half the pixels, and an image without a coarser level gets them at its own
     resolution (then ``cfg.fine_iterations`` on every pixel); without, such an image gets all its steps
-    on every pixel. Coarse stages stop on ``cfg.coarse_converge_threshold``, the last on ``cfg.converge_threshold``."""
+    on every pixel. Coarse stages stop on ``cfg.coarse_converge_threshold``, the last on ``cfg.converge_threshold``;
+    the last takes ``cfg.fine_lr_scale`` times the learning rates after a coarser level (measured at 320×240), its
+    rates as they are after sparse steps at its own resolution (at 160×120 the scale helped some sequences and hurt
+    others, and frames there converged without it)."""
     *coarse, (K, color, depth) = levels
     sparse, loose = cfg.coarse_sparse, cfg.coarse_converge_threshold
-    out = [_Stage(k, c, d, False, sparse, cfg.coarse_iterations, loose) for k, c, d in coarse]
+    out = [_Stage(k, c, d, False, sparse, cfg.coarse_iterations, loose, 1.0) for k, c, d in coarse]
     if sparse and not coarse:
-        out.append(_Stage(K, color, depth, False, True, cfg.coarse_iterations, loose))
-    out.append(_Stage(K, color, depth, True, False, cfg.fine_iterations if out else n_max, cfg.converge_threshold))
+        out.append(_Stage(K, color, depth, False, True, cfg.coarse_iterations, loose, 1.0))
+    out.append(_Stage(K, color, depth, True, False, cfg.fine_iterations if out else n_max, cfg.converge_threshold,
+                      cfg.fine_lr_scale if coarse else 1.0))
     return out
 
 

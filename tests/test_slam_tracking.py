@@ -255,21 +255,44 @@ def test_a_sparse_render_is_the_full_render_on_its_half_of_the_pixels(colour):
 
 
 def test_coarse_steps_render_half_the_pixels_at_the_coarsest_level_there_is():
-    """Stages of coarse-to-fine tracking: a 320×240 frame takes its coarse steps sparse at 160×120; a
-    160×120 frame, with no coarser level, at its own resolution; both end on every pixel."""
+    """Stages of coarse-to-fine tracking: a 320×240 frame takes its coarse steps sparse at 160×120, then
+    its full-resolution ones at ``fine_lr_scale`` times the rates; a 160×120 frame, with no coarser level,
+    takes them at its own resolution, then every pixel at the rates as they are."""
     from slam.tracking import _stages, pyramid
     from slam.types import Intrinsics
 
     cfg = Config().tracking
-    for w, h, coarse_width in ((320, 240, 160), (160, 120, 160)):
+    assert cfg.fine_lr_scale != 1.0
+    for w, h, coarse_width, fine_scale in ((320, 240, 160, cfg.fine_lr_scale), (160, 120, 160, 1.0)):
         K = Intrinsics(fx=w, fy=w, cx=w / 2, cy=h / 2, width=w, height=h)
         levels = pyramid(K, torch.zeros(h, w, 3), torch.zeros(h, w), cfg.coarse_levels)
         stages = _stages(levels, cfg, cfg.max_iterations)
-        assert [(s[0].width, s[3], s[4], s[5]) for s in stages] == [
-            (coarse_width, False, True, cfg.coarse_iterations), (w, True, False, cfg.fine_iterations)]
+        assert [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in stages] == [
+            (coarse_width, False, True, cfg.coarse_iterations, 1.0), (w, True, False, cfg.fine_iterations, fine_scale)]
     cfg.coarse_sparse = False  # without: every step on every pixel, all of them at 160x120's own resolution
     stages = _stages(levels, cfg, cfg.max_iterations)
-    assert [(s[0].width, s[3], s[4], s[5]) for s in stages] == [(160, True, False, cfg.max_iterations)]
+    assert [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in stages] == [(160, True, False, cfg.max_iterations, 1.0)]
+
+
+def test_the_fine_learning_rates_apply_only_after_a_coarser_level(monkeypatch):
+    """A frame with no coarser level tracks to the same bits whatever ``fine_lr_scale`` is; with a
+    coarser level (the smallest side allowed lowered so 48×36 halves to 24×18) it ends elsewhere."""
+    import slam.tracking as tracking
+
+    K, splats, T_true, color, depth = _scene()
+    T0 = se3_exp(torch.tensor([0.01, -0.008, 0.005, 0.01, -0.01, 0.008], dtype=torch.float64)) @ T_true
+
+    def poses():
+        out = []
+        for scale in (1.0, 3.0):
+            cfg = Config().tracking
+            cfg.fine_lr_scale = scale
+            out.append(track(splats, K, T0.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND).T_cw)
+        return out
+
+    assert torch.equal(*poses())
+    monkeypatch.setattr(tracking, "MIN_LEVEL_SIDE", 18)
+    assert not torch.equal(*poses())
 
 
 def test_the_coarse_steps_leave_the_last_stage_its_steps():
