@@ -41,13 +41,21 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _settled_shot(viewer, path: Path, view_id, attempts: int, pause_s: float) -> np.ndarray:
-    """Screenshots until two in a row are the same picture (lazily fetched chunks have arrived)."""
+def _settled_shot(viewer, path: Path, view_id, timeout_s: float, pause_s: float) -> np.ndarray:
+    """Screenshots until two in a row are the same picture (lazily fetched chunks have arrived), for at
+    most ``timeout_s``. A screenshot the viewer does not deliver within its own 15 s (a software
+    renderer on a loaded machine: seen at load average 10) is asked for again until then."""
     import cv2
 
+    deadline = time.monotonic() + timeout_s
     previous = None
-    for _ in range(attempts):
-        viewer.save_screenshot(str(path), view_id=view_id)
+    while True:
+        try:
+            viewer.save_screenshot(str(path), view_id=view_id)
+        except TimeoutError:
+            if time.monotonic() > deadline:
+                raise ScreenshotError(f"{path}: the viewer painted no screenshot within {timeout_s:.0f} s") from None
+            continue
         image = cv2.imread(str(path))
         if image is None:
             raise ScreenshotError(f"{path}: the viewer wrote no readable image")
@@ -55,8 +63,9 @@ def _settled_shot(viewer, path: Path, view_id, attempts: int, pause_s: float) ->
                 previous.astype(np.int16) - image).mean() < 0.5:
             return image
         previous = image
+        if time.monotonic() > deadline:
+            return previous
         time.sleep(pause_s)
-    return previous
 
 
 class HeadlessViewer:
@@ -112,7 +121,7 @@ class HeadlessViewer:
             if not match:
                 raise ScreenshotError(f"{self.rrd}: no view named {view!r} (views: {', '.join(v.name for v in views)})")
             view_id = match[0].view_id
-        image = _settled_shot(self.viewer, Path(out).resolve(), view_id, attempts=int(2 * self.timeout_s), pause_s=0.5)
+        image = _settled_shot(self.viewer, Path(out).resolve(), view_id, self.timeout_s, pause_s=0.5)
         errors = [f"{v.name}: {r.summary}" for v in self.viewer.get_state().views for r in v.reports
                   if r.severity == "error"]
         if errors:

@@ -154,3 +154,28 @@ def test_a_recording_the_viewer_cannot_load_fails_the_screenshot(tmp_path):
     r = subprocess.run([REPO / "scripts" / "screenshot", broken, tmp_path / "x.png"], capture_output=True, text=True,
                        timeout=120, env=SCREENSHOT_ENV)
     assert r.returncode != 0 and "loaded no recording" in r.stderr
+
+
+def test_a_screenshot_the_viewer_is_slow_to_paint_is_asked_for_again(tmp_path):
+    """The viewer's control call gives up after 15 s (on a loaded machine lavapipe took longer); the
+    shot asks again until its own deadline, then says so in one line. A stand-in viewer, since the
+    real one's timing cannot be provoked on demand."""
+    import cv2
+
+    from gslog.screenshot import ScreenshotError, _settled_shot
+
+    class SlowViewer:
+        def __init__(self, timeouts):
+            self.timeouts, self.calls = timeouts, 0
+
+        def save_screenshot(self, path, view_id=None):
+            self.calls += 1
+            if self.calls <= self.timeouts:
+                raise TimeoutError("Deadline expired before operation could complete")
+            cv2.imwrite(path, np.full((8, 8, 3), 90, np.uint8))
+
+    slow = SlowViewer(timeouts=2)
+    image = _settled_shot(slow, tmp_path / "a.png", None, timeout_s=60.0, pause_s=0.0)
+    assert image.shape == (8, 8, 3) and slow.calls == 2 + 2  # two timeouts, then two equal pictures
+    with pytest.raises(ScreenshotError, match="painted no screenshot within 0 s"):
+        _settled_shot(SlowViewer(timeouts=10**9), tmp_path / "b.png", None, timeout_s=0.0, pause_s=0.0)
