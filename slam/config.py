@@ -47,7 +47,7 @@ class TrackingConfig:
     # at 320x240 ended their fine steps short of converging (noise-free tour: frame-to-frame error 2.4 mm, growing with
     # the camera's speed). benchmarks/accuracy.py 320x240 noise-free ATE cm, loops on / off: loop 0.13 / 0.12 -> 0.10 / 0.12,
     # tour1.25 0.56 / 0.70 -> 0.34 / 0.43; Kinect tour1.25 1.74 / 2.11 -> 1.92 / 2.37 (README, "Accuracy"); sample
-    # 320x240 ATE 1.46 -> 1.04 mm, steps a frame the same. 3 gave 0.14 / 0.56 (loops on); annealing 2 -> 0.25 over
+    # 320x240 ATE 1.46 -> 1.04 mm, steps a frame the same. 3 gave loop 0.14, tour1.25 0.56 (loops on); annealing 2 -> 0.25 over
     # the fine steps, or fresh Adam moments there, was worse than 1. A frame with no coarser level (160x120) keeps
     # its rates: there 2 was mixed (Kinect loop 0.65 -> 0.58 cm, Kinect tour1.25 2.04 -> 2.16, noise-free 0.95 -> 1.01)
     lr_decay: float = 1.0  # a step whose loss is not below its level's lowest so far scales the lrs by this
