@@ -261,17 +261,18 @@ def test_coarse_steps_render_half_the_pixels_at_the_coarsest_level_there_is():
     from slam.tracking import _stages, pyramid
     from slam.types import Intrinsics
 
+    def stages(levels):
+        return [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in _stages(levels, cfg, cfg.max_iterations)]
+
     cfg = Config().tracking
     assert cfg.fine_lr_scale != 1.0
     for w, h, coarse_width, fine_scale in ((320, 240, 160, cfg.fine_lr_scale), (160, 120, 160, 1.0)):
         K = Intrinsics(fx=w, fy=w, cx=w / 2, cy=h / 2, width=w, height=h)
         levels = pyramid(K, torch.zeros(h, w, 3), torch.zeros(h, w), cfg.coarse_levels)
-        stages = _stages(levels, cfg, cfg.max_iterations)
-        assert [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in stages] == [
+        assert stages(levels) == [
             (coarse_width, False, True, cfg.coarse_iterations, 1.0), (w, True, False, cfg.fine_iterations, fine_scale)]
     cfg.coarse_sparse = False  # without: every step on every pixel, all of them at 160x120's own resolution
-    stages = _stages(levels, cfg, cfg.max_iterations)
-    assert [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in stages] == [(160, True, False, cfg.max_iterations, 1.0)]
+    assert stages(levels) == [(160, True, False, cfg.max_iterations, 1.0)]
 
 
 def test_the_fine_learning_rates_apply_only_after_a_coarser_level(monkeypatch):
