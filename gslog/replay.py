@@ -97,7 +97,9 @@ def session_config(session_path: str | os.PathLike | None, config_path=None, ove
     with open_session(Path(session_path)) as session:
         if "format_version" not in session.metadata:
             raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
-        return resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
+        cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
+        prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
+        return cfg.for_camera(prep.intrinsics)
 
 
 def flatten_config(values: dict) -> dict[str, str]:
@@ -286,6 +288,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
             raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
         cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
         prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
+        cfg.for_camera(prep.intrinsics)
         meta = {R.RUN_METADATA: run_metadata(session_path, session.metadata, cfg, frames, Path(out)),
                 R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
         total = session.frame_count if frames is None else min(frames, session.frame_count)

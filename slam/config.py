@@ -183,7 +183,9 @@ class PublishConfig:
     full-precision map at every change (the behaviour before issue 11, bit for bit)."""
 
     enabled: bool = True
-    means_bits: int = 11  # centres on a 2^-11 m grid: 0.49 mm (an eighth of a 320x240 pixel at 1 m)
+    # centres on a 2^-means_bits m grid; 0: from the camera, the power of two nearest an eighth of a pixel at 1 m
+    # (Config.for_camera: 11 at 320x240, 0.49 mm; 10 at 160x120; 12 at 640x480)
+    means_bits: int = 0
     quats_bits: int = 7  # unit-quaternion components on a 2^-7 grid (not renormalised; renderers normalise)
     scales_bits: int = 6  # extents to 6 significant bits: 2^-6 = 1.6 % relative
     colors_bits: int = 7  # RGB on a 2^-7 grid (two of the camera's 8-bit levels)
@@ -233,6 +235,14 @@ class Config:
     def from_dict(cls, values: dict[str, Any]) -> "Config":
         """The inverse of ``to_dict`` (e.g. a config recorded in a run)."""
         return cls().update(values)
+
+    def for_camera(self, intrinsics) -> "Config":
+        """Fill in, in place, what follows from the camera the SLAM sees (``intrinsics``, after
+        ``input.scale``): ``publish.means_bits`` 0 becomes the grid of :func:`camera_means_bits`. The
+        run records, and its back-end publishes on, the value filled in."""
+        if self.publish.means_bits == 0:
+            self.publish.means_bits = camera_means_bits(intrinsics.fx, intrinsics.fy)
+        return self
 
     def torch_device(self) -> str:
         """The compute device: "auto" is CUDA when available, else the CPU."""
@@ -291,6 +301,14 @@ class Config:
         for part in key.split("."):
             obj = getattr(obj, part)
         return obj
+
+
+def camera_means_bits(fx: float, fy: float) -> int:
+    """Bits of the centres' grid for a camera of focal lengths ``fx``, ``fy`` (pixels): a pixel at 1 m
+    is 1/f m, and the grid is the power of two nearest an eighth of it. The eighth was measured at
+    320x240 (docs/format.md): the tracker and the renders need the same share of a pixel at any
+    resolution, so a coarser camera gets a coarser grid and a smaller run."""
+    return max(1, round(math.log2(8.0 * (fx + fy) / 2.0)))
 
 
 @dataclass(frozen=True)
@@ -373,7 +391,7 @@ LIMITS: dict[str, Range | Choice] = {
     "loop.odometry_sigma_rotation_deg": POSITIVE, "loop.odometry_sigma_translation": POSITIVE,
     "loop.loop_sigma_rotation_deg": POSITIVE, "loop.loop_sigma_translation": POSITIVE,
     "realtime.max_lag_s": NON_NEGATIVE, "record.snapshot_every": COUNT,
-    "publish.means_bits": Range(1, 40), "publish.quats_bits": Range(1, 40), "publish.scales_bits": Range(1, 23),
+    "publish.means_bits": Range(0, 40), "publish.quats_bits": Range(1, 40), "publish.scales_bits": Range(1, 23),
     "publish.colors_bits": Range(1, 40), "publish.opacities_bits": Range(1, 40), "publish.d_c_bits": Range(1, 40), "publish.deadband": Range(0, 1e6),
 }
 ORDERED = (("splat_init.depth_min", "splat_init.depth_max"),)  # pairs (a, b) with a < b

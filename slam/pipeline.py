@@ -85,7 +85,7 @@ class _ProcessLink:
 class SlamPipeline:
     def __init__(self, config: Config, intrinsics: Intrinsics):
         config.validate()
-        self.config = config
+        self.config = config.for_camera(intrinsics)
         self.intrinsics = intrinsics
         configure_process(config)
         self.frontend = FrontEnd(config, intrinsics)

@@ -112,6 +112,8 @@ class Publisher:
     """The published map (``map``), moved on by the optimiser's exports and by loop corrections."""
 
     def __init__(self, cfg: PublishConfig):
+        if cfg.enabled and cfg.means_bits == 0:
+            raise ValueError("publish.means_bits 0 (from the camera) is filled in by Config.for_camera before publishing")
         self.cfg = cfg
         self.map = SplatArrays.empty()
 

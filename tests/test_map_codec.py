@@ -167,7 +167,7 @@ def test_a_newer_format_version_is_a_one_line_error(tmp_path, gslog_cli):
 
 
 # --- format 4 -----------------------------------------------------------------------------------
-CFG = PublishConfig()
+CFG = PublishConfig(means_bits=11)  # the grid Config.for_camera gives a 320x240 camera
 GRIDS = {g: getattr(CFG, f"{g}_bits") for g in C.GRIDS}
 
 

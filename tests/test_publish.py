@@ -19,7 +19,7 @@ from slam.publish import Publisher, correction_of, follow, move_rows, rounded
 from helpers import rigid, splats
 
 RNG = np.random.default_rng(5)
-CFG = PublishConfig()
+CFG = PublishConfig(means_bits=11)  # the grid Config.for_camera gives a 320x240 camera
 
 
 def _on_grid(x: np.ndarray, bits: int) -> bool:
@@ -115,7 +115,7 @@ def test_an_inactive_row_is_held_until_it_is_active_again_or_the_run_ends():
     assert np.array_equal(second.active, later.active)  # the flag is current, held or not
     final = pub.publish(later, hold=False)  # the run's last delta: the held rows too
     assert np.array_equal(final.means, rounded(later, CFG).means)
-    unheld = Publisher(PublishConfig(hold_inactive=False))
+    unheld = Publisher(PublishConfig(means_bits=CFG.means_bits, hold_inactive=False))
     unheld.publish(full)
     assert np.array_equal(unheld.publish(later).means, rounded(later, CFG).means)
 
@@ -167,7 +167,9 @@ def slam_runs():
 
 
 def test_the_front_end_tracks_the_published_map_and_it_stays_near_the_optimiser(slam_runs):
-    events, pairs, final, frontend, _ = slam_runs["published"]
+    events, pairs, final, frontend, cfg = slam_runs["published"]
+    grid = cfg.publish  # the centres' grid filled in for the walk's 48x36 camera (Config.for_camera)
+    assert grid.means_bits == 8
     deltas = [e for e in events if isinstance(e, MapDelta)]
     assert len(deltas) == len(pairs) >= 4
     assert deltas[-1].reason == "final" and len(deltas[-1].updated)  # the rows held while inactive
@@ -176,12 +178,12 @@ def test_the_front_end_tracks_the_published_map_and_it_stays_near_the_optimiser(
         state = apply_map_delta(state, d)
         assert state.equals(published)  # the deltas carry exactly the published map
         assert np.array_equal(state.ids, full.ids) and np.array_equal(state.active, full.active)
-        band = CFG.deadband + 0.5  # a kept row is within the deadband of the optimiser, plus rounding
+        band = grid.deadband + 0.5  # a kept row is within the deadband of the optimiser, plus rounding
         rows = state.active | (d.reason == "final")  # inactive rows are held until the run's last delta
-        assert np.abs(state.means - full.means)[rows].max() <= band * 2.0 ** -CFG.means_bits
-        assert np.abs(state.colors - full.colors)[rows].max() <= band * 2.0 ** -CFG.colors_bits
-        assert np.abs(np.log2(state.scales / full.scales))[rows].max() <= band * 2.0 ** -CFG.scales_bits
-        assert _on_grid(state.means, CFG.means_bits)  # no loop in this walk: every value on its grid
+        assert np.abs(state.means - full.means)[rows].max() <= band * 2.0 ** -grid.means_bits
+        assert np.abs(state.colors - full.colors)[rows].max() <= band * 2.0 ** -grid.colors_bits
+        assert np.abs(np.log2(state.scales / full.scales))[rows].max() <= band * 2.0 ** -grid.scales_bits
+        assert _on_grid(state.means, grid.means_bits)  # no loop in this walk: every value on its grid
     assert state.equals(final) and frontend.equals(final)  # the back-end's final map is the published one
     assert not [e for e in events if isinstance(e, MapSnapshot)]  # record.snapshot_every: 0 by default
 
@@ -223,7 +225,8 @@ def test_the_recorded_run_rebuilds_the_published_map_at_every_delta(slam_runs, t
         grids = {tuple(d.grid_bits.tolist()) for d in decoded}
         # a map on its grids needs no fix-up bytes (no loop here): every update is whole quanta
         assert not any(len(getattr(d.updated, f + "_fix")) for d in decoded for f in C.GRIDS)
-        assert grids == {(CFG.means_bits, CFG.quats_bits, CFG.scales_bits, CFG.colors_bits, CFG.opacities_bits, CFG.d_c_bits)}
+        g = cfg.publish
+        assert grids == {(g.means_bits, g.quats_bits, g.scales_bits, g.colors_bits, g.opacities_bits, g.d_c_bits)}
         rebuilt = [s for _, _, s in run.map_states()]
         assert run.map_at().equals(final)
     assert len(rebuilt) == len(pairs) and all(a.equals(p) for a, (_, p) in zip(rebuilt, pairs))

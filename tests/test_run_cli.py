@@ -11,6 +11,7 @@ from gslog.diff import compare_streams, load_record
 from gslog.hashing import file_sha256
 from gslog.replay import session_content_hash
 from gslog.run_reader import open_run
+from gslog.session import open_session
 from helpers import IN_PROCESS, TINY, TINY_FRAMES, set_flags
 
 TINY_IN_PROCESS = [*TINY, IN_PROCESS]  # the config of conftest's tiny_run
@@ -100,6 +101,19 @@ def test_cli_summary_table_and_json(tiny_session, tmp_path, gslog_cli):
 
 def _streams(path):
     return load_record(path, with_streams=True).streams
+
+
+def test_the_run_records_the_centres_grid_of_its_camera(tiny_session, tiny_run, gslog_cli):
+    """publish.means_bits 0 ("from the camera") is filled in before the run starts; the run records the
+    value its map is published on, and `gslog config show` prints the same for that session."""
+    from slam.config import camera_means_bits
+
+    with open_session(tiny_session) as session:
+        k = session.calibration.intrinsics
+    with open_run(tiny_run[0]) as run:
+        assert run.config["publish"]["means_bits"] == camera_means_bits(k.fx, k.fy) == 8
+    shown = json.loads(gslog_cli("config", "show", tiny_session, "--json", "--scale", "2").stdout)["config"]
+    assert shown["publish"]["means_bits"] == 9
 
 
 def test_another_seed_gives_another_run(tiny_session, tiny_run, tmp_path, gslog_cli):

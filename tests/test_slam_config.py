@@ -158,3 +158,17 @@ def test_a_bad_preset_file_is_an_error_naming_the_file(tmp_path, monkeypatch, te
     with pytest.raises(InputError, match=match) as e:  # what `gslog run` reports: the preset file, not --config
         resolve_config("tum", None)
     assert e.value.path == str(tmp_path / "tum.yaml")
+
+
+def test_the_centres_grid_follows_the_camera():
+    """An eighth of a pixel at 1 m, to the nearest power of two: the sample's camera (f = 277 px at
+    320x240) gets 2^-11 m, at half its resolution 2^-10, at twice 2^-12; a grid set is kept, and a
+    publisher refuses the 0 that only says "from the camera"."""
+    from slam.publish import Publisher
+    from slam.types import Intrinsics
+
+    k = Intrinsics(277.13, 277.13, 159.5, 119.5, 320, 240)
+    assert [Config().for_camera(k.scaled(s)).publish.means_bits for s in (0.4, 0.5, 1, 2)] == [10, 10, 11, 12]
+    assert Config().override(["publish.means_bits=9"]).for_camera(k).publish.means_bits == 9
+    with pytest.raises(ValueError, match="means_bits 0"):
+        Publisher(Config().publish)
