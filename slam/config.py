@@ -46,7 +46,7 @@ class TrackingConfig:
     fine_lr_scale: float = 2.0  # the full-resolution stage after a coarser level takes the lrs times this: at 1 the frames
     # at 320x240 ended their fine steps short of converging (noise-free tour: frame-to-frame error 2.4 mm, growing with
     # the camera's speed). benchmarks/accuracy.py 320x240 noise-free ATE cm, loops on / off: loop 0.13 / 0.12 -> 0.10 / 0.12,
-    # tour1.25 0.56 / 0.70 -> 0.34 / 0.43; Kinect tour1.25 1.74 / 2.11 -> 1.92 / 2.37 (README, "Accuracy"); sample
+    # tour1.25 0.56 / 0.70 -> 0.34 / 0.43; Kinect tour1.25 1.74 / 2.11 -> 1.92 / 2.37 (docs/accuracy.md); sample
     # 320x240 ATE 1.46 -> 1.04 mm, steps a frame the same. 3 gave loop 0.14, tour1.25 0.56 (loops on); annealing 2 -> 0.25 over
     # the fine steps, or fresh Adam moments there, was worse than 1. A frame with no coarser level (160x120) keeps
     # its rates: there 2 was mixed (Kinect loop 0.65 -> 0.58 cm, Kinect tour1.25 2.04 -> 2.16, noise-free 0.95 -> 1.01)
@@ -65,7 +65,7 @@ class TrackingConfig:
     opacity_mask: float = 0.5  # M_o = [O > this] of the depth term (and of loop closing's e_t). The paper's
     # single mask, 0.95, drops the partly covered pixels of a map of one splat per ten pixels, whose rendered depth
     # (normalised by opacity) is sound and fixes much of the pose: benchmarks/accuracy.py, loop at 320x240 without
-    # loop closure, noise-free ATE 0.27 -> 0.12 cm (README, "Accuracy")
+    # loop closure, noise-free ATE 0.27 -> 0.12 cm (docs/accuracy.md)
     color_opacity_mask: float = 0.95  # M_c = [O > this] of the colour term, the paper's: the rendered colour is not
     # normalised, a partly covered pixel renders darker (at 0.5 for both the drifting test walk drifted 10 -> 25 cm)
     exposure: bool = True  # optimise per-frame exposure gain/offset

@@ -9,8 +9,9 @@ and nothing in ``loop.*`` is changed: the loop has to be found and verified by t
 Runs side by side: loop closure on in this process (for the back-end's final map), the same
 through the CLI (determinism), ``--set loop.enabled=false`` through the CLI (the baseline); with
 ``-m slow`` also the revisit trigger alone (``loop.retrieval=false``; tests/test_slam_loop.py has the
-default suite's revisit test). Measured with the published map's default grids (issue 11): ATE 0.112 m with
-loop closure, 0.227 m without (0.495; on the coarser grids first proposed 0.51, on full precision before the
+default suite's revisit test). Measured with the published map's default grids (issue 11; the centres on
+2^-10 m, the grid of this 128x96 camera): ATE 0.101 m with loop closure, 0.213 m without (0.474; on 2^-11 m
+0.105 / 0.214, 0.491; on 2^-9 m 0.505; on the coarser grids first proposed 0.51, on full precision before the
 merge 0.103 / 0.238 m); the three runs take ~5 minutes on a quiet 2-core machine.
 And with the default config throughout, the accuracy benchmark's closed "loop" at 160x120 (40 s): its
 revisits are views 10-28 deg apart, which relocalization closes through guided matching and makes
