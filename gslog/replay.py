@@ -95,11 +95,17 @@ def session_config(session_path: str | os.PathLike | None, config_path=None, ove
     if session_path is None:
         return resolve_config(None, config_path, overrides, preset)
     with open_session(Path(session_path)) as session:
-        if "format_version" not in session.metadata:
-            raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
-        cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
-        prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
-        return cfg.for_camera(prep.intrinsics)
+        return _prepared_config(session, session_path, config_path, overrides, preset)[0]
+
+
+def _prepared_config(session, session_path, config_path, overrides: Iterable[str], preset: str | None):
+    """(config, FramePreparer) of a run of the open ``session``: the config resolved for its source format
+    and filled in for the camera the SLAM sees (`gslog run` and `gslog config show` alike)."""
+    if "format_version" not in session.metadata:
+        raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
+    cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
+    prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
+    return cfg.for_camera(prep.intrinsics), prep
 
 
 def flatten_config(values: dict) -> dict[str, str]:
@@ -284,11 +290,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
     session_path, out = Path(session_path), Path(output)
     check_outputs([out], [session_path, config_path])
     with open_session(session_path) as session:
-        if "format_version" not in session.metadata:
-            raise InputError(session_path, f"not a gslog session (no {SESSION_METADATA} metadata)")
-        cfg = resolve_config(session.metadata.get("source_format"), config_path, overrides, preset)
-        prep = FramePreparer(session.calibration, cfg.input.scale, cfg.input.undistort, str(session_path))
-        cfg.for_camera(prep.intrinsics)
+        cfg, prep = _prepared_config(session, session_path, config_path, overrides, preset)
         meta = {R.RUN_METADATA: run_metadata(session_path, session.metadata, cfg, frames, Path(out)),
                 R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
         total = session.frame_count if frames is None else min(frames, session.frame_count)
