@@ -37,7 +37,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 # the defaults before issue 10's speed work (tracking from the last pose at full resolution only,
 # the front-end waiting for every keyframe's map, every pixel in every mapping iteration)
 BASELINE = [
-    "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.coarse_sparse=false",
+    "tracking.optimizer=adam", "tracking.max_iterations=120", "tracking.coarse_levels=0", "tracking.coarse_sparse=false",
     "tracking.motion_prior=false",
     "tracking.converge_window=1", "tracking.cull=false",
     "sync_lag=0", "mapping.pixel_fraction=1.0", "mapping.first_iterations=300", "mapping.iterations=15",

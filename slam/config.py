@@ -30,7 +30,9 @@ class TrackingConfig:
     """Frame-to-map tracking (paper Sec. Tracking; lrs from the authors' code)."""
 
     max_iterations: int = 120  # n_iter: most steps in all
-    coarse_levels: int = 1  # coarse-to-fine: this many halved resolutions first (0: full resolution only)
+    coarse_levels: int = 0  # coarse-to-fine: this many halved resolutions first (0: full resolution only; 1 was
+    # adam's default; newton from the motion prior at full resolution only: sample at 320x240, 30 frames, 12.8 steps a
+    # frame and ATE 0.64 mm, with one coarse level 14.9 and 0.88)
     coarse_iterations: int = 30  # most steps at each coarse level (sample at 320x240: 30 -> ATE 2.97 mm, 25 -> 3.63)
     fine_iterations: int = 12  # most steps at full resolution after coarse levels (sample at 320x240, side by side:
     # 8 -> 3.31 mm, 10 -> 3.13, 12 -> 2.87, 16 -> 2.61; front-end CPU s 43-46, 47, 48-54, 57; back-end ~40 each)
@@ -69,6 +71,14 @@ class TrackingConfig:
     color_opacity_mask: float = 0.95  # M_c = [O > this] of the colour term, the paper's: the rendered colour is not
     # normalised, a partly covered pixel renders darker (at 0.5 for both the drifting test walk drifted 10 -> 25 cm)
     exposure: bool = True  # optimise per-frame exposure gain/offset
+    optimizer: str = "newton"  # "newton": damped Newton steps on the loss's exact gradient with its Gauss-Newton
+    # curvature (slam/tracking.py); "adam": the paper's AdamW with the lr_*, weight_decay, converge_*, fine_*,
+    # lr_decay and coarse_sparse keys, which newton does not read. Sample, 90 frames, side by side (docs/architecture.md):
+    # 320x240 13.5 steps a frame instead of 30.6, front-end CPU 53 s instead of 80, ATE 1.09 mm against 1.04
+    newton_damping: float = 1e-3  # mu of -(H + mu diag H)^-1 g at a level's first step; x8 after a step that raised
+    # the loss (undone), /2 after one that lowered it, never below this
+    newton_converge: float = 1e-4  # full resolution ends when a step moves the pose less than this (|tau|, m and rad)
+    newton_coarse_converge: float = 2e-4  # the same at the coarse levels
 
 
 @dataclass
@@ -357,6 +367,8 @@ LIMITS: dict[str, Range | Choice] = {
     "seed": Range(0, 2**63 - 1), "threads": Range(1, 1024),
     "render_backend": Choice(("auto", "reference", "cpu")),  # slam.render.BACKENDS
     "mode": Choice(("deterministic", "realtime")),  # "preset": the names of PRESETS, added below them
+    "tracking.optimizer": Choice(("newton", "adam")), "tracking.newton_damping": NON_NEGATIVE,
+    "tracking.newton_converge": NON_NEGATIVE, "tracking.newton_coarse_converge": NON_NEGATIVE,
     "input.scale": Range(0, 4, low_open=True),  # past 4x the source resolution only allocates memory
     "sync_lag": Range(0, 1000),
     "tracking.max_iterations": STEPS, "tracking.converge_threshold": NON_NEGATIVE, "tracking.coarse_converge_threshold": NON_NEGATIVE,

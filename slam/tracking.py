@@ -114,6 +114,8 @@ def track(
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     reserve = min(cfg.fine_iterations, n_max)  # coarse stages leave these to the full one: its renders give the contributions
+    if cfg.optimizer == "newton":
+        return _track_newton(splats, K, T, color, depth, rays, cfg, levels, n_max, raster, subset)
     for K_l, color_l, depth_l, full, sparse, n_level, threshold, lr_scale in _stages(levels, cfg, n_max):
         rays_l = rays if K_l is K else pixel_rays(K_l, device)
         camera = Camera.from_intrinsics(K_l, torch.eye(4))  # its pose is the T given to each render
@@ -277,3 +279,169 @@ def _diverged(T_cw: np.ndarray, iterations: int, loss: float, exposure: np.ndarr
     """Tracking stopped by a non-finite loss, pose or exposure: the best finite state, unconverged."""
     return TrackingResult(T_cw=torch.from_numpy(T_cw).to(contribution.device), iterations=iterations, loss=loss if math.isfinite(loss) else math.nan,
                           converged=False, exposure=exposure, contribution=torch.nan_to_num(contribution))
+
+
+
+def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, color, depth, rays, cfg: TrackingConfig, levels: list,
+                  n_max: int, raster, subset) -> TrackingResult:
+    """``track`` with damped Newton steps (``cfg.optimizer`` "newton").
+
+    Each step renders at T and takes the loss's exact gradient g in (τ, a, b), as an Adam step does, and
+    the loss's Gauss-Newton curvature H there (:func:`curvature`); it moves by −(H + μ·diag H)⁻¹ g. A step
+    whose loss is not below the last accepted one's is undone and taken again with μ × 8 (that render
+    needs no backward); an accepted one halves μ, down to ``cfg.newton_damping``. The fixed point is the
+    loss's optimum, as Adam's, but H gives the steps their length, where Adam's first steps are its learning
+    rates whatever the gradient and its last ones jitter around the optimum until their mean is small.
+    Coarse levels (``cfg.coarse_levels``) come first, each stopping once a step moves the pose less than
+    ``cfg.newton_coarse_converge``, then the frame until a step moves it less than ``cfg.newton_converge``;
+    every pixel is rendered (accepting a step compares losses, which halves of the pixels would not allow)."""
+    device = splats.means.device
+    params = np.zeros(8)  # τ (folded into T after each step), then log-gain a, offset b
+    it, loss_value, converged = 0, float("nan"), False
+    best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
+    contribution = torch.zeros(len(splats), dtype=splats.means.dtype, device=device)
+    *coarse, (K_f, color_f, depth_f) = levels
+    stages = [(k, c, d, False, cfg.coarse_iterations, cfg.newton_coarse_converge) for k, c, d in coarse]
+    stages.append((K_f, color_f, depth_f, True, n_max, cfg.newton_converge))
+    for K_l, color_l, depth_l, full, n_level, threshold in stages:
+        rays_l = rays if K_l is K else pixel_rays(K_l, device)
+        camera = Camera.from_intrinsics(K_l, torch.eye(4))
+        mu, accepted, converged = cfg.newton_damping, None, False
+        for _ in range(max(0, min(n_level, n_max - it))):
+            it += 1
+            step_raster = subset.at(T) if subset is not None else raster
+            out = step_raster.render(camera, T, ALPHA_MIN if full else cfg.coarse_alpha_min)
+            value, g_color, g_depth, g_expo = tracking_loss_and_grads(
+                out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
+                cfg.depth_weight, cfg.opacity_mask, cfg.color_opacity_mask)
+            if not math.isfinite(value):
+                return _diverged(best_T, it, best_loss, best_expo, contribution)
+            if accepted is not None and value >= accepted[2]:  # undo the step, take a shorter one
+                T, params, _, grad, H = accepted
+                T, params = T.copy(), params.copy()
+                mu *= 8.0
+            else:
+                loss_value = value
+                if full:
+                    contribution = subset.scatter(out.contribution, len(splats)) if subset is not None else out.contribution
+                if value < best_loss:
+                    best_T, best_loss, best_expo = T.copy(), value, params[6:].copy()
+                grad = np.concatenate([tangent_gradient(step_raster.pose_gradient(g_color, g_depth), T),
+                                       g_expo if cfg.exposure else np.zeros(2)])
+                H = curvature(out.color, out.depth, color_l, depth_l, g_color, g_depth, K_l, params, cfg.exposure)
+                accepted = (T.copy(), params.copy(), value, grad, H)
+                mu = max(0.5 * mu, cfg.newton_damping)
+            delta = solve_damped(H, grad, mu)
+            step = delta[:6]
+            params[6:] = params[6:] + delta[6:]
+            T = matmul4(se3_exp_np(step), T)
+            if not (np.isfinite(T).all() and np.isfinite(params).all()):
+                return _diverged(best_T, it, best_loss, best_expo, contribution)
+            if math.sqrt(sum(float(x) * float(x) for x in step)) < threshold:
+                converged = True
+                break
+    return TrackingResult(T_cw=torch.from_numpy(T).to(device), iterations=it, loss=loss_value, converged=converged,
+                          exposure=params[6:].copy(), contribution=contribution)
+
+
+def solve_damped(H: np.ndarray, g: np.ndarray, mu: float) -> np.ndarray:
+    """−(H + μ·diag H)⁻¹ g for the symmetric positive semi-definite (n,n) H, by Cholesky in Python floats in a
+    fixed order (no LAPACK kernel choice: the same bits on every CPU). A direction without curvature (a zero
+    diagonal, e.g. the exposure of a frame without colour pixels) gets no step."""
+    n = len(g)
+    A = [[float(H[i][j]) for j in range(n)] for i in range(n)]
+    live = [A[i][i] > 0.0 for i in range(n)]
+    for i in range(n):
+        A[i][i] = A[i][i] * (1.0 + mu) if live[i] else 1.0
+    L = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            s = A[i][j] if live[i] and live[j] or i == j else 0.0
+            for k in range(j):
+                s -= L[i][k] * L[j][k]
+            if i == j:
+                L[i][i] = math.sqrt(s) if s > 0.0 else math.inf  # not positive definite: no step along it
+            else:
+                L[i][j] = s / L[j][j]
+    y = [0.0] * n
+    for i in range(n):
+        s = float(g[i]) if live[i] else 0.0
+        for k in range(i):
+            s -= L[i][k] * y[k]
+        y[i] = s / L[i][i]
+    x = [0.0] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k][i] * x[k]
+        x[i] = s / L[i][i]
+    return -np.array(x)
+
+
+def curvature(color_r: torch.Tensor, depth_r: torch.Tensor, color: torch.Tensor, depth: torch.Tensor,
+              g_color: torch.Tensor, g_depth: torch.Tensor, K: Intrinsics, params: np.ndarray, exposure: bool) -> np.ndarray:
+    """The Gauss-Newton curvature (8,8) of the tracking loss in (τ, a, b) at a render (``color_r``, ``depth_r``)
+    with the loss's per-pixel gradients ``g_color``, ``g_depth``: Σ_p |∂L/∂r_p|·J_pᵀJ_p / s.
+
+    J_p is the residual's derivative when the rendered surface moves rigidly with the camera: the render
+    warped by the pixel motion u(τ) (−∇I·∂u/∂τ; for depth also ∂Z/∂τ), from central differences of the
+    render at the interior pixels whose depth and four neighbours' are positive and within 5 % of each
+    other. The loss is L1, whose curvature is 2·f(0)·JᵀJ for residuals of density f; s = median |r| / ln 2
+    (colour and depth each) is that of a Laplacian of the residuals' median. The compiled kernel sums it in
+    pixel order (the same bits at any thread count); elsewhere :func:`curvature_reference`."""
+    from slam.render import build
+
+    ext = build.get()
+    if ext is not None and color_r.device.type == "cpu" and color_r.dtype == torch.float32:
+        gain = float(torch.exp(torch.tensor(params[6], dtype=torch.float32)))
+        return ext.tracking_curvature(color_r, depth_r, color, depth, g_color, g_depth, K.fx, K.fy, K.cx, K.cy,
+                                      gain, float(params[7]), exposure).numpy()
+    return curvature_reference(color_r, depth_r, color, depth, g_color, g_depth, K, params, exposure)
+
+
+def curvature_reference(color_r, depth_r, color, depth, g_color, g_depth, K: Intrinsics, params: np.ndarray,
+                        exposure: bool) -> np.ndarray:
+    """:func:`curvature` in float64 numpy, written for reading (and for images the kernel does not take)."""
+    C, D, I, Dm, gc, gd = (t.detach().cpu().numpy().astype(np.float64) for t in (color_r, depth_r, color, depth, g_color, g_depth))
+    gain = float(np.float32(math.exp(params[6])))
+    wc = 1.0 / _laplace_scale(np.abs(gain * C + params[7] - I)[gc != 0])
+    wd = 1.0 / _laplace_scale(np.abs(D - Dm)[gd != 0])
+    h, w = D.shape
+    inner = np.zeros((h, w), bool)
+    inner[1:-1, 1:-1] = True
+    Dx, Dy = _central(D)
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        inner &= np.roll(D, (-dv, -du), (0, 1)) > 0
+    inner &= (D > 0) & (np.abs(Dx) <= 0.05 * D) & (np.abs(Dy) <= 0.05 * D)
+    v, u = np.nonzero(inner)
+    Z = D[v, u]
+    x, y = (u - K.cx) / K.fx, (v - K.cy) / K.fy
+    zero = np.zeros_like(Z)
+    du_ = K.fx * np.stack([1 / Z, zero, -x / Z, -x * y, 1 + x * x, -y], 1)
+    dv_ = K.fy * np.stack([zero, 1 / Z, -y / Z, -(1 + y * y), x * y, x], 1)
+    H = np.zeros((8, 8))
+    for k in range(3):
+        Cx, Cy = _central(C[..., k])
+        J = np.zeros((len(Z), 8))
+        J[:, :6] = -gain * (Cx[v, u, None] * du_ + Cy[v, u, None] * dv_)
+        if exposure:
+            J[:, 6], J[:, 7] = gain * C[v, u, k], 1.0
+        H += (J * (np.abs(gc[v, u, k]) * wc)[:, None]).T @ J
+    J = np.zeros((len(Z), 8))
+    J[:, :6] = np.stack([zero, zero, zero + 1, y * Z, -x * Z, zero], 1) - (Dx[v, u, None] * du_ + Dy[v, u, None] * dv_)
+    H += (J * (np.abs(gd[v, u]) * wd)[:, None]).T @ J
+    return H
+
+
+def _central(I: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    gx, gy = np.zeros_like(I), np.zeros_like(I)
+    gx[:, 1:-1] = 0.5 * (I[:, 2:] - I[:, :-2])
+    gy[1:-1] = 0.5 * (I[2:] - I[:-2])
+    return gx, gy
+
+
+def _laplace_scale(r: np.ndarray) -> float:
+    """median |r| / ln 2 (the upper middle of an even count, as the kernel), 1 without residuals."""
+    if len(r) == 0:
+        return 1.0
+    return max(float(np.partition(r, len(r) // 2)[len(r) // 2]), 1e-9) / math.log(2.0)

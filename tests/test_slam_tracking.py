@@ -36,18 +36,28 @@ def _scene(width=48, height=36):
     return K, splats, T_cw, out.color.detach(), torch.where(out.opacity > 0.5, out.depth, 0).detach()
 
 
+def _adam():
+    """The tracking config of the paper's optimiser, with one coarse level (adam's coarse-to-fine)."""
+    cfg = Config().tracking
+    cfg.optimizer, cfg.coarse_levels = "adam", 1
+    return cfg
+
+
 def _pose_error(A, B):
     D = torch.linalg.inv(A) @ B
     ang = torch.rad2deg(torch.arccos(((torch.trace(D[:3, :3]) - 1) / 2).clamp(-1, 1)))
     return float(D[:3, 3].norm()), float(ang)
 
 
-@pytest.mark.parametrize("sparse,max_deg", [(False, 0.1), (True, 0.15)])
-def test_tracking_recovers_a_perturbed_pose(sparse, max_deg):
-    """From 2 cm and 1° off (many frames' motion) on a 48×36 frame; with the coarse steps on half the
-    pixels (864 of them here) the result is a little less exact (0.11° where every pixel gives 0.05°)."""
+@pytest.mark.parametrize("optimizer,sparse,max_mm,max_deg,max_steps", [
+    ("newton", False, 1.2, 0.05, 20), ("adam", False, 2.0, 0.1, 80), ("adam", True, 2.0, 0.15, 80)])
+def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, max_mm, max_deg, max_steps):
+    """From 2 cm and 1° off (many frames' motion) on a 48×36 frame. Adam: with the coarse steps on half the
+    pixels (864 of them here) the result is a little less exact (0.11° where every pixel gives 0.05°).
+    Newton's steps get as close in far fewer steps (0.90 mm and 0.034° in 12 steps; Adam on every pixel
+    1.25 mm and 0.076° in 78)."""
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking
+    cfg = _adam() if optimizer == "adam" else Config().tracking
     cfg.depth_weight = 10.0
     cfg.coarse_sparse = sparse
     cfg.coarse_iterations, cfg.fine_iterations = 50, 30  # a start this far off needs more than a frame's budget
@@ -56,14 +66,15 @@ def test_tracking_recovers_a_perturbed_pose(sparse, max_deg):
     assert t0 > 0.02 and r0 > 0.8
     res = track(splats, K, start, color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=80)
     t1, r1 = _pose_error(res.T_cw, T_true)
-    assert t1 < 0.002 and r1 < max_deg, (t1, r1, res.iterations)
-    assert 1 <= res.iterations <= 80
+    assert t1 < max_mm * 1e-3 and r1 < max_deg, (t1, r1, res.iterations)
+    assert 1 <= res.iterations <= max_steps
     assert np.abs(res.exposure).max() < 0.05  # the same exposure: the gain/offset stay near identity
 
 
-def test_exposure_gain_is_estimated():
+@pytest.mark.parametrize("optimizer", ["newton", "adam"])
+def test_exposure_gain_is_estimated(optimizer):
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking
+    cfg = _adam() if optimizer == "adam" else Config().tracking
     cfg.depth_weight = 10.0
     darker = (color * 0.8).clamp(0, 1)
     res = track(splats, K, T_true, darker, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=40)
@@ -264,7 +275,7 @@ def test_coarse_steps_render_half_the_pixels_at_the_coarsest_level_there_is():
     def stages(levels):
         return [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in _stages(levels, cfg, cfg.max_iterations)]
 
-    cfg = Config().tracking
+    cfg = _adam()
     assert cfg.fine_lr_scale != 1.0
     for w, h, coarse_width, fine_scale in ((320, 240, 160, cfg.fine_lr_scale), (160, 120, 160, 1.0)):
         K = Intrinsics(fx=w, fy=w, cx=w / 2, cy=h / 2, width=w, height=h)
@@ -286,7 +297,7 @@ def test_the_fine_learning_rates_apply_only_after_a_coarser_level(monkeypatch):
     def poses():
         out = []
         for scale in (1.0, 3.0):
-            cfg = Config().tracking
+            cfg = _adam()
             cfg.fine_lr_scale = scale
             out.append(track(splats, K, T0.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND).T_cw)
         return out
@@ -301,7 +312,7 @@ def test_the_coarse_steps_leave_the_last_stage_its_steps():
     full-resolution stage still takes its ``fine_iterations``: its renders give the contributions that
     keyframe selection reads (all zero had it never run)."""
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking
+    cfg = _adam()
     cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 100  # no early stop
     res = track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=20)
     assert res.iterations == 20 and res.contribution.sum() > 0
@@ -315,10 +326,71 @@ def test_the_coarse_stages_stop_on_their_own_bound():
     full-resolution one does: each bound, set so that it always or never fires, gives the step count
     that follows from it."""
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking
+    cfg = _adam()
     cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 5
     counts = []
     for coarse, fine in ((1.0, 0.0), (0.0, 1.0)):
         cfg.coarse_converge_threshold, cfg.converge_threshold = coarse, fine
         counts.append(track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND).iterations)
     assert counts == [5 + 12, 30 + 5]
+
+
+def _curvature_inputs(width=160, height=120):
+    """A render 5 mm and 0.3° off the frame's pose, with the tracking loss's gradients there."""
+    from slam.losses import tracking_loss_and_grads
+
+    K, splats, T_true, color, depth = _scene(width, height)
+    T = se3_exp(torch.tensor([0.005, -0.003, 0.002, 0.004, -0.003, 0.002], dtype=torch.float64)) @ T_true
+    out = render(splats, Camera.from_intrinsics(K, T.float()), backend=BACKEND)
+    _, g_c, g_d, _ = tracking_loss_and_grads(out.color.detach(), out.depth.detach(), out.normal.detach(),
+                                             out.opacity.detach(), color, depth, pixel_rays(K), (0.05, 0.01),
+                                             10.0, 0.5, 0.95)
+    return (out.color.detach(), out.depth.detach(), color, depth, g_c, g_d, K, np.array([0.0] * 6 + [0.05, 0.01]))
+
+
+def test_the_compiled_curvature_is_the_reference_curvature():
+    """The kernel's Gauss-Newton curvature against the float64 numpy reference that spells it out: the
+    same matrix to float32 rounding of the residuals (the median is taken of float32 residuals there)."""
+    from slam.render import cpu
+    from slam.tracking import curvature, curvature_reference
+
+    if not cpu.available():
+        pytest.skip("the compiled renderer is not built")
+    args = _curvature_inputs()
+    for exposure in (True, False):
+        got, want = curvature(*args, exposure), curvature_reference(*args, exposure)
+        assert np.allclose(got, want, rtol=1e-5, atol=1e-9 * np.abs(want).max()), np.abs(got - want).max()
+        assert np.allclose(got, got.T) and np.linalg.eigvalsh(got).min() > -1e-9 * np.abs(got).max()
+        assert (np.abs(got[6:]).max() > 0) == exposure  # the exposure rows only when it is estimated
+
+
+def test_the_curvature_has_the_same_bits_at_any_thread_count():
+    from slam.render import build, cpu
+    from slam.tracking import curvature
+
+    if not cpu.available():
+        pytest.skip("the compiled renderer is not built")
+    args = _curvature_inputs()  # 19200 pixels: past the kernel's threshold for using its helpers
+    got = []
+    try:
+        for threads in (1, 2, 3):
+            build.get().set_threads(threads)
+            got.append(curvature(*args, True))
+    finally:
+        build.get().set_threads(0)
+    assert np.array_equal(got[0], got[1]) and np.array_equal(got[0], got[2])
+
+
+def test_the_damped_solve_is_a_plain_solve_and_skips_directions_without_curvature():
+    from slam.tracking import solve_damped
+
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(40, 8))
+    H, g = J.T @ J, rng.normal(size=8)
+    np.testing.assert_allclose(solve_damped(H, g, 0.0), -np.linalg.solve(H, g), rtol=1e-9)
+    mu = 0.5
+    np.testing.assert_allclose(solve_damped(H, g, mu), -np.linalg.solve(H + mu * np.diag(np.diag(H)), g), rtol=1e-9)
+    H[6:, :] = H[:, 6:] = 0.0  # no exposure curvature: no exposure step, the pose solved on its own
+    x = solve_damped(H, g, 0.0)
+    assert (x[6:] == 0).all()
+    np.testing.assert_allclose(x[:6], -np.linalg.solve(H[:6, :6], g[:6]), rtol=1e-9)

@@ -1160,6 +1160,90 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
   return {out_loss, g_color, g_depth, g_expo};
 }
 
+// The Gauss-Newton curvature of the tracking loss in (τ, log-gain, offset), 8×8 double (slam/tracking.py
+// _newton): Σ_p w_p J_pᵀJ_p over the colour channels and the depth of the interior pixels whose rendered depth
+// and its four neighbours are positive and smooth (central differences within 5 % of the depth), with
+// J the residual's derivative when the rendered surface moves rigidly with the camera (the render warped by
+// the pixel motion: -∇I·∂u/∂τ, plus ∂Z/∂τ for depth) and w_p = |∂L/∂r_p| / s, s the median |r| over the pixels
+// with a gradient divided by ln 2 (a Laplacian's curvature at its mode). Partial sums per block of ROWS rows,
+// added in block order: the same bits at any thread count and on every -march.
+at::Tensor tracking_curvature(at::Tensor color_r, at::Tensor depth_r, at::Tensor color, at::Tensor depth,
+                              at::Tensor g_color, at::Tensor g_depth, double fx, double fy, double cx, double cy,
+                              double gain, double offset, bool exposure) {
+  color_r = color_r.contiguous(); depth_r = depth_r.contiguous(); color = color.contiguous(); depth = depth.contiguous();
+  g_color = g_color.contiguous(); g_depth = g_depth.contiguous();
+  const int H = int(depth_r.size(0)), W = int(depth_r.size(1));
+  const float* C = color_r.data_ptr<float>(); const float* D = depth_r.data_ptr<float>();
+  const float* c = color.data_ptr<float>(); const float* d = depth.data_ptr<float>();
+  const float* gc = g_color.data_ptr<float>(); const float* gd = g_depth.data_ptr<float>();
+  const int64_t n = int64_t(H) * W;
+  const float fg = float(gain), fb = float(offset);
+  std::vector<float> rc, rd;
+  for (int64_t p = 0; p < n; ++p) {
+    for (int k = 0; k < 3; ++k)
+      if (gc[3 * p + k] != 0.0f) rc.push_back(std::fabs((fg * C[3 * p + k] + fb) - c[3 * p + k]));
+    if (gd[p] != 0.0f) rd.push_back(std::fabs(D[p] - d[p]));
+  }
+  auto scale = [](std::vector<float>& r) {  // the median (upper middle) / ln 2, 1 without residuals
+    if (r.empty()) return 1.0;
+    std::nth_element(r.begin(), r.begin() + r.size() / 2, r.end());
+    return std::max(double(r[r.size() / 2]), 1e-9) / 0.69314718055994530942;
+  };
+  const double wc = 1.0 / scale(rc), wd = 1.0 / scale(rd);
+  constexpr int ROWS = 8, NH = 36;
+  const int nb = (H + ROWS - 1) / ROWS;
+  std::vector<double> part(size_t(nb) * NH, 0.0);
+  const std::function<void(int64_t)> task = [&](int64_t b) {
+    double h[NH] = {0};
+    auto add = [&](const double* J, double w) {
+      int e = 0;
+      for (int i = 0; i < 8; ++i) {
+        const double wi = w * J[i];
+        for (int j = i; j < 8; ++j) h[e++] += wi * J[j];
+      }
+    };
+    for (int v = std::max(1, int(b) * ROWS); v < std::min(H - 1, int(b + 1) * ROWS); ++v)
+      for (int u = 1; u + 1 < W; ++u) {
+        const int64_t p = int64_t(v) * W + u;
+        const double Z = D[p], zl = D[p - 1], zr = D[p + 1], zu = D[p - W], zd = D[p + W];
+        if (!(Z > 0.0 && zl > 0.0 && zr > 0.0 && zu > 0.0 && zd > 0.0)) continue;
+        const double Dx = 0.5 * (zr - zl), Dy = 0.5 * (zd - zu);
+        if (std::fabs(Dx) > 0.05 * Z || std::fabs(Dy) > 0.05 * Z) continue;
+        const double x = (u - cx) / fx, y = (v - cy) / fy, iz = 1.0 / Z;
+        const double du[6] = {fx * iz, 0.0, -fx * x * iz, -fx * x * y, fx * (1.0 + x * x), -fx * y};
+        const double dv[6] = {0.0, fy * iz, -fy * y * iz, -fy * (1.0 + y * y), fy * x * y, fy * x};
+        double J[8];
+        for (int k = 0; k < 3; ++k) {
+          const float g = gc[3 * p + k];
+          if (g == 0.0f) continue;
+          const double Cx = 0.5 * (double(C[3 * (p + 1) + k]) - C[3 * (p - 1) + k]);
+          const double Cy = 0.5 * (double(C[3 * (p + W) + k]) - C[3 * (p - W) + k]);
+          for (int i = 0; i < 6; ++i) J[i] = -gain * (Cx * du[i] + Cy * dv[i]);
+          J[6] = exposure ? gain * C[3 * p + k] : 0.0;
+          J[7] = exposure ? 1.0 : 0.0;
+          add(J, std::fabs(double(g)) * wc);
+        }
+        if (gd[p] != 0.0f) {
+          const double dz[6] = {0.0, 0.0, 1.0, y * Z, -x * Z, 0.0};
+          for (int i = 0; i < 6; ++i) J[i] = dz[i] - (Dx * du[i] + Dy * dv[i]);
+          J[6] = J[7] = 0.0;
+          add(J, std::fabs(double(gd[p])) * wd);
+        }
+      }
+    std::copy(h, h + NH, part.begin() + b * NH);
+  };
+  pool().run(nb, n < PARALLEL_MIN ? 1 : kernel_threads(), task);
+  at::Tensor out = at::zeros({8, 8}, color_r.options().dtype(at::kDouble));
+  double* o = out.data_ptr<double>();
+  double tot[NH] = {0};
+  for (int b = 0; b < nb; ++b)
+    for (int e = 0; e < NH; ++e) tot[e] += part[size_t(b) * NH + e];
+  int e = 0;
+  for (int i = 0; i < 8; ++i)
+    for (int j = i; j < 8; ++j, ++e) o[8 * i + j] = o[8 * j + i] = tot[e];
+  return out;
+}
+
 // Separable "same" filter of an H×W plane with the odd, symmetric 1-D window g (zero padding): rows, then
 // columns. Every output is g[R]·x[R] plus, for k < R in order, g[k]·(x[k] + x[2R−k]), summed into a register
 // (loops vectorise across pixels, never across taps): the symmetry halves the multiplications. ``pad`` holds the
@@ -1434,6 +1518,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("backward", &backward, "2DGS raster backward (CPU)");
   m.def("cull", &cull, "indices of the splats whose support meets the image grown by a margin (tracking's subset)");
   m.def("tracking_loss", &tracking_loss, "the tracking loss and its gradients (slam/losses.py tracking_residual)");
+  m.def("tracking_curvature", &tracking_curvature, "Gauss-Newton curvature of the tracking loss (slam/tracking.py)");
   m.def("ssim", &ssim, "mean SSIM of two (H,W,3) images and its gradient in the first (slam/losses.py ssim)");
   m.def("mapping_loss", &mapping_loss, "the mapping loss of one view and its gradients (slam/losses.py mapping_loss)");
   m.def("normal_loss", &normal_loss, "the depth-normal consistency loss and its gradients (slam/losses.py mapping_loss)");
