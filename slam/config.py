@@ -77,6 +77,7 @@ class TrackingConfig:
     # 320x240 13.5 steps a frame instead of 30.6, front-end CPU 53 s instead of 80, ATE 1.09 mm against 1.04
     newton_damping: float = 1e-3  # mu of -(H + mu diag H)^-1 g at a level's first step; x8 after a step that raised
     # the loss (undone), /2 after one that lowered it, never below this
+    newton_max_step: float = 0.01  # a step moves the pose by at most this (m and rad) and each exposure term by this
     newton_converge: float = 1e-4  # full resolution ends when a step moves the pose less than this (|tau|, m and rad)
     newton_coarse_converge: float = 2e-4  # the same at the coarse levels
 
@@ -368,6 +369,7 @@ LIMITS: dict[str, Range | Choice] = {
     "render_backend": Choice(("auto", "reference", "cpu")),  # slam.render.BACKENDS
     "mode": Choice(("deterministic", "realtime")),  # "preset": the names of PRESETS, added below them
     "tracking.optimizer": Choice(("newton", "adam")), "tracking.newton_damping": NON_NEGATIVE,
+    "tracking.newton_max_step": Range(0, low_open=True),
     "tracking.newton_converge": NON_NEGATIVE, "tracking.newton_coarse_converge": NON_NEGATIVE,
     "input.scale": Range(0, 4, low_open=True),  # past 4x the source resolution only allocates memory
     "sync_lag": Range(0, 1000),

@@ -282,6 +282,9 @@ def _diverged(T_cw: np.ndarray, iterations: int, loss: float, exposure: np.ndarr
 
 
 
+MEDIAN_STRIDE = 5  # the kernel's: the curvature's residual scale from every 5th pixel in raster order
+
+
 def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, color, depth, rays, cfg: TrackingConfig, levels: list,
                   n_max: int, raster, subset) -> TrackingResult:
     """``track`` with damped Newton steps (``cfg.optimizer`` "newton").
@@ -331,7 +334,7 @@ def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, color, depth, ra
                 H = curvature(out.color, out.depth, color_l, depth_l, g_color, g_depth, K_l, params, cfg.exposure)
                 accepted = (T.copy(), params.copy(), value, grad, H)
                 mu = max(0.5 * mu, cfg.newton_damping)
-            delta = solve_damped(H, grad, mu)
+            delta = _bounded(solve_damped(H, grad, mu), cfg.newton_max_step)
             step = delta[:6]
             params[6:] = params[6:] + delta[6:]
             T = matmul4(se3_exp_np(step), T)
@@ -342,6 +345,15 @@ def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, color, depth, ra
                 break
     return TrackingResult(T_cw=torch.from_numpy(T).to(device), iterations=it, loss=loss_value, converged=converged,
                           exposure=params[6:].copy(), contribution=contribution)
+
+
+def _bounded(delta: np.ndarray, bound: float) -> np.ndarray:
+    """``delta`` (τ, a, b) scaled down, direction kept, so that its translation (m), its rotation (rad) and each
+    exposure term move by at most ``bound``: a step stays where the render it came from says something (a
+    camera swung away from the map renders nothing, and a loss over no pixels is low)."""
+    worst = max(math.sqrt(sum(float(x) * float(x) for x in delta[:3])),
+                math.sqrt(sum(float(x) * float(x) for x in delta[3:6])), *(abs(float(x)) for x in delta[6:]))
+    return delta * (bound / worst) if worst > bound else delta
 
 
 def solve_damped(H: np.ndarray, g: np.ndarray, mu: float) -> np.ndarray:
@@ -387,7 +399,7 @@ def curvature(color_r: torch.Tensor, depth_r: torch.Tensor, color: torch.Tensor,
     warped by the pixel motion u(τ) (−∇I·∂u/∂τ; for depth also ∂Z/∂τ), from central differences of the
     render at the interior pixels whose depth and four neighbours' are positive and within 5 % of each
     other. The loss is L1, whose curvature is 2·f(0)·JᵀJ for residuals of density f; s = median |r| / ln 2
-    (colour and depth each) is that of a Laplacian of the residuals' median. The compiled kernel sums it in
+    (colour and depth each, over every ``MEDIAN_STRIDE``-th pixel) is that of a Laplacian of the residuals' median. The compiled kernel sums it in
     pixel order (the same bits at any thread count); elsewhere :func:`curvature_reference`."""
     from slam.render import build
 
@@ -402,10 +414,12 @@ def curvature(color_r: torch.Tensor, depth_r: torch.Tensor, color: torch.Tensor,
 def curvature_reference(color_r, depth_r, color, depth, g_color, g_depth, K: Intrinsics, params: np.ndarray,
                         exposure: bool) -> np.ndarray:
     """:func:`curvature` in float64 numpy, written for reading (and for images the kernel does not take)."""
-    C, D, I, Dm, gc, gd = (t.detach().cpu().numpy().astype(np.float64) for t in (color_r, depth_r, color, depth, g_color, g_depth))
+    C, D, seen, Dm, gc, gd = (t.detach().cpu().numpy().astype(np.float64) for t in (color_r, depth_r, color, depth, g_color, g_depth))
     gain = float(np.float32(math.exp(params[6])))
-    wc = 1.0 / _laplace_scale(np.abs(gain * C + params[7] - I)[gc != 0])
-    wd = 1.0 / _laplace_scale(np.abs(D - Dm)[gd != 0])
+    every = slice(None, None, MEDIAN_STRIDE)  # the pixels whose residuals give the scale
+    rc, mc = np.abs(gain * C + params[7] - seen).reshape(-1, 3)[every], (gc != 0).reshape(-1, 3)[every]
+    wc = 1.0 / _laplace_scale(rc[mc])
+    wd = 1.0 / _laplace_scale(np.abs(D - Dm).reshape(-1)[every][(gd != 0).reshape(-1)[every]])
     h, w = D.shape
     inner = np.zeros((h, w), bool)
     inner[1:-1, 1:-1] = True
@@ -433,10 +447,10 @@ def curvature_reference(color_r, depth_r, color, depth, g_color, g_depth, K: Int
     return H
 
 
-def _central(I: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    gx, gy = np.zeros_like(I), np.zeros_like(I)
-    gx[:, 1:-1] = 0.5 * (I[:, 2:] - I[:, :-2])
-    gy[1:-1] = 0.5 * (I[2:] - I[:-2])
+def _central(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    gx, gy = np.zeros_like(img), np.zeros_like(img)
+    gx[:, 1:-1] = 0.5 * (img[:, 2:] - img[:, :-2])
+    gy[1:-1] = 0.5 * (img[2:] - img[:-2])
     return gx, gy
 
 

@@ -1165,8 +1165,9 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
 // and its four neighbours are positive and smooth (central differences within 5 % of the depth), with
 // J the residual's derivative when the rendered surface moves rigidly with the camera (the render warped by
 // the pixel motion: -∇I·∂u/∂τ, plus ∂Z/∂τ for depth) and w_p = |∂L/∂r_p| / s, s the median |r| over the pixels
-// with a gradient divided by ln 2 (a Laplacian's curvature at its mode). Partial sums per block of ROWS rows,
+// with a gradient (every MEDIAN_STRIDE-th pixel's) divided by ln 2 (a Laplacian's curvature at its mode). Partial sums per block of ROWS rows,
 // added in block order: the same bits at any thread count and on every -march.
+constexpr int64_t MEDIAN_STRIDE = 5;  // the scale's residuals: every 5th pixel in raster order
 at::Tensor tracking_curvature(at::Tensor color_r, at::Tensor depth_r, at::Tensor color, at::Tensor depth,
                               at::Tensor g_color, at::Tensor g_depth, double fx, double fy, double cx, double cy,
                               double gain, double offset, bool exposure) {
@@ -1179,7 +1180,8 @@ at::Tensor tracking_curvature(at::Tensor color_r, at::Tensor depth_r, at::Tensor
   const int64_t n = int64_t(H) * W;
   const float fg = float(gain), fb = float(offset);
   std::vector<float> rc, rd;
-  for (int64_t p = 0; p < n; ++p) {
+  rc.reserve(size_t(3 * (n / MEDIAN_STRIDE + 1))); rd.reserve(size_t(n / MEDIAN_STRIDE + 1));
+  for (int64_t p = 0; p < n; p += MEDIAN_STRIDE) {
     for (int k = 0; k < 3; ++k)
       if (gc[3 * p + k] != 0.0f) rc.push_back(std::fabs((fg * C[3 * p + k] + fb) - c[3 * p + k]));
     if (gd[p] != 0.0f) rd.push_back(std::fabs(D[p] - d[p]));
@@ -1205,6 +1207,7 @@ at::Tensor tracking_curvature(at::Tensor color_r, at::Tensor depth_r, at::Tensor
     for (int v = std::max(1, int(b) * ROWS); v < std::min(H - 1, int(b + 1) * ROWS); ++v)
       for (int u = 1; u + 1 < W; ++u) {
         const int64_t p = int64_t(v) * W + u;
+        if (gd[p] == 0.0f && gc[3 * p] == 0.0f && gc[3 * p + 1] == 0.0f && gc[3 * p + 2] == 0.0f) continue;
         const double Z = D[p], zl = D[p - 1], zr = D[p + 1], zu = D[p - W], zd = D[p + W];
         if (!(Z > 0.0 && zl > 0.0 && zr > 0.0 && zu > 0.0 && zd > 0.0)) continue;
         const double Dx = 0.5 * (zr - zl), Dy = 0.5 * (zd - zu);
