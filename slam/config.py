@@ -30,9 +30,7 @@ class TrackingConfig:
     """Frame-to-map tracking (paper Sec. Tracking; lrs from the authors' code)."""
 
     max_iterations: int = 120  # n_iter: most steps in all
-    coarse_levels: int = 0  # coarse-to-fine: this many halved resolutions first (0: full resolution only; 1 was
-    # adam's default; newton from the motion prior at full resolution only: sample at 320x240, 30 frames, 12.8 steps a
-    # frame and ATE 0.64 mm, with one coarse level 14.9 and 0.88)
+    coarse_levels: int = 1  # coarse-to-fine: this many halved resolutions first (0: full resolution only)
     coarse_iterations: int = 30  # most steps at each coarse level (sample at 320x240: 30 -> ATE 2.97 mm, 25 -> 3.63)
     fine_iterations: int = 12  # most steps at full resolution after coarse levels (sample at 320x240, side by side:
     # 8 -> 3.31 mm, 10 -> 3.13, 12 -> 2.87, 16 -> 2.61; front-end CPU s 43-46, 47, 48-54, 57; back-end ~40 each)
@@ -71,13 +69,14 @@ class TrackingConfig:
     color_opacity_mask: float = 0.95  # M_c = [O > this] of the colour term, the paper's: the rendered colour is not
     # normalised, a partly covered pixel renders darker (at 0.5 for both the drifting test walk drifted 10 -> 25 cm)
     exposure: bool = True  # optimise per-frame exposure gain/offset
-    optimizer: str = "newton"  # "newton": damped Newton steps on the loss's exact gradient with its Gauss-Newton
-    # curvature (slam/tracking.py); "adam": the paper's AdamW with the lr_*, weight_decay, converge_*, fine_*,
-    # lr_decay and coarse_sparse keys, which newton does not read. Sample, 90 frames, side by side (docs/architecture.md):
-    # 320x240 13.5 steps a frame instead of 30.6, front-end CPU 53 s instead of 80, ATE 1.09 mm against 1.04
+    optimizer: str = "adam"  # "adam": the paper's AdamW (lr_*, weight_decay, converge_*, fine_*, lr_decay, coarse_sparse);
+    # "newton": damped Newton steps on the same loss's exact gradient with its Gauss-Newton curvature (slam/tracking.py),
+    # best with coarse_levels=0. Sample, 90 frames, side by side (docs/architecture.md): 160x120 4.16 frames/s against
+    # 3.31, ATE 2.43 mm against 2.55, 11.6 steps a frame against 28.5; 320x240 1.55 against 1.59, ATE 1.28 against 1.04
     newton_damping: float = 1e-3  # mu of -(H + mu diag H)^-1 g at a level's first step; x8 after a step that raised
     # the loss (undone), /2 after one that lowered it, never below this
-    newton_max_step: float = 0.01  # a step moves the pose by at most this (m and rad) and each exposure term by this
+    newton_max_step: float = 0.01  # a step moves the pose by at most this (m and rad): a 40x30 test session's poses
+    # ran metres away without a bound (a loss over the few pixels left in view is low)
     newton_converge: float = 1e-4  # full resolution ends when a step moves the pose less than this (|tau|, m and rad)
     newton_coarse_converge: float = 2e-4  # the same at the coarse levels
 

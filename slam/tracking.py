@@ -347,13 +347,18 @@ def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, color, depth, ra
                           exposure=params[6:].copy(), contribution=contribution)
 
 
+EXPOSURE_MAX_STEP = 0.25  # a Newton step changes the log-gain and the offset by at most this (a frame's exposure
+# may jump by tens of per cent; the pose's convergence test does not wait for the exposure)
+
+
 def _bounded(delta: np.ndarray, bound: float) -> np.ndarray:
-    """``delta`` (τ, a, b) scaled down, direction kept, so that its translation (m), its rotation (rad) and each
-    exposure term move by at most ``bound``: a step stays where the render it came from says something (a
-    camera swung away from the map renders nothing, and a loss over no pixels is low)."""
-    worst = max(math.sqrt(sum(float(x) * float(x) for x in delta[:3])),
-                math.sqrt(sum(float(x) * float(x) for x in delta[3:6])), *(abs(float(x)) for x in delta[6:]))
-    return delta * (bound / worst) if worst > bound else delta
+    """``delta`` (τ, a, b) scaled down, direction kept, so that its translation (m) and its rotation (rad) move by at
+    most ``bound`` and each exposure term by at most ``EXPOSURE_MAX_STEP``: a step stays where the render it came
+    from says something (a camera swung away from the map renders nothing, and a loss over no pixels is low)."""
+    worst = max(math.sqrt(sum(float(x) * float(x) for x in delta[:3])) / bound,
+                math.sqrt(sum(float(x) * float(x) for x in delta[3:6])) / bound,
+                *(abs(float(x)) / EXPOSURE_MAX_STEP for x in delta[6:]))
+    return delta / worst if worst > 1.0 else delta
 
 
 def solve_damped(H: np.ndarray, g: np.ndarray, mu: float) -> np.ndarray:

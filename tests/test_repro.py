@@ -25,9 +25,12 @@ X86 = platform.machine() in ("x86_64", "AMD64")
 MACHINES = [("native", 2), ("x86-64-v3", 1), ("x86-64", 2)]  # every march and both thread counts
 
 
-def _run(session, out, march, threads):
+NEWTON = ["tracking.optimizer=newton", "tracking.coarse_levels=0"]
+
+
+def _run(session, out, march, threads, extra=()):
     """`gslog run` as on a machine whose renderer was built for ``march``, at ``threads`` threads."""
-    sets = [x for kv in FAST + [f"threads={threads}"] for x in ("--set", kv)]
+    sets = [x for kv in FAST + [f"threads={threads}", *extra] for x in ("--set", kv)]
     r = subprocess.run(gslog_argv(["run", session, "-o", out, "--no-progress", *sets]), cwd=REPO,
                        env=gslog_env(GSLOG_RENDER_MARCH=march), capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
@@ -41,6 +44,20 @@ def machine_runs(tmp_path_factory):
     r = run_gslog("record", "synthetic", "--frames", 10, "--width", 64, "--height", 48, "-o", session)
     assert r.returncode == 0, r.stderr
     return {(m, t): _run(session, d / f"{m}-{t}.mcap", m, t) for m, t in MACHINES}
+
+
+@pytest.mark.skipif(not X86, reason="x86-64 -march targets")
+def test_newton_tracking_is_byte_identical_on_simulated_machines(machine_runs, tmp_path):
+    """The Newton tracker's curvature kernel and damped solve give the same bits on every -march and thread
+    count too, and the option takes effect (its poses are not Adam's)."""
+    session = machine_runs[MACHINES[0]].parent / "s.mcap"
+    runs = [_run(session, tmp_path / f"{m}-{t}.mcap", m, t, NEWTON) for m, t in MACHINES]
+    streams = [load_record(p, with_streams=True).streams for p in runs]
+    for other in streams[1:]:
+        for topic, d in compare_streams(streams[0], other).items():
+            assert d["first_difference"] is None, (topic, d)
+    adam = load_record(machine_runs[MACHINES[0]], with_streams=True).streams
+    assert compare_streams(adam, streams[0])[R.POSE_TOPIC]["first_difference"] is not None
 
 
 @pytest.mark.skipif(not X86, reason="x86-64 -march targets")

@@ -36,10 +36,10 @@ def _scene(width=48, height=36):
     return K, splats, T_cw, out.color.detach(), torch.where(out.opacity > 0.5, out.depth, 0).detach()
 
 
-def _adam():
-    """The tracking config of the paper's optimiser, with one coarse level (adam's coarse-to-fine)."""
+def _newton():
+    """The tracking config of the Newton steps, at full resolution only (where they are fastest)."""
     cfg = Config().tracking
-    cfg.optimizer, cfg.coarse_levels = "adam", 1
+    cfg.optimizer, cfg.coarse_levels = "newton", 0
     return cfg
 
 
@@ -57,7 +57,7 @@ def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, max_mm, max_deg, 
     Newton's steps get as close in far fewer steps (0.90 mm and 0.034° in 12 steps; Adam on every pixel
     1.25 mm and 0.076° in 78)."""
     K, splats, T_true, color, depth = _scene()
-    cfg = _adam() if optimizer == "adam" else Config().tracking
+    cfg = Config().tracking if optimizer == "adam" else _newton()
     cfg.depth_weight = 10.0
     cfg.coarse_sparse = sparse
     cfg.coarse_iterations, cfg.fine_iterations = 50, 30  # a start this far off needs more than a frame's budget
@@ -74,7 +74,7 @@ def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, max_mm, max_deg, 
 @pytest.mark.parametrize("optimizer", ["newton", "adam"])
 def test_exposure_gain_is_estimated(optimizer):
     K, splats, T_true, color, depth = _scene()
-    cfg = _adam() if optimizer == "adam" else Config().tracking
+    cfg = Config().tracking if optimizer == "adam" else _newton()
     cfg.depth_weight = 10.0
     darker = (color * 0.8).clamp(0, 1)
     res = track(splats, K, T_true, darker, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=40)
@@ -101,8 +101,9 @@ def test_covisibility_and_keyframe_rule():
     assert d.reason == "covisibility" and d.covisibility == pytest.approx(5 / 15)
 
 
+@pytest.mark.parametrize("optimizer", ["adam", "newton"])
 @pytest.mark.parametrize("where", ["loss", "pose"])
-def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where):
+def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where, optimizer):
     """From the 4th step on the rendering (hence the loss) or the pose update turns NaN: tracking stops
     unconverged with the lowest-loss pose it saw, finite, instead of handing NaN on."""
     import dataclasses
@@ -110,7 +111,7 @@ def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where):
     import slam.tracking as tracking_module
 
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking
+    cfg = Config().tracking if optimizer == "adam" else _newton()
     start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
     calls = []
     real_raster, real_exp = tracking_module.pose_raster, tracking_module.se3_exp_np
@@ -275,7 +276,7 @@ def test_coarse_steps_render_half_the_pixels_at_the_coarsest_level_there_is():
     def stages(levels):
         return [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in _stages(levels, cfg, cfg.max_iterations)]
 
-    cfg = _adam()
+    cfg = Config().tracking
     assert cfg.fine_lr_scale != 1.0
     for w, h, coarse_width, fine_scale in ((320, 240, 160, cfg.fine_lr_scale), (160, 120, 160, 1.0)):
         K = Intrinsics(fx=w, fy=w, cx=w / 2, cy=h / 2, width=w, height=h)
@@ -297,7 +298,7 @@ def test_the_fine_learning_rates_apply_only_after_a_coarser_level(monkeypatch):
     def poses():
         out = []
         for scale in (1.0, 3.0):
-            cfg = _adam()
+            cfg = Config().tracking
             cfg.fine_lr_scale = scale
             out.append(track(splats, K, T0.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND).T_cw)
         return out
@@ -312,7 +313,7 @@ def test_the_coarse_steps_leave_the_last_stage_its_steps():
     full-resolution stage still takes its ``fine_iterations``: its renders give the contributions that
     keyframe selection reads (all zero had it never run)."""
     K, splats, T_true, color, depth = _scene()
-    cfg = _adam()
+    cfg = Config().tracking
     cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 100  # no early stop
     res = track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=20)
     assert res.iterations == 20 and res.contribution.sum() > 0
@@ -326,7 +327,7 @@ def test_the_coarse_stages_stop_on_their_own_bound():
     full-resolution one does: each bound, set so that it always or never fires, gives the step count
     that follows from it."""
     K, splats, T_true, color, depth = _scene()
-    cfg = _adam()
+    cfg = Config().tracking
     cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 5
     counts = []
     for coarse, fine in ((1.0, 0.0), (0.0, 1.0)):

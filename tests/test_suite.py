@@ -40,9 +40,9 @@ def small_suite(workspace: Path) -> Path:
 
 
 def suite_configs(**changes) -> dict:
-    """Two configs: ``base`` and ``fewer`` (one tracking step a frame), each overridable."""
+    """Two configs: ``base`` and ``fewer`` (fewer tracking iterations), each overridable."""
     return {"base": {"set": {**TINY, **changes.get("base", {})}},
-            "fewer": {"set": [f"{k}={v}" for k, v in {**TINY, "tracking.max_iterations": 1,
+            "fewer": {"set": [f"{k}={v}" for k, v in {**TINY, "tracking.max_iterations": 4,
                                                        **changes.get("fewer", {})}.items()]}}
 
 
@@ -89,7 +89,7 @@ def test_pool_runs_every_session_and_config(first, workspace):
         assert row["depth_l1_keyframes_cm"] >= 0 and row["ply_mb"] > 0 and row["peak_rss_mb_total"] > 0
         run = load_record(out / row["run"])  # a complete run file, as gslog run writes it
         assert run.kind == "run" and len(run.trajectory) == 6
-        assert run.config["tracking"]["max_iterations"] == (10 if row["config"] == "base" else 1)
+        assert run.config["tracking"]["max_iterations"] == (10 if row["config"] == "base" else 4)
     assert len({row["key"] for row in table.values()}) == 2 * SESSIONS
     assert "s3       fewer" in r.stdout and "8 jobs: 8 new (8 run, 0 already finished" in r.stdout
     md = (out / "results.md").read_text()
@@ -160,7 +160,7 @@ def test_ctrl_c_stops_cleanly_and_keeps_finished_jobs(workspace, tmp_path):
 def test_changed_config_reruns_only_its_jobs_and_a_worse_one_regresses(first, workspace, tmp_path):
     out = tmp_path / "changed"
     shutil.copytree(first[0], out)
-    suite = write_suite(workspace / "worse.yaml", suite_configs(fewer={"tracking.motion_prior": False}),
+    suite = write_suite(workspace / "worse.yaml", suite_configs(fewer={"tracking.max_iterations": 1}),
                         tolerances={"max_trans": 0.002, "max_ate_gt_increase": 0.002}, baseline="first")
     r = run_gslog("suite", suite, "-o", out, "--no-progress", timeout=600)
     assert r.returncode == 1, r.stdout + r.stderr
