@@ -6,6 +6,8 @@ mean_p M_n·(M_c·|a·I_r + b − I| + λ_d·M_o·|D_r − D|), steps AdamW, fol
 threshold or after n_iter steps. The loss and its image gradients come from one compiled pass, the
 renderer's backward gives only ∂L/∂T_cw (no splat gradients), and ∂L/∂τ at τ = 0 follows in closed
 form: no autograd graph beyond the renderer, no torch optimiser.
+With ``tracking.optimizer`` "newton" the steps are damped Newton steps on the same loss and gradient
+instead (:func:`_track_newton`, its curvature from the compiled kernel).
 A step that makes the loss, the pose or the exposure non-finite ends tracking unconverged at the
 pose with the lowest loss seen (the start pose at worst): no NaN/inf ever leaves this function.
 The pose and the optimiser live in float64 numpy/Python floats summed in a fixed order; only the
@@ -22,7 +24,7 @@ import torch
 
 from slam.config import TrackingConfig
 from slam.losses import pixel_rays, tracking_loss_and_grads
-from slam.render import Camera, Splats
+from slam.render import Camera, Splats, build
 from slam.render.api import pose_raster
 from slam.render.reference import ALPHA_MIN
 from slam.render.se3 import matmul4, se3_exp_np
@@ -99,6 +101,7 @@ def track(
     render only the splats whose support meets the image grown by ``cfg.cull_margin`` pixels at the
     start pose, culled again whenever the pose has moved enough that a splat outside could have come
     in: the same images as rendering every splat, without projecting the others at every step.
+    ``cfg.optimizer`` "newton" takes :func:`_track_newton`'s steps instead of AdamW's.
     """
     dtype, device = splats.means.dtype, splats.means.device
     T = T_cw.detach().to(torch.float64).cpu().numpy().copy()
@@ -111,11 +114,11 @@ def track(
     loss_value, converged, it = float("nan"), False, 0
     raster = pose_raster(splats, backend)
     subset = _Subset(raster, K, cfg) if cfg.cull else None
+    if cfg.optimizer == "newton":
+        return _track_newton(splats, K, T, color, depth, rays, cfg, levels, n_max, raster, subset)
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     reserve = min(cfg.fine_iterations, n_max)  # coarse stages leave these to the full one: its renders give the contributions
-    if cfg.optimizer == "newton":
-        return _track_newton(splats, K, T, color, depth, rays, cfg, levels, n_max, raster, subset)
     for K_l, color_l, depth_l, full, sparse, n_level, threshold, lr_scale in _stages(levels, cfg, n_max):
         rays_l = rays if K_l is K else pixel_rays(K_l, device)
         camera = Camera.from_intrinsics(K_l, torch.eye(4))  # its pose is the T given to each render
@@ -281,7 +284,6 @@ def _diverged(T_cw: np.ndarray, iterations: int, loss: float, exposure: np.ndarr
                           converged=False, exposure=exposure, contribution=torch.nan_to_num(contribution))
 
 
-
 MEDIAN_STRIDE = 5  # the kernel's: the curvature's residual scale from every 5th pixel in raster order
 
 
@@ -404,10 +406,9 @@ def curvature(color_r: torch.Tensor, depth_r: torch.Tensor, color: torch.Tensor,
     warped by the pixel motion u(τ) (−∇I·∂u/∂τ; for depth also ∂Z/∂τ), from central differences of the
     render at the interior pixels whose depth and four neighbours' are positive and within 5 % of each
     other. The loss is L1, whose curvature is 2·f(0)·JᵀJ for residuals of density f; s = median |r| / ln 2
-    (colour and depth each, over every ``MEDIAN_STRIDE``-th pixel) is that of a Laplacian of the residuals' median. The compiled kernel sums it in
-    pixel order (the same bits at any thread count); elsewhere :func:`curvature_reference`."""
-    from slam.render import build
-
+    (colour and depth each, over every ``MEDIAN_STRIDE``-th pixel) is that of a Laplacian of the residuals'
+    median. The compiled kernel sums it per block of rows in block order (the same bits at any thread count);
+    elsewhere :func:`curvature_reference`."""
     ext = build.get()
     if ext is not None and color_r.device.type == "cpu" and color_r.dtype == torch.float32:
         gain = float(torch.exp(torch.tensor(params[6], dtype=torch.float32)))

@@ -1161,7 +1161,7 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
 }
 
 // The Gauss-Newton curvature of the tracking loss in (τ, log-gain, offset), 8×8 double (slam/tracking.py
-// _newton): Σ_p w_p J_pᵀJ_p over the colour channels and the depth of the interior pixels whose rendered depth
+// curvature, whose curvature_reference spells it out in numpy): Σ_p w_p J_pᵀJ_p over the colour channels and the depth of the interior pixels whose rendered depth
 // and its four neighbours are positive and smooth (central differences within 5 % of the depth), with
 // J the residual's derivative when the rendered surface moves rigidly with the camera (the render warped by
 // the pixel motion: -∇I·∂u/∂τ, plus ∂Z/∂τ for depth) and w_p = |∂L/∂r_p| / s, s the median |r| over the pixels
