@@ -71,8 +71,8 @@ class TrackingConfig:
     exposure: bool = True  # optimise per-frame exposure gain/offset
     optimizer: str = "adam"  # "adam": the paper's AdamW (lr_*, weight_decay, converge_*, fine_*, lr_decay, coarse_sparse);
     # "newton": damped Newton steps on the same loss's exact gradient with its Gauss-Newton curvature (slam/tracking.py),
-    # best with coarse_levels=0. Sample, 90 frames, side by side (docs/architecture.md): 160x120 4.16 frames/s against
-    # 3.31, ATE 2.43 mm against 2.55, 11.6 steps a frame against 28.5; 320x240 1.55 against 1.59, ATE 1.28 against 1.04
+    # best with coarse_levels=0. Sample, 90 frames, one call after the other (docs/architecture.md): 160x120 3.88 frames/s
+    # against 3.29, ATE 2.58 mm against 2.55, 10.4 steps a frame against 28.5; 320x240 1.57 against 1.55, ATE 1.18 against 1.04
     newton_damping: float = 1e-3  # mu of -(H + mu diag H)^-1 g at a level's first step; x8 after a step that raised
     # the loss (undone), /2 after one that lowered it, never below this
     newton_max_step: float = 0.01  # a step moves the pose by at most this (m and rad): a 40x30 test session's poses
