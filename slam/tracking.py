@@ -115,7 +115,7 @@ def track(
     raster = pose_raster(splats, backend)
     subset = _Subset(raster, K, cfg) if cfg.cull else None
     if cfg.optimizer == "newton":
-        return _track_newton(splats, K, T, color, depth, rays, cfg, levels, n_max, raster, subset)
+        return _track_newton(splats, K, T, rays, cfg, levels, n_max, raster, subset)
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     reserve = min(cfg.fine_iterations, n_max)  # coarse stages leave these to the full one: its renders give the contributions
@@ -287,8 +287,8 @@ def _diverged(T_cw: np.ndarray, iterations: int, loss: float, exposure: np.ndarr
 MEDIAN_STRIDE = 5  # the kernel's: the curvature's residual scale from every 5th pixel in raster order
 
 
-def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, color, depth, rays, cfg: TrackingConfig, levels: list,
-                  n_max: int, raster, subset) -> TrackingResult:
+def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, rays, cfg: TrackingConfig, levels: list, n_max: int,
+                  raster, subset) -> TrackingResult:
     """``track`` with damped Newton steps (``cfg.optimizer`` "newton").
 
     Each step renders at T and takes the loss's exact gradient g in (τ, a, b), as an Adam step does, and
@@ -302,7 +302,7 @@ def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, color, depth, ra
     every pixel is rendered (accepting a step compares losses, which halves of the pixels would not allow)."""
     device = splats.means.device
     params = np.zeros(8)  # τ (folded into T after each step), then log-gain a, offset b
-    it, loss_value, converged = 0, float("nan"), False
+    it, loss_value = 0, float("nan")
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     contribution = torch.zeros(len(splats), dtype=splats.means.dtype, device=device)
     *coarse, (K_f, color_f, depth_f) = levels

@@ -1161,12 +1161,13 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
 }
 
 // The Gauss-Newton curvature of the tracking loss in (τ, log-gain, offset), 8×8 double (slam/tracking.py
-// curvature, whose curvature_reference spells it out in numpy): Σ_p w_p J_pᵀJ_p over the colour channels and the depth of the interior pixels whose rendered depth
-// and its four neighbours are positive and smooth (central differences within 5 % of the depth), with
-// J the residual's derivative when the rendered surface moves rigidly with the camera (the render warped by
-// the pixel motion: -∇I·∂u/∂τ, plus ∂Z/∂τ for depth) and w_p = |∂L/∂r_p| / s, s the median |r| over the pixels
-// with a gradient (every MEDIAN_STRIDE-th pixel's) divided by ln 2 (a Laplacian's curvature at its mode). Partial sums per block of ROWS rows,
-// added in block order: the same bits at any thread count and on every -march.
+// curvature; curvature_reference spells it out in numpy): Σ_p w_p J_pᵀJ_p over the colour channels and the
+// depth of the interior pixels whose rendered depth and its four neighbours' are positive and smooth (central
+// differences within 5 % of the depth), with J the residual's derivative when the rendered surface moves
+// rigidly with the camera (the render warped by the pixel motion: −∇I·∂u/∂τ, plus ∂Z/∂τ for depth) and
+// w_p = |∂L/∂r_p| / s, s the median |r| over the pixels with a gradient (every MEDIAN_STRIDE-th pixel's)
+// divided by ln 2 (a Laplacian's curvature at its mode). Partial sums per block of ROWS rows, added in block
+// order: the same bits at any thread count and on every -march.
 constexpr int64_t MEDIAN_STRIDE = 5;  // the scale's residuals: every 5th pixel in raster order
 at::Tensor tracking_curvature(at::Tensor color_r, at::Tensor depth_r, at::Tensor color, at::Tensor depth,
                               at::Tensor g_color, at::Tensor g_depth, double fx, double fy, double cx, double cy,
