@@ -143,3 +143,34 @@ def test_compiled_tracking_loss_and_tangent_gradient_equal_autograd(monkeypatch)
     tau = torch.zeros(6, dtype=torch.float64, requires_grad=True)
     ((se3_exp(tau) @ T) * target).sum().backward()
     assert torch.allclose(torch.as_tensor(tangent_gradient(target.numpy(), T.numpy())), tau.grad, atol=1e-12)
+
+
+def test_compiled_mapping_loss_has_the_same_bits_at_any_thread_count():
+    """SSIM's blurs, the normal loss's per-pixel terms and the mapping loss's per-pixel passes run on the
+    kernel's threads (an image large enough for them to); the value and every gradient keep their bits."""
+    import slam.losses as L
+    from slam.render import build, cpu
+
+    if not cpu.available():
+        import pytest
+        pytest.skip("compiled renderer unavailable")
+    kernel = build.get()
+    torch.manual_seed(2)
+    h, w = 120, 160
+    color = torch.rand(h, w, 3)
+    color_r = (color * 0.8 + 0.1 * torch.rand(h, w, 3)).clamp(0, 1)
+    depth = 1 + 0.3 * torch.rand(h, w)
+    depth[40:60, 10:50] = 0
+    depth_r = depth + 0.02 * torch.randn(h, w)
+    normal_r, opacity = torch.randn(h, w, 3), torch.rand(h, w)
+    results = []
+    try:
+        for n in (1, 2, 3):
+            kernel.set_threads(n)
+            results.append(kernel.mapping_loss(color_r, depth_r, normal_r, opacity, color, depth, L._gaussian_1d(),
+                                               L.SSIM_C1, L.SSIM_C2, K.fx, K.fy, K.cx, K.cy, 0.125, 0.5, 0.02, True))
+    finally:
+        kernel.set_threads(0)
+    for other in results[1:]:
+        for x, y in zip(results[0], other):
+            assert torch.equal(x, y)

@@ -1290,8 +1290,37 @@ static void blur(const float* in, float* out, float* pad, float* tmp, int H, int
   }
 }
 
+// Run f(i) for i in [0, n) on the pool's threads. For work whose every item writes outputs of its own and
+// computes them the same way on any thread (no reduction crosses items), so the bits do not depend on the
+// thread count.
+template <class F>
+static void for_items(int64_t n, int64_t work, F&& f) {
+  const std::function<void(int64_t)> task = [&](int64_t i) { f(i); };
+  pool().run(n, work < PARALLEL_MIN ? 1 : kernel_threads(), task);
+}
+
+// A thread's buffers for blur: the padded plane and the row pass's output, their zero borders written
+// once for the shape they were made for (blur writes only the inner parts).
+struct BlurScratch {
+  std::vector<float> pad, tmp, plane;
+  int H = -1, W = -1, R = -1;
+  void fit(int h, int w, int r) {
+    if (h == H && w == W && r == R) return;
+    H = h; W = w; R = r;
+    pad.assign(size_t(h + 2 * r) * (w + 2 * r), 0.0f);
+    tmp.assign(size_t(h) * (w + 2 * r), 0.0f);
+    plane.resize(size_t(h) * w);
+  }
+};
+static thread_local BlurScratch t_blur;
+
+constexpr int SSIM_ROWS = 16;  // rows per task of SSIM's per-pixel passes
+
 // Mean SSIM of two (H,W,3) images with the Gaussian window g (slam/losses.py ssim) and, when grad is set,
 // its gradient with respect to x (the filter is symmetric, so its adjoint is itself). Returns {ssim, ∂/∂x}.
+// The 15 blurs (5 maps of each channel), then the 9 of the gradient, are tasks of their own on the kernel's
+// threads, and the per-pixel passes run in blocks of rows; the sum is taken afterwards in pixel order, so the
+// bits are those of one thread.
 std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, double c1, double c2, bool grad) {
   x = x.contiguous(); y = y.contiguous(); window = window.contiguous();
   const int H = int(x.size(0)), W = int(x.size(1)), R = int(window.size(0)) / 2;
@@ -1299,43 +1328,60 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
   const float* xp = x.data_ptr<float>(); const float* yp = y.data_ptr<float>(); const float* g = window.data_ptr<float>();
   for (int k = 0; k < R; ++k) TORCH_CHECK(g[k] == g[2 * R - k], "ssim: the window must be symmetric");
   const float fc1 = float(c1), fc2 = float(c2);
-  const size_t np_ = size_t(H + 2 * R) * (W + 2 * R);
-  std::vector<float> buf(n * 11 + 2 * np_);
-  float *a = buf.data(), *b = a + n, *mx = b + n, *my = mx + n, *exx = my + n, *eyy = exx + n, *exy = eyy + n;
-  float *gm = exy + n, *ge = gm + n, *gxy = ge + n, *f = gxy + n, *pad = f + n, *tmp = pad + np_;
+  // maps[5c + k]: channel c's blurred x, y, x², y², xy; then S and, with grad, ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy]
+  // (3 + 3c + j) and their blurs (in place of maps[5c + j]... kept apart: grads[3c + j] -> blurred[3c + j])
+  auto maps_b = uninit<float>(15 * n), S_b = uninit<float>(3 * n), gsrc_b = uninit<float>(grad ? 9 * n : 0),
+       gblur_b = uninit<float>(grad ? 9 * n : 0);
+  float *maps = maps_b.get(), *S = S_b.get(), *gsrc = gsrc_b.get(), *gblur = gblur_b.get();
   at::Tensor gx = grad ? at::empty_like(x) : at::Tensor();
   float* gxp = grad ? gx.data_ptr<float>() : nullptr;
   const float scale = 1.0f / float(3 * n);
-  double total = 0.0;
-  for (int c = 0; c < 3; ++c) {
-    for (size_t p = 0; p < n; ++p) { a[p] = xp[3 * p + c]; b[p] = yp[3 * p + c]; }
-    blur(a, mx, pad, tmp, H, W, g, R);
-    blur(b, my, pad, tmp, H, W, g, R);
-    for (size_t p = 0; p < n; ++p) f[p] = a[p] * a[p];
-    blur(f, exx, pad, tmp, H, W, g, R);
-    for (size_t p = 0; p < n; ++p) f[p] = b[p] * b[p];
-    blur(f, eyy, pad, tmp, H, W, g, R);
-    for (size_t p = 0; p < n; ++p) f[p] = a[p] * b[p];
-    blur(f, exy, pad, tmp, H, W, g, R);
-    for (size_t p = 0; p < n; ++p) {
+  const int64_t work = int64_t(3 * n);
+  for_items(15, work, [&](int64_t i) {
+    const int c = int(i / 5), k = int(i % 5);
+    t_blur.fit(H, W, R);
+    float* f = t_blur.plane.data();
+    const float* u = k == 1 || k == 3 ? yp : xp;
+    const float* w = k == 0 || k == 2 ? xp : yp;
+    if (k < 2)
+      for (size_t p = 0; p < n; ++p) f[p] = u[3 * p + c];
+    else
+      for (size_t p = 0; p < n; ++p) f[p] = u[3 * p + c] * w[3 * p + c];
+    blur(f, maps + size_t(i) * n, t_blur.pad.data(), t_blur.tmp.data(), H, W, g, R);
+  });
+  const int blocks = (H + SSIM_ROWS - 1) / SSIM_ROWS;
+  for_items(3 * blocks, work, [&](int64_t i) {
+    const int c = int(i / blocks), h0 = int(i % blocks) * SSIM_ROWS, h1 = std::min(H, h0 + SSIM_ROWS);
+    const float *mx = maps + size_t(5 * c) * n, *my = mx + n, *exx = my + n, *eyy = exx + n, *exy = eyy + n;
+    float* s_c = S + size_t(c) * n;
+    float *gm = grad ? gsrc + size_t(3 * c) * n : nullptr, *ge = gm + (grad ? n : 0), *gxy = ge + (grad ? n : 0);
+    for (size_t p = size_t(h0) * W; p < size_t(h1) * W; ++p) {
       const float ux = mx[p], uy = my[p];
       const float sxx = exx[p] - ux * ux, syy = eyy[p] - uy * uy, sxy = exy[p] - ux * uy;
       const float A1 = 2.0f * ux * uy + fc1, A2 = 2.0f * sxy + fc2;
       const float B1 = ux * ux + uy * uy + fc1, B2 = sxx + syy + fc2;
-      const float B = B1 * B2, S = (A1 * A2) / B;
-      f[p] = S;  // summed below, in pixel order: this loop has no reduction, so it vectorises
+      const float B = B1 * B2, Sp = (A1 * A2) / B;
+      s_c[p] = Sp;
       if (grad) {  // ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy], times 1/(3HW)
-        gm[p] = scale * ((2.0f * uy * (A2 - A1)) / B - (2.0f * ux * S * (B2 - B1)) / B);
-        ge[p] = scale * (-S / B2);
+        gm[p] = scale * ((2.0f * uy * (A2 - A1)) / B - (2.0f * ux * Sp * (B2 - B1)) / B);
+        ge[p] = scale * (-Sp / B2);
         gxy[p] = scale * ((2.0f * A1) / B);
       }
     }
-    for (size_t p = 0; p < n; ++p) total += double(f[p]);
-    if (!grad) continue;
-    blur(gm, mx, pad, tmp, H, W, g, R);
-    blur(ge, exx, pad, tmp, H, W, g, R);
-    blur(gxy, exy, pad, tmp, H, W, g, R);
-    for (size_t p = 0; p < n; ++p) gxp[3 * p + c] = mx[p] + 2.0f * a[p] * exx[p] + b[p] * exy[p];
+  });
+  double total = 0.0;
+  for (size_t i = 0; i < 3 * n; ++i) total += double(S[i]);  // channel by channel, each in pixel order
+  if (grad) {
+    for_items(9, work, [&](int64_t i) {
+      t_blur.fit(H, W, R);
+      blur(gsrc + size_t(i) * n, gblur + size_t(i) * n, t_blur.pad.data(), t_blur.tmp.data(), H, W, g, R);
+    });
+    for_items(3 * blocks, work, [&](int64_t i) {
+      const int c = int(i / blocks), h0 = int(i % blocks) * SSIM_ROWS, h1 = std::min(H, h0 + SSIM_ROWS);
+      const float *bm = gblur + size_t(3 * c) * n, *be = bm + n, *bxy = be + n;
+      for (size_t p = size_t(h0) * W; p < size_t(h1) * W; ++p)
+        gxp[3 * p + c] = bm[p] + 2.0f * xp[3 * p + c] * be[p] + yp[3 * p + c] * bxy[p];
+    });
   }
   at::Tensor out = at::empty({}, x.options());
   out.data_ptr<float>()[0] = float(total / double(3 * n));
@@ -1345,65 +1391,83 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
 // The normal loss L_n = mean_p ok·(1 − n_D·n̂_r) (slam/losses.py mapping_loss): n_D the normal of the
 // rendered depth (cross product of central differences of the back-projected points, turned towards the
 // camera, normalised), n̂_r the normalised rendered normal, ok: the 5-point stencil has depth and has_depth.
-// Returns {L_n, ∂/∂depth_r, ∂/∂normal_r}; gradients are scattered to the stencil in pixel order.
+// Returns {L_n, ∂/∂depth_r, ∂/∂normal_r}. Each pixel's terms are computed in blocks of rows on the kernel's
+// threads; a point's gradient then gathers its four neighbours' shares in the order a pass over the pixels
+// would have scattered them (above, left, right, below), and the sum is taken in pixel order: one thread's bits.
 std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at::Tensor has_depth, double fx,
                                     double fy, double cx, double cy, bool grad) {
   depth_r = depth_r.contiguous(); normal_r = normal_r.contiguous(); has_depth = has_depth.contiguous();
   const int H = int(depth_r.size(0)), W = int(depth_r.size(1));
+  const size_t n = size_t(H) * W;
   const float* d = depth_r.data_ptr<float>(); const float* N = normal_r.data_ptr<float>();
   const bool* hd = has_depth.data_ptr<bool>();
   at::Tensor g_depth = at::zeros_like(depth_r), g_normal = at::zeros_like(normal_r);
   float* gd = g_depth.data_ptr<float>(); float* gn = g_normal.data_ptr<float>();
   const float ffx = float(fx), ffy = float(fy), fcx = float(cx), fcy = float(cy);
-  const float eps = 1e-12f, scale = 1.0f / float(size_t(H) * W);
+  const float eps = 1e-12f, scale = 1.0f / float(n);
   auto point = [&](int u, int v, float* P) {
     const float z = d[size_t(v) * W + u];
     P[0] = (float(u) - fcx) / ffx * z; P[1] = (float(v) - fcy) / ffy * z; P[2] = z;
   };
-  std::vector<float> gP(grad ? size_t(H) * W * 3 : 0, 0.0f);
-  double total = 0.0;
-  for (int v = 1; v + 1 < H; ++v)
-    for (int u = 1; u + 1 < W; ++u) {
-      const size_t p = size_t(v) * W + u;
-      if (!(hd[p] && d[p] > 0.0f && d[p + 1] > 0.0f && d[p - 1] > 0.0f && d[p + W] > 0.0f && d[p - W] > 0.0f)) continue;
-      float Pr[3], Pl[3], Pd[3], Pu[3], Pc[3];
-      point(u + 1, v, Pr); point(u - 1, v, Pl); point(u, v + 1, Pd); point(u, v - 1, Pu); point(u, v, Pc);
-      const float a[3] = {Pr[0] - Pl[0], Pr[1] - Pl[1], Pr[2] - Pl[2]};
-      const float b[3] = {Pd[0] - Pu[0], Pd[1] - Pu[1], Pd[2] - Pu[2]};
-      const float c[3] = {a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]};
-      const float cl = std::sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), cn = std::max(cl, eps);
-      float n[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
-      const float sgn = (n[0] * Pc[0] + n[1] * Pc[1] + n[2] * Pc[2]) > 0.0f ? -1.0f : 1.0f;
-      n[0] = sgn * n[0]; n[1] = sgn * n[1]; n[2] = sgn * n[2];
-      const float* q = N + 3 * p;
-      const float ql = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), qn = std::max(ql, eps);
-      const float r[3] = {q[0] / qn, q[1] / qn, q[2] / qn};
-      total += double(1.0f - (n[0] * r[0] + n[1] * r[1] + n[2] * r[2]));
-      if (!grad) continue;
-      // ∂/∂n̂_r = −n·scale, through q/max(|q|, ε)
-      const float g_r[3] = {-n[0] * scale, -n[1] * scale, -n[2] * scale};
-      const float rg = ql > eps ? r[0] * g_r[0] + r[1] * g_r[1] + r[2] * g_r[2] : 0.0f;
-      for (int k = 0; k < 3; ++k) gn[3 * p + k] = (g_r[k] - r[k] * rg) / qn;
-      // ∂/∂n = −n̂_r·scale, through sgn·c/max(|c|, ε), then c = a × b
-      const float g_n[3] = {-r[0] * scale * sgn, -r[1] * scale * sgn, -r[2] * scale * sgn};
-      const float ch[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
-      const float cg = cl > eps ? ch[0] * g_n[0] + ch[1] * g_n[1] + ch[2] * g_n[2] : 0.0f;
-      const float g_c[3] = {(g_n[0] - ch[0] * cg) / cn, (g_n[1] - ch[1] * cg) / cn, (g_n[2] - ch[2] * cg) / cn};
-      const float g_a[3] = {b[1] * g_c[2] - b[2] * g_c[1], b[2] * g_c[0] - b[0] * g_c[2], b[0] * g_c[1] - b[1] * g_c[0]};
-      const float g_b[3] = {g_c[1] * a[2] - g_c[2] * a[1], g_c[2] * a[0] - g_c[0] * a[2], g_c[0] * a[1] - g_c[1] * a[0]};
-      float* gr = gP.data() + 3 * (p + 1); float* gl = gP.data() + 3 * (p - 1);
-      float* gdn = gP.data() + 3 * (p + W); float* gup = gP.data() + 3 * (p - W);
-      for (int k = 0; k < 3; ++k) { gr[k] += g_a[k]; gl[k] -= g_a[k]; gdn[k] += g_b[k]; gup[k] -= g_b[k]; }
-    }
-  if (grad)
-    for (int v = 0; v < H; ++v)
-      for (int u = 0; u < W; ++u) {
+  std::vector<uint8_t> ok(n, 0);
+  // a pixel's 1 − n·n̂ and its ∂/∂a, ∂/∂b, written (and read) where ok
+  auto term_b = uninit<float>(n), ga_b = uninit<float>(grad ? 3 * n : 0), gb_b = uninit<float>(grad ? 3 * n : 0);
+  float *term = term_b.get(), *ga = ga_b.get(), *gb = gb_b.get();
+  const int blocks = (H + SSIM_ROWS - 1) / SSIM_ROWS;
+  for_items(blocks, int64_t(n), [&](int64_t i) {
+    const int v0 = std::max(1, int(i) * SSIM_ROWS), v1 = std::min(H - 1, int(i + 1) * SSIM_ROWS);
+    for (int v = v0; v < v1; ++v)
+      for (int u = 1; u + 1 < W; ++u) {
         const size_t p = size_t(v) * W + u;
-        const float* g = gP.data() + 3 * p;
-        gd[p] = g[0] * ((float(u) - fcx) / ffx) + g[1] * ((float(v) - fcy) / ffy) + g[2];
+        if (!(hd[p] && d[p] > 0.0f && d[p + 1] > 0.0f && d[p - 1] > 0.0f && d[p + W] > 0.0f && d[p - W] > 0.0f)) continue;
+        ok[p] = 1;
+        float Pr[3], Pl[3], Pd[3], Pu[3], Pc[3];
+        point(u + 1, v, Pr); point(u - 1, v, Pl); point(u, v + 1, Pd); point(u, v - 1, Pu); point(u, v, Pc);
+        const float a[3] = {Pr[0] - Pl[0], Pr[1] - Pl[1], Pr[2] - Pl[2]};
+        const float b[3] = {Pd[0] - Pu[0], Pd[1] - Pu[1], Pd[2] - Pu[2]};
+        const float c[3] = {a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]};
+        const float cl = std::sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2]), cn = std::max(cl, eps);
+        float nv[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
+        const float sgn = (nv[0] * Pc[0] + nv[1] * Pc[1] + nv[2] * Pc[2]) > 0.0f ? -1.0f : 1.0f;
+        nv[0] = sgn * nv[0]; nv[1] = sgn * nv[1]; nv[2] = sgn * nv[2];
+        const float* q = N + 3 * p;
+        const float ql = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]), qn = std::max(ql, eps);
+        const float r[3] = {q[0] / qn, q[1] / qn, q[2] / qn};
+        term[p] = 1.0f - (nv[0] * r[0] + nv[1] * r[1] + nv[2] * r[2]);
+        if (!grad) continue;
+        // ∂/∂n̂_r = −n·scale, through q/max(|q|, ε)
+        const float g_r[3] = {-nv[0] * scale, -nv[1] * scale, -nv[2] * scale};
+        const float rg = ql > eps ? r[0] * g_r[0] + r[1] * g_r[1] + r[2] * g_r[2] : 0.0f;
+        for (int k = 0; k < 3; ++k) gn[3 * p + k] = (g_r[k] - r[k] * rg) / qn;
+        // ∂/∂n = −n̂_r·scale, through sgn·c/max(|c|, ε), then c = a × b
+        const float g_n[3] = {-r[0] * scale * sgn, -r[1] * scale * sgn, -r[2] * scale * sgn};
+        const float ch[3] = {c[0] / cn, c[1] / cn, c[2] / cn};
+        const float cg = cl > eps ? ch[0] * g_n[0] + ch[1] * g_n[1] + ch[2] * g_n[2] : 0.0f;
+        const float g_c[3] = {(g_n[0] - ch[0] * cg) / cn, (g_n[1] - ch[1] * cg) / cn, (g_n[2] - ch[2] * cg) / cn};
+        float* A = ga + 3 * p; float* Bv = gb + 3 * p;
+        A[0] = b[1] * g_c[2] - b[2] * g_c[1]; A[1] = b[2] * g_c[0] - b[0] * g_c[2]; A[2] = b[0] * g_c[1] - b[1] * g_c[0];
+        Bv[0] = g_c[1] * a[2] - g_c[2] * a[1]; Bv[1] = g_c[2] * a[0] - g_c[0] * a[2]; Bv[2] = g_c[0] * a[1] - g_c[1] * a[0];
       }
+  });
+  double total = 0.0;
+  for (size_t p = 0; p < n; ++p)
+    if (ok[p]) total += double(term[p]);
+  if (grad)
+    for_items(blocks, int64_t(n), [&](int64_t i) {
+      const int v0 = int(i) * SSIM_ROWS, v1 = std::min(H, int(i + 1) * SSIM_ROWS);
+      for (int v = v0; v < v1; ++v)
+        for (int u = 0; u < W; ++u) {
+          const size_t p = size_t(v) * W + u;
+          float g[3] = {0.0f, 0.0f, 0.0f};  // ∂/∂P of this pixel's back-projected point
+          if (v > 0 && ok[p - W]) for (int k = 0; k < 3; ++k) g[k] += gb[3 * (p - W) + k];
+          if (u > 0 && ok[p - 1]) for (int k = 0; k < 3; ++k) g[k] += ga[3 * (p - 1) + k];
+          if (u + 1 < W && ok[p + 1]) for (int k = 0; k < 3; ++k) g[k] -= ga[3 * (p + 1) + k];
+          if (v + 1 < H && ok[p + W]) for (int k = 0; k < 3; ++k) g[k] -= gb[3 * (p + W) + k];
+          gd[p] = g[0] * ((float(u) - fcx) / ffx) + g[1] * ((float(v) - fcy) / ffy) + g[2];
+        }
+    });
   at::Tensor out = at::empty({}, depth_r.options());
-  out.data_ptr<float>()[0] = float(total / double(size_t(H) * W));
+  out.data_ptr<float>()[0] = float(total / double(n));
   return {out, g_depth, g_normal};
 }
 
@@ -1411,7 +1475,8 @@ std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at:
 // whose torch code is its reference), value and gradients in the rendered colour, depth and normal in one call:
 // the ~20 small torch operations and autograd nodes it replaces cost about as much as the arithmetic at
 // 160×120. L_D counts pixels with depth whose rendered opacity exceeds 1e-3 (has_depth, which L_n uses too).
-// Sums are doubles in pixel order. Returns {L_m, ∂/∂color_r, ∂/∂depth_r, ∂/∂normal_r}.
+// Sums are doubles in pixel order; the per-pixel passes run in chunks on the kernel's threads. Returns
+// {L_m, ∂/∂color_r, ∂/∂depth_r, ∂/∂normal_r}.
 std::vector<at::Tensor> mapping_loss(at::Tensor color_r, at::Tensor depth_r, at::Tensor normal_r, at::Tensor opacity_r,
                                      at::Tensor color, at::Tensor depth, at::Tensor window, double c1, double c2,
                                      double fx, double fy, double cx, double cy, double ssim_weight,
@@ -1424,7 +1489,12 @@ std::vector<at::Tensor> mapping_loss(at::Tensor color_r, at::Tensor depth_r, at:
   const float* op = opacity_r.data_ptr<float>();
   at::Tensor has_depth = at::empty(depth_r.sizes(), depth_r.options().dtype(at::kBool));
   bool* hd = has_depth.data_ptr<bool>();
-  for (size_t p = 0; p < n; ++p) hd[p] = d[p] > 0.0f && op[p] > 1e-3f;
+  constexpr size_t CHUNK = 4096;  // pixels per task of the per-pixel passes
+  const int64_t chunks = int64_t((n + CHUNK - 1) / CHUNK);
+  auto per_pixel = [&](auto&& f) {
+    for_items(chunks, int64_t(n), [&](int64_t i) { f(size_t(i) * CHUNK, std::min(n, size_t(i + 1) * CHUNK)); });
+  };
+  per_pixel([&](size_t p0, size_t p1) { for (size_t p = p0; p < p1; ++p) hd[p] = d[p] > 0.0f && op[p] > 1e-3f; });
   const auto s = ssim(color_r, color, window, c1, c2, grad);
   const auto nl = normal_loss(depth_r, normal_r, has_depth, fx, fy, cx, cy, grad);
   const float w = float(ssim_weight), wd = float(depth_weight), wn = float(normal_weight);
@@ -1438,8 +1508,10 @@ std::vector<at::Tensor> mapping_loss(at::Tensor color_r, at::Tensor depth_r, at:
   if (grad) {
     const float* gs = s[1].data_ptr<float>(); const float* gnd = nl[1].data_ptr<float>();
     float* gc = g_color.data_ptr<float>(); float* gd = g_depth.data_ptr<float>();
-    for (size_t i = 0; i < 3 * n; ++i) gc[i] = gc_l1 * sgn(cr[i] - c[i]) - w * gs[i];
-    for (size_t p = 0; p < n; ++p) gd[p] = gd_l1 * sgn(hd[p] ? dr[p] - d[p] : 0.0f) + wn * gnd[p];
+    per_pixel([&](size_t p0, size_t p1) {
+      for (size_t i = 3 * p0; i < 3 * p1; ++i) gc[i] = gc_l1 * sgn(cr[i] - c[i]) - w * gs[i];
+      for (size_t p = p0; p < p1; ++p) gd[p] = gd_l1 * sgn(hd[p] ? dr[p] - d[p] : 0.0f) + wn * gnd[p];
+    });
   }
   const double value = double(1.0f - w) * (l1 / double(3 * n)) + double(w) * (1.0 - double(s[0].item<float>()))
                        + double(wd) * (ld / double(n)) + double(wn) * double(nl[0].item<float>());
