@@ -62,6 +62,8 @@ class TrackingConfig:
     lr_exposure: float = 0.01  # per-frame gain/offset
     weight_decay: float = 0.01  # AdamW
     depth_weight: float = 5.0  # lambda_d, per dataset
+    depth_noise_exponent: int = 0  # the depth term weighs a pixel (z_median / z)^this, at most 4 (slam.losses
+    # depth_noise_weights): an L1 residual over its noise's scale for a sensor whose noise grows as z^this (Kinect: 2)
     opacity_mask: float = 0.5  # M_o = [O > this] of the depth term (and of loop closing's e_t). The paper's
     # single mask, 0.95, drops the partly covered pixels of a map of one splat per ten pixels, whose rendered depth
     # (normalised by opacity) is sound and fixes much of the pose: benchmarks/accuracy.py, loop at 320x240 without
@@ -378,7 +380,7 @@ LIMITS: dict[str, Range | Choice] = {
     "tracking.lr_decay": Range(0.0, 1.0), "tracking.cull_margin": NON_NEGATIVE,
     "tracking.coarse_alpha_min": Range(1.0 / 255.0, 0.99), "tracking.converge_lr_scale": Range(0.0, 1.0), "tracking.fine_lr_scale": Range(0.0, 10.0),
     "tracking.lr_translation": RATE, "tracking.lr_rotation": RATE, "tracking.lr_exposure": RATE,
-    "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.opacity_mask": FRACTION, "tracking.color_opacity_mask": FRACTION,
+    "tracking.weight_decay": FRACTION, "tracking.depth_weight": NON_NEGATIVE, "tracking.depth_noise_exponent": Range(0, 2), "tracking.opacity_mask": FRACTION, "tracking.color_opacity_mask": FRACTION,
     "keyframes.covisibility": FRACTION, "keyframes.distance": NON_NEGATIVE, "keyframes.visibility": NON_NEGATIVE,
     "splat_init.sample_fraction": SHARE, "splat_init.first_sample_fraction": SHARE,
     "splat_init.depth_min": NON_NEGATIVE, "splat_init.depth_max": POSITIVE,

@@ -50,11 +50,13 @@ def tracking_mask(opacity: torch.Tensor, normal: torch.Tensor, rays: torch.Tenso
 
 
 def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth, rays, exposure: tuple[float, float],
-                            depth_weight: float, opacity_threshold: float, color_opacity_threshold: float):
-    """The tracking loss mean_p M_n·(M_c·|e^a·I_r + b − I| + λ_d·M_o·L_D) with, computed by hand, its gradients:
+                            depth_weight: float, opacity_threshold: float, color_opacity_threshold: float,
+                            depth_weights: torch.Tensor | None = None):
+    """The tracking loss mean_p M_n·(M_c·|e^a·I_r + b − I| + λ_d·w_p·M_o·L_D) with, computed by hand, its gradients:
     (loss, ∂/∂I_r, ∂/∂D_r, ∂/∂(a, b) as a float64 (2,) array). M_o = [O > opacity_threshold] and
     M_c = [O > color_opacity_threshold]: the rendered depth is normalised by opacity, the colour is not (a
-    partly covered pixel renders darker), so the colour term takes only pixels the map covers.
+    partly covered pixel renders darker), so the colour term takes only pixels the map covers. w_p: the pixel's
+    ``depth_weights`` (:func:`depth_noise_weights`), 1 without.
     The compiled kernel does it in one pass for float32 CPU images (no autograd graph); other images go
     through torch's autograd."""
     a, b = exposure
@@ -64,7 +66,8 @@ def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth,
             gain = float(torch.exp(torch.tensor(a, dtype=torch.float32)))
             loss, g_color, g_depth, g_expo = ext.tracking_loss(
                 color_r.detach(), depth_r.detach(), normal_r.detach(), opacity_r.detach(), color, depth, rays,
-                gain, b, depth_weight, opacity_threshold, color_opacity_threshold)
+                gain, b, depth_weight, opacity_threshold, color_opacity_threshold,
+                depth_weights if depth_weights is not None else _NO_WEIGHTS)
             return float(loss), g_color, g_depth, g_expo.numpy()
     c = color_r.detach().requires_grad_(True)
     d = depth_r.detach().requires_grad_(True)
@@ -73,9 +76,30 @@ def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth,
     with torch.no_grad():
         front = normal_mask(normal_r, rays)
         m_c, m_o = front & (opacity_r > color_opacity_threshold), front & (opacity_r > opacity_threshold)
+    if depth_weights is not None:
+        l_d = l_d * depth_weights
     loss = (torch.where(m_c, l_i, torch.zeros_like(l_i)) + depth_weight * torch.where(m_o, l_d, torch.zeros_like(l_d))).mean()
     g_color, g_depth, g_expo = torch.autograd.grad(loss, [c, d, expo])
     return float(loss.detach()), g_color, g_depth, g_expo.detach().cpu().numpy().astype(np.float64)
+
+
+_NO_WEIGHTS = torch.empty(0)  # the kernel's "every depth weight 1"
+
+DEPTH_WEIGHT_MAX = 4.0  # a near pixel's depth weight at most (a Kinect-class sensor at a quarter of the frame's median depth)
+
+
+def depth_noise_weights(depth: torch.Tensor, reference: float, exponent: int) -> torch.Tensor | None:
+    """Per-pixel weights (reference / D)^exponent of the tracking loss's depth term, at most ``DEPTH_WEIGHT_MAX``, 0
+    where D has no depth: an L1 residual over its noise's scale, for a sensor whose depth noise grows as D^exponent
+    (a Kinect's σ(z) ∝ z², converters/kinect_noise.py). ``reference`` is the frame's median depth, so a pixel there
+    weighs 1. Divisions and products only (no pow, whose bits differ between CPUs). None for exponent 0 (off)."""
+    if exponent == 0:
+        return None
+    ratio = torch.where(depth > 0, reference / depth.clamp_min(1e-6), torch.zeros_like(depth))
+    w = ratio
+    for _ in range(exponent - 1):
+        w = w * ratio
+    return w.clamp_max(DEPTH_WEIGHT_MAX)
 
 
 def masked_depth_error(depth_r, depth, opacity, normal, rays, opacity_threshold: float) -> float:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from slam.config import TrackingConfig
-from slam.losses import pixel_rays, tracking_loss_and_grads
+from slam.losses import depth_noise_weights, pixel_rays, tracking_loss_and_grads
 from slam.render import Camera, Splats, build
 from slam.render.api import pose_raster
 from slam.render.reference import ALPHA_MIN
@@ -111,11 +111,12 @@ def track(
     params = np.zeros(8)  # τ = (ρ, φ), always 0 before a step (folded into T after it), then log-gain a, offset b
     n_max = cfg.max_iterations if max_iterations is None else max_iterations
     levels = pyramid(K, color, depth, cfg.coarse_levels)
+    reference = _median_depth(depth) if cfg.depth_noise_exponent else 0.0
     loss_value, converged, it = float("nan"), False, 0
     raster = pose_raster(splats, backend)
     subset = _Subset(raster, K, cfg) if cfg.cull else None
     if cfg.optimizer == "newton":
-        return _track_newton(splats, K, T, rays, cfg, levels, n_max, raster, subset)
+        return _track_newton(splats, K, T, rays, cfg, levels, n_max, raster, subset, reference)
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)
     reserve = min(cfg.fine_iterations, n_max)  # coarse stages leave these to the full one: its renders give the contributions
@@ -125,6 +126,7 @@ def track(
         converged, recent = False, []
         start_scale = lr_scale if it > 0 else 1.0  # a stage's own rates once steps came before it
         opt.lr_scale, level_best = start_scale, math.inf
+        weights = depth_noise_weights(depth_l, reference, cfg.depth_noise_exponent)
         for _ in range(max(0, min(n_level, n_max - it - (0 if full else reserve)))):
             it += 1
             step_raster = subset.at(T) if subset is not None else raster
@@ -132,7 +134,7 @@ def track(
                                      (it & 1) if sparse else -1)
             value, g_color, g_depth, g_expo = tracking_loss_and_grads(
                 out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
-                cfg.depth_weight, cfg.opacity_mask, cfg.color_opacity_mask)
+                cfg.depth_weight, cfg.opacity_mask, cfg.color_opacity_mask, weights)
             if not math.isfinite(value):  # the pose T (or the exposure) this loss was rendered with diverged
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             if sparse:  # a mean over every pixel, half of them empty: as a mean over the rendered half
@@ -168,6 +170,13 @@ def track(
         exposure=params[6:].copy(),
         contribution=contribution,
     )
+
+
+def _median_depth(depth: torch.Tensor) -> float:
+    """The frame's median measured depth (the lower middle value, as torch.median: an element, not a mean), the
+    depth at which the depth term's noise weights are 1; 1 m where the frame has none."""
+    valid = depth[depth > 0]
+    return float(valid.median()) if valid.numel() else 1.0
 
 
 class _Stage(NamedTuple):
@@ -288,7 +297,7 @@ MEDIAN_STRIDE = 5  # the kernel's: the curvature's residual scale from every 5th
 
 
 def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, rays, cfg: TrackingConfig, levels: list, n_max: int,
-                  raster, subset) -> TrackingResult:
+                  raster, subset, reference: float) -> TrackingResult:
     """``track`` with damped Newton steps (``cfg.optimizer`` "newton").
 
     Each step renders at T and takes the loss's exact gradient g in (τ, a, b), as an Adam step does, and
@@ -312,13 +321,14 @@ def _track_newton(splats: Splats, K: Intrinsics, T: np.ndarray, rays, cfg: Track
         rays_l = rays if K_l is K else pixel_rays(K_l, device)
         camera = Camera.from_intrinsics(K_l, torch.eye(4))
         mu, accepted, converged = cfg.newton_damping, None, False
+        weights = depth_noise_weights(depth_l, reference, cfg.depth_noise_exponent)
         for _ in range(max(0, min(n_level, n_max - it))):
             it += 1
             step_raster = subset.at(T) if subset is not None else raster
             out = step_raster.render(camera, T, ALPHA_MIN if full else cfg.coarse_alpha_min)
             value, g_color, g_depth, g_expo = tracking_loss_and_grads(
                 out.color, out.depth, out.normal, out.opacity, color_l, depth_l, rays_l, (params[6], params[7]),
-                cfg.depth_weight, cfg.opacity_mask, cfg.color_opacity_mask)
+                cfg.depth_weight, cfg.opacity_mask, cfg.color_opacity_mask, weights)
             if not math.isfinite(value):
                 return _diverged(best_T, it, best_loss, best_expo, contribution)
             if accepted is not None and value >= accepted[2]:  # undo the step, take a shorter one

@@ -138,6 +138,16 @@ def test_compiled_tracking_loss_and_tangent_gradient_equal_autograd(monkeypatch)
     assert torch.allclose(fused[1], graph[1], atol=1e-9) and torch.allclose(fused[2], graph[2], atol=1e-9)
     assert abs(fused[3] - graph[3]).max() < 1e-6
 
+    weights = L.depth_noise_weights(depth, 1.5, 2)  # the depth term per pixel over its noise (Kinect: sigma ~ z^2)
+    weighted = [L.tracking_loss_and_grads(*args, weights)]
+    monkeypatch.undo()
+    weighted.append(L.tracking_loss_and_grads(*args, weights))
+    assert abs(weighted[0][0] - weighted[1][0]) < 1e-6
+    assert torch.allclose(weighted[0][2], weighted[1][2], atol=1e-9)
+    assert not torch.allclose(weighted[0][2], graph[2]) and torch.equal(weighted[0][1], graph[1])
+    ones = torch.where(depth > 0, torch.ones_like(depth), torch.zeros_like(depth))
+    assert all(torch.equal(a, b) for a, b in zip(L.tracking_loss_and_grads(*args, ones)[1:3], fused[1:3]))
+
     T = se3_exp(torch.tensor([0.1, -0.2, 0.3, 0.2, -0.1, 0.4], dtype=torch.float64))
     target = torch.randn(4, 4, dtype=torch.float64)
     tau = torch.zeros(6, dtype=torch.float64, requires_grad=True)
@@ -174,3 +184,14 @@ def test_compiled_mapping_loss_has_the_same_bits_at_any_thread_count():
     for other in results[1:]:
         for x, y in zip(results[0], other):
             assert torch.equal(x, y)
+
+
+def test_depth_noise_weights_follow_the_sensor_noise():
+    """(z_ref / z)^k, 1 at the reference depth, at most DEPTH_WEIGHT_MAX, 0 without depth, None when off."""
+    import slam.losses as L
+
+    depth = torch.tensor([[2.0, 1.0, 4.0], [0.0, 0.25, 2.0]])
+    w = L.depth_noise_weights(depth, 2.0, 2)
+    assert torch.equal(w, torch.tensor([[1.0, 4.0, 0.25], [0.0, L.DEPTH_WEIGHT_MAX, 1.0]]))
+    assert torch.equal(L.depth_noise_weights(depth, 2.0, 1), torch.tensor([[1.0, 2.0, 0.5], [0.0, 4.0, 1.0]]))
+    assert L.depth_noise_weights(depth, 2.0, 0) is None

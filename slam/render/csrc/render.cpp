@@ -1101,16 +1101,20 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
   return {g_means, g_quats, g_scales, g_colors, g_opac, g_view};
 }
 
-// The tracking loss mean_p M_n·(M_c·|g·C_r + b − C|₁/3 + λ_d·M_d·[D > 0]·|D_r − D|), M_n = [N_r·r < 0],
-// M_c = [O_r > o_color], M_d = [O_r > o_min] (slam/losses.py), with its gradients: per pixel for colour and
-// depth, summed for log-gain and offset.
+// The tracking loss mean_p M_n·(M_c·|g·C_r + b − C|₁/3 + λ_d·w_p·M_d·[D > 0]·|D_r − D|), M_n = [N_r·r < 0],
+// M_c = [O_r > o_color], M_d = [O_r > o_min], w_p the pixel's depth weight (depth_weights, or 1 where it is
+// empty; slam/losses.py), with its gradients: per pixel for colour and depth, summed for log-gain and offset.
 // One pass in pixel order with double sums: the same bits at any thread count and on every -march.
 // Returns {loss (double), ∂colour (H,W,3), ∂depth (H,W), ∂(log-gain, offset) (2, double)}.
 std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at::Tensor normal_r,
                                       at::Tensor opacity_r, at::Tensor color, at::Tensor depth, at::Tensor rays,
                                       double gain, double offset, double depth_weight, double opacity_min,
-                                      double color_opacity_min) {
+                                      double color_opacity_min, at::Tensor depth_weights) {
   color_r = color_r.contiguous(); depth_r = depth_r.contiguous(); normal_r = normal_r.contiguous();
+  depth_weights = depth_weights.contiguous();
+  TORCH_CHECK(depth_weights.numel() == 0 || depth_weights.numel() == depth_r.numel(),
+              "tracking_loss: depth_weights must be empty or one per pixel");
+  const float* dw = depth_weights.numel() ? depth_weights.data_ptr<float>() : nullptr;
   opacity_r = opacity_r.contiguous(); color = color.contiguous(); depth = depth.contiguous(); rays = rays.contiguous();
   const int64_t n = depth_r.numel();
   const auto fopt = color_r.options();
@@ -1144,8 +1148,8 @@ std::vector<at::Tensor> tracking_loss(at::Tensor color_r, at::Tensor depth_r, at
     float ld = 0.0f;
     if (md && d[p] > 0.0f) {
       const float e = dr[p] - d[p];
-      ld = std::fabs(e);
-      gd[p] = sgn(e) * gd_scale;
+      ld = dw ? std::fabs(e) * dw[p] : std::fabs(e);
+      gd[p] = dw ? sgn(e) * gd_scale * dw[p] : sgn(e) * gd_scale;
     }
     loss += double(li * third + fl * ld);
     g_gain += double(sgc);
