@@ -296,6 +296,10 @@ class Config:
                 raise ValueError(f"config {low} ({self._get(low)!r}) must be below {high} ({self._get(high)!r})")
         if not _DEVICE.fullmatch(self.device):
             raise ValueError(f"config device: {self.device!r} is not auto, cpu, cuda or cuda:N")
+        if self.tracking.optimizer == "newton" and self.tracking.depth_noise_exponent:
+            # the curvature's residual scale does not model the weights: steps too short, stopping 1.7 mm off
+            raise ValueError("config tracking.depth_noise_exponent: the Newton tracker does not take depth noise weights "
+                             "(set it to 0 or tracking.optimizer=adam)")
 
     def check_device(self) -> None:
         """A ``cuda`` device must exist here (checked when a run is resolved, not when a recorded config is read)."""

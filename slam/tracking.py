@@ -101,7 +101,8 @@ def track(
     render only the splats whose support meets the image grown by ``cfg.cull_margin`` pixels at the
     start pose, culled again whenever the pose has moved enough that a splat outside could have come
     in: the same images as rendering every splat, without projecting the others at every step.
-    ``cfg.optimizer`` "newton" takes :func:`_track_newton`'s steps instead of AdamW's.
+    ``cfg.optimizer`` "newton" takes :func:`_track_newton`'s steps instead of AdamW's. With
+    ``cfg.depth_noise_exponent`` k the depth term weighs each pixel (z̃/z)^k, z̃ the frame's median depth.
     """
     dtype, device = splats.means.dtype, splats.means.device
     T = T_cw.detach().to(torch.float64).cpu().numpy().copy()

@@ -172,3 +172,9 @@ def test_the_centres_grid_follows_the_camera():
     assert Config().override(["publish.means_bits=9"]).for_camera(k).publish.means_bits == 9
     with pytest.raises(ValueError, match="means_bits 0"):
         Publisher(Config().publish)
+
+
+def test_the_newton_tracker_refuses_depth_noise_weights():
+    with pytest.raises(ValueError, match="depth_noise_exponent"):
+        Config().override(["tracking.optimizer=newton", "tracking.depth_noise_exponent=2"])
+    Config().override(["tracking.depth_noise_exponent=2"])  # Adam takes them

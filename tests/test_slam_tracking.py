@@ -49,16 +49,17 @@ def _pose_error(A, B):
     return float(D[:3, 3].norm()), float(ang)
 
 
-@pytest.mark.parametrize("optimizer,sparse,max_mm,max_deg,max_steps", [
-    ("newton", False, 1.2, 0.05, 20), ("adam", False, 2.0, 0.1, 80), ("adam", True, 2.0, 0.15, 80)])
-def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, max_mm, max_deg, max_steps):
+@pytest.mark.parametrize("optimizer,sparse,exponent,max_mm,max_deg,max_steps", [
+    ("newton", False, 0, 1.2, 0.05, 20), ("adam", False, 0, 2.0, 0.1, 80), ("adam", True, 0, 2.0, 0.15, 80),
+    ("adam", True, 2, 2.0, 0.15, 80)])
+def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, exponent, max_mm, max_deg, max_steps):
     """From 2 cm and 1° off (many frames' motion) on a 48×36 frame. Adam: with the coarse steps on half the
     pixels (864 of them here) the result is a little less exact (0.11° where every pixel gives 0.05°).
     Newton's steps get as close in far fewer steps (0.90 mm and 0.034° in 12 steps; Adam on every pixel
-    1.25 mm and 0.076° in 78)."""
+    1.25 mm and 0.076° in 78). Adam the same with the depth term weighted by a Kinect's noise (exponent 2)."""
     K, splats, T_true, color, depth = _scene()
     cfg = Config().tracking if optimizer == "adam" else _newton()
-    cfg.depth_weight = 10.0
+    cfg.depth_weight, cfg.depth_noise_exponent = 10.0, exponent
     cfg.coarse_sparse = sparse
     cfg.coarse_iterations, cfg.fine_iterations = 50, 30  # a start this far off needs more than a frame's budget
     start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
