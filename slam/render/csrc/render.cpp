@@ -1332,8 +1332,8 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
   const float* xp = x.data_ptr<float>(); const float* yp = y.data_ptr<float>(); const float* g = window.data_ptr<float>();
   for (int k = 0; k < R; ++k) TORCH_CHECK(g[k] == g[2 * R - k], "ssim: the window must be symmetric");
   const float fc1 = float(c1), fc2 = float(c2);
-  // maps[5c + k]: channel c's blurred x, y, x², y², xy; then S and, with grad, ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy]
-  // (3 + 3c + j) and their blurs (in place of maps[5c + j]... kept apart: grads[3c + j] -> blurred[3c + j])
+  // maps[5c + k]: channel c's blurred x, y, x², y², xy (k = 0..4); S[c]: its per-pixel SSIM; with grad,
+  // gsrc[3c + j]: ∂S/∂μx, ∂S/∂E[x²], ∂S/∂E[xy] (j = 0..2), and gblur[3c + j] their blurs
   auto maps_b = uninit<float>(15 * n), S_b = uninit<float>(3 * n), gsrc_b = uninit<float>(grad ? 9 * n : 0),
        gblur_b = uninit<float>(grad ? 9 * n : 0);
   float *maps = maps_b.get(), *S = S_b.get(), *gsrc = gsrc_b.get(), *gblur = gblur_b.get();
