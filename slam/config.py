@@ -65,7 +65,8 @@ class TrackingConfig:
     depth_noise_exponent: int = 0  # the depth term weighs a pixel (z_median / z)^this, at most 4 (slam.losses
     # depth_noise_weights): an L1 residual over its noise's scale for a sensor whose noise grows as z^this (Kinect: 2).
     # 2 on benchmarks/accuracy.py's tour1.25, seed 0 (ATE cm, loops on / off): 160x120 Kinect 2.51 / 3.54 -> 2.17 / 3.12,
-    # 320x240 Kinect 1.92 / 2.37 -> 1.83 / 2.94, 320x240 noise-free 0.34 / 0.43 -> 0.45 / 0.57: off (docs/accuracy.md)
+    # 320x240 Kinect 1.92 / 2.37 -> 1.83 / 2.94, 320x240 noise-free 0.34 / 0.43 -> 0.45 / 0.57: off (docs/accuracy.md;
+    # 160x120 Kinect over seeds 0-2: 2.28 / 3.58 -> 1.86 / 3.33, on/off 0.65 -> 0.57)
     opacity_mask: float = 0.5  # M_o = [O > this] of the depth term (and of loop closing's e_t). The paper's
     # single mask, 0.95, drops the partly covered pixels of a map of one splat per ten pixels, whose rendered depth
     # (normalised by opacity) is sound and fixes much of the pose: benchmarks/accuracy.py, loop at 320x240 without
