@@ -85,7 +85,7 @@ def tracking_loss_and_grads(color_r, depth_r, normal_r, opacity_r, color, depth,
 
 _NO_WEIGHTS = torch.empty(0)  # the kernel's "every depth weight 1"
 
-DEPTH_WEIGHT_MAX = 4.0  # a near pixel's depth weight at most (a Kinect-class sensor at a quarter of the frame's median depth)
+DEPTH_WEIGHT_MAX = 4.0  # a near pixel's depth weight at most (exponent 2: a pixel at half the frame's median depth)
 
 
 def depth_noise_weights(depth: torch.Tensor, reference: float, exponent: int) -> torch.Tensor | None:

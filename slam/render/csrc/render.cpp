@@ -1318,7 +1318,7 @@ struct BlurScratch {
 };
 static thread_local BlurScratch t_blur;
 
-constexpr int SSIM_ROWS = 16;  // rows per task of SSIM's per-pixel passes
+constexpr int TASK_ROWS = 16;  // image rows per task of the mapping loss's per-pixel passes (SSIM, normal loss)
 
 // Mean SSIM of two (H,W,3) images with the Gaussian window g (slam/losses.py ssim) and, when grad is set,
 // its gradient with respect to x (the filter is symmetric, so its adjoint is itself). Returns {ssim, ∂/∂x}.
@@ -1353,9 +1353,9 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
       for (size_t p = 0; p < n; ++p) f[p] = u[3 * p + c] * w[3 * p + c];
     blur(f, maps + size_t(i) * n, t_blur.pad.data(), t_blur.tmp.data(), H, W, g, R);
   });
-  const int blocks = (H + SSIM_ROWS - 1) / SSIM_ROWS;
+  const int blocks = (H + TASK_ROWS - 1) / TASK_ROWS;
   for_items(3 * blocks, work, [&](int64_t i) {
-    const int c = int(i / blocks), h0 = int(i % blocks) * SSIM_ROWS, h1 = std::min(H, h0 + SSIM_ROWS);
+    const int c = int(i / blocks), h0 = int(i % blocks) * TASK_ROWS, h1 = std::min(H, h0 + TASK_ROWS);
     const float *mx = maps + size_t(5 * c) * n, *my = mx + n, *exx = my + n, *eyy = exx + n, *exy = eyy + n;
     float* s_c = S + size_t(c) * n;
     float *gm = grad ? gsrc + size_t(3 * c) * n : nullptr, *ge = gm + (grad ? n : 0), *gxy = ge + (grad ? n : 0);
@@ -1381,7 +1381,7 @@ std::vector<at::Tensor> ssim(at::Tensor x, at::Tensor y, at::Tensor window, doub
       blur(gsrc + size_t(i) * n, gblur + size_t(i) * n, t_blur.pad.data(), t_blur.tmp.data(), H, W, g, R);
     });
     for_items(3 * blocks, work, [&](int64_t i) {
-      const int c = int(i / blocks), h0 = int(i % blocks) * SSIM_ROWS, h1 = std::min(H, h0 + SSIM_ROWS);
+      const int c = int(i / blocks), h0 = int(i % blocks) * TASK_ROWS, h1 = std::min(H, h0 + TASK_ROWS);
       const float *bm = gblur + size_t(3 * c) * n, *be = bm + n, *bxy = be + n;
       for (size_t p = size_t(h0) * W; p < size_t(h1) * W; ++p)
         gxp[3 * p + c] = bm[p] + 2.0f * xp[3 * p + c] * be[p] + yp[3 * p + c] * bxy[p];
@@ -1417,9 +1417,9 @@ std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at:
   // a pixel's 1 − n·n̂ and its ∂/∂a, ∂/∂b, written (and read) where ok
   auto term_b = uninit<float>(n), ga_b = uninit<float>(grad ? 3 * n : 0), gb_b = uninit<float>(grad ? 3 * n : 0);
   float *term = term_b.get(), *ga = ga_b.get(), *gb = gb_b.get();
-  const int blocks = (H + SSIM_ROWS - 1) / SSIM_ROWS;
+  const int blocks = (H + TASK_ROWS - 1) / TASK_ROWS;
   for_items(blocks, int64_t(n), [&](int64_t i) {
-    const int v0 = std::max(1, int(i) * SSIM_ROWS), v1 = std::min(H - 1, int(i + 1) * SSIM_ROWS);
+    const int v0 = std::max(1, int(i) * TASK_ROWS), v1 = std::min(H - 1, int(i + 1) * TASK_ROWS);
     for (int v = v0; v < v1; ++v)
       for (int u = 1; u + 1 < W; ++u) {
         const size_t p = size_t(v) * W + u;
@@ -1458,7 +1458,7 @@ std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at:
     if (ok[p]) total += double(term[p]);
   if (grad)
     for_items(blocks, int64_t(n), [&](int64_t i) {
-      const int v0 = int(i) * SSIM_ROWS, v1 = std::min(H, int(i + 1) * SSIM_ROWS);
+      const int v0 = int(i) * TASK_ROWS, v1 = std::min(H, int(i + 1) * TASK_ROWS);
       for (int v = v0; v < v1; ++v)
         for (int u = 0; u < W; ++u) {
           const size_t p = size_t(v) * W + u;
@@ -1479,7 +1479,7 @@ std::vector<at::Tensor> normal_loss(at::Tensor depth_r, at::Tensor normal_r, at:
 // whose torch code is its reference), value and gradients in the rendered colour, depth and normal in one call:
 // the ~20 small torch operations and autograd nodes it replaces cost about as much as the arithmetic at
 // 160×120. L_D counts pixels with depth whose rendered opacity exceeds 1e-3 (has_depth, which L_n uses too).
-// Sums are doubles in pixel order; the per-pixel passes run in chunks on the kernel's threads. Returns
+// Sums are doubles in pixel order; the per-pixel passes run in blocks on the kernel's threads. Returns
 // {L_m, ∂/∂color_r, ∂/∂depth_r, ∂/∂normal_r}.
 std::vector<at::Tensor> mapping_loss(at::Tensor color_r, at::Tensor depth_r, at::Tensor normal_r, at::Tensor opacity_r,
                                      at::Tensor color, at::Tensor depth, at::Tensor window, double c1, double c2,
@@ -1493,12 +1493,9 @@ std::vector<at::Tensor> mapping_loss(at::Tensor color_r, at::Tensor depth_r, at:
   const float* op = opacity_r.data_ptr<float>();
   at::Tensor has_depth = at::empty(depth_r.sizes(), depth_r.options().dtype(at::kBool));
   bool* hd = has_depth.data_ptr<bool>();
-  constexpr size_t CHUNK = 4096;  // pixels per task of the per-pixel passes
-  const int64_t chunks = int64_t((n + CHUNK - 1) / CHUNK);
-  auto per_pixel = [&](auto&& f) {
-    for_items(chunks, int64_t(n), [&](int64_t i) { f(size_t(i) * CHUNK, std::min(n, size_t(i + 1) * CHUNK)); });
-  };
-  per_pixel([&](size_t p0, size_t p1) { for (size_t p = p0; p < p1; ++p) hd[p] = d[p] > 0.0f && op[p] > 1e-3f; });
+  for_blocks(int64_t(n), [&](int64_t, int64_t p0, int64_t p1) {
+    for (int64_t p = p0; p < p1; ++p) hd[p] = d[p] > 0.0f && op[p] > 1e-3f;
+  });
   const auto s = ssim(color_r, color, window, c1, c2, grad);
   const auto nl = normal_loss(depth_r, normal_r, has_depth, fx, fy, cx, cy, grad);
   const float w = float(ssim_weight), wd = float(depth_weight), wn = float(normal_weight);
@@ -1512,9 +1509,9 @@ std::vector<at::Tensor> mapping_loss(at::Tensor color_r, at::Tensor depth_r, at:
   if (grad) {
     const float* gs = s[1].data_ptr<float>(); const float* gnd = nl[1].data_ptr<float>();
     float* gc = g_color.data_ptr<float>(); float* gd = g_depth.data_ptr<float>();
-    per_pixel([&](size_t p0, size_t p1) {
-      for (size_t i = 3 * p0; i < 3 * p1; ++i) gc[i] = gc_l1 * sgn(cr[i] - c[i]) - w * gs[i];
-      for (size_t p = p0; p < p1; ++p) gd[p] = gd_l1 * sgn(hd[p] ? dr[p] - d[p] : 0.0f) + wn * gnd[p];
+    for_blocks(int64_t(n), [&](int64_t, int64_t p0, int64_t p1) {
+      for (int64_t i = 3 * p0; i < 3 * p1; ++i) gc[i] = gc_l1 * sgn(cr[i] - c[i]) - w * gs[i];
+      for (int64_t p = p0; p < p1; ++p) gd[p] = gd_l1 * sgn(hd[p] ? dr[p] - d[p] : 0.0f) + wn * gnd[p];
     });
   }
   const double value = double(1.0f - w) * (l1 / double(3 * n)) + double(w) * (1.0 - double(s[0].item<float>()))
