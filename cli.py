@@ -177,6 +177,8 @@ def config_show(session, preset, config_path, overrides, scale, seed, realtime, 
                + (f", then {config_path}" if config_path else "") + (", then --set" if overrides else ""))
     if cfg.publish.means_bits == 0:  # no session given: its camera decides
         click.echo("# publish.means_bits 0: the grid of the session's camera (`gslog config show SESSION` prints it)")
+    if cfg.tracking.optimizer == "auto":
+        click.echo("# tracking.optimizer auto: newton on frames without a coarser level, else adam (`gslog config show SESSION`)")
     click.echo(yaml.safe_dump(cfg.to_dict(), sort_keys=False), nl=False)
 
 

@@ -74,7 +74,9 @@ class TrackingConfig:
     color_opacity_mask: float = 0.95  # M_c = [O > this] of the colour term, the paper's: the rendered colour is not
     # normalised, a partly covered pixel renders darker (at 0.5 for both the drifting test walk drifted 10 -> 25 cm)
     exposure: bool = True  # optimise per-frame exposure gain/offset
-    optimizer: str = "adam"  # "adam": the paper's AdamW (lr_*, weight_decay, converge_*, fine_*, lr_decay, coarse_sparse);
+    optimizer: str = "auto"  # "auto": "newton" where the frame has no coarser level (its shorter side under 240 px,
+    # or coarse_levels 0) and the depth term takes no noise weights, else "adam" (optimizer_for; the run records the
+    # choice). "adam": the paper's AdamW (lr_*, weight_decay, converge_*, fine_*, lr_decay, coarse_sparse);
     # "newton": damped Newton steps on the same loss's exact gradient with its Gauss-Newton curvature (slam/tracking.py),
     # best with coarse_levels=0. Sample, 90 frames, one call after the other (docs/architecture.md): 160x120 3.88 frames/s
     # against 3.29, ATE 2.58 mm against 2.55, 10.4 steps a frame against 28.5; 320x240 1.57 against 1.55, ATE 1.18 against 1.04
@@ -84,6 +86,12 @@ class TrackingConfig:
     # ran metres away without a bound (a loss over the few pixels left in view is low)
     newton_converge: float = 1e-4  # full resolution ends when a step moves the pose less than this (|tau|, m and rad)
     newton_coarse_converge: float = 2e-4  # the same at the coarse levels
+
+    def optimizer_for(self, coarse_levels: int) -> str:
+        """The optimizer of a frame with ``coarse_levels`` coarser levels: ``optimizer`` unless it is "auto"."""
+        if self.optimizer != "auto":
+            return self.optimizer
+        return "newton" if coarse_levels == 0 and not self.depth_noise_exponent else "adam"
 
 
 @dataclass
@@ -253,10 +261,13 @@ class Config:
 
     def for_camera(self, intrinsics) -> "Config":
         """Fill in, in place, what follows from the camera the SLAM sees (``intrinsics``, after
-        ``input.scale``): ``publish.means_bits`` 0 becomes the grid of :func:`camera_means_bits`. The
-        run records, and its back-end publishes on, the value filled in."""
+        ``input.scale``): ``publish.means_bits`` 0 becomes the grid of :func:`camera_means_bits`, and
+        ``tracking.optimizer`` "auto" the optimizer of the frame's coarse levels. The run records, and its
+        back-end publishes on, the values filled in."""
         if self.publish.means_bits == 0:
             self.publish.means_bits = camera_means_bits(intrinsics.fx, intrinsics.fy)
+        t = self.tracking
+        t.optimizer = t.optimizer_for(coarse_levels_of(intrinsics.width, intrinsics.height, t.coarse_levels))
         return self
 
     def torch_device(self) -> str:
@@ -330,6 +341,21 @@ def camera_means_bits(fx: float, fy: float) -> int:
     return max(1, round(math.log2(8.0 * (fx + fy) / 2.0)))
 
 
+# pixels: the smallest side of a coarse tracking level (160x120 for a 320x240 input; a 160x120 input
+# has none: tracking from 80x60 cost 1.2-1.5x the ATE on the sample session)
+MIN_LEVEL_SIDE = 120
+
+
+def coarse_levels_of(width: int, height: int, levels: int) -> int:
+    """How many of ``levels`` halved copies a ``width`` × ``height`` frame has (``slam.tracking.pyramid``):
+    halving stops at an odd side (so every level's pixels tile the frame) or before a side would drop
+    below :data:`MIN_LEVEL_SIDE`."""
+    n = 0
+    while n < levels and not (width % 2 or height % 2) and min(width, height) >= 2 * MIN_LEVEL_SIDE:
+        width, height, n = width // 2, height // 2, n + 1
+    return n
+
+
 @dataclass(frozen=True)
 class Range:
     """Allowed numbers: ``low <= v <= high`` (``low < v`` / ``v < high`` when open); None = unbounded."""
@@ -376,7 +402,7 @@ LIMITS: dict[str, Range | Choice] = {
     "seed": Range(0, 2**63 - 1), "threads": Range(1, 1024),
     "render_backend": Choice(("auto", "reference", "cpu")),  # slam.render.BACKENDS
     "mode": Choice(("deterministic", "realtime")),  # "preset": the names of PRESETS, added below them
-    "tracking.optimizer": Choice(("newton", "adam")), "tracking.newton_damping": NON_NEGATIVE,
+    "tracking.optimizer": Choice(("auto", "newton", "adam")), "tracking.newton_damping": NON_NEGATIVE,
     "tracking.newton_max_step": Range(0, low_open=True),
     "tracking.newton_converge": NON_NEGATIVE, "tracking.newton_coarse_converge": NON_NEGATIVE,
     "input.scale": Range(0, 4, low_open=True),  # past 4x the source resolution only allocates memory

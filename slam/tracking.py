@@ -7,7 +7,8 @@ threshold or after n_iter steps. The loss and its image gradients come from one 
 renderer's backward gives only ∂L/∂T_cw (no splat gradients), and ∂L/∂τ at τ = 0 follows in closed
 form: no autograd graph beyond the renderer, no torch optimiser.
 With ``tracking.optimizer`` "newton" the steps are damped Newton steps on the same loss and gradient
-instead (:func:`_track_newton`, its curvature from the compiled kernel).
+instead (:func:`_track_newton`, its curvature from the compiled kernel); "auto", the default, takes them
+on frames without a coarser level (160x120 and below), where they are faster and no less exact.
 A step that makes the loss, the pose or the exposure non-finite ends tracking unconverged at the
 pose with the lowest loss seen (the start pose at worst): no NaN/inf ever leaves this function.
 The pose and the optimiser live in float64 numpy/Python floats summed in a fixed order; only the
@@ -22,7 +23,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from slam.config import TrackingConfig
+from slam.config import TrackingConfig, coarse_levels_of
 from slam.losses import depth_noise_weights, pixel_rays, tracking_loss_and_grads
 from slam.render import Camera, Splats, build
 from slam.render.api import pose_raster
@@ -41,23 +42,15 @@ class TrackingResult:
     contribution: torch.Tensor  # (N,) per-splat contribution at the last rendered pose
 
 
-# pixels: the smallest side of a coarse tracking level (160x120 for a 320x240 input; a 160x120 input
-# has none: tracking from 80x60 cost 1.2-1.5x the ATE on the sample session)
-MIN_LEVEL_SIDE = 120
-
-
 def pyramid(K: Intrinsics, color: torch.Tensor, depth: torch.Tensor, levels: int) -> list[tuple[Intrinsics, torch.Tensor, torch.Tensor]]:
     """Up to ``levels`` 2×2-averaged copies of the frame below full resolution, coarsest first, then the frame.
 
     Colour is the block mean; depth the mean of the block's valid (> 0) depths, 0 where none is.
-    Halving stops at an odd side (so every level's pixels tile the full image) or before a side would
-    drop below ``MIN_LEVEL_SIDE`` (a coarser image no longer pins the pose down).
+    How many there are: :func:`slam.config.coarse_levels_of`.
     """
     out = [(K, color, depth)]
-    for _ in range(levels):
+    for _ in range(coarse_levels_of(K.width, K.height, levels)):
         k, c, d = out[0]
-        if k.width % 2 or k.height % 2 or min(k.width, k.height) < 2 * MIN_LEVEL_SIDE:
-            break
         c2 = torch.nn.functional.avg_pool2d(c.permute(2, 0, 1)[None], 2)[0].permute(1, 2, 0).contiguous()
         valid = (d > 0).to(d.dtype)[None, None]
         n = torch.nn.functional.avg_pool2d(valid, 2)[0, 0]
@@ -101,7 +94,8 @@ def track(
     render only the splats whose support meets the image grown by ``cfg.cull_margin`` pixels at the
     start pose, culled again whenever the pose has moved enough that a splat outside could have come
     in: the same images as rendering every splat, without projecting the others at every step.
-    ``cfg.optimizer`` "newton" takes :func:`_track_newton`'s steps instead of AdamW's. With
+    ``cfg.optimizer`` "newton" (and "auto" on a frame without a coarser level: ``TrackingConfig.optimizer_for``)
+    takes :func:`_track_newton`'s steps instead of AdamW's. With
     ``cfg.depth_noise_exponent`` k the depth term weighs each pixel (z̃/z)^k, z̃ the frame's median depth.
     """
     dtype, device = splats.means.dtype, splats.means.device
@@ -116,7 +110,7 @@ def track(
     loss_value, converged, it = float("nan"), False, 0
     raster = pose_raster(splats, backend)
     subset = _Subset(raster, K, cfg) if cfg.cull else None
-    if cfg.optimizer == "newton":
+    if cfg.optimizer_for(len(levels) - 1) == "newton":
         return _track_newton(splats, K, T, rays, cfg, levels, n_max, raster, subset, reference)
     contribution = torch.zeros(len(splats), dtype=dtype, device=device)
     best_T, best_loss, best_expo = T.copy(), math.inf, np.zeros(2)

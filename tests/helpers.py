@@ -30,7 +30,7 @@ TINY_FRAMES, TINY_WIDTH, TINY_HEIGHT = 8, 40, 30  # the shared tiny session (con
 # The drifting tour of test_loop_closure_run (its loops are accepted and move the poses), also run by
 # test_repro's slow variant.
 FRAMES, LAPS = 150, 1.25
-DRIFTING = ["threads=1", "tracking.motion_prior=false", "tracking.converge_window=1", "tracking.max_iterations=40",
+DRIFTING = ["threads=1", "tracking.optimizer=adam", "tracking.motion_prior=false", "tracking.converge_window=1", "tracking.max_iterations=40",
             # every step on every pixel (the sparse coarse steps converge further: 0.185 m drift, loop 0.55x)
             "tracking.coarse_sparse=false",
             "tracking.lr_translation=0.003", "tracking.lr_rotation=0.0018", "mapping.first_iterations=30",

@@ -19,7 +19,8 @@ from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from slam import repro
 
-FAST = ["mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
+# Adam's steps (the default "auto" takes Newton's on a frame this small; NEWTON below covers those)
+FAST = ["tracking.optimizer=adam", "mapping.first_iterations=20", "mapping.iterations=3", "tracking.max_iterations=10",
         "keyframes.distance=0.02", "record.snapshot_every=2", "loop.enabled=true"]
 X86 = platform.machine() in ("x86_64", "AMD64")
 MACHINES = [("native", 2), ("x86-64-v3", 1), ("x86-64", 2)]  # every march and both thread counts

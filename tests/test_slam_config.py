@@ -178,3 +178,26 @@ def test_the_newton_tracker_refuses_depth_noise_weights():
     with pytest.raises(ValueError, match="depth_noise_exponent"):
         Config().override(["tracking.optimizer=newton", "tracking.depth_noise_exponent=2"])
     Config().override(["tracking.depth_noise_exponent=2"])  # Adam takes them
+
+
+def test_the_optimizer_follows_the_frames_coarse_levels():
+    """"auto" is Newton on a frame without a coarser level (160x120 and below, or coarse_levels 0) and
+    Adam on one with (320x240 and above) or with depth noise weights, which Newton does not take; a
+    choice set is kept, and the level count is the one the tracker's pyramid makes."""
+    import torch
+
+    from slam.config import coarse_levels_of
+    from slam.tracking import pyramid
+    from slam.types import Intrinsics
+
+    k = Intrinsics(277.13, 277.13, 159.5, 119.5, 320, 240)
+    assert Config().tracking.optimizer == "auto"
+    assert [Config().for_camera(k.scaled(s)).tracking.optimizer for s in (0.4, 0.5, 1, 2)] == [
+        "newton", "newton", "adam", "adam"]
+    assert Config().override(["tracking.coarse_levels=0"]).for_camera(k).tracking.optimizer == "newton"
+    assert Config().override(["tracking.depth_noise_exponent=2"]).for_camera(k.scaled(0.5)).tracking.optimizer == "adam"
+    assert Config().override(["tracking.optimizer=adam"]).for_camera(k.scaled(0.5)).tracking.optimizer == "adam"
+    for w, h, levels in ((320, 240, 1), (640, 480, 2), (640, 480, 3), (322, 240, 1), (321, 240, 1), (160, 120, 1),
+                         (48, 36, 1), (480, 240, 2)):
+        K = Intrinsics(w, w, w / 2, h / 2, w, h)
+        assert len(pyramid(K, torch.zeros(h, w, 3), torch.zeros(h, w), levels)) - 1 == coarse_levels_of(w, h, levels)

@@ -36,6 +36,13 @@ def _scene(width=48, height=36):
     return K, splats, T_cw, out.color.detach(), torch.where(out.opacity > 0.5, out.depth, 0).detach()
 
 
+def _adam():
+    """The tracking config of AdamW's steps (the default optimizer, "auto", takes Newton's on frames as small as these)."""
+    cfg = Config().tracking
+    cfg.optimizer = "adam"
+    return cfg
+
+
 def _newton():
     """The tracking config of the Newton steps, at full resolution only (where they are fastest)."""
     cfg = Config().tracking
@@ -58,7 +65,7 @@ def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, exponent, max_mm,
     Newton's steps get as close in far fewer steps (0.90 mm and 0.034° in 12 steps; Adam on every pixel
     1.25 mm and 0.076° in 78). Adam the same with the depth term weighted by a Kinect's noise (exponent 2)."""
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking if optimizer == "adam" else _newton()
+    cfg = _adam() if optimizer == "adam" else _newton()
     cfg.depth_weight, cfg.depth_noise_exponent = 10.0, exponent
     cfg.coarse_sparse = sparse
     cfg.coarse_iterations, cfg.fine_iterations = 50, 30  # a start this far off needs more than a frame's budget
@@ -75,7 +82,7 @@ def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, exponent, max_mm,
 @pytest.mark.parametrize("optimizer", ["newton", "adam"])
 def test_exposure_gain_is_estimated(optimizer):
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking if optimizer == "adam" else _newton()
+    cfg = _adam() if optimizer == "adam" else _newton()
     cfg.depth_weight = 10.0
     darker = (color * 0.8).clamp(0, 1)
     res = track(splats, K, T_true, darker, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=40)
@@ -112,7 +119,7 @@ def test_a_non_finite_step_keeps_the_best_finite_pose(monkeypatch, where, optimi
     import slam.tracking as tracking_module
 
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking if optimizer == "adam" else _newton()
+    cfg = _adam() if optimizer == "adam" else _newton()
     start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
     calls = []
     real_raster, real_exp = tracking_module.pose_raster, tracking_module.se3_exp_np
@@ -178,7 +185,7 @@ def test_culled_tracking_gives_the_same_bits_as_rendering_every_splat():
     more = Splats(torch.cat([splats.means, side, behind]), splats.quats.repeat(3, 1), splats.scales.repeat(3, 1),
                   splats.colors.repeat(3, 1), splats.opacities.repeat(3))
     start = se3_exp(torch.tensor([0.02, -0.015, 0.01, 0.012, -0.01, 0.008], dtype=torch.float64)) @ T_true
-    cfg = Config().tracking
+    cfg = _adam()
     index, zmin = cpu.PoseRaster(more).cull(Camera.from_intrinsics(K, torch.eye(4)), start.numpy(), cfg.cull_margin)
     assert 0 < len(index) <= n and zmin > 0  # only the scene itself is kept
     culled = track(more, K, start, color, depth, pixel_rays(K), cfg, max_iterations=30)
@@ -277,7 +284,7 @@ def test_coarse_steps_render_half_the_pixels_at_the_coarsest_level_there_is():
     def stages(levels):
         return [(s.K.width, s.full, s.sparse, s.steps, s.lr_scale) for s in _stages(levels, cfg, cfg.max_iterations)]
 
-    cfg = Config().tracking
+    cfg = _adam()
     assert cfg.fine_lr_scale != 1.0
     for w, h, coarse_width, fine_scale in ((320, 240, 160, cfg.fine_lr_scale), (160, 120, 160, 1.0)):
         K = Intrinsics(fx=w, fy=w, cx=w / 2, cy=h / 2, width=w, height=h)
@@ -291,7 +298,7 @@ def test_coarse_steps_render_half_the_pixels_at_the_coarsest_level_there_is():
 def test_the_fine_learning_rates_apply_only_after_a_coarser_level(monkeypatch):
     """A frame with no coarser level tracks to the same bits whatever ``fine_lr_scale`` is; with a
     coarser level (the smallest side allowed lowered so 48×36 halves to 24×18) it ends elsewhere."""
-    import slam.tracking as tracking
+    import slam.config
 
     K, splats, T_true, color, depth = _scene()
     T0 = se3_exp(torch.tensor([0.01, -0.008, 0.005, 0.01, -0.01, 0.008], dtype=torch.float64)) @ T_true
@@ -299,13 +306,13 @@ def test_the_fine_learning_rates_apply_only_after_a_coarser_level(monkeypatch):
     def poses():
         out = []
         for scale in (1.0, 3.0):
-            cfg = Config().tracking
+            cfg = _adam()
             cfg.fine_lr_scale = scale
             out.append(track(splats, K, T0.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND).T_cw)
         return out
 
     assert torch.equal(*poses())
-    monkeypatch.setattr(tracking, "MIN_LEVEL_SIDE", 18)
+    monkeypatch.setattr(slam.config, "MIN_LEVEL_SIDE", 18)
     assert not torch.equal(*poses())
 
 
@@ -314,7 +321,7 @@ def test_the_coarse_steps_leave_the_last_stage_its_steps():
     full-resolution stage still takes its ``fine_iterations``: its renders give the contributions that
     keyframe selection reads (all zero had it never run)."""
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking
+    cfg = _adam()
     cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 100  # no early stop
     res = track(splats, K, T_true.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=20)
     assert res.iterations == 20 and res.contribution.sum() > 0
@@ -328,7 +335,7 @@ def test_the_coarse_stages_stop_on_their_own_bound():
     full-resolution one does: each bound, set so that it always or never fires, gives the step count
     that follows from it."""
     K, splats, T_true, color, depth = _scene()
-    cfg = Config().tracking
+    cfg = _adam()
     cfg.coarse_iterations, cfg.fine_iterations, cfg.converge_window = 30, 12, 5
     counts = []
     for coarse, fine in ((1.0, 0.0), (0.0, 1.0)):
