@@ -4,7 +4,7 @@
 tracking:
   # lambda_d: active-stereo depth is noisy and grows with z^2 like TUM's Kinect, so as TUM.
   depth_weight: 1.0
-  # pose learning rates: hand-held motion as on TUM.
+  # pose learning rates (Adam's, at 320x240 and above by default): hand-held motion as on TUM.
   lr_rotation: 0.003
   lr_translation: 0.0015
 loop:

@@ -5,7 +5,8 @@ tracking:
   # leads and depth weighs as much (authors' code: 1 for TUM).
   depth_weight: 1.0
   # learning rates of the pose: TUM's hand-held motion is faster and shakier than the rendered
-  # datasets', so the authors' code takes larger steps (0.003 / 0.0015 vs 0.0025 / 0.001).
+  # datasets', so the authors' code takes larger steps (0.003 / 0.0015 vs 0.0025 / 0.001). Adam's rates:
+  # the default tracker takes Newton's steps, which have none, on frames of 160x120 and below.
   lr_rotation: 0.003
   lr_translation: 0.0015
 loop:
