@@ -76,8 +76,9 @@ class TrackingConfig:
     exposure: bool = True  # optimise per-frame exposure gain/offset
     optimizer: str = "auto"  # "auto": "newton" where the frame has no coarser level (its shorter side under 240 px,
     # or coarse_levels 0) and the depth term takes no noise weights, else "adam" (optimizer_for; the run records the
-    # choice; benchmarks/accuracy.py tour1.25 at 160x120 over seeds 0-2, ATE cm loops on / off: noise-free Adam 0.99 / 1.40,
-    # Newton 0.96 / 1.17; Kinect 2.28 / 3.58 and 2.34 / 3.72: docs/accuracy.md). "adam": the paper's AdamW (lr_*, weight_decay, converge_*, fine_*, lr_decay, coarse_sparse);
+    # choice; benchmarks/accuracy.py tour1.25 at 160x120 over seeds 0-2, ATE cm loops on / off: noise-free Adam
+    # 0.99 / 1.40, Newton 0.96 / 1.17; Kinect 2.28 / 3.58 and 2.34 / 3.72: docs/accuracy.md).
+    # "adam": the paper's AdamW (lr_*, weight_decay, converge_*, fine_*, lr_decay, coarse_sparse);
     # "newton": damped Newton steps on the same loss's exact gradient with its Gauss-Newton curvature (slam/tracking.py),
     # best with coarse_levels=0. Sample, 90 frames, one call after the other (docs/architecture.md): 160x120 3.88 frames/s
     # against 3.29, ATE 2.58 mm against 2.55, 10.4 steps a frame against 28.5; 320x240 1.57 against 1.55, ATE 1.18 against 1.04
