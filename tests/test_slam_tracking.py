@@ -79,6 +79,25 @@ def test_tracking_recovers_a_perturbed_pose(optimizer, sparse, exponent, max_mm,
     assert np.abs(res.exposure).max() < 0.05  # the same exposure: the gain/offset stay near identity
 
 
+def test_the_default_optimizer_takes_newtons_steps_on_a_frame_without_a_coarser_level():
+    """``track`` with "auto" on the 48×36 frame (no coarser level) is the Newton tracker, bit for bit; with
+    depth noise weights (which Newton does not take) it is Adam."""
+    K, splats, T_true, color, depth = _scene()
+    start = se3_exp(torch.tensor([0.01, -0.008, 0.005, 0.01, -0.01, 0.008], dtype=torch.float64)) @ T_true
+
+    def tracked(cfg, exponent=0):
+        cfg.depth_noise_exponent = exponent
+        res = track(splats, K, start.clone(), color, depth, pixel_rays(K), cfg, backend=BACKEND, max_iterations=30)
+        return res.T_cw, res.iterations
+
+    auto = Config().tracking
+    assert auto.optimizer == "auto"
+    pose, steps = tracked(auto)
+    assert torch.equal(pose, tracked(_newton())[0]) and steps == tracked(_newton())[1]
+    assert torch.equal(tracked(Config().tracking, 2)[0], tracked(_adam(), 2)[0])
+    assert not torch.equal(pose, tracked(_adam())[0])
+
+
 @pytest.mark.parametrize("optimizer", ["newton", "adam"])
 def test_exposure_gain_is_estimated(optimizer):
     K, splats, T_true, color, depth = _scene()
