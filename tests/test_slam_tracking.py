@@ -93,7 +93,8 @@ def test_the_default_optimizer_takes_newtons_steps_on_a_frame_without_a_coarser_
     auto = Config().tracking
     assert auto.optimizer == "auto"
     pose, steps = tracked(auto)
-    assert torch.equal(pose, tracked(_newton())[0]) and steps == tracked(_newton())[1]
+    newton_pose, newton_steps = tracked(_newton())
+    assert torch.equal(pose, newton_pose) and steps == newton_steps
     assert torch.equal(tracked(Config().tracking, 2)[0], tracked(_adam(), 2)[0])
     assert not torch.equal(pose, tracked(_adam())[0])
 
