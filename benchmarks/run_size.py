@@ -1,7 +1,8 @@
 """Run file size on the sample session: run KiB/frame, its share of the session, recorder time,
-format 5 (gslog.map_codec: added rows in grid quanta too) against format 4 (added rows plain), format 3
-(every updated row in grid quanta) and format 1 (plain updated rows) for the same events, and where
-format 5's bytes go.
+format 6 (gslog.map_codec: row and field bits grouped by what the reader knows of each row, a row's
+steps in one byte) against format 5 (ids, a mask per field, added rows in grid quanta), format 4 (added
+rows plain), format 3 (every updated row in grid quanta) and format 1 (plain updated rows) for the same
+events, and where format 6's bytes go.
 
     .venv/bin/python benchmarks/run_size.py                       # 160x120 and 320x240, 30 frames
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 160x120
@@ -9,13 +10,13 @@ format 5's bytes go.
     .venv/bin/python benchmarks/run_size.py --frames 90 --res 320x240 --set publish.enabled=false \
         --set record.snapshot_every=10 --set record.final_snapshot=false   # the defaults before issue 11's item 4
 
-Each run is replayed once (recorded in format 5 by gslog run: "file", with the final trajectory and
+Each run is replayed once (recorded in format 6 by gslog run: "file", with the final trajectory and
 point cloud); its events are then read back and recorded again in each format, each file finished as
 gslog run finishes its own (rewritten in size-bound chunks at zstd level 19, so the sizes do not depend
 on the machine's load), so the sizes and the recorder times are for the same events.
 Timings are wall-clock: read them with the load average printed.
 
-"where" splits the format-4 file by what it carries, each part zstd-compressed on its own (so the
+"where" splits the format-6 file by what it carries, each part zstd-compressed on its own (so the
 shares are close to, not exactly, the file's): the updated rows of map deltas (bytes per updated
 row), the added rows (bytes per added row; every splat is added once, so this part alone is a
 floor for any lossless run of this map), snapshots with their point clouds, and everything else;
@@ -37,21 +38,22 @@ import _checkout  # noqa: E402,F401  (the checkout first on the import path, thi
 from gslog import messages as M  # noqa: E402
 from gslog import run_events as E  # noqa: E402
 from gslog import run_format as R  # noqa: E402
-from gslog.map_codec import GRIDS, RESIDUAL_FIELDS, grids_of_config  # noqa: E402
+from gslog.map_codec import GRIDS, JOINT, RESIDUAL_FIELDS, grids_of_config  # noqa: E402
 from gslog.mcap_io import McapWriter  # noqa: E402
 from gslog.recorder import COMPACT_LEVEL, event_messages  # noqa: E402
 from gslog.run_reader import open_run  # noqa: E402
 from slam.events import MapDelta  # noqa: E402
 
-FORMATS = ("5", "4", "3", "1")
-UPDATE_FIELDS = ("id_steps", "changed", *RESIDUAL_FIELDS, "escapes", *(f"{g}_fix" for g in GRIDS))  # of any version
+FORMATS = ("6", "5", "4", "3", "1")
+UPDATE_FIELDS = ("rows", "id_steps", "changed", *RESIDUAL_FIELDS, *(f"{g}_more" for g in JOINT), "escapes",
+                 *(f"{g}_fix" for g in GRIDS))  # of any version
 SAMPLE = Path(__file__).resolve().parents[1] / "gslog" / "data" / "sample.mcap"
 
 
 def _record_as(version: str, events, meta: dict, gt, path: Path) -> float:
-    """``events`` recorded as format ``version`` ("5": the recorder; "4", "3", "1": the older MapDelta
+    """``events`` recorded as format ``version`` ("6": the recorder; "5", "4", "3", "1": the older MapDelta
     schemas and codings), returning the recorder's seconds."""
-    schemas = {**E.SCHEMAS, E.Delta.schema: {"5": E.SCHEMAS[E.Delta.schema], "4": E.map_delta_v4_schema(),
+    schemas = {**E.SCHEMAS, E.Delta.schema: {"6": E.SCHEMAS[E.Delta.schema], "5": E.map_delta_v5_schema(), "4": E.map_delta_v4_schema(),
                                              "3": E.map_delta_v3_schema(), "1": E.map_delta_v1_schema()}[version]}
     run_meta = {**meta, R.RUN_METADATA: {**meta[R.RUN_METADATA], "format_version": version}}
     t0 = time.perf_counter()
@@ -59,7 +61,7 @@ def _record_as(version: str, events, meta: dict, gt, path: Path) -> float:
         if gt is not None:
             for s, T in zip(gt.stamps_ns, gt.poses):
                 w.write(R.GROUND_TRUTH_TOPIC, M.POSE_STAMPED, int(s), M.pose_stamped(int(s), M.WORLD_FRAME, T))
-        coding = {"5": "5", "4": "4", "3": "3", "1": "4"}[version]  # format 1: plain added rows, plain updated rows below
+        coding = {"6": "6", "5": "5", "4": "4", "3": "3", "1": "4"}[version]  # format 1: plain added rows, plain updated rows below
         ctx = E.Context(grids_of_config(meta.get(R.CONFIG_METADATA)), coding)
         for e in events:
             for topic, msg in event_messages(e, ctx):
@@ -71,7 +73,7 @@ def _record_as(version: str, events, meta: dict, gt, path: Path) -> float:
 
 
 def record_all(run_path: Path, out_dir: Path) -> dict[str, tuple[int, float]]:
-    """The run's events recorded in formats 5, 4, 3 and 1: {format: (bytes, recorder seconds)}; all
+    """The run's events recorded in formats 6, 5, 4, 3 and 1: {format: (bytes, recorder seconds)}; all
     rebuild the same map, bit for bit, at every delta."""
     with open_run(run_path) as run:
         meta = {k: v for k, v in run.metadata.items() if k != R.SUMMARY_METADATA}
@@ -108,18 +110,18 @@ def breakdown(path: Path, frames: int, session_per_frame: float) -> str:
                 for f, b in arrays.items():
                     fields.setdefault(f, []).append(b)
                 parts["updated"] += arrays.values()
-                coded = getattr(d, "added_rows", None)  # format 5 on grids: the added rows in quanta
+                coded = getattr(d, "added_rows", None)  # formats 5 and 6 on grids: the added rows in quanta
                 if coded is not None and len(coded.id_steps):
                     parts["added"] += [np.asarray(getattr(coded, f)).tobytes() for f in coded.__dataclass_fields__]
                     rows["added"] += len(coded.id_steps) // 8
                 else:
                     parts["added"] += [getattr(d.added, f).tobytes() for f in E.SPLAT_FIELDS]
                     rows["added"] += len(d.added.ids)
-                rows["updated"] += len(d.updated.id_steps) // (8 if d.updated.id_steps.dtype == "uint8" else 1)
             elif m.topic in (R.MAP_SNAPSHOT_TOPIC, R.MAP_POINTS_TOPIC):
                 parts["snapshots"].append(bytes(m.data))
             else:
                 parts["rest"].append(bytes(m.data))
+        rows["updated"] = sum(len(d.updated) for _, d in run.map_deltas())
     size = {k: len(z.compress(b"".join(v))) for k, v in parts.items()}
     total = sum(size.values())
     per_row = {k: size[k] / max(n, 1) for k, n in rows.items()}
@@ -176,7 +178,7 @@ def main() -> None:
                   + " ".join(f"{sizes[v][1]:>8.2f}" for v in FORMATS)
                   + f" {ate * 1e3:>7.2f} {path.stat().st_size / 1e6:>8.3f} "
                   f"{path.stat().st_size / frames / session_per_frame:>15.1%}", flush=True)
-            print(breakdown(d / "v5.mcap", frames, session_per_frame), flush=True)
+            print(breakdown(d / "v6.mcap", frames, session_per_frame), flush=True)
             print(breakdown(d / "v3.mcap", frames, session_per_frame).replace("where:", "v3 where:"), flush=True)
     print(f"load average {os.getloadavg()[0]:.2f}")
 

@@ -91,12 +91,21 @@ def predict(rows: SplatArrays, correction: dict[int, np.ndarray] | None,
     return follow(rows, correction, grids["means"], grids["quats"])
 
 
+def _zigzag(k: np.ndarray) -> np.ndarray:
+    """int64 0, -1, 1, -2, ... as uint64 0, 1, 2, 3, ..."""
+    k = k.astype(np.int64)
+    return ((k << 1) ^ (k >> 63)).view(np.uint64)
+
+
+def _unzigzag(z: np.ndarray) -> np.ndarray:
+    return ((z >> np.uint64(1)) ^ (np.uint64(0) - (z & np.uint64(1)))).view(np.int64)
+
+
 def _zigzag_planes(k: np.ndarray) -> np.ndarray:
     """uint8 byte planes of zigzag-coded int64 ``k`` (0, -1, 1, -2, ... -> 0, 1, 2, 3, ...); empty when all zero."""
     if not k.any():
         return np.zeros(0, np.uint8)
-    z = (k.reshape(-1) << 1) ^ (k.reshape(-1) >> 63)
-    return np.ascontiguousarray(z.view(np.uint8).reshape(-1, 8).T).reshape(-1)
+    return np.ascontiguousarray(_zigzag(k.reshape(-1)).view(np.uint8).reshape(-1, 8).T).reshape(-1)
 
 
 def _zigzag_values(planes: np.ndarray, shape: tuple) -> np.ndarray:
@@ -105,8 +114,7 @@ def _zigzag_values(planes: np.ndarray, shape: tuple) -> np.ndarray:
         return np.zeros(shape, np.int64)
     if len(planes) != n * 8:
         raise ValueError(f"quantum steps of {len(planes)} bytes for {n} values")
-    z = np.ascontiguousarray(np.asarray(planes, np.uint8).reshape(8, -1).T).view(np.uint64).reshape(shape)
-    return ((z >> np.uint64(1)) ^ (np.uint64(0) - (z & np.uint64(1)))).view(np.int64)
+    return _unzigzag(np.ascontiguousarray(np.asarray(planes, np.uint8).reshape(8, -1).T).view(np.uint64).reshape(shape))
 
 
 def quantum_steps(value: np.ndarray, predicted: np.ndarray, bits: int, relative: bool) -> np.ndarray:
@@ -127,11 +135,16 @@ def from_steps(predicted: np.ndarray, k: np.ndarray, bits: int, relative: bool) 
         return (predicted.astype(np.float64) + k * 2.0 ** -bits).astype(np.float32)
 
 
-def _rows(state: SplatArrays, ids: np.ndarray, sequence: int) -> SplatArrays:
+def _positions(state: SplatArrays, ids: np.ndarray, sequence: int) -> np.ndarray:
+    """The rows of ``state`` that hold the sorted ``ids``."""
     pos = np.searchsorted(state.ids, ids)
     if np.any(pos >= len(state)) or not np.array_equal(state.ids[np.minimum(pos, max(len(state) - 1, 0))], ids):
         raise ValueError(f"map delta {sequence} updates ids that are not in the map")
-    return state.take(pos)
+    return pos
+
+
+def _rows(state: SplatArrays, ids: np.ndarray, sequence: int) -> SplatArrays:
+    return state.take(_positions(state, ids, sequence))
 
 
 def _planes(x: np.ndarray) -> np.ndarray:
@@ -139,12 +152,12 @@ def _planes(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x.astype(np.uint64).view(np.uint8).reshape(-1, 8).T).reshape(-1)
 
 
-def _id_planes(ids: np.ndarray) -> np.ndarray:
+def id_steps(ids: np.ndarray) -> np.ndarray:
     """Sorted ids as steps (the first id, then the differences, mostly 1) in byte planes."""
     return _planes(np.diff(ids, prepend=np.int64(0)).astype(np.uint64))
 
 
-def _ids_of(steps: np.ndarray) -> np.ndarray:
+def ids_of(steps: np.ndarray) -> np.ndarray:
     steps = np.asarray(steps)
     if steps.dtype == np.uint8:  # versions 3 and 4: uint64 byte planes (version 2: plain int64)
         if len(steps) % 8:
@@ -173,13 +186,12 @@ def _differs(value: np.ndarray, predicted: np.ndarray) -> np.ndarray:
     return d.reshape(len(d), int(np.prod(d.shape[1:]))).any(axis=1)
 
 
-def _nibbles(k: np.ndarray, escapes: list[np.ndarray]) -> np.ndarray:
-    """Zigzag-coded int64 steps ``k``, two to a byte (the first in the high four bits), the ones of
-    :data:`ESCAPE` or more as ESCAPE with their zigzag value appended to ``escapes``; empty when all zero."""
-    k = k.reshape(-1).astype(np.int64)
-    if not k.any():
+def _pack(z: np.ndarray, escapes: list[np.ndarray]) -> np.ndarray:
+    """uint64 values ``z`` two to a byte (the first in the high four bits), the ones of :data:`ESCAPE`
+    or more as ESCAPE with their value appended to ``escapes``; empty when all zero."""
+    z = z.reshape(-1)
+    if not z.any():
         return np.zeros(0, np.uint8)
-    z = ((k << 1) ^ (k >> 63)).view(np.uint64)
     escapes.append(z[z >= ESCAPE])
     four = np.minimum(z, ESCAPE).astype(np.uint8)
     if len(four) % 2:
@@ -187,10 +199,10 @@ def _nibbles(k: np.ndarray, escapes: list[np.ndarray]) -> np.ndarray:
     return (four[0::2] << 4) | four[1::2]
 
 
-def _steps(packed: np.ndarray, n: int, escapes: np.ndarray, used: int) -> tuple[np.ndarray, int]:
-    """(int64 steps, escapes used so far) of :func:`_nibbles` bytes holding ``n`` steps."""
+def _unpack(packed: np.ndarray, n: int, escapes: np.ndarray, used: int) -> tuple[np.ndarray, int]:
+    """(``n`` uint64 values, escapes used so far) of :func:`_pack` bytes."""
     if len(packed) == 0:
-        return np.zeros(n, np.int64), used
+        return np.zeros(n, np.uint64), used
     packed = np.asarray(packed, np.uint8)
     if len(packed) != (n + 1) // 2:
         raise ValueError(f"steps of {len(packed)} bytes for {n} values")
@@ -200,7 +212,18 @@ def _steps(packed: np.ndarray, n: int, escapes: np.ndarray, used: int) -> tuple[
     if used + len(big) > len(escapes):
         raise ValueError(f"{used + len(big)} escaped steps, {len(escapes)} in the message")
     z[big] = escapes[used:used + len(big)]
-    return ((z >> np.uint64(1)) ^ (np.uint64(0) - (z & np.uint64(1)))).view(np.int64), used + len(big)
+    return z, used + len(big)
+
+
+def _nibbles(k: np.ndarray, escapes: list[np.ndarray]) -> np.ndarray:
+    """Zigzag-coded int64 steps ``k`` (row-major), :func:`_pack`-ed."""
+    return _pack(_zigzag(k.reshape(-1)), escapes)
+
+
+def _steps(packed: np.ndarray, n: int, escapes: np.ndarray, used: int) -> tuple[np.ndarray, int]:
+    """(int64 steps, escapes used so far) of :func:`_nibbles` bytes holding ``n`` steps."""
+    z, used = _unpack(packed, n, escapes, used)
+    return _unzigzag(z), used
 
 
 def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
@@ -210,7 +233,7 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
     ``trend_of``: the trend of rows by id (:meth:`MapCoder.trend_of`; None: none)."""
     predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
     trend = trend_of(updated.ids) if trend_of else None
-    msg, masks, escapes = {"id_steps": _id_planes(updated.ids)}, [], []
+    msg, masks, escapes = {"id_steps": id_steps(updated.ids)}, [], []
     for name in RESIDUAL_FIELDS:
         value, pred = getattr(updated, name), getattr(predicted, name)
         rows = _differs(value, pred)
@@ -281,7 +304,7 @@ def encode_update_v3(state: SplatArrays, updated: SplatArrays, correction: dict[
     coding, plus empty ``_fix`` fields; no trend), for writing files of that version to compare with
     (tests, benchmarks/run_size.py)."""
     predicted = predict(_rows(state, updated.ids, sequence), correction, grids)
-    msg = {"id_steps": _id_planes(updated.ids)}
+    msg = {"id_steps": id_steps(updated.ids)}
     for name in RESIDUAL_FIELDS:
         value, pred = getattr(updated, name), getattr(predicted, name)
         if grids and name in GRIDS:
@@ -313,7 +336,7 @@ def decode_update(state: SplatArrays, msg, correction: dict[int, np.ndarray] | N
                   grids: dict[str, int] | None = None, trend_of: TrendOf | None = None) -> SplatArrays:
     """The updated rows of a decoded gslog_msgs/SplatUpdate (of any version: a version 4 one has
     ``changed``), given the map before the delta (and for version 4 the trend its encoder had)."""
-    ids = _ids_of(msg.id_steps)
+    ids = ids_of(msg.id_steps)
     predicted = predict(_rows(state, ids, sequence), correction, grids)
     if hasattr(msg, "changed"):
         values = _decode_update_v4(predicted, msg, grids, trend_of(ids) if trend_of else None)
@@ -331,40 +354,190 @@ def _along_rows(k: np.ndarray) -> np.ndarray:
     return np.diff(k, axis=0, prepend=np.zeros((1,) + k.shape[1:], np.int64))
 
 
-def encode_added(added: SplatArrays, grids: dict[str, int]) -> dict:
-    """Version 5 gslog_msgs/SplatRows of ``added`` (module docstring); all fields empty for no rows."""
+def _paired(q: np.ndarray) -> np.ndarray:
+    return np.stack([q[:, 0], q[:, 1] - q[:, 0]], axis=1)
+
+
+def _unpaired(k: np.ndarray) -> np.ndarray:
+    return np.stack([k[:, 0], k[:, 1] + k[:, 0]], axis=1)
+
+
+def encode_added(added: SplatArrays, grids: dict[str, int], version: str = "6") -> dict:
+    """gslog_msgs/SplatRows of ``added`` as format ``version`` (5 or 6: :data:`PAIRED`) codes them
+    (module docstring); all fields empty for no rows."""
     if len(added) == 0:
         return {name: np.zeros(0, np.uint8) for name in ("id_steps", *GRIDS, *(g + "_fix" for g in GRIDS), *ROW_INTS)} \
             | {"active": np.zeros(0, bool)}
-    msg = {"id_steps": _id_planes(added.ids), "active": added.active}
+    msg = {"id_steps": id_steps(added.ids), "active": added.active}
     for name in GRIDS:
         value = getattr(added, name)
         zero = np.zeros_like(value)
         grid = _step_grid(name, grids)
         q = quantum_steps(value, zero, *grid)
-        msg[name] = _zigzag_planes(_along_rows(q) if name in ROW_DELTA else q)
+        k = _along_rows(q) if name in ROW_DELTA else _paired(q) if name in PAIRED and version == "6" else q
+        msg[name] = _zigzag_planes(k)
         msg[name + "_fix"] = residual(value, from_steps(zero, q, *grid))
     for name in ROW_INTS:
         msg[name] = _zigzag_planes(_along_rows(getattr(added, name)))
     return msg
 
 
-def decode_added(msg, grids: dict[str, int]) -> SplatArrays:
-    """The added splats of a decoded gslog_msgs/SplatRows."""
+def decode_added(msg, grids: dict[str, int], version: str = "6") -> SplatArrays:
+    """The added splats of a decoded gslog_msgs/SplatRows of format ``version`` (5 or 6)."""
     if not grids:
         raise ValueError("added rows in grid quanta without the delta's grid_bits")
-    ids = _ids_of(msg.id_steps)
+    ids = ids_of(msg.id_steps)
     n = len(ids)
     values = {"ids": ids, "active": np.asarray(msg.active, bool)}
     for name in GRIDS:
         shape = (n,) + getattr(SplatArrays.empty(), name).shape[1:]
         k = _zigzag_values(getattr(msg, name), shape)
-        q = np.cumsum(k, axis=0) if name in ROW_DELTA else k
+        q = np.cumsum(k, axis=0) if name in ROW_DELTA else _unpaired(k) if name in PAIRED and version == "6" else k
         zero = np.zeros(shape, np.float32)
         values[name] = apply_residual(getattr(msg, name + "_fix"), from_steps(zero, q, *_step_grid(name, grids)))
     for name in ROW_INTS:
         values[name] = np.cumsum(_zigzag_values(getattr(msg, name), (n,)))
     return SplatArrays(**values)
+
+
+# --- version 6: the rows' bits grouped by what the coder knows of them, a row's steps in one byte --
+AGES = 8  # a row's age: deltas since its last update or its addition, capped at AGES - 1
+NEVER = -1  # a row's last fields when it was not updated since it was added
+JOINT = {"means": 6, "quats": 4, "colors": 6}  # base b: a changed row's steps of the field in one byte
+PAIRED = ("scales",)  # added rows: the second extent's quanta minus the first's (most splats are isotropic)
+
+
+def _update_keys(last: np.ndarray, age: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Per map row, the group its "updated" bit is written in: the fields its last update changed
+    (or none since added), whether it is active, its age."""
+    return ((last.astype(np.int64) + 1) * 2 + active) * AGES + age
+
+
+def _field_keys(j: int, last: np.ndarray, age: np.ndarray, chain: np.ndarray) -> np.ndarray:
+    """Per updated row, the group its bit of field ``j`` is written in: that bit in the row's last
+    update (2: none since added), the row's bits of the fields before ``j``, its age."""
+    before = np.where(last == NEVER, 2, (last >> j) & 1)
+    return ((before << j) + chain) * AGES + age
+
+
+def _grouped(bits: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    return bits[np.argsort(keys, kind="stable")]
+
+
+def _ungrouped(grouped: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    out = np.empty(len(keys), bool)
+    out[np.argsort(keys, kind="stable")] = grouped
+    return out
+
+
+def _joint(k: np.ndarray, base: int, escapes: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(a byte per row: its steps' zigzag values z, each capped at base - 1, as the digits of a number
+    in ``base``, first step lowest; the capped ones' z - (base - 1), row-major, :func:`_pack`-ed)."""
+    z = _zigzag(k)
+    if not z.any():
+        return np.zeros(0, np.uint8), np.zeros(0, np.uint8)
+    top = np.uint64(base - 1)
+    digits = np.minimum(z, top)
+    joint = (digits * np.uint64(base) ** np.arange(z.shape[1], dtype=np.uint64)).sum(axis=1).astype(np.uint8)
+    return joint, _pack(z[z >= top] - top, escapes)
+
+
+def _unjoint(joint: np.ndarray, more: np.ndarray, shape: tuple, base: int, escapes: np.ndarray,
+             used: int) -> tuple[np.ndarray, int]:
+    """(int64 steps of ``shape``, escapes used so far) of :func:`_joint`'s two fields."""
+    if len(joint) == 0:
+        return np.zeros(shape, np.int64), used
+    if len(joint) != shape[0]:
+        raise ValueError(f"joint steps of {len(joint)} bytes for {shape[0]} rows")
+    top = np.uint64(base - 1)
+    z = (np.asarray(joint, np.uint64)[:, None] // np.uint64(base) ** np.arange(shape[1], dtype=np.uint64)) % np.uint64(base)
+    capped = z == top
+    extra, used = _unpack(more, int(capped.sum()), escapes, used)
+    z[capped] += extra
+    return _unzigzag(z), used
+
+
+def encode_update_v6(state: SplatArrays, updated: SplatArrays, correction: dict[int, np.ndarray] | None,
+                     sequence: int, grids: dict[str, int] | None, trend_of: TrendOf | None,
+                     last: np.ndarray, age: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Version 6 gslog_msgs/SplatUpdate of ``updated`` (rows of ``state``; ``last`` and ``age`` per
+    row of ``state``: :class:`MapCoder`), and each updated row's fields (bit i: RESIDUAL_FIELDS[i]
+    differs from its prediction)."""
+    pos = _positions(state, updated.ids, sequence)
+    predicted = predict(state.take(pos), correction, grids)
+    trend = trend_of(updated.ids) if trend_of else None
+    upd = np.zeros(len(state), bool)
+    upd[pos] = True
+    groups, chain, escapes, msg = [_grouped(upd, _update_keys(last, age, state.active))], np.zeros(len(pos), np.int64), [], {}
+    for j, name in enumerate(RESIDUAL_FIELDS):
+        value, pred = getattr(updated, name), getattr(predicted, name)
+        rows = _differs(value, pred)
+        groups.append(_grouped(rows, _field_keys(j, last[pos], age[pos], chain)))
+        chain |= rows.astype(np.int64) << j
+        if name in FLAGS:
+            continue
+        value, pred = value[rows], pred[rows]
+        if value.dtype.kind == "i":
+            msg[name] = _nibbles(value - pred, escapes)
+            continue
+        grid = _step_grid(name, grids)
+        k = quantum_steps(value, pred, *grid) if grid else np.zeros(pred.shape, np.int64)
+        steps = _along(k, trend, name, rows)
+        if name in JOINT:
+            msg[name], msg[name + "_more"] = _joint(steps, JOINT[name], escapes)
+        else:
+            msg[name] = _nibbles(steps, escapes)
+        msg[name + "_fix"] = residual(value, from_steps(pred, k, *grid) if grid else pred)
+    msg["rows"] = np.packbits(np.concatenate(groups)) if len(pos) else np.zeros(0, np.uint8)
+    msg["escapes"] = _planes(np.concatenate(escapes)) if escapes else np.zeros(0, np.uint8)
+    return msg, chain
+
+
+def decode_update_v6(state: SplatArrays, msg, correction: dict[int, np.ndarray] | None, sequence: int,
+                     grids: dict[str, int] | None, trend_of: TrendOf | None,
+                     last: np.ndarray, age: np.ndarray) -> tuple[SplatArrays, np.ndarray]:
+    """The updated rows of a version 6 gslog_msgs/SplatUpdate and their fields (:func:`encode_update_v6`)."""
+    packed = np.asarray(msg.rows, np.uint8)
+    if not len(packed):
+        return SplatArrays.empty(), np.zeros(0, np.int64)
+    bits = np.unpackbits(packed).astype(bool)
+    m = len(state)
+    upd = _ungrouped(bits[:m], _update_keys(last, age, state.active)) if len(bits) >= m else None
+    n = int(upd.sum()) if upd is not None else 0
+    if upd is None or len(packed) != (m + len(RESIDUAL_FIELDS) * n + 7) // 8:
+        raise ValueError(f"map delta {sequence} does not fit the map before it ({len(packed)} bytes of row bits "
+                         f"for {m} rows)")
+    pos = np.flatnonzero(upd)
+    ids = state.ids[pos]
+    predicted = predict(state.take(pos), correction, grids)
+    trend = trend_of(ids) if trend_of else None
+    escaped = np.asarray(msg.escapes, np.uint8)
+    if len(escaped) % 8:
+        raise ValueError(f"escaped steps of {len(escaped)} bytes")
+    escapes = np.ascontiguousarray(escaped.reshape(8, -1).T).view(np.uint64).reshape(-1)
+    values, used, chain = {}, 0, np.zeros(n, np.int64)
+    for j, name in enumerate(RESIDUAL_FIELDS):
+        rows = _ungrouped(bits[m + j * n:m + (j + 1) * n], _field_keys(j, last[pos], age[pos], chain))
+        chain |= rows.astype(np.int64) << j
+        pred = getattr(predicted, name)
+        out = values[name] = pred.copy()
+        if name in FLAGS:
+            out[rows] = ~pred[rows]
+            continue
+        p = pred[rows]
+        if name in JOINT:
+            k, used = _unjoint(getattr(msg, name), getattr(msg, name + "_more"), p.shape, JOINT[name], escapes, used)
+        else:
+            k, used = _steps(getattr(msg, name), p.size, escapes, used)
+        k = _along(k.reshape(p.shape), trend, name, rows)
+        if p.dtype.kind == "i":
+            out[rows] = p + k
+            continue
+        grid = _step_grid(name, grids)
+        out[rows] = apply_residual(getattr(msg, name + "_fix"), from_steps(p, k, *grid) if grid else p)
+    if used != len(escapes):
+        raise ValueError(f"{len(escapes)} escaped steps, {used} of them used")
+    return SplatArrays(ids=ids, **values), chain
 
 
 def grid_fields(grids: dict[str, int] | None) -> dict:
@@ -411,16 +584,19 @@ class MapCoder:
     """The map as the run's deltas leave it, for coding the next delta against it (recorder and
     reader keep one each, fed the same deltas in sequence order)."""
 
-    def __init__(self, grids: dict[str, int] | None = None, version: str = "5") -> None:
+    def __init__(self, grids: dict[str, int] | None = None, version: str = "6") -> None:
         self.state = SplatArrays.empty()
         self.grids = grids  # the recorder's: the grids the back-end publishes on (None: full precision)
-        # "3" and "4": to write files to compare with
-        self.encode_update = {"3": encode_update_v3, "4": encode_update, "5": encode_update}[version]
-        self.code_added = version == "5" and bool(grids)  # added rows as SplatRows (else plain)
+        self.version = version  # of the deltas written; "3" to "5": to write files to compare with
+        self.code_added = version in ("5", "6") and bool(grids)  # added rows as SplatRows (else plain)
         self.correction: dict[int, np.ndarray] | None = None  # of the last applied pose graph, for the next delta
         # the sign of each value's last move (0: none yet), per float field: int8 like its values, a row per id of trend_ids
         self.trend_ids = np.zeros(0, np.int64)
         self.trend = {g: np.zeros(getattr(self.state, g).shape, np.int8) for g in GRIDS}
+        # per id of row_ids: the fields its last update changed (NEVER: none since added; version 6
+        # deltas keep it) and the number of deltas before the one that last updated or added it
+        self.row_ids, self.last, self.changed_at = (np.zeros(0, np.int64) for _ in range(3))
+        self.deltas = 0
 
     def pose_graph(self, result: PoseGraphResult) -> None:
         if result.applied:
@@ -430,9 +606,16 @@ class MapCoder:
         """The trend of rows ``ids``."""
         return {g: _by_id(self.trend_ids, t, ids) for g, t in self.trend.items()}
 
-    def _advance(self, delta: MapDelta) -> None:
+    def _history(self) -> tuple[np.ndarray, np.ndarray]:
+        """(last fields, age) per row of the map."""
+        last = _by_id(self.row_ids, self.last + 1, self.state.ids) - 1
+        at = _by_id(self.row_ids, self.changed_at + 1, self.state.ids) - 1
+        return last, np.minimum(self.deltas - 1 - np.where(at < 0, self.deltas - 1, at), AGES - 1)
+
+    def _advance(self, delta: MapDelta, fields: np.ndarray | None = None) -> None:
         """On to the map after ``delta``; the trend of its updated values that moved is the sign of
-        new minus old value (after a loop correction, that of the correction's move)."""
+        new minus old value (after a loop correction, that of the correction's move); ``fields``: of
+        its updated rows (:func:`encode_update_v6`), when known."""
         state = apply_map_delta(self.state, delta)
         trend = self.trend_of(state.ids)  # removed rows leave, added rows have none yet
         rows = np.searchsorted(state.ids, delta.updated.ids)
@@ -441,18 +624,35 @@ class MapCoder:
             new, was = getattr(delta.updated, g), getattr(old, g)
             sign = (new > was).astype(np.int8) - (new < was).astype(np.int8)  # NaN: no move
             trend[g][rows] = np.where(sign != 0, sign, trend[g][rows])
+        last = _by_id(self.row_ids, self.last + 1, state.ids) - 1  # added rows: NEVER
+        at = _by_id(self.row_ids, self.changed_at + 1, state.ids) - 1
+        at[at < 0] = self.deltas
+        if fields is not None:
+            last[rows], at[rows] = fields, self.deltas
         self.state, self.trend_ids, self.trend = state, state.ids, trend
+        self.row_ids, self.last, self.changed_at, self.deltas = state.ids, last, at, self.deltas + 1
 
     def encode(self, delta: MapDelta) -> tuple[dict, dict]:
         """(SplatUpdate message, correction and grid fields) of ``delta``; then moves on to the map after it."""
         correction, self.correction = self.correction, None
-        update = self.encode_update(self.state, delta.updated, correction, delta.sequence, self.grids, self.trend_of)
-        self._advance(delta)
+        fields = None
+        if self.version == "6":
+            update, fields = encode_update_v6(self.state, delta.updated, correction, delta.sequence, self.grids,
+                                              self.trend_of, *self._history())
+        else:
+            code = encode_update_v3 if self.version == "3" else encode_update
+            update = code(self.state, delta.updated, correction, delta.sequence, self.grids, self.trend_of)
+        self._advance(delta, fields)
         return update, {**correction_fields(correction), **grid_fields(self.grids)}
 
     def decode(self, delta: MapDelta, update_msg, correction: dict[int, np.ndarray] | None,
                grids: dict[str, int] | None = None) -> MapDelta:
         """``delta`` (everything but its updated rows decoded) with its updated rows; moves on."""
-        delta.updated = decode_update(self.state, update_msg, correction, delta.sequence, grids, self.trend_of)
-        self._advance(delta)
+        fields = None
+        if hasattr(update_msg, "rows"):
+            delta.updated, fields = decode_update_v6(self.state, update_msg, correction, delta.sequence, grids,
+                                                     self.trend_of, *self._history())
+        else:
+            delta.updated = decode_update(self.state, update_msg, correction, delta.sequence, grids, self.trend_of)
+        self._advance(delta, fields)
         return delta

@@ -17,7 +17,7 @@ import numpy as np
 from gslog import cdr
 from gslog import messages as M
 from gslog import run_format as R
-from gslog.map_codec import MapCoder, correction_from, decode_added, encode_added, grids_from
+from gslog.map_codec import MapCoder, correction_from, decode_added, encode_added, grids_from, id_steps, ids_of
 from slam.events import (
     DroppedFrame, KeyframeDecision, LoopCandidate, LoopEdge, MapDelta, MapSnapshot, PoseEstimate,
     PoseGraphResult, SplatArrays, Timing, apply_map_delta,
@@ -135,12 +135,29 @@ string reason              # first, covisibility, distance, covisibility+distanc
                                 R.optional_value(m.covisibility), R.optional_value(m.distance), m.reason)
 
 
+ID_LISTS = ("removed_ids", "activated_ids", "deactivated_ids")
+
+
+def _id_lists(e: MapDelta, version: str) -> dict:
+    """A delta's id lists as its message holds them: id steps (format 6), plain int64 before."""
+    if version == "6":
+        return {name[:-1] + "_steps": id_steps(getattr(e, name)) for name in ID_LISTS}
+    return {name: getattr(e, name) for name in ID_LISTS}
+
+
+def _id_lists_of(m) -> dict:
+    if hasattr(m, "removed_id_steps"):
+        return {name: ids_of(getattr(m, name[:-1] + "_steps")) for name in ID_LISTS}
+    return {name: np.asarray(getattr(m, name), np.int64) for name in ID_LISTS}
+
+
 class Delta(EventSpec):
     event, topic, schema = MapDelta, R.MAP_DELTA_TOPIC, "gslog_msgs/msg/MapDelta"
     definition = """\
-# A change of the back-end map. Apply in sequence order: drop removed_ids, overwrite the rows of
+# A change of the back-end map. Apply in sequence order: drop the removed ids, overwrite the rows of
 # updated (all fields; decoded against the map before this delta), append added (added_rows when
-# the map is on grids, added otherwise), then set active for activated_ids / deactivated_ids.
+# the map is on grids, added otherwise), then set active for the activated / deactivated ids. Ids are
+# sorted, written as id steps: uint64 byte planes of the first id, then each id minus the previous one.
 std_msgs/Header header   # stamp: the sensor time of the keyframe that caused it
 uint32 frame_index
 int32 keyframe_id
@@ -149,10 +166,10 @@ bool synced              # the front-end tracks against this map from now on
 string reason            # init, keyframe, loop, refine, iteration
 SplatArray added         # plain, when the map is published at full precision (grid_bits empty)
 SplatRows added_rows     # coded in grid quanta, when it is on grids
-int64[] removed_ids
+uint8[] removed_id_steps
 SplatUpdate updated
-int64[] activated_ids
-int64[] deactivated_ids
+uint8[] activated_id_steps
+uint8[] deactivated_id_steps
 int32[] correction_keyframes  # a loop correction: the keyframes it moved (their splats move with them)
 float64[] correction     # 16 per keyframe: row-major 4x4 map motion T_after * T_before^-1
 uint8[] grid_bits        # published map's grids b: means (2^-b m), quats, scales (b significant bits), colors, opacities, d_c; empty: exact
@@ -170,26 +187,26 @@ float64[<=1] loss        # mean mapping loss over them; empty when there were no
         coded = ctx.coder.code_added
         update, correction = ctx.coder.encode(e)
         added = {"added": splat_array(SplatArrays.empty() if coded else e.added),  # (older schemas: no added_rows)
-                 "added_rows": encode_added(e.added if coded else SplatArrays.empty(), ctx.coder.grids or {})}
+                 "added_rows": encode_added(e.added if coded else SplatArrays.empty(), ctx.coder.grids or {},
+                                            ctx.coder.version)}
         return {
             "header": _header(e.stamp_ns), "frame_index": e.frame_index, "keyframe_id": e.keyframe_id,
             "sequence": e.sequence, "synced": bool(e.synced), "reason": e.reason,
-            **added, "removed_ids": e.removed_ids, "updated": update,
-            "activated_ids": e.activated_ids, "deactivated_ids": e.deactivated_ids, **correction,
+            **added, **_id_lists(e, ctx.coder.version), "updated": update, **correction,
             "n_splats": e.n_splats, "n_active": e.n_active, "iterations": e.iterations, "loss": R.optional(e.loss)}
 
     def read(self, m, ctx: Context) -> MapDelta:
-        """Added rows of version 5 are decoded from their quanta; updated rows of versions 2 to 5 against
-        the context's map (every delta before this one, in order; the message's own fields say which
-        version coded them); version 1 rows are plain."""
+        """Added rows of versions 5 and 6 are decoded from their quanta; updated rows of versions 2 to 6
+        against the context's map (every delta before this one, in order; the message's own fields say
+        which version coded them); version 1 rows are plain."""
         plain = hasattr(m.updated, "ids")  # version 1: a SplatArray
-        coded = hasattr(m, "added_rows") and len(m.added_rows.id_steps) > 0  # version 5, on grids
+        coded = hasattr(m, "added_rows") and len(m.added_rows.id_steps) > 0  # versions 5 and 6, on grids
+        version = "6" if hasattr(m.updated, "rows") else "5"
         d = MapDelta(
             stamp_ns=_stamp(m), frame_index=m.frame_index, keyframe_id=m.keyframe_id,
             sequence=m.sequence, synced=m.synced, reason=m.reason,
-            added=decode_added(m.added_rows, grids_from(m)) if coded else splats_of(m.added),
-            removed_ids=m.removed_ids, updated=splats_of(m.updated) if plain else SplatArrays.empty(),
-            activated_ids=m.activated_ids, deactivated_ids=m.deactivated_ids, n_splats=m.n_splats,
+            added=decode_added(m.added_rows, grids_from(m), version) if coded else splats_of(m.added),
+            **_id_lists_of(m), updated=splats_of(m.updated) if plain else SplatArrays.empty(), n_splats=m.n_splats,
             n_active=m.n_active, iterations=m.iterations, loss=R.optional_value(m.loss))
         if plain:
             ctx.coder.state = apply_map_delta(ctx.coder.state, d)
@@ -364,10 +381,20 @@ def decode(schema_name: str, data: bytes, text: str | None = None):
 _SEP = M.msgdef("", ("x", "")).splitlines()[1] + "\n"  # between a definition and each dependency's
 
 
+def map_delta_v5_schema() -> str:
+    """gslog_msgs/MapDelta as format version 5 defined it (its SplatUpdate: ids, a mask per field, four
+    bits a step), for writing version-5 files to compare with (tests, benchmarks/run_size.py;
+    ``Context(grids, version="5")``)."""
+    text = SCHEMAS[Delta.schema].replace(R.SPLAT_UPDATE_DEFINITION.rstrip("\n"), R.SPLAT_UPDATE_V5_DEFINITION.rstrip("\n"))
+    for name in ID_LISTS:
+        text = text.replace(f"uint8[] {name[:-1]}_steps\n", f"int64[] {name}\n")
+    return text
+
+
 def map_delta_v4_schema() -> str:
     """gslog_msgs/MapDelta as format version 4 defined it (added rows plain only), for writing version-4
     files to compare with (tests, benchmarks/run_size.py; ``Context(grids, version="4")``)."""
-    main, *deps = SCHEMAS[Delta.schema].split(_SEP)
+    main, *deps = map_delta_v5_schema().split(_SEP)
     main = "\n".join(line for line in main.splitlines() if not line.startswith("SplatRows added_rows")) + "\n"
     return main + "".join(_SEP + d for d in deps if not d.startswith("MSG: gslog_msgs/SplatRows"))
 
@@ -387,7 +414,7 @@ def map_delta_v3_schema() -> str:
     """gslog_msgs/MapDelta as format version 3 defined it (its SplatUpdate: every row of every
     field), for writing version-3 files to compare with (tests, benchmarks/run_size.py; their
     updated rows from ``Context(grids, version="3")``)."""
-    return map_delta_v4_schema().replace(R.SPLAT_UPDATE_DEFINITION.rstrip("\n"), R.SPLAT_UPDATE_V3_DEFINITION.rstrip("\n"))
+    return map_delta_v4_schema().replace(R.SPLAT_UPDATE_V5_DEFINITION.rstrip("\n"), R.SPLAT_UPDATE_V3_DEFINITION.rstrip("\n"))
 
 
 def map_delta_v1_message(message: dict, updated) -> dict:

@@ -39,11 +39,13 @@ MAP_FRAME = "map"  # the SLAM's own frame (its first camera): every estimate and
 CAMERA_FRAME = "slam_camera"  # the estimated camera (child of map in /tf)
 
 # --- metadata records -----------------------------------------------------------------------
-# 5: added rows on grids coded in quanta (gslog_msgs/SplatRows); 4: updated rows only where they differ from their prediction, steps four bits each; 3: the map
+# 6: which rows and fields a delta updates as bits grouped by what the map coder knows of each row,
+# a row's three or four steps in one byte, an added splat's second extent against its first; 5: added
+# rows on grids coded in quanta (gslog_msgs/SplatRows); 4: updated rows only where they differ from their prediction, steps four bits each; 3: the map
 # published on grids, updated rows in grid quanta; 2: updated map rows coded against their
 # prediction (gslog.map_codec); 1: plain rows
-FORMAT_VERSION = "5"
-READABLE_VERSIONS = ("1", "2", "3", "4", "5")
+FORMAT_VERSION = "6"
+READABLE_VERSIONS = ("1", "2", "3", "4", "5", "6")
 RUN_METADATA = "gslog.run"  # provenance: session hash, versions, platform, seed
 CONFIG_METADATA = "gslog.config"  # the fully resolved config, dotted keys -> JSON values
 SUMMARY_METADATA = "gslog.run_summary"  # written at the end (or on Ctrl-C)
@@ -90,7 +92,7 @@ uint8[] means            # N*3 (quanta: 2^-means_bits m)
 uint8[] means_fix
 uint8[] quats            # N*4 (quanta: 2^-quats_bits)
 uint8[] quats_fix
-uint8[] scales           # N*2 (quanta: the last of scales_bits significant bits)
+uint8[] scales           # N*2 (quanta: the last of scales_bits significant bits; format 6: the second q minus the first)
 uint8[] scales_fix
 uint8[] colors           # N*3 (quanta: 2^-colors_bits)
 uint8[] colors_fix
@@ -104,6 +106,49 @@ uint8[] t_l              # N
 """
 
 SPLAT_UPDATE_DEFINITION = """\
+# Rows of the map overwritten by a delta, coded against the values they are predicted to have
+# (gslog.map_codec, format 6): their values before the delta, moved by the delta's correction when it
+# has one (and back onto the delta's grids). `rows` says which rows of the map (before the delta, in
+# id order) are updated and, for each of those N rows, which fields differ from the prediction (in
+# their bits); only those carry anything: a float field on a grid (MapDelta.grid_bits) whole grid
+# quanta from the prediction, and its _fix field the bits of the new values XOR those of prediction +
+# steps (without grids: no steps, the _fix field XOR the prediction's bits); an integer field the
+# difference (mod 2^64); a bool field is the prediction negated. The bits of `rows` are grouped by
+# what the reader knows of each row from the deltas before (gslog.map_codec.MapCoder): a stable sort
+# of the rows by a key, per part. A float's step is written negated when the value's trend is down:
+# the sign of its last move in the run (none before any; NaN is no move). Steps are zigzag-coded
+# (0, -1, 1, ... -> 0, 1, 2, ...), row-major; four-bit fields hold two to a byte (the first in the
+# high four bits, a last odd one padded with 0), 15 meaning the step is the next one in escapes. Any
+# field is empty when all its values are zero.
+# rows: bits, most significant first. First one per map row (set: updated), the rows sorted by
+# ((last + 1) * 2 + active) * 8 + age; then per field, in the order means quats scales colors
+# opacities active t_c d_c t_l, one per updated row (set: differs from its prediction), the rows
+# sorted by ((before << j) + chain) * 8 + age. last: the fields (bit j: field j) the row's last update
+# changed, -1 if none since it was added; age: deltas since the one that last updated or added it, at
+# most 7; before: bit j of last (2 when last is -1); chain: the row's bits of the fields before field j.
+uint8[] rows             # empty when no row is updated
+uint8[] means            # a byte per changed row: its 3 steps' zigzag values z, each capped at 5, as z0 + 6 z1 + 36 z2 (quanta: 2^-means_bits m)
+uint8[] means_more       # z - 5 of the capped ones, row-major, four bits each
+uint8[] quats            # a byte per changed row: 4 steps, each capped at 3, as z0 + 4 z1 + 16 z2 + 64 z3 (quanta: 2^-quats_bits)
+uint8[] quats_more       # z - 3 of the capped ones, four bits each
+uint8[] scales           # 2 steps per changed row, four bits each (quanta: the last of scales_bits significant bits, the leading bit counted)
+uint8[] colors           # a byte per changed row: 3 steps, each capped at 5, as z0 + 6 z1 + 36 z2 (quanta: 2^-colors_bits)
+uint8[] colors_more      # z - 5 of the capped ones, four bits each
+uint8[] opacities        # 1 step per changed row, four bits each (quanta: 2^-opacities_bits)
+uint8[] t_c              # 1 each, int64, four bits each
+uint8[] d_c              # 1 each, four bits each (quanta: 2^-d_c_bits m)
+uint8[] t_l              # 1 each, int64, four bits each
+uint8[] escapes          # the zigzag steps written as 15 above, in field order, as uint64 byte planes
+uint8[] means_fix        # float32 XOR byte planes of the changed rows' values; empty when exact
+uint8[] quats_fix
+uint8[] scales_fix
+uint8[] colors_fix
+uint8[] opacities_fix
+uint8[] d_c_fix
+"""
+
+# gslog_msgs/SplatUpdate of format versions 4 and 5 (still read; gslog.run_events.map_delta_v5_schema)
+SPLAT_UPDATE_V5_DEFINITION = """\
 # N rows of the map overwritten by a delta, coded against the values they are predicted to have
 # (gslog.map_codec): their values before the delta, moved by the delta's correction when it has
 # one (and back onto the delta's grids). Per field, only the rows whose value differs from the

@@ -91,7 +91,7 @@ def test_a_delta_that_does_not_fit_the_map_is_bad_input(tmp_path):
     with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}}) as rec:
         rec._ctx.coder.state = first  # coded against a map whose delta is not in the file (a lost message)
         rec.record([_delta(1, "keyframe", first, later)])
-    with open_run(path) as run, pytest.raises(InputError, match="updates ids that are not in the map"):
+    with open_run(path) as run, pytest.raises(InputError, match="map delta 1 does not fit the map before it"):
         run.map_deltas()
 
 
@@ -102,7 +102,7 @@ def test_version_1_run_files_still_read(tmp_path):
     path = tmp_path / "v1.mcap"
     with McapWriter(path, {R.RUN_METADATA: {"format_version": "1"}},
                     schemas={E.Delta.schema: map_delta_v1_schema()}) as w:
-        ctx = E.Context()
+        ctx = E.Context(version="4")  # format 4's coding: version 1 files took its message with plain rows
         for d in deltas:
             (topic, msg), = event_messages(d, ctx)
             w.write(topic, E.Delta.schema, d.stamp_ns, map_delta_v1_message(msg, splat_array(d.updated)))
@@ -158,12 +158,12 @@ def test_version_3_grid_quanta_are_exact_for_any_value_and_cheap_on_the_grid():
 
 def test_a_newer_format_version_is_a_one_line_error(tmp_path, gslog_cli):
     path = tmp_path / "future.mcap"
-    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "6"}}) as rec:
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": "7"}}) as rec:
         rec.record([_delta(0, "init", SplatArrays.empty(), splats(3))])
-    with pytest.raises(InputError, match="run format version 6; this gslog reads versions 1, 2, 3, 4, 5"):
+    with pytest.raises(InputError, match="run format version 7; this gslog reads versions 1, 2, 3, 4, 5, 6"):
         open_run(path)
     r = gslog_cli("export", path, "--ply", tmp_path / "m.ply")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 6" in r.stderr
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "format version 7" in r.stderr
 
 
 # --- format 4 -----------------------------------------------------------------------------------
@@ -177,8 +177,8 @@ def _same_bits(a: SplatArrays, b: SplatArrays) -> bool:
 
 def _round_trip(state: SplatArrays, updated: SplatArrays, correction=None, grids=GRIDS) -> dict:
     msg = C.encode_update(state, updated, correction, 1, grids)
-    data = E.encode(R.SPLAT_UPDATE, msg, R.SPLAT_UPDATE_DEFINITION)  # through CDR, as the file holds it
-    decoded = C.decode_update(state, E.decode(R.SPLAT_UPDATE, data, R.SPLAT_UPDATE_DEFINITION), correction, 1, grids)
+    data = E.encode(R.SPLAT_UPDATE, msg, R.SPLAT_UPDATE_V5_DEFINITION)  # through CDR, as the file holds it
+    decoded = C.decode_update(state, E.decode(R.SPLAT_UPDATE, data, R.SPLAT_UPDATE_V5_DEFINITION), correction, 1, grids)
     assert _same_bits(decoded, updated)
     return msg
 
@@ -315,9 +315,11 @@ def test_format_4_codes_steps_along_each_values_last_move_and_a_recorded_run_reb
         updates = [E.decode(m.schema.name, m.data, m.schema.data.decode()).updated
                    for m in run.raw_messages([R.MAP_DELTA_TOPIC])]
     assert len(rebuilt) == len(states) and all(_same_bits(a, b) for a, b in zip(rebuilt, states))
-    # -3 quanta is zigzag 5 the first time; then the values' trend is down, and the same move is coded as +3 (6)
-    means = [u.means.tolist() for u in updates[1:]]
-    assert means[0] == [0x55] * 30 and means[1] == means[2] == [0x66] * 30
+    # -3 quanta is zigzag 5 the first time; then the values' trend is down, and the same move is coded as +3 (6).
+    # Format 6 writes a row's three steps in one byte, each capped at 5 (5 + 6·5 + 36·5 = 215), and z - 5 of
+    # the capped ones four bits each (all zero the first time: empty)
+    means = [(u.means.tolist(), u.means_more.tolist()) for u in updates[1:]]
+    assert means[0] == ([215] * 20, []) and means[1] == means[2] == ([215] * 20, [0x11] * 30)
 
 
 def _added_round_trip(added: SplatArrays, grids=GRIDS) -> dict:
@@ -357,17 +359,113 @@ def test_version_4_run_files_still_read_and_format_5_rebuilds_the_same_maps(tmp_
     states.append(SplatArrays.concat([rounded(_nudged(states[0]), CFG), rounded(splats(40, 1000, seed=8), CFG)]))
     events = [_delta(0, "init", SplatArrays.empty(), states[0]), _delta(1, "keyframe", states[0], states[1])]
     rebuilt = {}
-    for version, text in (("4", E.map_delta_v4_schema()), ("5", E.SCHEMAS[E.Delta.schema])):
+    for version, text in (("4", E.map_delta_v4_schema()), ("5", E.map_delta_v5_schema()), ("6", E.SCHEMAS[E.Delta.schema])):
         path = tmp_path / f"v{version}.mcap"
         with McapWriter(path, {R.RUN_METADATA: {"format_version": version}},
                         schemas={**E.SCHEMAS, E.Delta.schema: text}) as w:
             ctx = E.Context(GRIDS, version=version)
             for e in events:
                 for topic, msg in event_messages(e, ctx):
-                    if version == "5":
+                    if version != "4":
                         assert len(msg["added"]["ids"]) == 0 and len(msg["added_rows"]["id_steps"]) > 0
                     w.write(topic, E.TOPIC_SCHEMAS[topic], e.stamp_ns, msg)
         with open_run(path) as run:
             rebuilt[version] = [s for _, _, s in run.map_states()]
-    for version in ("4", "5"):
+    for version in ("4", "5", "6"):
         assert len(rebuilt[version]) == 2 and all(_same_bits(a, b) for a, b in zip(rebuilt[version], states))
+
+
+# --- format 6 -----------------------------------------------------------------------------------
+def _record_and_rebuild(path, events, grids=GRIDS) -> list[SplatArrays]:
+    config = {"publish.enabled": "true", **{f"publish.{g}_bits": str(b) for g, b in grids.items()}} if grids else {}
+    with RunRecorder(path, {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION}, R.CONFIG_METADATA: config}) as rec:
+        rec.record(events)
+    with open_run(path) as run:
+        return [s for _, _, s in run.map_states()]
+
+
+def _moved(rng, s: SplatArrays, grids) -> SplatArrays:
+    """``s`` with random rows changed as mapping changes them: some fields by a few quanta, some far
+    (escaped), some off the grids or to NaN, flags flipped, anchors moved."""
+    out = s.take(np.arange(len(s)))
+    for name in ("means", "quats", "scales", "colors", "opacities", "d_c"):
+        a = getattr(out, name)
+        rows = rng.uniform(size=len(a)) < 0.4
+        steps = rng.choice([-2, -1, 1, 1, 2, 3, 40, -300], size=a.shape).astype(np.float32) * np.float32(2.0 ** -7)
+        a[rows] += steps[rows]
+        a[rng.uniform(size=a.shape) < 0.01] = np.float32(0.1234567)  # off any grid
+    out.colors[rng.uniform(size=len(out)) < 0.01, 0] = np.nan
+    out.active[rng.uniform(size=len(out)) < 0.1] ^= True
+    out.t_c[rng.uniform(size=len(out)) < 0.3] += 1
+    return rounded(out, PublishConfig(**{f"{g}_bits": b for g, b in grids.items()})) if grids else out
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_format_6_rebuilds_every_state_of_a_run_of_random_deltas_bit_exactly(tmp_path, seed):
+    """Rows updated, removed, added, activated and moved by loop corrections over several deltas, with
+    and without grids: the reader groups each delta's row bits by the same history as the writer."""
+    rng = np.random.default_rng(seed)
+    grids = GRIDS if seed % 2 == 0 else None
+    first = splats(300, seed=seed)
+    states = [rounded(first, CFG) if grids else first]
+    events: list = [_delta(0, "init", SplatArrays.empty(), states[0])]
+    for i in range(1, 7):
+        s = _moved(rng, states[-1], grids)
+        s = s.take(np.flatnonzero(rng.uniform(size=len(s)) > 0.05))  # some rows removed
+        new = splats(40, 1000 * i, seed=seed + i)
+        s = SplatArrays.concat([s, rounded(new, CFG) if grids else new])
+        if i in (3, 5):  # a loop: every splat moves with its anchor keyframe, then some more
+            ids = np.unique(states[-1].t_c)
+            before = np.stack([rigid(rng) for _ in ids])
+            pgo = PoseGraphResult(10 * i, 1.0, 0.1, 4, ids, before, np.stack([rigid(rng) @ T for T in before]), True)
+            moved = C.predict(states[-1], C.correction_of(pgo), grids)
+            s = SplatArrays.concat([_moved(rng, moved, grids), rounded(new, CFG) if grids else new])
+            events.append(pgo)
+        events.append(_delta(i, "loop" if i in (3, 5) else "keyframe", states[-1], s))
+        states.append(s)
+    rebuilt = _record_and_rebuild(tmp_path / "run.mcap", events, grids)
+    assert len(rebuilt) == len(states) and all(_same_bits(a, b) for a, b in zip(rebuilt, states))
+
+
+def test_format_6_groups_the_row_bits_by_each_rows_history_and_codes_a_rows_steps_in_one_byte(tmp_path):
+    """The same 100 rows of 1000 move every delta: from the second delta on, the "updated" bits of the
+    rows whose last update moved their centres come last, all set, so they cost almost nothing; a row's
+    three centre steps are one byte."""
+    q = np.float32(2.0 ** -CFG.means_bits)
+    states = [rounded(splats(1000, seed=3), CFG)]
+    states[0].active[:] = True
+    for _ in range(4):
+        s = states[-1].take(np.arange(len(states[-1])))
+        s.means[100:200] += np.array([1, 0, -1], np.float32) * q
+        states.append(s)
+    events = [_delta(0, "init", SplatArrays.empty(), states[0])]
+    events += [_delta(i, "keyframe", states[i - 1], states[i]) for i in range(1, len(states))]
+    ctx = E.Context(GRIDS)
+    coded = [msg["updated"] for e in events for topic, msg in event_messages(e, ctx)]
+    rows = [np.unpackbits(u["rows"]) for u in coded[1:]]
+    assert all(len(r) == (1000 + 9 * 100 + 7) // 8 * 8 for r in rows)
+    assert rows[0][:1000].sum() == 100  # first move: no history, the rows in id order (all never updated)
+    assert np.flatnonzero(rows[0][:1000]).tolist() == list(range(100, 200))
+    for r in rows[1:]:  # then: the 900 untouched rows first, the 100 that moved their centres last
+        assert r[:900].sum() == 0 and r[900:1000].all()
+        assert r[1000:1100].all() and not r[1100:1000 + 9 * 100].any()  # centres changed, no other field
+    # steps +1, 0, -1 along the values' trend: zigzag 2, 0, 2 once the trend is known (first: 2, 0, 1)
+    assert coded[1]["means"].tolist() == [2 + 0 * 6 + 1 * 36] * 100 and len(coded[1]["means_more"]) == 0
+    assert all(u["means"].tolist() == [2 + 0 * 6 + 2 * 36] * 100 for u in coded[2:])
+    rebuilt = _record_and_rebuild(tmp_path / "run.mcap", events)
+    assert all(_same_bits(a, b) for a, b in zip(rebuilt, states))
+
+
+def test_format_6_codes_an_added_splats_second_extent_against_its_first():
+    iso = rounded(splats(200, seed=9), CFG)
+    iso.scales[:, 1] = iso.scales[:, 0]
+    iso.scales[:3, 1] *= np.float32(1.5)  # three anisotropic splats
+    msg = _added_round_trip(iso)
+    k = C._zigzag_values(msg["scales"], (200, 2))
+    assert np.flatnonzero(k[:, 1]).tolist() == [0, 1, 2]
+    old = C.encode_added(iso, GRIDS, version="5")
+    assert not np.array_equal(C._zigzag_values(old["scales"], (200, 2))[:, 1], k[:, 1])
+    text = R.SPLAT_ROWS_DEFINITION
+    back = C.decode_added(E.decode("gslog_msgs/msg/SplatRows", E.encode("gslog_msgs/msg/SplatRows", old, text), text),
+                          GRIDS, version="5")
+    assert _same_bits(back, iso)
