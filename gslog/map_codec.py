@@ -1,4 +1,4 @@
-"""Lossless coding of map deltas against the map before them (run format versions 2 to 5).
+"""Lossless coding of map deltas against the map before them (run format versions 2 to 6).
 
 Mapping nudges many splats it sees at every keyframe, so a delta's ``updated`` rows are much of
 the map, each a little different from its previous value. They are recorded as residuals against
@@ -38,6 +38,23 @@ sample at 320×240 the added rows took 223 KB as plain arrays and 152 KB so (zst
 version 5, and without grids, they are plain typed arrays (a ROS 2 tool reads those without gslog).
 Ids of updated (and added) rows are written as steps (the first id, then the differences), which are
 small: since version 3 as uint64 byte planes, so the seven high planes are zero runs.
+
+Version 6 (:func:`encode_update_v6`). Version 5's ids and per-field row masks were a third of a run,
+and close to their entropy taken alone: whether a row is re-sent is a coin with p ≈ 2/3 for most
+active rows. But it is far from random given the row's history: a row whose centre moved at the last
+sync likely moves again, a row untouched for a while or inactive likely not. The coder keeps, per
+row, the fields its last update changed and how many deltas ago that was (:class:`MapCoder`), and
+writes the bits grouped by them: a stable sort of the rows by a key of that history (and, for a
+field's bit, of the row's bits of the fields before it), then packed. The reader knows the same
+history, sorts the same way and puts the bits back. Grouped, zstd's byte coder sees long runs of
+near-certain bits and bytes of bits with one probability, so it codes them near their entropy given
+the history; no entropy coder of gslog's own is needed. "Updated" is a bit per map row, so no ids are
+written. A changed row's three centre (colour) steps or four rotation steps are one byte, the
+digits of their zigzag values each capped at 5 (3), the capped ones' excess four bits each: the
+byte's Huffman code then learns how a row's steps go together, which four-bit pairs of steps from
+different rows could not. Added rows write a splat's second extent as its quanta minus the first's
+(99 % of the splats are round), and a delta's removed, activated and deactivated ids are id steps.
+On the loop-closure test's tour: 3.262 MB in version 5 → 2.976 MB, the same events.
 """
 from __future__ import annotations
 

@@ -79,7 +79,7 @@ int64[] t_l              # N: last observing keyframe id
 """
 
 SPLAT_ROWS_DEFINITION = """\
-# N splats a map delta adds (format 5, the map on grids: MapDelta.grid_bits), sorted by id, coded in
+# N splats a map delta adds (formats 5 and 6, the map on grids: MapDelta.grid_bits), sorted by id, coded in
 # grid quanta (gslog.map_codec.encode_added): each float's q = its value in whole quanta (absolute
 # grids: value * 2^bits rounded; scales: the float's bits shifted down to the last of its significant
 # bits, the leading bit counted). means and d_c carry each row's q minus the previous row's (the first

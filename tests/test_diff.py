@@ -246,3 +246,53 @@ def test_tolerance_mapping_and_chamfer():
     p = np.random.default_rng(0).normal(size=(700, 3))
     assert np.isclose(chamfer_distance(p, p + [0.0, 0.0, 1e-3]), 1e-3, rtol=1e-6)
     assert Settings(assoc="tum").to_dict()["max_diff_s"] == 0.02
+
+
+def _rerecorded(run_path, path, version: str, change=None):
+    """The events of a run recorded again as format ``version`` (its map deltas coded that way),
+    ``change`` applied to each map delta first."""
+    from gslog import run_events as E
+    from gslog import run_format as R
+    from gslog.map_codec import grids_of_config
+    from gslog.mcap_io import McapWriter
+    from gslog.recorder import event_messages
+    from gslog.run_reader import open_run
+    from slam.events import MapDelta
+
+    with open_run(run_path) as run:
+        meta = {k: v for k, v in run.metadata.items() if k != R.SUMMARY_METADATA}
+        events = [e for _, _, e in run.iter_events(written_order=True)]
+    text = {"5": E.map_delta_v5_schema(), "6": E.SCHEMAS[E.Delta.schema]}[version]
+    schemas = {**E.SCHEMAS, E.Delta.schema: text}
+    with McapWriter(path, {**meta, R.RUN_METADATA: {**meta[R.RUN_METADATA], "format_version": version}},
+                    schemas=schemas) as w:
+        ctx = E.Context(grids_of_config(meta.get(R.CONFIG_METADATA)), version)
+        for e in events:
+            if isinstance(e, MapDelta) and change is not None:
+                change(e)
+            for topic, msg in event_messages(e, ctx):
+                schema = E.TOPIC_SCHEMAS[topic]
+                w.write_encoded(topic, schema, e.stamp_ns, E.encode(schema, msg, schemas[schema]))
+    return path
+
+
+def test_map_deltas_compare_by_what_they_decode_to_whatever_format_coded_them(tiny_run, tmp_path):
+    """A run written in format 5 and the same run in format 6 have different map-delta bytes but the same
+    deltas: their streams compare equal. One centre moved by a quantum in one delta is a difference."""
+    from gslog import run_format as R
+    from gslog.diff import load_record
+    from gslog.run_reader import open_run
+
+    path, _ = tiny_run
+    v5 = _rerecorded(path, tmp_path / "v5.mcap", "5")
+    with open_run(path) as a, open_run(v5) as b:
+        assert [m.data for m in a.raw_messages([R.MAP_DELTA_TOPIC])] != [m.data for m in b.raw_messages([R.MAP_DELTA_TOPIC])]
+    streams = [load_record(p, with_streams=True).streams for p in (path, v5)]
+    assert streams[0][R.MAP_DELTA_TOPIC] == streams[1][R.MAP_DELTA_TOPIC] and len(streams[0][R.MAP_DELTA_TOPIC]) > 2
+
+    def nudge(d):
+        if d.sequence == 2 and len(d.updated):
+            d.updated.means[0, 0] += np.float32(2.0 ** -10)
+    changed = load_record(_rerecorded(path, tmp_path / "changed.mcap", "6", nudge), with_streams=True).streams
+    differing = [i for i, (x, y) in enumerate(zip(streams[0][R.MAP_DELTA_TOPIC], changed[R.MAP_DELTA_TOPIC])) if x != y]
+    assert differing and differing[0] == 2  # the changed delta is the first that differs

@@ -6,7 +6,8 @@ DiffResult (``to_dict()``: the --json report) → report (the terminal text). Co
 - poses: per-frame translation/rotation of B from A, raw (runs of one session share a world frame);
 - ATE and RPE of B w.r.t. A, and of each w.r.t. ground truth (A's, else B's, else ``--ground-truth``);
 - keyframe sets, loop verdicts and edges, map sizes, final-map chamfer distance;
-- config and metadata keys that changed; per-topic message streams, first differing message;
+- config and metadata keys that changed; per-topic message streams (map deltas by their decoded
+  content), first differing message;
 - the first frame (sensor time) at which B departs from A beyond tolerance, and on which topic.
 
 The result holds both records and the alignments, which is what a Rerun overlay of the two runs

@@ -1,9 +1,11 @@
 """Every `gslog diff` input as a :class:`RunRecord` (:func:`load_record`): a TUM trajectory file is its
 poses; a session MCAP is its ground truth; a run MCAP (read with gslog.run_reader) adds its ground
 truth, keyframe decisions, loop candidates and edges, map sizes, final map, config and per-topic
-message digests."""
+message digests (of the map deltas' decoded content: the same deltas coded by two format versions
+compare equal)."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,6 +69,36 @@ def _stream_digests(reader, skip: set[str]) -> dict[str, list[tuple[int, bytes]]
     return streams
 
 
+def event_digest(event) -> bytes:
+    """sha256 of a decoded event's fields (arrays by dtype and bytes, the rest by repr), in field order."""
+    h = hashlib.sha256()
+
+    def feed(v) -> None:
+        if dataclasses.is_dataclass(v):
+            for f in dataclasses.fields(v):
+                feed(getattr(v, f.name))
+        elif isinstance(v, np.ndarray):
+            h.update(f"{v.dtype}{v.shape}".encode())
+            h.update(np.ascontiguousarray(v).tobytes())
+        else:
+            h.update(repr(v).encode())
+
+    feed(event)
+    return h.digest()
+
+
+def _run_digests(run) -> dict[str, list[tuple[int, bytes]]]:
+    """Every topic's message digests but the timing topic's (wall-clock); the map deltas' of what they
+    decode to, since their bytes depend on the format version that coded them (gslog.map_codec)."""
+    from gslog import run_format as R
+
+    streams = _stream_digests(run, {R.TIMING_TOPIC, R.MAP_DELTA_TOPIC})
+    deltas = run.map_deltas()
+    if deltas:
+        streams[R.MAP_DELTA_TOPIC] = [(t, event_digest(e)) for t, e in deltas]
+    return streams
+
+
 def load_session(path: Path, with_streams: bool) -> RunRecord:
     from gslog.mcap_io import McapReader
     from gslog.session import SESSION_METADATA, SOURCE_METADATA, open_session
@@ -99,7 +131,7 @@ def load_run(path: Path, with_streams: bool) -> RunRecord:
             loop_candidates=[e for _, e in run.events(R.LOOP_CANDIDATE_TOPIC)],
             loop_edges=[e for _, e in run.events(R.LOOP_EDGE_TOPIC)],
             map_sizes=MapSizes(stamps, total, active), final_map=run.map_at(None), config=run.config,
-            metadata=run.metadata, streams=_stream_digests(run, {R.TIMING_TOPIC}) if with_streams else None)
+            metadata=run.metadata, streams=_run_digests(run) if with_streams else None)
 
 
 def load_record(path, with_streams: bool = False) -> RunRecord:
