@@ -278,6 +278,29 @@ def _along(k: np.ndarray, trend: dict[str, np.ndarray] | None, name: str, rows: 
     return np.where(trend[name][rows].reshape(k.shape) < 0, -k, k)
 
 
+def _escapes(msg) -> np.ndarray:
+    """The message's escaped zigzag steps (uint64)."""
+    escaped = np.asarray(msg.escapes, np.uint8)
+    if len(escaped) % 8:
+        raise ValueError(f"escaped steps of {len(escaped)} bytes")
+    return np.ascontiguousarray(escaped.reshape(8, -1).T).view(np.uint64).reshape(-1)
+
+
+def _new_values(name: str, pred: np.ndarray, rows: np.ndarray, k: np.ndarray | None, msg,
+                grids: dict[str, int] | None) -> np.ndarray:
+    """A field's values after a delta: the prediction, but in ``rows`` negated (a flag), plus the
+    differences ``k`` (an integer), or ``k`` quanta on and the fix-ups (a float)."""
+    out = pred.copy()
+    if name in FLAGS:
+        out[rows] = ~pred[rows]
+    elif pred.dtype.kind == "i":
+        out[rows] = pred[rows] + k
+    else:
+        grid = _step_grid(name, grids)
+        out[rows] = apply_residual(getattr(msg, name + "_fix"), from_steps(pred[rows], k, *grid) if grid else pred[rows])
+    return out
+
+
 def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None,
                       trend: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Each field's values: the prediction, but in the rows ``changed`` marks, plus their steps and fix-ups."""
@@ -286,29 +309,16 @@ def _decode_update_v4(predicted: SplatArrays, msg, grids: dict[str, int] | None,
     changed = np.asarray(msg.changed, np.uint8)
     if len(changed) not in (0, size * len(RESIDUAL_FIELDS)):
         raise ValueError(f"row masks of {len(changed)} bytes for {n} rows")
-    escaped = np.asarray(msg.escapes, np.uint8)
-    if len(escaped) % 8:
-        raise ValueError(f"escaped steps of {len(escaped)} bytes")
-    escapes = np.ascontiguousarray(escaped.reshape(8, -1).T).view(np.uint64).reshape(-1)
-    values, used = {}, 0
+    escapes, values, used = _escapes(msg), {}, 0
     for i, name in enumerate(RESIDUAL_FIELDS):
         pred = getattr(predicted, name)
-        out = pred.copy()
-        values[name] = out
-        if not len(changed):
-            continue
-        rows = np.unpackbits(changed[i * size:(i + 1) * size], count=n).astype(bool)
-        if name in FLAGS:
-            out[rows] = ~pred[rows]
-            continue
-        p = pred[rows]
-        k, used = _steps(getattr(msg, name), p.size, escapes, used)
-        k = _along(k.reshape(p.shape), trend, name, rows)
-        if p.dtype.kind == "i":
-            out[rows] = p + k
-            continue
-        grid = _step_grid(name, grids)
-        out[rows] = apply_residual(getattr(msg, name + "_fix"), from_steps(p, k, *grid) if grid else p)
+        rows = np.unpackbits(changed[i * size:(i + 1) * size], count=n).astype(bool) if len(changed) else np.zeros(n, bool)
+        k = None
+        if name not in FLAGS:
+            shape = pred[rows].shape
+            k, used = _steps(getattr(msg, name), int(np.prod(shape)), escapes, used)
+            k = _along(k.reshape(shape), trend, name, rows)
+        values[name] = _new_values(name, pred, rows, k, msg, grids)
     if used != len(escapes):
         raise ValueError(f"{len(escapes)} escaped steps, {used} of them used")
     return values
@@ -528,30 +538,20 @@ def decode_update_v6(state: SplatArrays, msg, correction: dict[int, np.ndarray] 
     ids = state.ids[pos]
     predicted = predict(state.take(pos), correction, grids)
     trend = trend_of(ids) if trend_of else None
-    escaped = np.asarray(msg.escapes, np.uint8)
-    if len(escaped) % 8:
-        raise ValueError(f"escaped steps of {len(escaped)} bytes")
-    escapes = np.ascontiguousarray(escaped.reshape(8, -1).T).view(np.uint64).reshape(-1)
-    values, used, chain = {}, 0, np.zeros(n, np.int64)
+    escapes, values, used, chain = _escapes(msg), {}, 0, np.zeros(n, np.int64)
     for j, name in enumerate(RESIDUAL_FIELDS):
         rows = _ungrouped(bits[m + j * n:m + (j + 1) * n], _field_keys(j, last[pos], age[pos], chain))
         chain |= rows.astype(np.int64) << j
         pred = getattr(predicted, name)
-        out = values[name] = pred.copy()
-        if name in FLAGS:
-            out[rows] = ~pred[rows]
-            continue
-        p = pred[rows]
-        if name in JOINT:
-            k, used = _unjoint(getattr(msg, name), getattr(msg, name + "_more"), p.shape, JOINT[name], escapes, used)
-        else:
-            k, used = _steps(getattr(msg, name), p.size, escapes, used)
-        k = _along(k.reshape(p.shape), trend, name, rows)
-        if p.dtype.kind == "i":
-            out[rows] = p + k
-            continue
-        grid = _step_grid(name, grids)
-        out[rows] = apply_residual(getattr(msg, name + "_fix"), from_steps(p, k, *grid) if grid else p)
+        k = None
+        if name not in FLAGS:
+            shape = pred[rows].shape
+            if name in JOINT:
+                k, used = _unjoint(getattr(msg, name), getattr(msg, name + "_more"), shape, JOINT[name], escapes, used)
+            else:
+                k, used = _steps(getattr(msg, name), int(np.prod(shape)), escapes, used)
+            k = _along(k.reshape(shape), trend, name, rows)
+        values[name] = _new_values(name, pred, rows, k, msg, grids)
     if used != len(escapes):
         raise ValueError(f"{len(escapes)} escaped steps, {used} of them used")
     return SplatArrays(ids=ids, **values), chain

@@ -105,6 +105,17 @@ uint8[] t_c              # N
 uint8[] t_l              # N
 """
 
+# the last fields of gslog_msgs/SplatUpdate in formats 4 to 6
+_ESCAPES_AND_FIXES = """\
+uint8[] escapes          # the zigzag steps written as 15 above, in field order, as uint64 byte planes
+uint8[] means_fix        # float32 XOR byte planes of the changed rows' values; empty when exact
+uint8[] quats_fix
+uint8[] scales_fix
+uint8[] colors_fix
+uint8[] opacities_fix
+uint8[] d_c_fix
+"""
+
 SPLAT_UPDATE_DEFINITION = """\
 # Rows of the map overwritten by a delta, coded against the values they are predicted to have
 # (gslog.map_codec, format 6): their values before the delta, moved by the delta's correction when it
@@ -138,14 +149,7 @@ uint8[] opacities        # 1 step per changed row, four bits each (quanta: 2^-op
 uint8[] t_c              # 1 each, int64, four bits each
 uint8[] d_c              # 1 each, four bits each (quanta: 2^-d_c_bits m)
 uint8[] t_l              # 1 each, int64, four bits each
-uint8[] escapes          # the zigzag steps written as 15 above, in field order, as uint64 byte planes
-uint8[] means_fix        # float32 XOR byte planes of the changed rows' values; empty when exact
-uint8[] quats_fix
-uint8[] scales_fix
-uint8[] colors_fix
-uint8[] opacities_fix
-uint8[] d_c_fix
-"""
+""" + _ESCAPES_AND_FIXES
 
 # gslog_msgs/SplatUpdate of format versions 4 and 5 (still read; gslog.run_events.map_delta_v5_schema)
 SPLAT_UPDATE_V5_DEFINITION = """\
@@ -171,14 +175,7 @@ uint8[] opacities        # 1 each (quanta: 2^-opacities_bits)
 uint8[] t_c              # 1 each, int64
 uint8[] d_c              # 1 each (quanta: 2^-d_c_bits m)
 uint8[] t_l              # 1 each, int64
-uint8[] escapes          # the zigzag steps written as 15 above, in field order, as uint64 byte planes
-uint8[] means_fix        # float32 XOR byte planes of the changed rows' values; empty when exact
-uint8[] quats_fix
-uint8[] scales_fix
-uint8[] colors_fix
-uint8[] opacities_fix
-uint8[] d_c_fix
-"""
+""" + _ESCAPES_AND_FIXES
 
 # gslog_msgs/SplatUpdate of format version 3 (still read; gslog.run_events.map_delta_v3_schema)
 SPLAT_UPDATE_V3_DEFINITION = """\
