@@ -29,6 +29,7 @@ the current neighbourhood, not a loop).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Protocol
 
 import numpy as np
@@ -161,19 +162,28 @@ class _Tree:
     def n_words(self) -> int:
         return max(self.word_of) + 1
 
+    @cached_property
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(children per node, -1 padded; centres as 4 uint64 each; word per node) of the finished tree."""
+        kids = np.full((len(self.children), max(1, max(map(len, self.children)))), -1)
+        for n, c in enumerate(self.children):
+            kids[n, :len(c)] = c
+        return kids, np.ascontiguousarray(np.stack(self.centers)).view(np.uint64), np.asarray(self.word_of)
+
     def words(self, descriptors: np.ndarray) -> np.ndarray:
-        """Word id of each (N, 32) uint8 descriptor."""
+        """Word id of each (N, 32) uint8 descriptor: down the tree to the nearest child centre at each
+        level (ties: the first child), all descriptors a level at a time."""
+        kids, centers, word_of = self._arrays
+        d64 = np.ascontiguousarray(descriptors).view(np.uint64)
         node = np.zeros(len(descriptors), int)
-        while True:
-            inner = np.array([len(self.children[n]) > 0 for n in node], bool)
-            if not inner.any():
-                break
-            for n in np.unique(node[inner]):
-                sel = node == n
-                kids = self.children[n]
-                centers = np.stack([self.centers[c] for c in kids])
-                node[sel] = np.array(kids)[np.argmin(_hamming(descriptors[sel], centers), axis=1)]
-        return np.array([self.word_of[n] for n in node], int)
+        at = np.flatnonzero(kids[node, 0] >= 0)
+        while len(at):
+            options = kids[node[at]]  # (n, k), -1 past a node's children
+            h = np.bitwise_count(d64[at, None, :] ^ centers[np.maximum(options, 0)]).sum(axis=2, dtype=np.int64)
+            h[options < 0] = np.iinfo(np.int64).max
+            node[at] = options[np.arange(len(at)), np.argmin(h, axis=1)]
+            at = at[kids[node[at], 0] >= 0]
+        return word_of[node]
 
 
 @dataclass
