@@ -261,14 +261,20 @@ def encode_update(state: SplatArrays, updated: SplatArrays, correction: dict[int
         if value.dtype.kind == "i":  # keyframe ids: the difference (int64 arithmetic wraps: mod 2^64)
             msg[name] = _nibbles(value - pred, escapes)
             continue
-        grid = _step_grid(name, grids)
-        k = quantum_steps(value, pred, *grid) if grid else np.zeros(pred.shape, np.int64)
-        msg[name] = _nibbles(_along(k, trend, name, rows), escapes)
-        msg[name + "_fix"] = residual(value, from_steps(pred, k, *grid) if grid else pred)
+        steps, msg[name + "_fix"] = _float_steps(name, value, pred, rows, grids, trend)
+        msg[name] = _nibbles(steps, escapes)
     changed = np.concatenate(masks)
     msg["changed"] = changed if changed.any() else np.zeros(0, np.uint8)
     msg["escapes"] = _planes(np.concatenate(escapes)) if escapes else np.zeros(0, np.uint8)
     return msg
+
+
+def _float_steps(name: str, value: np.ndarray, pred: np.ndarray, rows: np.ndarray, grids: dict[str, int] | None,
+                 trend: dict[str, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    """(steps along the trend, fix-up XOR planes) of the changed ``rows``' float ``value`` from ``pred``."""
+    grid = _step_grid(name, grids)
+    k = quantum_steps(value, pred, *grid) if grid else np.zeros(pred.shape, np.int64)
+    return _along(k, trend, name, rows), residual(value, from_steps(pred, k, *grid) if grid else pred)
 
 
 def _along(k: np.ndarray, trend: dict[str, np.ndarray] | None, name: str, rows: np.ndarray) -> np.ndarray:
@@ -507,14 +513,11 @@ def encode_update_v6(state: SplatArrays, updated: SplatArrays, correction: dict[
         if value.dtype.kind == "i":
             msg[name] = _nibbles(value - pred, escapes)
             continue
-        grid = _step_grid(name, grids)
-        k = quantum_steps(value, pred, *grid) if grid else np.zeros(pred.shape, np.int64)
-        steps = _along(k, trend, name, rows)
+        steps, msg[name + "_fix"] = _float_steps(name, value, pred, rows, grids, trend)
         if name in JOINT:
             msg[name], msg[name + "_more"] = _joint(steps, JOINT[name], escapes)
         else:
             msg[name] = _nibbles(steps, escapes)
-        msg[name + "_fix"] = residual(value, from_steps(pred, k, *grid) if grid else pred)
     msg["rows"] = np.packbits(np.concatenate(groups)) if len(pos) else np.zeros(0, np.uint8)
     msg["escapes"] = _planes(np.concatenate(escapes)) if escapes else np.zeros(0, np.uint8)
     return msg, chain
