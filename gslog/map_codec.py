@@ -610,12 +610,13 @@ class MapCoder:
         self.version = version  # of the deltas written; "3" to "5": to write files to compare with
         self.code_added = version in ("5", "6") and bool(grids)  # added rows as SplatRows (else plain)
         self.correction: dict[int, np.ndarray] | None = None  # of the last applied pose graph, for the next delta
-        # the sign of each value's last move (0: none yet), per float field: int8 like its values, a row per id of trend_ids
-        self.trend_ids = np.zeros(0, np.int64)
+        # per id of row_ids (the map's ids as the last delta left them): the sign of each value's last
+        # move (0: none yet), per float field, int8 like its values; the fields the row's last update
+        # changed (NEVER: none since added; version 6 deltas keep it); the number of deltas before the
+        # one that last updated or added it
+        self.row_ids = np.zeros(0, np.int64)
         self.trend = {g: np.zeros(getattr(self.state, g).shape, np.int8) for g in GRIDS}
-        # per id of row_ids: the fields its last update changed (NEVER: none since added; version 6
-        # deltas keep it) and the number of deltas before the one that last updated or added it
-        self.row_ids, self.last, self.changed_at = (np.zeros(0, np.int64) for _ in range(3))
+        self.last, self.changed_at = np.zeros(0, np.int64), np.zeros(0, np.int64)
         self.deltas = 0
 
     def pose_graph(self, result: PoseGraphResult) -> None:
@@ -624,13 +625,12 @@ class MapCoder:
 
     def trend_of(self, ids: np.ndarray) -> dict[str, np.ndarray]:
         """The trend of rows ``ids``."""
-        return {g: _by_id(self.trend_ids, t, ids) for g, t in self.trend.items()}
+        return {g: _by_id(self.row_ids, t, ids) for g, t in self.trend.items()}
 
     def _history(self) -> tuple[np.ndarray, np.ndarray]:
         """(last fields, age) per row of the map."""
         last = _by_id(self.row_ids, self.last + 1, self.state.ids) - 1
-        at = _by_id(self.row_ids, self.changed_at + 1, self.state.ids) - 1
-        return last, np.minimum(self.deltas - 1 - np.where(at < 0, self.deltas - 1, at), AGES - 1)
+        return last, np.minimum(self.deltas - 1 - _by_id(self.row_ids, self.changed_at, self.state.ids), AGES - 1)
 
     def _advance(self, delta: MapDelta, fields: np.ndarray | None = None) -> None:
         """On to the map after ``delta``; the trend of its updated values that moved is the sign of
@@ -649,8 +649,8 @@ class MapCoder:
         at[at < 0] = self.deltas
         if fields is not None:
             last[rows], at[rows] = fields, self.deltas
-        self.state, self.trend_ids, self.trend = state, state.ids, trend
-        self.row_ids, self.last, self.changed_at, self.deltas = state.ids, last, at, self.deltas + 1
+        self.state, self.row_ids, self.trend = state, state.ids, trend
+        self.last, self.changed_at, self.deltas = last, at, self.deltas + 1
 
     def encode(self, delta: MapDelta) -> tuple[dict, dict]:
         """(SplatUpdate message, correction and grid fields) of ``delta``; then moves on to the map after it."""
