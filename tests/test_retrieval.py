@@ -100,3 +100,50 @@ def test_duplicate_keyframe_is_refused(kinect):
     det = _detector(kinect, [1])
     with pytest.raises(ValueError, match="already indexed"):
         det.add_features(1, kinect[1])
+
+
+def _reference_kmajority(bits, k, iterations, rng):
+    """k-majority clustering spelled out over Python ints: the same k-means++ draws, then per cluster and
+    bit a vote of its members, each descriptor to its nearest centre (ties: the first)."""
+    n = len(bits)
+    ints = [int.from_bytes(b.tobytes(), "big") for b in bits]
+
+    def nearest(x, centres):
+        return min(range(len(centres)), key=lambda j: ((x ^ centres[j]).bit_count(), j))
+
+    first = int(rng.integers(n))
+    centres = [ints[first]]
+    d = np.array([float((x ^ centres[0]).bit_count()) for x in ints])
+    for _ in range(1, k):
+        w = d**2
+        if w.sum() == 0:
+            break
+        nxt = int(rng.choice(n, p=w / w.sum()))
+        centres.append(ints[nxt])
+        d = np.minimum(d, [(x ^ ints[nxt]).bit_count() for x in ints])
+    assign = [nearest(x, centres) for x in ints]
+    for _ in range(iterations):
+        for j in range(len(centres)):
+            members = [x for x, a in zip(ints, assign) if a == j]
+            if members:
+                centres[j] = sum(1 << b for b in range(256) if 2 * sum(m >> b & 1 for m in members) >= len(members))
+        new = [nearest(x, centres) for x in ints]
+        if new == assign:
+            break
+        assign = new
+    return np.array([np.frombuffer(c.to_bytes(32, "big"), np.uint8) for c in centres]), np.array(assign)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_vocabulary_clustering_matches_a_plain_reference(seed):
+    from slam.loop.retrieval import _kmajority
+
+    rng = np.random.default_rng(seed)
+    modes = rng.integers(0, 256, (12, 32), dtype=np.uint8)
+    flips = np.packbits(rng.uniform(size=(300, 256)) < 0.15, axis=1)
+    bits = modes[rng.integers(0, len(modes), 300)] ^ flips
+    centres, assign = _kmajority(bits, 10, 10, np.random.default_rng(seed + 10))
+    ref_centres, ref_assign = _reference_kmajority(bits, 10, 10, np.random.default_rng(seed + 10))
+    np.testing.assert_array_equal(centres, ref_centres)
+    np.testing.assert_array_equal(assign, ref_assign)
+    assert len(np.unique(assign)) > 5  # the test clusters, it does not only seed

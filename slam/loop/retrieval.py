@@ -228,39 +228,51 @@ class _Vocabulary:
         return float((s * self.idf[a.words[ia]]).sum())
 
 
-def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(n, m) Hamming distances between (n, 32) and (m, 32) packed uint8 descriptors."""
-    a64 = np.ascontiguousarray(a).view(np.uint64)  # 4 words of 64 bits: 8x fewer popcounts
+def _words64(bits: np.ndarray) -> np.ndarray:
+    """(4, n) uint64: the n packed (n, 32) descriptors as four 64-bit words, word by word."""
+    return np.ascontiguousarray(np.ascontiguousarray(bits).view(np.uint64).T)
+
+
+def _hamming64(a64: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(n, m) Hamming distances between ``_words64`` descriptors and (m, 32) packed ones, a word at a time
+    (8x fewer popcounts than bytes, and each a plain (n, m) array: ~3x quicker than summing a trailing axis)."""
     b64 = np.ascontiguousarray(b).view(np.uint64)
-    return np.bitwise_count(a64[:, None, :] ^ b64[None, :, :]).sum(axis=2, dtype=np.int64)
+    total = np.bitwise_count(a64[0][:, None] ^ b64[None, :, 0]).astype(np.int64)
+    for w in range(1, 4):
+        total += np.bitwise_count(a64[w][:, None] ^ b64[None, :, w])
+    return total
 
 
 def _kmajority(bits: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """k-means on Hamming distance with bitwise-majority centres, k-means++ seeded.
 
     bits: (n, 32) packed descriptors; returns (k', 32) packed centres (k' <= k) and assignments.
+    A centre's bit is set where at least half its members have it; the counts come from one product
+    of the members' one-hot labels with their unpacked bits (float32 sums of 0/1 values below 2^24,
+    hence exact in any summation order).
     """
+    b64 = _words64(bits)
     first = int(rng.integers(len(bits)))
     centers = [bits[first]]
-    d = _hamming(bits, centers[0][None])[:, 0].astype(float)
+    d = _hamming64(b64, bits[first][None])[:, 0].astype(float)
     for _ in range(1, k):
         w = d**2
         if w.sum() == 0:
             break
         nxt = int(rng.choice(len(bits), p=w / w.sum()))
         centers.append(bits[nxt])
-        d = np.minimum(d, _hamming(bits, bits[nxt][None])[:, 0])
+        d = np.minimum(d, _hamming64(b64, bits[nxt][None])[:, 0])
     C = np.stack(centers)
-    assign = np.argmin(_hamming(bits, C), axis=1)
-    unpacked = np.unpackbits(bits, axis=1)
+    assign = np.argmin(_hamming64(b64, C), axis=1)
+    unpacked = np.unpackbits(bits, axis=1).astype(np.float32)
+    labels = np.arange(len(C))
     for _ in range(iterations):
-        order = np.argsort(assign, kind="stable")
-        members = unpacked[order]
-        labels, starts, counts = np.unique(assign[order], return_index=True, return_counts=True)
-        for label, start, count in zip(labels, starts, counts):
-            ones = members[start:start + count].sum(axis=0, dtype=np.int32)  # members with each bit set
-            C[label] = np.packbits(2 * ones >= count)
-        new = np.argmin(_hamming(bits, C), axis=1)
+        onehot = (assign[None, :] == labels[:, None]).astype(np.float32)
+        ones = onehot @ unpacked  # (k', 256): members with each bit set
+        counts = np.bincount(assign, minlength=len(C))
+        filled = counts > 0
+        C[filled] = np.packbits(2 * ones[filled] >= counts[filled, None], axis=1)
+        new = np.argmin(_hamming64(b64, C), axis=1)
         if np.array_equal(new, assign):
             break
         assign = new
