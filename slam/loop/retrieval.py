@@ -122,7 +122,8 @@ class OrbBowDetector:
         if not pool:
             return []
         q = self._vocab.encode(feats.descriptors)
-        out = [RetrievalCandidate(k, self._vocab.similarity(q, self._encoded[k])) for k in pool]
+        scores = self._vocab.similarities(q, [self._encoded[k] for k in pool])
+        out = [RetrievalCandidate(k, float(sc)) for k, sc in zip(pool, scores)]
         out = [c for c in out if c.similarity >= self.params.min_similarity]
         out.sort(key=lambda c: (-c.similarity, c.kf_id))
         return out if top_k is None else out[:top_k]
@@ -179,7 +180,10 @@ class _Tree:
         at = np.flatnonzero(kids[node, 0] >= 0)
         while len(at):
             options = kids[node[at]]  # (n, k), -1 past a node's children
-            h = np.bitwise_count(d64[at, None, :] ^ centers[np.maximum(options, 0)]).sum(axis=2, dtype=np.int64)
+            near = centers[np.maximum(options, 0)]  # (n, k, 4)
+            h = np.bitwise_count(d64[at, 0][:, None] ^ near[..., 0]).astype(np.int64)
+            for w in range(1, 4):  # a word at a time: quicker than summing a trailing axis of four
+                h += np.bitwise_count(d64[at, w][:, None] ^ near[..., w])
             h[options < 0] = np.iinfo(np.int64).max
             node[at] = options[np.arange(len(at)), np.argmin(h, axis=1)]
             at = at[kids[node[at], 0] >= 0]
@@ -202,6 +206,12 @@ class _Vocabulary:
     hamming_threshold: int
     selectivity: float
 
+    @cached_property
+    def _sigma(self) -> np.ndarray:
+        """σ(h) for every Hamming distance h of 256-bit descriptors (0..256), in Python floats."""
+        t, a = self.hamming_threshold, self.selectivity
+        return np.array([(1.0 - h / t) ** a if h < t else 0.0 for h in range(257)])
+
     def encode(self, descriptors: np.ndarray, words: np.ndarray | None = None) -> _Encoded:
         w = self.tree.words(descriptors) if words is None else words
         order = np.argsort(w, kind="stable")
@@ -210,22 +220,47 @@ class _Vocabulary:
         return e
 
     def similarity(self, a: _Encoded, b: _Encoded) -> float:
-        if a.self_score <= 0 or b.self_score <= 0:
-            return 0.0
-        return self._kernel(a, b) / float(np.sqrt(a.self_score * b.self_score))
+        return float(self.similarities(a, [b])[0])
+
+    def similarities(self, a: _Encoded, others: list[_Encoded]) -> np.ndarray:
+        """The normalised score of ``a`` against each of ``others`` (0 where either has no self-similarity)."""
+        out = np.zeros(len(others))
+        if a.self_score <= 0:
+            return out
+        for start in range(0, len(others), KERNEL_CHUNK):
+            chunk = others[start:start + KERNEL_CHUNK]
+            for j, (b, k) in enumerate(zip(chunk, self._kernels(a, chunk))):
+                if b.self_score > 0:
+                    out[start + j] = k / float(np.sqrt(a.self_score * b.self_score))
+        return out
 
     def _kernel(self, a: _Encoded, b: _Encoded) -> float:
-        """Σ over same-word descriptor pairs of idf_w · σ(Hamming distance)."""
-        lo = np.searchsorted(b.words, a.words, "left")
-        count = np.searchsorted(b.words, a.words, "right") - lo
+        return self._kernels(a, [b])[0]
+
+    def _kernels(self, a: _Encoded, others: list[_Encoded]) -> list[float]:
+        """Σ over same-word descriptor pairs of idf_w · σ(Hamming distance), for ``a`` against each of
+        ``others`` at once: their words in one array keyed by (image, word), so one search finds every
+        image's matches, in image order, then ``a``'s descriptor order, then the other's. Each image's
+        terms are then summed on their own, as a comparison of the two alone would sum them."""
+        n_words = int(self.idf.shape[0])
+        keys = np.concatenate([j * n_words + b.words for j, b in enumerate(others)])
+        descriptors = np.concatenate([b.descriptors for b in others]).view(np.uint64)  # (n, 4)
+        wanted = (np.arange(len(others))[:, None] * n_words + a.words[None, :]).ravel()
+        lo = np.searchsorted(keys, wanted, "left")
+        count = np.searchsorted(keys, wanted, "right") - lo
         total = int(count.sum())
-        if total == 0:
-            return 0.0
-        ia = np.repeat(np.arange(len(a.words)), count)
+        ia = np.repeat(np.tile(np.arange(len(a.words)), len(others)), count)
         ib = np.repeat(lo, count) + np.arange(total) - np.repeat(np.cumsum(count) - count, count)
-        h = np.bitwise_count(a.descriptors[ia].view(np.uint64) ^ b.descriptors[ib].view(np.uint64)).sum(axis=1)
-        s = np.where(h < self.hamming_threshold, 1.0 - h / self.hamming_threshold, 0.0) ** self.selectivity
-        return float((s * self.idf[a.words[ia]]).sum())
+        x = np.take(a.descriptors.view(np.uint64), ia, axis=0) ^ np.take(descriptors, ib, axis=0)  # (take: 3x [] on rows)
+        h = np.bitwise_count(x[:, 0]).astype(np.int64)
+        for w in range(1, 4):  # a word at a time: quicker than summing a trailing axis of four
+            h += np.bitwise_count(x[:, w])
+        terms = self._sigma[h] * self.idf[a.words[ia]]
+        ends = np.cumsum(count.reshape(len(others), -1).sum(axis=1))
+        return [float(terms[e - c:e].sum()) for e, c in zip(ends, np.diff(ends, prepend=0))]
+
+
+KERNEL_CHUNK = 64  # images compared at once (bounds the pair arrays' memory on long runs)
 
 
 def _words64(bits: np.ndarray) -> np.ndarray:
