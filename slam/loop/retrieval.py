@@ -180,10 +180,7 @@ class _Tree:
         at = np.flatnonzero(kids[node, 0] >= 0)
         while len(at):
             options = kids[node[at]]  # (n, k), -1 past a node's children
-            near = centers[np.maximum(options, 0)]  # (n, k, 4)
-            h = np.bitwise_count(d64[at, 0][:, None] ^ near[..., 0]).astype(np.int64)
-            for w in range(1, 4):  # a word at a time: quicker than summing a trailing axis of four
-                h += np.bitwise_count(d64[at, w][:, None] ^ near[..., w])
+            h = _bit_count(d64[at, None, :] ^ centers[np.maximum(options, 0)])
             h[options < 0] = np.iinfo(np.int64).max
             node[at] = options[np.arange(len(at)), np.argmin(h, axis=1)]
             at = at[kids[node[at], 0] >= 0]
@@ -197,6 +194,9 @@ class _Encoded:
     words: np.ndarray  # (N,) sorted word ids
     descriptors: np.ndarray  # (N, 32) in the same order
     self_score: float
+
+
+KERNEL_CHUNK = 64  # images a query compares at once (bounds the pair arrays' memory on long runs)
 
 
 @dataclass
@@ -216,7 +216,7 @@ class _Vocabulary:
         w = self.tree.words(descriptors) if words is None else words
         order = np.argsort(w, kind="stable")
         e = _Encoded(w[order], descriptors[order], 0.0)
-        e.self_score = self._kernel(e, e)
+        e.self_score = self._kernels(e, [e])[0]
         return e
 
     def similarity(self, a: _Encoded, b: _Encoded) -> float:
@@ -234,9 +234,6 @@ class _Vocabulary:
                     out[start + j] = k / float(np.sqrt(a.self_score * b.self_score))
         return out
 
-    def _kernel(self, a: _Encoded, b: _Encoded) -> float:
-        return self._kernels(a, [b])[0]
-
     def _kernels(self, a: _Encoded, others: list[_Encoded]) -> list[float]:
         """Σ over same-word descriptor pairs of idf_w · σ(Hamming distance), for ``a`` against each of
         ``others`` at once: their words in one array keyed by (image, word), so one search finds every
@@ -251,16 +248,20 @@ class _Vocabulary:
         total = int(count.sum())
         ia = np.repeat(np.tile(np.arange(len(a.words)), len(others)), count)
         ib = np.repeat(lo, count) + np.arange(total) - np.repeat(np.cumsum(count) - count, count)
-        x = np.take(a.descriptors.view(np.uint64), ia, axis=0) ^ np.take(descriptors, ib, axis=0)  # (take: 3x [] on rows)
-        h = np.bitwise_count(x[:, 0]).astype(np.int64)
-        for w in range(1, 4):  # a word at a time: quicker than summing a trailing axis of four
-            h += np.bitwise_count(x[:, w])
+        # take: ~3x quicker than [] at gathering rows
+        h = _bit_count(np.take(a.descriptors.view(np.uint64), ia, axis=0) ^ np.take(descriptors, ib, axis=0))
         terms = self._sigma[h] * self.idf[a.words[ia]]
         ends = np.cumsum(count.reshape(len(others), -1).sum(axis=1))
         return [float(terms[e - c:e].sum()) for e, c in zip(ends, np.diff(ends, prepend=0))]
 
 
-KERNEL_CHUNK = 64  # images compared at once (bounds the pair arrays' memory on long runs)
+def _bit_count(x: np.ndarray) -> np.ndarray:
+    """Set bits of (..., 4) uint64 descriptor words, summed over the four a word at a time (int64): about 3x
+    quicker than a reduction over a trailing axis of four."""
+    h = np.bitwise_count(x[..., 0]).astype(np.int64)
+    for w in range(1, 4):
+        h += np.bitwise_count(x[..., w])
+    return h
 
 
 def _words64(bits: np.ndarray) -> np.ndarray:
@@ -269,8 +270,8 @@ def _words64(bits: np.ndarray) -> np.ndarray:
 
 
 def _hamming64(a64: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(n, m) Hamming distances between ``_words64`` descriptors and (m, 32) packed ones, a word at a time
-    (8x fewer popcounts than bytes, and each a plain (n, m) array: ~3x quicker than summing a trailing axis)."""
+    """(n, m) Hamming distances between ``_words64`` descriptors and (m, 32) packed ones: each word's XOR a
+    plain (n, m) array (quicker still than ``_bit_count`` of an (n, m, 4) one)."""
     b64 = np.ascontiguousarray(b).view(np.uint64)
     total = np.bitwise_count(a64[0][:, None] ^ b64[None, :, 0]).astype(np.int64)
     for w in range(1, 4):
