@@ -50,10 +50,10 @@ def main() -> None:
             t0 = time.perf_counter()
             detector.query_features(f)
             query_ms.append((time.perf_counter() - t0) * 1e3)
-        trained = detector._trained_at
+        trained = detector.trained_at
         t0 = time.perf_counter()
         detector.add_features(k, f)
-        if detector._trained_at != trained:
+        if detector.trained_at != trained:
             dt = time.perf_counter() - t0
             train_s += dt
             print(f"training at {k + 1:4d} keyframes: {dt:6.2f} s")

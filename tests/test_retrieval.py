@@ -147,3 +147,12 @@ def test_vocabulary_clustering_matches_a_plain_reference(seed):
     np.testing.assert_array_equal(centres, ref_centres)
     np.testing.assert_array_equal(assign, ref_assign)
     assert len(np.unique(assign)) > 5  # the test clusters, it does not only seed
+
+
+def test_the_vocabulary_is_retrained_each_time_the_keyframe_count_doubles(kinect):
+    det = OrbBowDetector(RetrievalParams(exclude_recent=0, freeze_after=4))
+    seen = []
+    for i in (1, 2, 3, 4, 5, 1, 2, 3, 4):
+        det.add_features(len(det), kinect[i])
+        seen.append(det.trained_at)
+    assert seen == [1, 2, 2, 4, 4, 4, 4, 4, 4]  # at 1, 2 and 4 keyframes, then frozen (freeze_after)

@@ -90,6 +90,11 @@ class OrbBowDetector:
     def __len__(self) -> int:
         return len(self._ids)
 
+    @property
+    def trained_at(self) -> int:
+        """Keyframes indexed when the vocabulary was last trained (0 before the first keyframe)."""
+        return self._trained_at
+
     def features(self, kf_id: int) -> FrameFeatures:
         """The ORB features stored for a keyframe (reusable by relocalization)."""
         return self._features[kf_id]
