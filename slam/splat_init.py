@@ -2,11 +2,16 @@
 
 Only pixels with a finite depth in [depth_min, depth_max] whose four neighbours also have valid depth
 (so the normal is defined) can become splats; the sample is drawn with the caller's seeded generator.
+The depth they are lifted with is bilateral-filtered first (``smooth_depth``, KinectFusion's first
+step): a structured-light sensor's per-pixel noise and disparity steps would otherwise tilt every
+normal, and the tilted disks' nearest crossings, which alpha blending weighs most, render each surface
+nearer than it is; tracking then places every keyframe short of where it is (docs/accuracy.md).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -42,6 +47,15 @@ class SplatCandidates:
 def valid_depth(depth: np.ndarray, cfg: SplatInitConfig) -> np.ndarray:
     d = np.asarray(depth)
     return np.isfinite(d) & (d >= cfg.depth_min) & (d <= cfg.depth_max)
+
+
+def smooth_depth(depth: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    """``depth`` after a 5×5 bilateral filter of depth scale ``sigma`` metres (spatial σ 2 px), where
+    ``valid``; invalid pixels are left as they are and take no part (0: no smoothing)."""
+    if sigma <= 0:
+        return depth
+    d = np.where(valid, depth, 0.0).astype(np.float32)
+    return np.where(valid, cv2.bilateralFilter(d, 5, sigma, 2.0), depth).astype(np.float32)
 
 
 def backproject(depth: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -101,7 +115,7 @@ def init_splats(
 ) -> SplatCandidates:
     """Splats for a random ``sample_fraction`` of the keyframe's valid pixels (world coordinates)."""
     valid = valid_depth(depth, cfg)
-    P = backproject(depth, K)
+    P = backproject(smooth_depth(depth, valid, cfg.smooth_sigma), K)
     normals, ok = depth_normals(P, valid, cfg.max_depth_jump)
     pix = np.flatnonzero(ok.reshape(-1))
     k = int(round(sample_fraction * len(pix)))

@@ -11,7 +11,7 @@ from slam.events import MapDelta, SplatArrays, apply_map_delta, diff_maps
 from slam.gaussian_map import GaussianMap
 from slam.render.reference import quat_to_rotmat
 from slam.mapping import Keyframe, Mapper, frame_tensors
-from slam.splat_init import init_splats
+from slam.splat_init import backproject, depth_normals, init_splats, smooth_depth, valid_depth
 from slam.voxel_hash import VoxelHash
 
 
@@ -29,6 +29,7 @@ def test_splats_only_where_depth_is_valid(frame):
     depth[30:, 40:] = np.nan  # garbage
     depth[5:10, 30:50] = 9.0  # beyond depth_max
     cfg = Config().splat_init
+    cfg.smooth_sigma = 0.0  # lifted with the raw depth: each splat at its pixel's depth
     c = init_splats(color, depth, K, T_wc, cfg, np.random.default_rng(0), 1.0)
     assert len(c.means) > 500
     for a in (c.means, c.quats, c.scales, c.colors, c.opacities, c.distances):
@@ -43,6 +44,40 @@ def test_splats_only_where_depth_is_valid(frame):
     n = quat_to_rotmat(torch.as_tensor(c.quats, dtype=torch.float64))[:, :, 2].numpy()
     assert ((n * (c.means - T_wc[:3, 3])).sum(1) < 0).all()
     assert (c.scales > 0).all() and np.allclose(c.opacities, 0.99)
+
+
+def test_lifting_smooths_a_noisy_sensors_depth_but_not_across_edges():
+    """A Kinect-like frame's splats face the way the surface does (raw central differences of its noisy,
+    stepped depth tilt them by ~20 degrees), and the filter leaves depth edges and invalid pixels alone."""
+    exact = next(iter(SyntheticSource(frames=60, width=160, height=120).frames()))
+    noisy = next(iter(SyntheticSource(frames=60, width=160, height=120, noise="kinect").frames()))
+    K, T = SyntheticSource(frames=60, width=160, height=120).intrinsics, exact.gt_pose
+    cfg = Config().splat_init
+    true_n, defined = depth_normals(backproject(exact.depth, K), valid_depth(exact.depth, cfg), cfg.max_depth_jump)
+
+    def normal_error(sigma: float) -> float:
+        cfg.smooth_sigma = sigma
+        c = init_splats(noisy.color, noisy.depth, K, T, cfg, np.random.default_rng(0), 1.0)
+        cam = (c.means - T[:3, 3]) @ T[:3, :3]
+        u = np.round(cam[:, 0] / cam[:, 2] * K.fx + K.cx).astype(int)
+        v = np.round(cam[:, 1] / cam[:, 2] * K.fy + K.cy).astype(int)
+        n = quat_to_rotmat(torch.as_tensor(c.quats, dtype=torch.float64))[:, :, 2].numpy() @ T[:3, :3]
+        ok = defined[v, u]
+        return float(np.median(np.degrees(np.arccos(np.clip((n[ok] * true_n[v, u][ok]).sum(1), -1, 1)))))
+
+    raw, smoothed = normal_error(0.0), normal_error(Config().splat_init.smooth_sigma)
+    assert raw > 15 and smoothed < raw / 1.8, (raw, smoothed)
+
+    rng = np.random.default_rng(3)
+    step = np.where(np.arange(40)[None, :] < 20, 1.0, 1.5) * np.ones((30, 1))
+    depth = (step + rng.normal(0, 0.004, step.shape)).astype(np.float32)
+    depth[:, 5] = 0.0  # no depth
+    valid = depth > 0
+    out = smooth_depth(depth, valid, 0.03)
+    assert (out[:, 5] == 0).all()
+    assert np.abs(out[:, 18:22] - step[:, 18:22]).max() < 0.015  # beside the edge: each side its own level
+    assert np.std(out[:, 8:17] - 1.0) < 0.6 * np.std(depth[:, 8:17] - 1.0)
+    assert smooth_depth(depth, valid, 0.0) is depth
 
 
 def test_sampling_is_seeded(frame):

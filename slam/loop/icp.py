@@ -19,10 +19,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from slam.render.se3 import se3_exp_np
+from slam.splat_init import smooth_depth
 from slam.types import Intrinsics
 
 
@@ -45,16 +45,6 @@ class IcpResult:
     pairs: int  # pairs of the last round
     rms: float  # metres, point-to-plane RMS of the last round's pairs
     converged: bool  # enough pairs in every round
-
-
-def _smoothed(depth: np.ndarray, sigma: float) -> np.ndarray:
-    """Depth after a 5x5 bilateral filter (KinectFusion's first step), invalid pixels kept invalid:
-    normals from raw central differences of a noisy sensor point anywhere."""
-    if sigma <= 0:
-        return depth
-    d = depth.astype(np.float32)
-    out = cv2.bilateralFilter(d, 5, sigma, 2.0)
-    return np.where(d > 0, out, 0.0).astype(np.float32)
 
 
 def _points(depth: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -89,8 +79,8 @@ def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrin
     """``T_candidate_current`` (current camera -> candidate camera) refined by aligning the current depth
     image's surface to the candidate's (both float32 metres, 0 invalid, intrinsics ``K``)."""
     s = max(1, round(current_depth.shape[1] / params.source_width))
-    current_depth = _smoothed(current_depth, params.smooth_sigma)
-    candidate_depth = _smoothed(candidate_depth, params.smooth_sigma)
+    current_depth = smooth_depth(current_depth, current_depth > 0, params.smooth_sigma)
+    candidate_depth = smooth_depth(candidate_depth, candidate_depth > 0, params.smooth_sigma)
     Pc = _points(current_depth, K)
     Nc, valid_c = _normals(Pc, current_depth, params.depth_edge)
     keep_src = valid_c[::s, ::s].reshape(-1)
