@@ -117,10 +117,12 @@ class SplatInitConfig:
     max_depth_jump: float = 0.05  # no splat where a neighbour's depth differs by more (relative): an edge
     scale_factor: float = 0.6  # s_u = s_v = this · nearest-neighbour distance (σ = d overlaps past silhouettes)
     min_scale: float = 1e-3  # floor of that scale (metres)
-    smooth_sigma: float = 0.03  # metres: the depth scale of the 5x5 bilateral filter the depth is lifted with
-    # (slam.splat_init.smooth_depth; 0: raw depth). With a Kinect's noise and disparity steps raw normals tilt
-    # ~20 deg at 160x120, the map renders surfaces nearer than they are and tracking shortens every step
-    # (benchmarks/accuracy.py tour1.25 160x120 Kinect, loops off: forward steps 2.8 % short, ATE 3.67 -> 1.23 cm)
+    smooth_scale: float = 4.0  # a noisy frame's depth is lifted after a 5x5 bilateral filter of its inverse depth
+    # whose range sigma is this times the frame's own inverse-depth noise (slam.splat_init.lift_depth; 0: raw depth).
+    # With a Kinect's noise and disparity steps, raw normals tilt ~20 deg at 160x120, the map renders surfaces nearer
+    # and tracking shortens every step (benchmarks/accuracy.py tour1.25 Kinect: forward steps 2.8 % short; docs/accuracy.md)
+    smooth_min_noise: float = 0.001  # metres at the frame's median depth: a frame less noisy (exact or a noise-free
+    # sensor's millimetres) is lifted as it is: a fixed 3 cm filter on exact depth took tour1.25 320x240 0.34 -> 0.55 cm
 
 
 @dataclass
@@ -425,7 +427,7 @@ LIMITS: dict[str, Range | Choice] = {
     "splat_init.depth_min": NON_NEGATIVE, "splat_init.depth_max": POSITIVE,
     "splat_init.opacity": Range(0, 1, low_open=True, high_open=True),  # its logit is optimised
     "splat_init.max_depth_jump": POSITIVE, "splat_init.scale_factor": POSITIVE, "splat_init.min_scale": POSITIVE,
-    "splat_init.smooth_sigma": NON_NEGATIVE,
+    "splat_init.smooth_scale": NON_NEGATIVE, "splat_init.smooth_min_noise": NON_NEGATIVE,
     "mapping.first_iterations": STEPS, "mapping.iterations": STEPS, "mapping.pixel_fraction": SHARE, "mapping.ssim_weight": FRACTION,
     "mapping.depth_weight": NON_NEGATIVE, "mapping.normal_weight": NON_NEGATIVE,
     "mapping.n_active": Range(0, 1000), "mapping.n_inactive": Range(0, 1000), "mapping.voxel_size": POSITIVE,

@@ -2,10 +2,12 @@
 
 Only pixels with a finite depth in [depth_min, depth_max] whose four neighbours also have valid depth
 (so the normal is defined) can become splats; the sample is drawn with the caller's seeded generator.
-The depth they are lifted with is bilateral-filtered first (``smooth_depth``, KinectFusion's first
-step): a structured-light sensor's per-pixel noise and disparity steps would otherwise tilt every
+The depth of a noisy frame is bilateral-filtered before it is lifted (``lift_depth``, KinectFusion's
+first step): a structured-light sensor's per-pixel noise and disparity steps would otherwise tilt every
 normal, and the tilted disks' nearest crossings, which alpha blending weighs most, render each surface
-nearer than it is; tracking then places every keyframe short of where it is (docs/accuracy.md).
+nearer than it is; tracking then places every keyframe short of where it is (docs/accuracy.md). Exact
+depth (rendered, or a noise-free sensor's millimetres) is lifted as it is: smoothing it only rounds the
+room's creases.
 """
 from __future__ import annotations
 
@@ -56,6 +58,34 @@ def smooth_depth(depth: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarr
         return depth
     d = np.where(valid, depth, 0.0).astype(np.float32)
     return np.where(valid, cv2.bilateralFilter(d, 5, sigma, 2.0), depth).astype(np.float32)
+
+
+def inverse_depth_noise(depth: np.ndarray, valid: np.ndarray) -> float:
+    """The frame's depth noise as a standard deviation of inverse depth (1/m), from the median of its
+    second differences along rows and columns: a plane's inverse depth is linear in the pixel, so they
+    vanish on noise-free surfaces, and a disparity sensor's noise (σ(z) ∝ z²: Kinect, RealSense, the
+    Structure sensor) is the same at every depth there. Edges are few, and the median ignores them.
+    The differences span two pixels: a real Kinect's neighbouring pixels share their noise (TUM fr2's
+    full-resolution frames measure 0.9 mm at their median depth over one pixel, 3.4–3.7 mm over two,
+    as they do at half resolution)."""
+    x = np.where(valid, 1.0 / np.where(valid, depth, 1.0), np.nan)
+    d2 = np.concatenate([(x[:, :-4] - 2 * x[:, 2:-2] + x[:, 4:]).ravel(), (x[:-4] - 2 * x[2:-2] + x[4:]).ravel()])
+    d2 = d2[np.isfinite(d2)]
+    if len(d2) < 100:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0))  # iid noise: Var(d2) = 6 σ²
+
+
+def lift_depth(depth: np.ndarray, valid: np.ndarray, cfg: SplatInitConfig) -> np.ndarray:
+    """The depth a keyframe's splats are lifted with: where the frame's noise at its median depth is
+    ``cfg.smooth_min_noise`` metres or more, its inverse depth after a 5×5 bilateral filter (spatial σ
+    2 px) whose range σ is ``cfg.smooth_scale`` times that noise; else ``depth`` itself."""
+    noise = inverse_depth_noise(depth, valid)
+    if cfg.smooth_scale <= 0 or not valid.any() or noise * float(np.median(depth[valid])) ** 2 < cfg.smooth_min_noise:
+        return depth
+    x = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0).astype(np.float32)
+    y = cv2.bilateralFilter(x, 5, cfg.smooth_scale * noise, 2.0)
+    return np.where(valid, 1.0 / np.maximum(y, 1e-6), depth).astype(np.float32)
 
 
 def backproject(depth: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -115,7 +145,7 @@ def init_splats(
 ) -> SplatCandidates:
     """Splats for a random ``sample_fraction`` of the keyframe's valid pixels (world coordinates)."""
     valid = valid_depth(depth, cfg)
-    P = backproject(smooth_depth(depth, valid, cfg.smooth_sigma), K)
+    P = backproject(lift_depth(depth, valid, cfg), K)
     normals, ok = depth_normals(P, valid, cfg.max_depth_jump)
     pix = np.flatnonzero(ok.reshape(-1))
     k = int(round(sample_fraction * len(pix)))

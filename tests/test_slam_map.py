@@ -1,6 +1,9 @@
 """Splat initialisation, the voxel hash, the map's bookkeeping and the map-delta contract."""
 from __future__ import annotations
 
+from pathlib import Path
+
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -11,7 +14,7 @@ from slam.events import MapDelta, SplatArrays, apply_map_delta, diff_maps
 from slam.gaussian_map import GaussianMap
 from slam.render.reference import quat_to_rotmat
 from slam.mapping import Keyframe, Mapper, frame_tensors
-from slam.splat_init import backproject, depth_normals, init_splats, smooth_depth, valid_depth
+from slam.splat_init import backproject, depth_normals, init_splats, inverse_depth_noise, lift_depth, smooth_depth, valid_depth
 from slam.voxel_hash import VoxelHash
 
 
@@ -29,7 +32,7 @@ def test_splats_only_where_depth_is_valid(frame):
     depth[30:, 40:] = np.nan  # garbage
     depth[5:10, 30:50] = 9.0  # beyond depth_max
     cfg = Config().splat_init
-    cfg.smooth_sigma = 0.0  # lifted with the raw depth: each splat at its pixel's depth
+    cfg.smooth_scale = 0.0  # lifted with the raw depth: each splat at its pixel's depth
     c = init_splats(color, depth, K, T_wc, cfg, np.random.default_rng(0), 1.0)
     assert len(c.means) > 500
     for a in (c.means, c.quats, c.scales, c.colors, c.opacities, c.distances):
@@ -46,17 +49,17 @@ def test_splats_only_where_depth_is_valid(frame):
     assert (c.scales > 0).all() and np.allclose(c.opacities, 0.99)
 
 
-def test_lifting_smooths_a_noisy_sensors_depth_but_not_across_edges():
+def test_lifting_smooths_a_noisy_sensors_depth_and_only_that():
     """A Kinect-like frame's splats face the way the surface does (raw central differences of its noisy,
-    stepped depth tilt them by ~20 degrees), and the filter leaves depth edges and invalid pixels alone."""
+    stepped depth tilt them by ~20 degrees); an exact frame is lifted as it is, bit for bit."""
     exact = next(iter(SyntheticSource(frames=60, width=160, height=120).frames()))
     noisy = next(iter(SyntheticSource(frames=60, width=160, height=120, noise="kinect").frames()))
     K, T = SyntheticSource(frames=60, width=160, height=120).intrinsics, exact.gt_pose
     cfg = Config().splat_init
     true_n, defined = depth_normals(backproject(exact.depth, K), valid_depth(exact.depth, cfg), cfg.max_depth_jump)
 
-    def normal_error(sigma: float) -> float:
-        cfg.smooth_sigma = sigma
+    def normal_error(scale: float) -> float:
+        cfg.smooth_scale = scale
         c = init_splats(noisy.color, noisy.depth, K, T, cfg, np.random.default_rng(0), 1.0)
         cam = (c.means - T[:3, 3]) @ T[:3, :3]
         u = np.round(cam[:, 0] / cam[:, 2] * K.fx + K.cx).astype(int)
@@ -65,9 +68,34 @@ def test_lifting_smooths_a_noisy_sensors_depth_but_not_across_edges():
         ok = defined[v, u]
         return float(np.median(np.degrees(np.arccos(np.clip((n[ok] * true_n[v, u][ok]).sum(1), -1, 1)))))
 
-    raw, smoothed = normal_error(0.0), normal_error(Config().splat_init.smooth_sigma)
+    raw, smoothed = normal_error(0.0), normal_error(Config().splat_init.smooth_scale)
     assert raw > 15 and smoothed < raw / 1.8, (raw, smoothed)
+    cfg = Config().splat_init
+    for d in (exact.depth, np.round(exact.depth * 1000) / 1000):  # rendered, and as a noise-free sensor stores it
+        assert lift_depth(d, valid_depth(d, cfg), cfg) is d
 
+
+def test_the_depth_noise_estimate_tells_a_sensor_from_exact_depth(real_data):
+    """The estimate that decides lifting: the Kinect model's disparity noise (0.5 units of 2.85e-3 1/m, with
+    its integer steps), real Kinect frames of TUM fr2 at full resolution, and renders that are exact."""
+    cfg = Config().splat_init
+    noisy = next(iter(SyntheticSource(frames=60, width=160, height=120, noise="kinect").frames())).depth
+    expected = 2.85e-3 * np.sqrt(0.5 ** 2 + 1 / 12)  # Gaussian noise, then rounding to whole units
+    assert abs(inverse_depth_noise(noisy, valid_depth(noisy, cfg)) / expected - 1) < 0.15
+
+    def noise_at_median_depth(path: Path, scale: float) -> float:
+        d = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float32) / scale
+        v = valid_depth(d, cfg)
+        return inverse_depth_noise(d, v) * float(np.median(d[v])) ** 2
+
+    root = real_data / "slambook2_rgbd"
+    for name in ("1_depth.png", "2_depth.png"):
+        assert noise_at_median_depth(root / "ch7_tum_fr2_pair" / name, 5000.0) > 2 * cfg.smooth_min_noise
+    for path in sorted((root / "ch12_dense_rgbd_iclnuim" / "data" / "depth").iterdir()):  # ICL-NUIM renders
+        assert noise_at_median_depth(path, 5000.0) < cfg.smooth_min_noise
+
+
+def test_the_depth_filter_keeps_edges_and_invalid_pixels():
     rng = np.random.default_rng(3)
     step = np.where(np.arange(40)[None, :] < 20, 1.0, 1.5) * np.ones((30, 1))
     depth = (step + rng.normal(0, 0.004, step.shape)).astype(np.float32)
@@ -78,6 +106,9 @@ def test_lifting_smooths_a_noisy_sensors_depth_but_not_across_edges():
     assert np.abs(out[:, 18:22] - step[:, 18:22]).max() < 0.015  # beside the edge: each side its own level
     assert np.std(out[:, 8:17] - 1.0) < 0.6 * np.std(depth[:, 8:17] - 1.0)
     assert smooth_depth(depth, valid, 0.0) is depth
+    lifted = lift_depth(depth, valid, Config().splat_init)
+    assert (lifted[:, 5] == 0).all() and np.abs(lifted[:, 18:22] - step[:, 18:22]).max() < 0.015
+    assert np.std(lifted[:, 8:17] - 1.0) < 0.6 * np.std(depth[:, 8:17] - 1.0)
 
 
 def test_sampling_is_seeded(frame):
