@@ -120,7 +120,8 @@ class SplatInitConfig:
     smooth_scale: float = 4.0  # a noisy frame's depth is lifted after a 5x5 bilateral filter of its inverse depth
     # whose range sigma is this times the frame's own inverse-depth noise (slam.splat_init.lift_depth; 0: raw depth).
     # With a Kinect's noise and disparity steps, raw normals tilt ~20 deg at 160x120, the map renders surfaces nearer
-    # and tracking shortens every step (benchmarks/accuracy.py tour1.25 Kinect: forward steps 2.8 % short; docs/accuracy.md)
+    # and tracking shortens every step (benchmarks/accuracy.py tour1.25 Kinect: forward steps 2.8 % short; ATE cm loops
+    # on / off 160x120 2.25 / 3.67 -> 1.02 / 1.48, 320x240 1.92 / 2.37 -> 0.46 / 1.14; docs/accuracy.md)
     smooth_min_noise: float = 0.001  # metres at the frame's median depth: a frame less noisy (exact or a noise-free
     # sensor's millimetres) is lifted as it is: a fixed 3 cm filter on exact depth took tour1.25 320x240 0.34 -> 0.55 cm
 
