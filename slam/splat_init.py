@@ -51,13 +51,13 @@ def valid_depth(depth: np.ndarray, cfg: SplatInitConfig) -> np.ndarray:
     return np.isfinite(d) & (d >= cfg.depth_min) & (d <= cfg.depth_max)
 
 
-def smooth_depth(depth: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
-    """``depth`` after a 5×5 bilateral filter of depth scale ``sigma`` metres (spatial σ 2 px), where
-    ``valid``; invalid pixels are left as they are and take no part (0: no smoothing)."""
+def bilateral_filter(image: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
+    """``image`` (depth or inverse depth) after a 5×5 bilateral filter of range σ ``sigma`` (spatial σ
+    2 px), where ``valid``; invalid pixels are left as they are and take no part (0: no filter)."""
     if sigma <= 0:
-        return depth
-    d = np.where(valid, depth, 0.0).astype(np.float32)
-    return np.where(valid, cv2.bilateralFilter(d, 5, sigma, 2.0), depth).astype(np.float32)
+        return image
+    d = np.where(valid, image, 0.0).astype(np.float32)
+    return np.where(valid, cv2.bilateralFilter(d, 5, sigma, 2.0), image).astype(np.float32)
 
 
 def inverse_depth_noise(depth: np.ndarray, valid: np.ndarray) -> float:
@@ -80,12 +80,14 @@ def lift_depth(depth: np.ndarray, valid: np.ndarray, cfg: SplatInitConfig) -> np
     """The depth a keyframe's splats are lifted with: where the frame's noise at its median depth is
     ``cfg.smooth_min_noise`` metres or more, its inverse depth after a 5×5 bilateral filter (spatial σ
     2 px) whose range σ is ``cfg.smooth_scale`` times that noise; else ``depth`` itself."""
-    noise = inverse_depth_noise(depth, valid)
-    if cfg.smooth_scale <= 0 or not valid.any() or noise * float(np.median(depth[valid])) ** 2 < cfg.smooth_min_noise:
+    if cfg.smooth_scale <= 0 or not valid.any():
         return depth
-    x = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0).astype(np.float32)
-    y = cv2.bilateralFilter(x, 5, cfg.smooth_scale * noise, 2.0)
-    return np.where(valid, 1.0 / np.maximum(y, 1e-6), depth).astype(np.float32)
+    noise = inverse_depth_noise(depth, valid)
+    if noise * float(np.median(depth[valid])) ** 2 < cfg.smooth_min_noise:
+        return depth
+    inverse = np.where(valid, 1.0 / np.where(valid, depth, 1.0), 0.0)
+    smoothed = bilateral_filter(inverse, valid, cfg.smooth_scale * noise)
+    return np.where(valid, 1.0 / np.maximum(smoothed, 1e-6), depth).astype(np.float32)
 
 
 def backproject(depth: np.ndarray, K: Intrinsics) -> np.ndarray:

@@ -14,7 +14,7 @@ from slam.events import MapDelta, SplatArrays, apply_map_delta, diff_maps
 from slam.gaussian_map import GaussianMap
 from slam.render.reference import quat_to_rotmat
 from slam.mapping import Keyframe, Mapper, frame_tensors
-from slam.splat_init import backproject, depth_normals, init_splats, inverse_depth_noise, lift_depth, smooth_depth, valid_depth
+from slam.splat_init import backproject, bilateral_filter, depth_normals, init_splats, inverse_depth_noise, lift_depth, valid_depth
 from slam.voxel_hash import VoxelHash
 
 
@@ -101,11 +101,11 @@ def test_the_depth_filter_keeps_edges_and_invalid_pixels():
     depth = (step + rng.normal(0, 0.004, step.shape)).astype(np.float32)
     depth[:, 5] = 0.0  # no depth
     valid = depth > 0
-    out = smooth_depth(depth, valid, 0.03)
+    out = bilateral_filter(depth, valid, 0.03)
     assert (out[:, 5] == 0).all()
     assert np.abs(out[:, 18:22] - step[:, 18:22]).max() < 0.015  # beside the edge: each side its own level
     assert np.std(out[:, 8:17] - 1.0) < 0.6 * np.std(depth[:, 8:17] - 1.0)
-    assert smooth_depth(depth, valid, 0.0) is depth
+    assert bilateral_filter(depth, valid, 0.0) is depth
     lifted = lift_depth(depth, valid, Config().splat_init)
     assert (lifted[:, 5] == 0).all() and np.abs(lifted[:, 18:22] - step[:, 18:22]).max() < 0.015
     assert np.std(lifted[:, 8:17] - 1.0) < 0.6 * np.std(depth[:, 8:17] - 1.0)

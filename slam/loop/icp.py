@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slam.render.se3 import se3_exp_np
-from slam.splat_init import smooth_depth
+from slam.splat_init import bilateral_filter
 from slam.types import Intrinsics
 
 
@@ -79,8 +79,8 @@ def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrin
     """``T_candidate_current`` (current camera -> candidate camera) refined by aligning the current depth
     image's surface to the candidate's (both float32 metres, 0 invalid, intrinsics ``K``)."""
     s = max(1, round(current_depth.shape[1] / params.source_width))
-    current_depth = smooth_depth(current_depth, current_depth > 0, params.smooth_sigma)
-    candidate_depth = smooth_depth(candidate_depth, candidate_depth > 0, params.smooth_sigma)
+    current_depth = bilateral_filter(current_depth, current_depth > 0, params.smooth_sigma)
+    candidate_depth = bilateral_filter(candidate_depth, candidate_depth > 0, params.smooth_sigma)
     Pc = _points(current_depth, K)
     Nc, valid_c = _normals(Pc, current_depth, params.depth_edge)
     keep_src = valid_c[::s, ::s].reshape(-1)
