@@ -177,6 +177,10 @@ class LoopConfig:
     icp: bool = True  # refine a relocalized pose by point-to-plane ICP of the two depth images (slam.loop.icp):
     # keypoints leave a loop edge 1-3 cm off at 160x120, the surfaces about 1 mm (benchmark's loop, noise-free)
     icp_max_move: float = 0.05  # metres (and degrees / 100 m): a refinement moving the pose further keeps the keypoints' pose
+    # ICP's covariance over its own Gauss-Newton estimate per pair of one filter window, when it is combined with the
+    # keypoints' pose (slam.loop.icp): ICP alone left the Kinect tour's loop edges at 160x120 up to 2.1 cm off, along
+    # the one direction its surfaces leave open
+    icp_variance_scale: float = 1.0
     max_sigma_translation: float = 0.0075  # metres: relocalized poses less certain than this are rejected ...
     max_sigma_rotation_deg: float = 1.0  # ... and degrees (1-sigma along the worst direction)
     orb_fast_threshold: int = 20  # ORB corner threshold to start from; halved (to 1) until ...
@@ -438,7 +442,7 @@ LIMITS: dict[str, Range | Choice] = {
     "mapping.prune_min_opacity": FRACTION, "mapping.prune_keyframes": Range(0, 1000),
     "loop.similarity_threshold": FRACTION, "loop.revisit_area": FRACTION, "loop.revisit_opacity": FRACTION,
     "loop.overlap_depth": POSITIVE, "loop.overlap_ratio": FRACTION, "loop.tracking_error": POSITIVE,
-    "loop.min_inliers": Range(3, 1_000_000), "loop.min_inlier_ratio": Range(0.0, 1.0), "loop.guided_rounds": Range(0, 100), "loop.icp_max_move": POSITIVE, "loop.max_sigma_translation": POSITIVE,
+    "loop.min_inliers": Range(3, 1_000_000), "loop.min_inlier_ratio": Range(0.0, 1.0), "loop.guided_rounds": Range(0, 100), "loop.icp_max_move": POSITIVE, "loop.icp_variance_scale": POSITIVE, "loop.max_sigma_translation": POSITIVE,
     "loop.max_sigma_rotation_deg": POSITIVE, "loop.orb_fast_threshold": Range(1, 255),
     "loop.orb_min_keypoints": Range(0, 100_000), "loop.orb_working_width": Range(32, 4096),
     "loop.candidate_distance": NON_NEGATIVE, "loop.min_loop_path": NON_NEGATIVE,

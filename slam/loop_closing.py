@@ -22,8 +22,10 @@ Run once per keyframe message, after the keyframe was integrated (so it is deter
    view only in part and carries the drift the loop is to remove), and then rejected them, so the
    check is on the pose the loop will use.
 3. The loop edge is the relocalized pose (RANSAC + Gauss–Newton on measured depth of both images),
-   with ``loop.icp`` (off by default) refined by point-to-plane ICP between the two depth images
-   (slam.loop.icp): the keypoints fix the pose to a few millimetres, the surfaces to a fraction of one. A refinement that
+   refined (``loop.icp``, on by default) by point-to-plane ICP between the two depth images
+   (slam.loop.icp): the keypoints fix the pose to a few millimetres, the surfaces to a fraction of one
+   along the directions they constrain; the two estimates are combined by their covariances
+   (``loop.icp_variance_scale``), so the keypoints decide along a direction the surfaces leave open. A refinement that
    lost its pairs or moved the pose further than ``loop.icp_max_move`` keeps the keypoints' pose.
    The edge goes into the GTSAM pose graph (slam.pose_graph,
    whose consistency guard may still reject it); every splat then moves with its anchor keyframe
@@ -49,7 +51,7 @@ from slam.loop import (
     relocalize,
 )
 from slam.loop.features import LoopFeatureParams, loop_features
-from slam.loop.icp import refine_icp
+from slam.loop.icp import IcpParams, refine_icp
 from slam.losses import masked_depth_error, pixel_rays
 from slam.mapping import Keyframe, Mapper
 from slam.pose_graph import LoopConstraint, PoseGraph, PoseGraphParams
@@ -174,7 +176,7 @@ class LoopCloser:
             return [self._verdict(kf, cand_id, trigger, similarity, "relocalization: " + r.reason,
                                   r.n_inliers, r.overlap, pose=pose)], False
         # the candidate's image placed at the relocalized pose must fit the active map there
-        T_cand_cur = self._refined(kf, cand, r.T_candidate_current)  # the loop edge (module docstring, step 3)
+        T_cand_cur = self._refined(kf, cand, r.T_candidate_current, r.covariance)  # the loop edge (docstring, step 3)
         m = self.mapper.map
         if not m.active.any():
             return [self._verdict(kf, cand_id, trigger, similarity, "no active map to check in", r.n_inliers,
@@ -209,11 +211,13 @@ class LoopCloser:
         self.mapper.reactivate(kf)
         return [cand_ev, loop_edge, pgo], True
 
-    def _refined(self, kf, cand, T: np.ndarray) -> np.ndarray:
-        """The relocalized pose ``T`` refined by ICP of the two depth images (module docstring, step 3)."""
+    def _refined(self, kf, cand, T: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+        """The relocalized pose ``T`` (its covariance ``covariance``) refined by ICP of the two depth images
+        (module docstring, step 3)."""
         if not self.cfg.loop.icp:
             return T
-        res = refine_icp(kf.depth_np, cand.depth_np, self.mapper.K, T)
+        params = IcpParams(variance_scale=self.cfg.loop.icp_variance_scale)
+        res = refine_icp(kf.depth_np, cand.depth_np, self.mapper.K, T, params, covariance)
         D = res.T @ np.linalg.inv(T)
         angle_deg = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(D[:3, :3])) - 1.0) / 2.0))))
         limit = self.cfg.loop.icp_max_move

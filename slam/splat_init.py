@@ -51,13 +51,16 @@ def valid_depth(depth: np.ndarray, cfg: SplatInitConfig) -> np.ndarray:
     return np.isfinite(d) & (d >= cfg.depth_min) & (d <= cfg.depth_max)
 
 
+FILTER_SIZE = 5  # pixels on a side of the bilateral filter's window
+
+
 def bilateral_filter(image: np.ndarray, valid: np.ndarray, sigma: float) -> np.ndarray:
     """``image`` (depth or inverse depth) after a 5×5 bilateral filter of range σ ``sigma`` (spatial σ
     2 px), where ``valid``; invalid pixels are left as they are and take no part (0: no filter)."""
     if sigma <= 0:
         return image
     d = np.where(valid, image, 0.0).astype(np.float32)
-    return np.where(valid, cv2.bilateralFilter(d, 5, sigma, 2.0), image).astype(np.float32)
+    return np.where(valid, cv2.bilateralFilter(d, FILTER_SIZE, sigma, 2.0), image).astype(np.float32)
 
 
 def inverse_depth_noise(depth: np.ndarray, valid: np.ndarray) -> float:

@@ -14,15 +14,30 @@ anywhere). Measured on a synthetic revisit at 160×120: noise-free, poses 3–9 
 0.2 mm; with the Kinect model most come to the ICP optimum 2.2 mm / 0.03° from the truth (without
 the z weighting: 0.1° off). numpy only, in a fixed order: the same
 bits on every run.
+
+With a Kinect's noise the surfaces pin the pose down along most directions but not along all: a
+room seen from a revisit often leaves one direction (a translation across the view's dominant
+planes) that the surfaces barely constrain, and there the noise moves ICP's optimum by 1–2 cm
+while its other directions stay within a millimetre. The keypoints constrain that direction
+independently. So when the relocalized pose's covariance is given, the result is the two
+estimates combined by their information (the linear-Gaussian MAP estimate): the surfaces decide
+where they are certain, the keypoints where the surfaces are not. ICP's covariance is its
+Gauss-Newton estimate, s²·H⁻¹, times the number of pairs that share one bilateral-filter window
+(25 at 160×120, where every pixel is a pair; 6.25 at 320×240), times ``variance_scale``: the
+filter averages 5×5 pixels, so those pairs carry one noise sample, and their own estimate is far
+too confident (on the accuracy benchmark's Kinect tour at 160×120 its errors along the weak
+direction measured 6–30 of its σ). Noise-free, ICP's residuals are tiny and its estimate wins
+everywhere.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 
 from slam.render.se3 import se3_exp_np
-from slam.splat_init import bilateral_filter
+from slam.splat_init import FILTER_SIZE, bilateral_filter
 from slam.types import Intrinsics
 
 
@@ -37,6 +52,7 @@ class IcpParams:
     depth_edge: float = 0.05  # a pixel whose 4-neighbours' depths differ by more than this share has no normal
     smooth_sigma: float = 0.02  # metres: the bilateral filter's depth scale (a sensor's noise; 0: no smoothing)
     min_pairs: int = 500
+    variance_scale: float = 1.0  # ICP's covariance over its Gauss-Newton estimate per pair of a filter window (docstring)
 
 
 @dataclass
@@ -45,6 +61,7 @@ class IcpResult:
     pairs: int  # pairs of the last round
     rms: float  # metres, point-to-plane RMS of the last round's pairs
     converged: bool  # enough pairs in every round
+    covariance: np.ndarray | None = None  # 6x6 of T, left perturbation (ρ, φ); None unless converged
 
 
 def _points(depth: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -75,9 +92,13 @@ def _normals(P: np.ndarray, depth: np.ndarray, edge: float) -> tuple[np.ndarray,
 
 
 def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrinsics, T_candidate_current: np.ndarray,
-               params: IcpParams = IcpParams()) -> IcpResult:
+               params: IcpParams = IcpParams(), covariance: np.ndarray | None = None) -> IcpResult:
     """``T_candidate_current`` (current camera -> candidate camera) refined by aligning the current depth
-    image's surface to the candidate's (both float32 metres, 0 invalid, intrinsics ``K``)."""
+    image's surface to the candidate's (both float32 metres, 0 invalid, intrinsics ``K``).
+
+    ``covariance``: that pose's 6x6 covariance (left perturbation, (ρ, φ)); when given, a converged
+    result is ICP's pose and the given one combined by their information (module docstring).
+    """
     s = max(1, round(current_depth.shape[1] / params.source_width))
     current_depth = bilateral_filter(current_depth, current_depth > 0, params.smooth_sigma)
     candidate_depth = bilateral_filter(candidate_depth, candidate_depth > 0, params.smooth_sigma)
@@ -91,7 +112,7 @@ def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrin
     h, w = candidate_depth.shape
     cos_max = np.cos(np.radians(params.max_normal_angle_deg))
     T = np.asarray(T_candidate_current, np.float64).copy()
-    pairs, rms, converged = 0, float("nan"), True
+    pairs, rms, converged, H = 0, float("nan"), True, None
     rounds = max(params.iterations, 1)
     for i in range(rounds):
         dist = params.max_distance * (params.final_distance / params.max_distance) ** (i / max(rounds - 1, 1))
@@ -124,4 +145,22 @@ def refine_icp(current_depth: np.ndarray, candidate_depth: np.ndarray, K: Intrin
         rms = float(np.sqrt(np.mean(r * r)))
         if np.linalg.norm(xi) < 1e-7:
             break
-    return IcpResult(T, pairs, rms, converged)
+    if not converged:
+        return IcpResult(T, pairs, rms, False)
+    s2 = float(np.sum(wgt * r * r)) / max(pairs - 6, 1)
+    shared = max(1.0, (FILTER_SIZE / s) ** 2)  # pairs that one filter window's noise moves together
+    icp_cov = params.variance_scale * shared * s2 * np.linalg.inv(H + 1e-9 * np.eye(6))
+    if covariance is None:
+        return IcpResult(T, pairs, rms, True, icp_cov)
+    T, cov = combine(np.asarray(T_candidate_current, np.float64), covariance, T, icp_cov)
+    return IcpResult(T, pairs, rms, True, cov)
+
+
+def combine(T_a: np.ndarray, cov_a: np.ndarray, T_b: np.ndarray, cov_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two estimates of one pose (4x4, each with its 6x6 covariance, left perturbation (ρ, φ)) combined
+    by their information: the pose and covariance of the linear-Gaussian MAP estimate."""
+    info_a, info_b = np.linalg.inv(cov_a), np.linalg.inv(cov_b)
+    cov = np.linalg.inv(info_a + info_b)
+    log = gtsam.Pose3.Logmap(gtsam.Pose3(T_b @ np.linalg.inv(T_a)))  # gtsam's order: (φ, ρ)
+    xi_b = np.concatenate([log[3:], log[:3]])
+    return se3_exp_np(cov @ info_b @ xi_b) @ T_a, cov

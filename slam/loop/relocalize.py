@@ -23,8 +23,8 @@ Pipeline (gslog's replacement for the paper's MASt3R step, PAPER.md "Loop detect
    matches as in step 4. The ratio test of step 1 throws away most true matches of a view seen
    10–30° apart (similar corners elsewhere in the image make the second neighbour close); once a
    pose is known, where to look settles that, and a wrong pose finds few matches. The Gauss–Newton
-   covariance of the final refinement gives the pose uncertainty, used as a check and usable as
-   the loop edge's information.
+   covariance of the final refinement gives the pose uncertainty, used as a check and to weigh the
+   pose against ICP's when the loop edge is refined (slam.loop.icp).
 6. Verification, in this order; the first failing check is the reason of a rejection:
    matches, inliers (of the guided matches), inlier ratio (of the ratio-test matches, against the
    final pose), image coverage of the inliers (a pose from one small patch is
