@@ -73,6 +73,7 @@ class LoopCloser:
                                           guided_rounds=lc.guided_rounds,
                                           max_sigma_translation=lc.max_sigma_translation,
                                           max_sigma_rotation_deg=lc.max_sigma_rotation_deg)
+        self.icp = IcpParams(variance_scale=lc.icp_variance_scale)
         self._previous: Keyframe | None = None
         self._rays = pixel_rays(mapper.K, mapper.device)
 
@@ -216,8 +217,7 @@ class LoopCloser:
         (module docstring, step 3)."""
         if not self.cfg.loop.icp:
             return T
-        params = IcpParams(variance_scale=self.cfg.loop.icp_variance_scale)
-        res = refine_icp(kf.depth_np, cand.depth_np, self.mapper.K, T, params, covariance)
+        res = refine_icp(kf.depth_np, cand.depth_np, self.mapper.K, T, self.icp, covariance)
         D = res.T @ np.linalg.inv(T)
         angle_deg = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(D[:3, :3])) - 1.0) / 2.0))))
         limit = self.cfg.loop.icp_max_move
