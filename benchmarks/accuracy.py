@@ -16,6 +16,10 @@ loops accepted and rejected (LoopCandidate verdicts), false loops — accepted l
 pose T_candidate_current is wrong by more than 5 cm or 2 deg against ground truth — the worst
 accepted loop's error, and frames/s (wall clock; read it with the load averages printed).
 A run with loop closure on is followed by the ratios of its ATE and of its drift to the run without.
+With ``--seeds N`` every run is repeated with the SLAM's seeds 0..N-1 (the session stays the same) and
+each sequence gets a "mean" row: the seeds' mean ATE, drift and ratios of the means, with the seeds'
+range of the ATE. One seed's row can move by a factor of two when a change only reshuffles the seeded
+sampling (docs/accuracy.md), so a target is judged on the mean.
 """
 from __future__ import annotations
 
@@ -108,6 +112,25 @@ def measure(session: Path, overrides: list[str], keep: Path | None = None, label
                 fps=frames / wall, splats=result.splats)
 
 
+def _mean(runs: list[dict]) -> dict:
+    """The seeds' mean of each figure of ``measure``, with the ATE's range as the worst loop's column."""
+    ate = [m["ate_cm"] for m in runs]
+    mean = {k: float(np.mean([m[k] for m in runs])) for k in ("ate_cm", "drift_cm", "rot_deg", "fps")}
+    counts = {k: round(float(np.mean([m[k] for m in runs]))) for k in ("keyframes", "accepted", "rejected")}
+    return dict(mean, **counts, false=sum(m["false"] for m in runs), align=runs[0]["align"],
+                worst=f"ATE {min(ate):.2f}-{max(ate):.2f}")
+
+
+def _row(name: str, res: str, noise: str, label: str, seed: str, m: dict, on: dict | None, off: dict | None) -> str:
+    """One line of the table; a run with loop closure on also gets its ATE and drift over the run without."""
+    ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if on and off else ""
+    drift_ratio = f"{on['drift_cm'] / off['drift_cm']:.2f}" if on and off else ""
+    origin = "*" if m["align"] == "origin" else " "
+    return (f"{name:<10} {res:<8} {noise:<7} {label:<5} {seed:>4} {m['ate_cm']:6.2f}{origin} {m['rot_deg']:7.2f} "
+            f"{m['drift_cm']:8.2f} {m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} "
+            f"{m['false']:5d} {m['worst']:>14} {m['fps']:6.2f} {ratio:>7} {drift_ratio:>12}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--only", nargs="*", default=None, help="sequence names (default: all)")
@@ -116,6 +139,8 @@ def main() -> None:
     ap.add_argument("--set", dest="overrides", action="append", default=[], help="config override (key=value)")
     ap.add_argument("--loops", nargs="*", default=["on", "off"], choices=("on", "off"),
                     help="which runs: loop closure on, off (default both; the on/off ratio needs both)")
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="run each sequence with the SLAM's seeds 0..N-1 and print their mean (default 1: seed 0)")
     ap.add_argument("--keep", type=Path, default=None,
                     help="keep sessions and run files in this folder (a session there is reused, not recorded again)")
     args = ap.parse_args()
@@ -124,7 +149,7 @@ def main() -> None:
     seqs = [s for s in SEQUENCES if args.only is None or s.name in args.only]
     print(f"load average before: {loadavg()}")
     print(f"overrides: {args.overrides or 'none (defaults)'}")
-    head = f"{'sequence':<10} {'res':<8} {'noise':<7} {'loops':<5} {'ATE cm':>7} {'rot deg':>7} {'drift cm':>8} " \
+    head = f"{'sequence':<10} {'res':<8} {'noise':<7} {'loops':<5} {'seed':>4} {'ATE cm':>7} {'rot deg':>7} {'drift cm':>8} " \
            f"{'kf':>4} {'acc':>4} {'rej':>4} {'false':>5} {'worst loop':>14} {'fps':>6} {'on/off':>7} {'drift on/off':>12}"
     print(head)
     print("-" * len(head))
@@ -140,24 +165,29 @@ def main() -> None:
                         record("synthetic", session, options=SyntheticOptions(
                             frames=s.frames, width=w, height=h, trajectory=s.trajectory, laps=s.laps, **sensor),
                             progress=False)
-                    on = measure(session, args.overrides, args.keep, "on") if "on" in args.loops else None
-                    off = measure(session, args.overrides + ["loop.enabled=false"], args.keep, "off") \
-                        if "off" in args.loops else None
-                    for label, m in (("on", on), ("off", off)):
-                        if m is None:
+                    seeded = {"on": [], "off": []}
+                    for seed in range(args.seeds):
+                        overrides = args.overrides + ([f"seed={seed}"] if seed else [])
+                        suffix = f"_seed{seed}" if seed else ""
+                        on = measure(session, overrides, args.keep, "on" + suffix) if "on" in args.loops else None
+                        off = measure(session, overrides + ["loop.enabled=false"], args.keep, "off" + suffix) \
+                            if "off" in args.loops else None
+                        for label, m in (("on", on), ("off", off)):
+                            if m is None:
+                                continue
+                            seeded[label].append(m)
+                            totals["origin"] |= m["align"] == "origin"
+                            print(_row(s.name, res, noise, label, str(seed), m, on if label == "on" else None, off), flush=True)
+                        if on is None:
                             continue
-                        ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if label == "on" and off else ""
-                        drift_ratio = f"{on['drift_cm'] / off['drift_cm']:.2f}" if label == "on" and off else ""
-                        origin = "*" if m["align"] == "origin" else " "
-                        totals["origin"] |= m["align"] == "origin"
-                        print(f"{s.name:<10} {res:<8} {noise:<7} {label:<5} {m['ate_cm']:6.2f}{origin} {m['rot_deg']:7.2f} "
-                              f"{m['drift_cm']:8.2f} {m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} "
-                              f"{m['false']:5d} {m['worst']:>14} {m['fps']:6.2f} {ratio:>7} {drift_ratio:>12}", flush=True)
-                    if on is None:
-                        continue
-                    totals["false"] += on["false"]
-                    if s.returns and on["accepted"] == 0:
-                        totals["missed"].append(f"{s.name}/{res}/{noise}")
+                        totals["false"] += on["false"]
+                        if s.returns and on["accepted"] == 0:
+                            totals["missed"].append(f"{s.name}/{res}/{noise}" + (f"/seed {seed}" if seed else ""))
+                    if args.seeds > 1:
+                        means = {label: _mean(ms) for label, ms in seeded.items() if ms}
+                        for label, m in means.items():
+                            print(_row(s.name, res, noise, label, "mean", m, means.get("on") if label == "on" else None,
+                                       means.get("off")), flush=True)
     if totals["origin"]:
         print("* ATE after aligning the first poses: the path is a straight line, SE(3) Umeyama is degenerate")
     print(f"false loops in all: {totals['false']}; returning sequences without an accepted loop: "
