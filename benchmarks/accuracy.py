@@ -113,7 +113,8 @@ def measure(session: Path, overrides: list[str], keep: Path | None = None, label
 
 
 def _mean(runs: list[dict]) -> dict:
-    """The seeds' mean of each figure of ``measure``, with the ATE's range as the worst loop's column."""
+    """The seeds' mean of each figure of ``measure`` (false loops: their sum), with the ATE's range as the worst
+    loop's column."""
     ate = [m["ate_cm"] for m in runs]
     mean = {k: float(np.mean([m[k] for m in runs])) for k in ("ate_cm", "drift_cm", "rot_deg", "fps")}
     counts = {k: round(float(np.mean([m[k] for m in runs]))) for k in ("keyframes", "accepted", "rejected")}
@@ -121,10 +122,10 @@ def _mean(runs: list[dict]) -> dict:
                 worst=f"ATE {min(ate):.2f}-{max(ate):.2f}")
 
 
-def _row(name: str, res: str, noise: str, label: str, seed: str, m: dict, on: dict | None, off: dict | None) -> str:
-    """One line of the table; a run with loop closure on also gets its ATE and drift over the run without."""
-    ratio = f"{on['ate_cm'] / off['ate_cm']:.2f}" if on and off else ""
-    drift_ratio = f"{on['drift_cm'] / off['drift_cm']:.2f}" if on and off else ""
+def _row(name: str, res: str, noise: str, label: str, seed: str, m: dict, off: dict | None = None) -> str:
+    """One line of the table; given ``off``, the run without loop closure, also the ATE and drift over its."""
+    ratio = f"{m['ate_cm'] / off['ate_cm']:.2f}" if off else ""
+    drift_ratio = f"{m['drift_cm'] / off['drift_cm']:.2f}" if off else ""
     origin = "*" if m["align"] == "origin" else " "
     return (f"{name:<10} {res:<8} {noise:<7} {label:<5} {seed:>4} {m['ate_cm']:6.2f}{origin} {m['rot_deg']:7.2f} "
             f"{m['drift_cm']:8.2f} {m['keyframes']:4d} {m['accepted']:4d} {m['rejected']:4d} "
@@ -177,7 +178,7 @@ def main() -> None:
                                 continue
                             seeded[label].append(m)
                             totals["origin"] |= m["align"] == "origin"
-                            print(_row(s.name, res, noise, label, str(seed), m, on if label == "on" else None, off), flush=True)
+                            print(_row(s.name, res, noise, label, str(seed), m, off if label == "on" else None), flush=True)
                         if on is None:
                             continue
                         totals["false"] += on["false"]
@@ -186,8 +187,8 @@ def main() -> None:
                     if args.seeds > 1:
                         means = {label: _mean(ms) for label, ms in seeded.items() if ms}
                         for label, m in means.items():
-                            print(_row(s.name, res, noise, label, "mean", m, means.get("on") if label == "on" else None,
-                                       means.get("off")), flush=True)
+                            print(_row(s.name, res, noise, label, "mean", m, means.get("off") if label == "on" else None),
+                                  flush=True)
     if totals["origin"]:
         print("* ATE after aligning the first poses: the path is a straight line, SE(3) Umeyama is degenerate")
     print(f"false loops in all: {totals['false']}; returning sequences without an accepted loop: "
