@@ -21,6 +21,7 @@ import os
 import platform
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
@@ -196,6 +197,15 @@ def run_metadata(session_path: Path, session_meta: dict[str, str], cfg: Config, 
     }
 
 
+def _warn_if_unpinned(in_effect: str) -> None:
+    """A library run in a process where the portable profile does not hold still runs, recorded as such
+    (``profile_in_effect``), but its user hears why its bits are this CPU's."""
+    if in_effect != "yes":
+        warnings.warn(f"gslog: the portable reproducibility profile is not in effect ({in_effect}), so this run's "
+                      "results are this CPU's; import gslog before numpy and torch, or use the gslog command",
+                      RuntimeWarning, stacklevel=3)
+
+
 def _render_backend(cfg: Config) -> str:
     """The renderer "auto" stands for here: the compiled CPU kernel when it is built, else the reference."""
     if cfg.render_backend != "auto":
@@ -293,6 +303,7 @@ def run(session_path: str | os.PathLike, output: str | os.PathLike, *, config_pa
         cfg, prep = _prepared_config(session, session_path, config_path, overrides, preset)
         meta = {R.RUN_METADATA: run_metadata(session_path, session.metadata, cfg, frames, Path(out)),
                 R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
+        _warn_if_unpinned(meta[R.RUN_METADATA]["profile_in_effect"])
         total = session.frame_count if frames is None else min(frames, session.frame_count)
         result = RunResult(str(out))
         estimates: list = []  # what the final trajectory is made of

@@ -9,8 +9,9 @@ Three parts (docs/architecture.md, "Reproducibility profile"):
   thread count), the compiled renderer's own pool at ``threads`` (its reductions run in fixed blocks);
 - the renderer's "exact" arithmetic (slam/render/build.py): no FMA, true divisions, one exp.
 
-This module must not import torch or numpy at top level: cli.py and tests/conftest.py call
-``apply_env`` before either loads.
+This module must not import torch or numpy at top level: cli.py, tests/conftest.py,
+benchmarks/_checkout.py and ``import gslog`` call ``apply_env`` before either loads; a run records
+whether the profile holds in its process (``not_in_effect``: a script may have loaded numpy first).
 """
 from __future__ import annotations
 
@@ -33,6 +34,11 @@ def profile() -> str:
     return os.environ.get("GSLOG_PROFILE") or "portable"
 
 
+# Libraries that read ENV when they load: set after one of them loaded, the profile is not in effect for it.
+READERS = ("numpy", "torch")
+_late: set[str] = set()  # those of READERS that had loaded when apply_env set ENV
+
+
 def apply_env() -> None:
     """Fix the libraries' code paths (the portable profile); a bad GSLOG_PROFILE is one line, exit 2."""
     if profile() not in PROFILES:
@@ -40,8 +46,26 @@ def apply_env() -> None:
         sys.exit(2)
     if profile() == "native":
         return
-    for key, value in ENV.items():
-        os.environ.setdefault(key, value)
+    missing = [key for key in ENV if key not in os.environ]
+    for key in missing:
+        os.environ[key] = ENV[key]
+    if missing:
+        _late.update(m for m in READERS if m in sys.modules)
+
+
+def not_in_effect() -> list[str]:
+    """Why the portable profile does not hold in this process (empty: it does, or the profile is native):
+    an ENV value changed or unset, or set only after numpy or torch had loaded with their own paths
+    (a script that imports numpy before gslog); torch's capability is checked as it runs."""
+    if profile() == "native":
+        return []
+    why = [f"{key}={os.environ.get(key, '')!r} (the profile's: {value!r})"
+           for key, value in ENV.items() if os.environ.get(key) != value]
+    why += [f"{m} loaded before the profile was applied" for m in sorted(_late)]
+    torch = sys.modules.get("torch")
+    if torch is not None and torch.backends.cpu.get_cpu_capability() == "AVX512":  # above the profile's AVX2
+        why.append(f"torch runs at {torch.backends.cpu.get_cpu_capability()}")
+    return why
 
 
 def torch_threads(threads: int) -> int:
@@ -84,6 +108,7 @@ def describe(threads: int, kernel: bool = True) -> dict[str, str]:
     }
     for key in ENV:
         out[f"profile_env_{key}"] = os.environ.get(key, "")
+    out["profile_in_effect"] = "; ".join(not_in_effect()) or "yes"
     return out
 
 
@@ -93,7 +118,9 @@ NEUTRAL = ("profile_kernel_simd", "profile_kernel_march", "profile_kernel_thread
 
 def compare(a: dict[str, str], b: dict[str, str]) -> tuple[list[str], bool]:
     """(profile keys that differ, whether the two runs are still expected to be bit-identical)."""
+    a, b = ({"profile_in_effect": "yes", **r} for r in (a, b))  # a run made before it was recorded: "yes"
     keys = sorted(k for k in set(a) | set(b) if k == "profile" or k.startswith("profile_"))
     differ = [k for k in keys if a.get(k) != b.get(k)]
     portable = a.get("profile") == b.get("profile") == "portable"
-    return differ, portable and all(k in NEUTRAL for k in differ)
+    held = a["profile_in_effect"] == b["profile_in_effect"] == "yes"
+    return differ, portable and held and all(k in NEUTRAL for k in differ)

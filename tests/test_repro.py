@@ -11,9 +11,10 @@ from __future__ import annotations
 import json
 import platform
 import subprocess
+import sys
 
 import pytest
-from helpers import REPO, gslog_argv, gslog_env, run_gslog
+from helpers import IN_PROCESS, REPO, TINY_QUICK, gslog_argv, gslog_env, run_gslog
 
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
@@ -95,6 +96,56 @@ def test_profiles_that_change_results_are_named():
     assert repro.compare(base, dict(base, profile_kernel_march="x86-64")) == (["profile_kernel_march"], True)
     assert repro.compare(base, dict(base, profile_torch_capability="AVX512")) == (["profile_torch_capability"], False)
     assert repro.compare(base, dict(base, profile="native"))[1] is False
+    late = dict(base, profile_in_effect="numpy loaded before the profile was applied")
+    assert repro.compare(base, late) == (["profile_in_effect"], False)
+    assert repro.compare(base, dict(base, profile_in_effect="yes"))[1]  # runs before the key: as "yes"
+
+
+def _python(code: str) -> str:
+    """``code`` in a fresh interpreter whose environment holds none of the profile's settings, as a user's
+    shell; its stdout."""
+    env = {k: v for k, v in gslog_env().items() if k not in repro.ENV and k != "GSLOG_PROFILE"}
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return r.stdout
+
+
+LIBRARY_RUN = """
+import warnings
+{first}
+from gslog.replay import run
+from gslog.run_reader import open_run
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    run({session!r}, {out!r}, overrides={overrides!r}, progress=False)
+print([str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)])
+print(open_run({out!r}).metadata["gslog.run"]["profile_in_effect"])
+"""
+
+
+def test_a_library_run_says_when_numpy_loaded_before_the_profile(tiny_session, tmp_path):
+    """numpy reads its dispatch settings when it loads: a script that imports it before gslog runs
+    numpy's own paths (AVX-512 ones where the CPU has them). The run still runs, warns, and records it, and
+    diff no longer expects identity with a run under the profile."""
+    def library_run(first: str, name: str) -> list[str]:
+        code = LIBRARY_RUN.format(first=first, session=str(tiny_session), out=str(tmp_path / name),
+                                  overrides=[*TINY_QUICK, IN_PROCESS])
+        return _python(code).splitlines()
+
+    warned, in_effect = library_run("import numpy\nimport gslog", "late.mcap")
+    assert "numpy loaded before the profile was applied" in in_effect
+    assert "import gslog before numpy and torch" in warned and in_effect in warned
+    assert library_run("import gslog\nimport numpy", "first.mcap") == ["[]", "yes"]
+    r = run_gslog("diff", tmp_path / "first.mcap", tmp_path / "late.mcap", "--json")
+    profile = json.loads(r.stdout)["profile"]
+    assert "profile_in_effect" in profile["differ"] and not profile["identity_expected"]
+
+
+def test_benchmarks_run_under_the_profile():
+    """benchmarks/_checkout.py, imported first by every benchmark, applies the profile before numpy loads."""
+    out = _python("import sys; sys.path.insert(0, 'benchmarks')\nimport _checkout\nimport numpy, torch\n"
+                  "from slam import repro; print(repro.not_in_effect())")
+    assert out.strip() == "[]"
 
 
 @pytest.mark.skipif(not X86, reason="x86-64 -march targets")
