@@ -117,6 +117,10 @@ class SplatInitConfig:
     max_depth_jump: float = 0.05  # no splat where a neighbour's depth differs by more (relative): an edge
     scale_factor: float = 0.6  # s_u = s_v = this · nearest-neighbour distance (σ = d overlaps past silhouettes)
     min_scale: float = 1e-3  # floor of that scale (metres)
+    max_scale_ratio: float = 10.0  # and its ceiling: this times the keyframe's median angular size (scale / depth).
+    # A sample isolated by depth holes gets a large nearest-neighbour distance; capped at 10x the median in metres,
+    # a near one became a disk 24 px wide at 160x120, and the next frames tracked it 7.6 cm off (benchmarks/accuracy.py
+    # tour1.25 Kinect 160x120 seed 2, loops off: 6.16 -> 1.29 cm; docs/accuracy.md, "Isolated samples")
     smooth_scale: float = 4.0  # a noisy frame's depth is lifted after a 5x5 bilateral filter of its inverse depth
     # whose range sigma is this times the frame's own inverse-depth noise (slam.splat_init.lift_depth; 0: raw depth).
     # With a Kinect's noise and disparity steps, raw normals tilt ~20 deg at 160x120, the map renders surfaces nearer
@@ -432,6 +436,7 @@ LIMITS: dict[str, Range | Choice] = {
     "splat_init.depth_min": NON_NEGATIVE, "splat_init.depth_max": POSITIVE,
     "splat_init.opacity": Range(0, 1, low_open=True, high_open=True),  # its logit is optimised
     "splat_init.max_depth_jump": POSITIVE, "splat_init.scale_factor": POSITIVE, "splat_init.min_scale": POSITIVE,
+    "splat_init.max_scale_ratio": POSITIVE,
     "splat_init.smooth_scale": NON_NEGATIVE, "splat_init.smooth_min_noise": NON_NEGATIVE,
     "mapping.first_iterations": STEPS, "mapping.iterations": STEPS, "mapping.pixel_fraction": SHARE, "mapping.ssim_weight": FRACTION,
     "mapping.depth_weight": NON_NEGATIVE, "mapping.normal_weight": NON_NEGATIVE,

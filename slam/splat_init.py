@@ -176,7 +176,8 @@ def init_splats(
     R = np.stack([tu, tv, nw], axis=-1)  # columns t_u, t_v, t_n
     quats = rotmat_to_quat(torch.as_tensor(R)).numpy()
     s = np.maximum(cfg.scale_factor * nearest_neighbour_distance(pw), cfg.min_scale)
-    s = np.minimum(s, 10 * np.median(s))  # isolated samples must not become huge disks
+    z = pc[:, 2]  # isolated samples must not become huge disks: at most max_scale_ratio times the median angular size
+    s = np.minimum(s, cfg.max_scale_ratio * np.median(s / z) * z)
     cols = color.reshape(-1, 3)[pix].astype(np.float32) / 255.0
     return SplatCandidates(
         means=pw.astype(np.float32),

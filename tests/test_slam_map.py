@@ -111,6 +111,25 @@ def test_the_depth_filter_keeps_edges_and_invalid_pixels():
     assert np.std(lifted[:, 8:17] - 1.0) < 0.6 * np.std(depth[:, 8:17] - 1.0)
 
 
+def test_a_sample_isolated_by_a_depth_hole_gets_a_disk_as_wide_in_the_image_as_the_others():
+    """One near sample inside a hole has its nearest neighbour metres away, on the far wall; its disk is
+    capped at ``max_scale_ratio`` times the keyframe's median angular size (scale / depth) at its own depth.
+    Ten times the median in metres let a near one cover a quarter of a 160x120 image (docs/accuracy.md)."""
+    from slam.types import Intrinsics
+
+    K = Intrinsics(fx=100.0, fy=100.0, cx=31.5, cy=23.5, width=64, height=48)
+    depth = np.full((48, 64), 4.0, np.float32)  # a far wall
+    depth[14:34, 22:42] = 0.0  # a hole in its depth
+    depth[23:26, 31:34] = 0.5  # a near 3x3 patch inside: its centre alone has a normal
+    cfg = Config().splat_init
+    c = init_splats(np.full((48, 64, 3), 128, np.uint8), depth, K, np.eye(4), cfg, np.random.default_rng(0), 1.0)
+    z, pixels = c.means[:, 2], c.scales[:, 0] * K.fx / c.means[:, 2]  # disk sizes in pixels
+    near = z < 1.0
+    assert near.sum() == 1 and len(z) > 1000
+    assert pixels[near][0] <= cfg.max_scale_ratio * np.median(pixels) * (1 + 1e-5)
+    assert pixels[near][0] < 10  # 6 here (ten times the wall's 0.6 px); 48 with the cap in metres
+
+
 def test_sampling_is_seeded(frame):
     K, color, depth, T_wc = frame
     cfg = Config().splat_init
