@@ -64,7 +64,7 @@ def not_in_effect() -> list[str]:
     why += [f"{m} loaded before the profile was applied" for m in sorted(_late)]
     torch = sys.modules.get("torch")
     if torch is not None and torch.backends.cpu.get_cpu_capability() == "AVX512":  # above the profile's AVX2
-        why.append(f"torch runs at {torch.backends.cpu.get_cpu_capability()}")
+        why.append("torch runs at AVX512")
     return why
 
 

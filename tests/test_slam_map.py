@@ -114,7 +114,7 @@ def test_the_depth_filter_keeps_edges_and_invalid_pixels():
 def test_a_sample_isolated_by_a_depth_hole_gets_a_disk_as_wide_in_the_image_as_the_others():
     """One near sample inside a hole has its nearest neighbour metres away, on the far wall; its disk is
     capped at ``max_scale_ratio`` times the keyframe's median angular size (scale / depth) at its own depth.
-    Ten times the median in metres let a near one cover a quarter of a 160x120 image (docs/accuracy.md)."""
+    Ten times the median in metres let a near one become a disk 24 px wide in a 160x120 image (docs/accuracy.md)."""
     from slam.types import Intrinsics
 
     K = Intrinsics(fx=100.0, fy=100.0, cx=31.5, cy=23.5, width=64, height=48)
