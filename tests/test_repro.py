@@ -141,6 +141,11 @@ def test_a_library_run_says_when_numpy_loaded_before_the_profile(tiny_session, t
     assert "profile_in_effect" in profile["differ"] and not profile["identity_expected"]
 
 
+def test_the_tests_run_under_the_profile():
+    """conftest.py applies it before numpy and torch load, unless a pytest plugin loaded them first."""
+    assert repro.not_in_effect() == []
+
+
 def test_benchmarks_run_under_the_profile():
     """benchmarks/_checkout.py, imported first by every benchmark, applies the profile before numpy loads."""
     out = _python("import sys; sys.path.insert(0, 'benchmarks')\nimport _checkout\nimport numpy, torch\n"
