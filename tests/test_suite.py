@@ -23,6 +23,7 @@ from helpers import REPO, run_gslog, start_gslog
 from gslog import run_format as R
 from gslog.diff import compare_streams, load_record
 from gslog.run_reader import open_run
+from slam import repro
 
 TINY = {"mapping.first_iterations": 20, "mapping.iterations": 3, "tracking.max_iterations": 10,
         "keyframes.distance": 0.02, "backend_process": False, "threads": 1}
@@ -245,7 +246,9 @@ def ray_cluster(tmp_path):
     token = tmp_path / "ray_token"
     token.write_text(secrets.token_hex(32))
     port = _free_port()
-    env = dict(os.environ, RAY_AUTH_TOKEN_PATH=str(token), PYTHONPATH=str(REPO))
+    # as a user's shell starts it: without the reproducibility profile, which the driver hands its workers
+    env = dict({k: v for k, v in os.environ.items() if k not in repro.ENV}, RAY_AUTH_TOKEN_PATH=str(token),
+               PYTHONPATH=str(REPO))
     temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's unix sockets live under it
     log = open(tmp_path / "ray_start.log", "w")
     head = subprocess.Popen([str(ray_bin), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
@@ -299,6 +302,7 @@ def test_ray_cluster_gives_the_pool_runs_byte_for_byte(first, workspace, ray_clu
         assert all(d["first_difference"] is None for d in compare_streams(a, b).values())
         for k in ("ate_rmse_m", "keyframes", "splats", "loops_accepted"):
             assert row[k] == pool[job][k]
+        assert load_record(out / row["run"]).metadata[R.RUN_METADATA]["profile_in_effect"] == "yes"
 
 
 # --- the HTML report in a real browser -------------------------------------------------------
