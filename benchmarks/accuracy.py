@@ -29,9 +29,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
+
+import numpy as np  # noqa: E402
 
 from gslog import metrics  # noqa: E402
 from gslog import run_format as R  # noqa: E402

@@ -14,9 +14,9 @@ import argparse
 import math
 from pathlib import Path
 
-import numpy as np
-
 import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
+
+import numpy as np  # noqa: E402
 
 from gslog import run_format as R  # noqa: E402
 from gslog.evaluation import loop_truth  # noqa: E402

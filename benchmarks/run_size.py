@@ -30,10 +30,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import zstandard
-
 import _checkout  # noqa: E402,F401  (the checkout first on the import path, this folder last)
+
+import numpy as np  # noqa: E402
+import zstandard  # noqa: E402
 
 from gslog import messages as M  # noqa: E402
 from gslog import run_events as E  # noqa: E402

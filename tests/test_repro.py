@@ -8,6 +8,7 @@ also what an AVX2-only CPU computes. Each -march is its own kernel build, cached
 """
 from __future__ import annotations
 
+import ast
 import json
 import platform
 import subprocess
@@ -147,10 +148,20 @@ def test_the_tests_run_under_the_profile():
 
 
 def test_benchmarks_run_under_the_profile():
-    """benchmarks/_checkout.py, imported first by every benchmark, applies the profile before numpy loads."""
+    """benchmarks/_checkout.py applies the profile before numpy loads, and every benchmark imports it before
+    anything that loads numpy or torch (accuracy.py once imported numpy first: its runs were this CPU's)."""
     out = _python("import sys; sys.path.insert(0, 'benchmarks')\nimport _checkout\nimport numpy, torch\n"
                   "from slam import repro; print(repro.not_in_effect())")
     assert out.strip() == "[]"
+    for script in sorted((REPO / "benchmarks").glob("*.py")):
+        if script.name == "_checkout.py":
+            continue
+        imports = [n for n in ast.parse(script.read_text()).body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        first = next(i for i, n in enumerate(imports) if isinstance(n, ast.Import) and n.names[0].name == "_checkout")
+        header = "\n".join(ast.unparse(n) for n in imports[:first] if not (isinstance(n, ast.ImportFrom)
+                                                                             and n.module == "__future__"))
+        loaded = _python(header + "\nimport sys; print(sorted({'numpy', 'torch'} & set(sys.modules)))")
+        assert loaded.strip() == "[]", (script.name, loaded)
 
 
 @pytest.mark.skipif(not X86, reason="x86-64 -march targets")
