@@ -246,7 +246,7 @@ def ray_cluster(tmp_path):
     token = tmp_path / "ray_token"
     token.write_text(secrets.token_hex(32))
     port = _free_port()
-    # as a user's shell starts it: without the reproducibility profile, which the driver hands its workers
+    # as a user's shell starts it: without the reproducibility profile, which `import gslog` applies in each worker
     env = dict({k: v for k, v in os.environ.items() if k not in repro.ENV}, RAY_AUTH_TOKEN_PATH=str(token),
                PYTHONPATH=str(REPO))
     temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))  # short: Ray's unix sockets live under it
