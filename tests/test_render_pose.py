@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from slam.render import Camera, render, se3_exp
+from slam.render.se3 import perturb_pose
 from slam.render.scenes import decision_margins, random_scene, room_camera, room_scene
 
 
@@ -72,3 +73,29 @@ def test_adam_on_tau_recovers_a_pose_2cm_1deg_off():
         sched.step()
     t, a = _pose_error(se3_exp(tau.detach()) @ start, target_cam.world_to_camera)
     assert t < 1e-3 and a < 0.05, (t, a)
+
+
+@pytest.mark.parametrize("size", [1e-4, 0.03, 0.5, 2.0])  # below and above the series' θ² bound (1e-2)
+def test_perturb_pose_is_se3_exp_times_the_pose_with_its_gradients(size):
+    """render(tau=...)'s Exp(τ)·T: one autograd node in closed form, against the autograd of se3_exp and
+    against central differences (gradcheck), for τ and for the pose it perturbs."""
+    g = torch.Generator().manual_seed(int(size * 1e4))
+    tau = (torch.randn(6, generator=g, dtype=torch.float64) * size).requires_grad_(True)
+    T = se3_exp(torch.randn(6, generator=g, dtype=torch.float64)).requires_grad_(True)
+    assert torch.autograd.gradcheck(perturb_pose, (tau, T), eps=1e-6, atol=1e-8)
+    weights = torch.randn(4, 4, generator=g, dtype=torch.float64)
+    (perturb_pose(tau, T) * weights).sum().backward()
+    g_tau, g_T = tau.grad.clone(), T.grad.clone()
+    tau.grad = T.grad = None
+    (se3_exp(tau) @ T * weights).sum().backward()
+    assert torch.allclose(perturb_pose(tau, T), se3_exp(tau) @ T, rtol=0, atol=1e-15)
+    assert torch.allclose(g_tau, tau.grad, rtol=0, atol=1e-14)
+    assert torch.allclose(g_T, T.grad, rtol=0, atol=1e-14)
+
+
+def test_perturb_pose_keeps_the_pose_dtype_and_checks_the_twist():
+    T = torch.eye(4, dtype=torch.float32)
+    out = perturb_pose(torch.zeros(6, dtype=torch.float64, requires_grad=True), T)
+    assert out.dtype == torch.float32 and torch.equal(out, T)
+    with pytest.raises(ValueError, match="shape"):
+        perturb_pose(torch.zeros(3), T)

@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from .reference import render_reference
-from .se3 import se3_exp
+from .se3 import perturb_pose
 from .types import Camera, RenderOutput, Splats
 
 BACKENDS = ("auto", "reference", "cpu")
@@ -27,7 +27,7 @@ def render(splats: Splats, camera: Camera, tau: torch.Tensor | None = None, back
     dtype, device = splats.means.dtype, splats.means.device
     T_cw = camera.world_to_camera.to(dtype=dtype, device=device)
     if tau is not None:
-        T_cw = se3_exp(tau.to(dtype=dtype, device=device)) @ T_cw
+        T_cw = perturb_pose(tau, T_cw)
     if backend == "reference":
         return render_reference(splats, camera, T_cw)
     from . import cpu

@@ -117,16 +117,18 @@ def _load_built(name: str, directory: Path):
     return module
 
 
-def module_name() -> str:
-    """The keyed name of this checkout's build here (what a suite job's key records as the renderer)."""
-    return f"gslog_render_{build_key(SOURCE.read_text(), _flags())}"
+def module_name(text: str | None = None) -> str:
+    """The keyed name of this checkout's build here (what a suite job's key records as the renderer), or of
+    the build of source ``text``."""
+    return f"gslog_render_{build_key(SOURCE.read_text() if text is None else text, _flags())}"
 
 
-def build(verbose: bool = False):
-    """Compile (or load the cached build of) the extension module; raises on failure."""
+def build(verbose: bool = False, text: str | None = None):
+    """Compile (or load the cached build of) the extension module; raises on failure. ``text``: another
+    version of csrc/render.cpp to build instead of this checkout's (benchmarks/render.py --against)."""
     flags = _flags()
-    text = SOURCE.read_text()
-    name = module_name()
+    text = SOURCE.read_text() if text is None else text
+    name = module_name(text)
     directory = cache_dir() / name
     if (directory / BUILT_MARKER).is_file():
         return _load_built(name, directory)

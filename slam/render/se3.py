@@ -78,3 +78,90 @@ def matmul4(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     a, b = A.tolist(), B.tolist()
     return np.array([[a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] + a[i][3] * b[3][j]
                       for j in range(4)] for i in range(4)])
+
+
+def _series_slope(t2: float, first: int) -> float:
+    """d/dt2 of ``_series(t2, first)``: Σ_k k·(−1)^k·t2^(k−1) / (2k + first)! for 1 ≤ k < 6."""
+    acc = 0.0
+    for k in range(5, 0, -1):
+        acc = acc * t2 + (-1) ** k * k / math.factorial(2 * k + first)
+    return acc
+
+
+def _coefficients(t2: float) -> tuple[float, float, float, float, float, float]:
+    """a, b, c of ``se3_exp`` and their derivatives with respect to θ² (series below _SERIES_MAX_T2)."""
+    if t2 < _SERIES_MAX_T2:
+        return (_series(t2, 1), _series(t2, 2), _series(t2, 3),
+                _series_slope(t2, 1), _series_slope(t2, 2), _series_slope(t2, 3))
+    th = math.sqrt(t2)
+    s, c = math.sin(th), math.cos(th)
+    return (s / th, (1 - c) / t2, (th - s) / (t2 * th),
+            (th * c - s) / (2 * t2 * th), (th * s - 2 * (1 - c)) / (2 * t2 * t2),
+            (3 * s - 2 * th - th * c) / (2 * t2 * t2 * th))
+
+
+def _mat3(A, B):
+    return [[A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)] for i in range(3)]
+
+
+def _hat3(v) -> list[list[float]]:
+    return [[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]]
+
+
+def se3_exp_grad_np(tau: np.ndarray, g_exp: np.ndarray) -> np.ndarray:
+    """∂L/∂τ (6,) float64 given ∂L/∂Exp(τ) (4,4), in Python float arithmetic like ``se3_exp_np``:
+    R = I + aK + bK², t = (I + bK + cK²)ρ differentiated through K = φ^ and a, b, c(θ²)."""
+    r = [float(x) for x in tau[:3]]
+    phi = [float(x) for x in tau[3:]]
+    G = g_exp.tolist()
+    t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
+    a, b, c, a1, b1, c1 = _coefficients(t2)
+    K = _hat3(phi)
+    K2 = _mat3(K, K)
+    eye = [[1.0 if i == j else 0.0 for j in range(3)] for i in range(3)]
+    V = [[eye[i][j] + b * K[i][j] + c * K2[i][j] for j in range(3)] for i in range(3)]
+    out = [sum(G[i][3] * V[i][j] for i in range(3)) for j in range(3)]  # ∂t/∂ρ = V
+    for k in range(3):
+        E = _hat3([1.0 if m == k else 0.0 for m in range(3)])
+        EK, KE = _mat3(E, K), _mat3(K, E)
+        d = 2.0 * phi[k]
+        dR = [[d * a1 * K[i][j] + a * E[i][j] + d * b1 * K2[i][j] + b * (EK[i][j] + KE[i][j]) for j in range(3)]
+              for i in range(3)]
+        dV = [[d * b1 * K[i][j] + b * E[i][j] + d * c1 * K2[i][j] + c * (EK[i][j] + KE[i][j]) for j in range(3)]
+              for i in range(3)]
+        dt = [dV[i][0] * r[0] + dV[i][1] * r[1] + dV[i][2] * r[2] for i in range(3)]
+        out.append(sum(G[i][j] * dR[i][j] for i in range(3) for j in range(3)) + sum(G[i][3] * dt[i] for i in range(3)))
+    return np.array(out)
+
+
+class _PerturbedPose(torch.autograd.Function):
+    """Exp(τ)·T in float64 Python arithmetic with its closed-form gradients: two autograd nodes where
+    ``se3_exp(τ) @ T`` builds ~40 (their forward and backward cost more than the renderer's projection)."""
+
+    @staticmethod
+    def forward(ctx, tau, T):
+        t, M = tau.detach().double().cpu().numpy(), T.detach().double().cpu().numpy()
+        E = se3_exp_np(t)
+        ctx.save_for_backward(tau, T)
+        ctx.numpy = (t, M, E)
+        return torch.from_numpy(matmul4(E, M)).to(dtype=T.dtype, device=T.device)
+
+    @staticmethod
+    def backward(ctx, g):
+        t, M, E = ctx.numpy
+        tau, T = ctx.saved_tensors
+        G = g.detach().double().cpu().numpy()
+        g_tau = g_T = None
+        if ctx.needs_input_grad[0]:  # L = <G, E·M>: ∂L/∂E = G·Mᵀ
+            g_tau = torch.from_numpy(se3_exp_grad_np(t, matmul4(G, M.T))).to(dtype=tau.dtype, device=tau.device)
+        if ctx.needs_input_grad[1]:
+            g_T = torch.from_numpy(matmul4(E.T, G)).to(dtype=T.dtype, device=T.device)
+        return g_tau, g_T
+
+
+def perturb_pose(tau: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """Exp(τ)·T (4,4) in T's dtype and device, differentiable in τ (6,) and T: ``se3_exp(tau) @ T``
+    evaluated in float64 and rounded once."""
+    if tuple(tau.shape) != (6,):
+        raise ValueError(f"tau must have shape (6,), got {tuple(tau.shape)}")
+    return _PerturbedPose.apply(tau, T)

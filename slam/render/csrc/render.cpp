@@ -305,6 +305,14 @@ static inline void placement(const Params& P, const float* mean, const float* sc
   g.r2 = {tu.z, tv.z, m.z};
 }
 
+// The camera depth of a splat's centre, computed as placement() computes mu_c.z (the same bits): a splat
+// whose centre is not beyond the near plane is culled (support_box_ln's first test), so projection asks
+// this before deriving the rest (behind a camera inside a room lies about half the map).
+static inline double centre_depth(const Params& P, const float* mean) {
+  const double* A = P.Rcw;
+  return A[6] * mean[0] + A[7] * mean[1] + A[8] * mean[2] + P.tcw[2];
+}
+
 static inline void geometry(const Params& P, const float* mean, const float* quat, const float* scale, Geo& g) {
   rotation(quat, g);
   placement(P, mean, scale, g);
@@ -534,6 +542,7 @@ std::vector<at::Tensor> cull(at::Tensor means, at::Tensor quats, at::Tensor scal
   keep.reserve(size_t(N));
   double zmin = INFINITY;
   for (int64_t k = 0; k < N; ++k) {
+    if (!(centre_depth(P, mp + 3 * k) > P.near)) continue;
     Geo g;
     geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, g);
     int32_t box[4];
@@ -636,6 +645,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
   bool* vis = visible.data_ptr<bool>();
   for_blocks(N, [&](int64_t, int64_t k0, int64_t k1) {
     for (int64_t k = k0; k < k1; ++k) {
+      if (!(centre_depth(P, mp + 3 * k) > P.near)) { vis[k] = false; continue; }
       Geo g;
       const double* pr = prep ? prep + PREP * k : nullptr;
       geometry(P, mp + 3 * k, qp + 4 * k, sp + 2 * k, pr, g);
@@ -702,6 +712,8 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
   at::Tensor normal = at::empty({H, W, 3}, fopt), opacity = at::empty({H, W}, fopt);
   at::Tensor t_final = at::empty({H, W}, fopt), last_out = at::empty({H, W}, iopt);
   std::vector<float> contrib_part(static_cast<size_t>(E));
+  at::Tensor live_blocks = at::empty({E}, iopt);
+  int32_t* livep = live_blocks.data_ptr<int32_t>();
   float* colp = color.data_ptr<float>(); float* dep = depth.data_ptr<float>(); float* nop = normal.data_ptr<float>();
   float* opp = opacity.data_ptr<float>(); float* tfp = t_final.data_ptr<float>(); int32_t* lop = last_out.data_ptr<int32_t>();
   std::vector<int32_t> tile_order(ntiles);
@@ -743,6 +755,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
       const float cxl = r[10] - X0, cyl = r[11] - Y0;
       const int32_t idx = li - begin;
       VF acc = zero;
+      int32_t live = 0;
       for (int h = x0 >> 3; h <= x1 >> 3; ++h)
       for (int k = first_block_row(h, y0, sparse); k <= y1 >> 1; k += row_step) {
         const int q = (h * 8 + k) * 16;
@@ -763,6 +776,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
         const VF G = vexp(vset(-0.5f) * vmin(rho3, rho2));
         const VF al = vmin(vset(famax), o * G);
         m &= ge(al, vset(famin));
+        live |= int32_t(bool(m)) << (h * 8 + k);
         const VF w = al * Tv;
         const VF Tn = Tv - w;
         const MK term = m & lt(Tn, vset(ftmin));
@@ -785,8 +799,9 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
         acc = acc + zm(cont, w);
       }
       contrib_part[e] = hsum(acc);
+      livep[e] = live;
     }
-    for (; li < end; ++li) contrib_part[tent[li]] = 0.0f;
+    for (; li < end; ++li) { contrib_part[tent[li]] = 0.0f; livep[tent[li]] = 0; }
     for (int j = 0; j < th; ++j)
       for (int i = 0; i < tw; ++i) {
         const int q = tile_slot(i, j);
@@ -816,11 +831,14 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
   g_phase_ms[2] = ms_since(t0);
   at::Tensor vis_t = at::from_blob(vis_idx.data(), {V}, iopt).clone();
   return {color, depth, normal, opacity, contribution, visible,
-          rec, box, vis_t, entry_off, tile_off, tile_entries, entry_splat, t_final, last_out};
+          rec, box, vis_t, entry_off, tile_off, tile_entries, entry_splat, t_final, last_out, live_blocks};
 }
 
 // Backward of the raster: per (splat, tile) gradient partials of the projected quantities. An empty
-// output gradient (numel 0) means zero.
+// output gradient (numel 0) means zero. It visits only the blocks the forward marked live for an entry
+// (``live_blocks``: bit 8h + k when a lane of block (h, k) had α ≥ amin): in any other block every lane
+// would be masked and add +0 to accumulators that are never −0, so skipping it changes no bit; ~15 % of
+// the blocks inside a support box hold no such lane (its corners).
 // Layout of a partial: ΣgP(3) Σi·gP(3) Σj·gP(3) (gP = ∂L/∂p at local pixel (i, j)), ∂det, ∂z_centre,
 // Σ∂ρ2·dx, Σ∂ρ2·dy, ∂opacity, ∂colour(3), ∂normal(3).
 // SPLATS: the colour and opacity partials (only splat gradients need them); NORMALS: the output normal has a
@@ -828,7 +846,7 @@ std::vector<at::Tensor> forward(at::Tensor means, at::Tensor quats, at::Tensor s
 template <bool SPLATS, bool NORMALS>
 static void raster_backward(const Params& P, const float* rp, const int32_t* bp, const int32_t* toff,
                             const int32_t* tent, const int32_t* esplat, const float* tfp, const int32_t* lop,
-                            const float* opp, const float* dep, const at::Tensor& g_color,
+                            const int32_t* livep, const float* opp, const float* dep, const at::Tensor& g_color,
                             const at::Tensor& g_depth, const at::Tensor& g_normal, const at::Tensor& g_opacity,
                             int64_t sparse, float* part) {
   const int W = P.W, H = P.H, ntx = (W + TS - 1) / TS, nty = (H + TS - 1) / TS, ntiles = ntx * nty;
@@ -873,6 +891,11 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
     const int row_step = sparse >= 0 ? 2 : 1;
     for (int li = begin + maxlast; li >= begin; --li) {
       const int32_t e = tent[li];
+      const int32_t live = livep[e];
+      if (live == 0) {  // no live block: its partial is the +0 that the sums below would give
+        std::memset(part + size_t(GREC) * e, 0, sizeof(float) * GREC);
+        continue;
+      }
       const float* r = rp + REC * esplat[e];
       const int32_t* b = bp + 4 * esplat[e];
       const int x0 = std::max(b[0], X0) - X0, x1 = std::min(b[1], X0 + TS - 1) - X0;
@@ -891,6 +914,7 @@ static void raster_backward(const Params& P, const float* rp, const int32_t* bp,
       VF gc0 = zero, gc1 = zero, gc2 = zero, gn0 = zero, gn1 = zero, gn2 = zero;
       for (int h = x0 >> 3; h <= x1 >> 3; ++h)
       for (int k = first_block_row(h, y0, sparse); k <= y1 >> 1; k += row_step) {
+        if (!(live >> (h * 8 + k) & 1)) continue;
         const int q = (h * 8 + k) * 16;
         MK m = block_mask(std::max(x0 - 8 * h, 0), std::min(x1 - 8 * h, 7), std::max(y0 - 2 * k, 0),
                           std::min(y1 - 2 * k, 1)) & ile(idx, viload(s.last + q));
@@ -974,7 +998,8 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
                                  double amax, double amin, double tmin, double filt, at::Tensor rec, at::Tensor box,
                                  at::Tensor vis_idx, at::Tensor entry_off, at::Tensor tile_off,
                                  at::Tensor tile_entries, at::Tensor entry_splat, at::Tensor t_final,
-                                 at::Tensor last, at::Tensor opacity, at::Tensor depth, at::Tensor g_color,
+                                 at::Tensor last, at::Tensor live_blocks, at::Tensor opacity, at::Tensor depth,
+                                 at::Tensor g_color,
                                  at::Tensor g_depth, at::Tensor g_normal, at::Tensor g_opacity, bool need_splats,
                                  bool need_pose, at::Tensor prepared, int64_t sparse) {
   const Params P = make_params(viewmat, fx, fy, cx, cy, W, H, near, amax, amin, tmin, filt);
@@ -995,8 +1020,8 @@ std::vector<at::Tensor> backward(at::Tensor means, at::Tensor quats, at::Tensor 
                             : (normals ? raster_backward<false, true> : raster_backward<false, false>);
   raster(P, rec.data_ptr<float>(), bp, tile_off.data_ptr<int32_t>(), tile_entries.data_ptr<int32_t>(),
                   entry_splat.data_ptr<int32_t>(), t_final.data_ptr<float>(), last.data_ptr<int32_t>(),
-                  opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color, g_depth, g_normal, g_opacity,
-                  sparse, part.get());
+                  live_blocks.data_ptr<int32_t>(), opacity.data_ptr<float>(), depth.data_ptr<float>(), g_color,
+                  g_depth, g_normal, g_opacity, sparse, part.get());
 
   g_phase_ms[3] = ms_since(t0);
   t0 = Clock::now();
