@@ -4,7 +4,8 @@ and at any thread count, and the record of it that a run carries (``profile_*`` 
 Three parts (docs/architecture.md, "Reproducibility profile"):
 - the libraries' code paths, fixed before torch or numpy load (``apply_env``; a value already in the
   environment wins): ATen's kernels at AVX2, MKL's conditional numerical reproducibility at AVX2
-  (strict), oneDNN at most AVX2, numpy's dispatch without its AVX-512 groups;
+  (strict), oneDNN at most AVX2, numpy's dispatch without its AVX-512 groups, numpy's and scipy's OpenBLAS
+  at its Haswell kernels and one thread;
 - torch's intra-op threads at 1 (its reductions and the scalar tails of its vector loops split by
   thread count), the compiled renderer's own pool at ``threads`` (its reductions run in fixed blocks);
 - the renderer's "exact" arithmetic (slam/render/build.py): no FMA, true divisions, one exp.
@@ -16,6 +17,7 @@ whether the profile holds in its process (``not_in_effect``: a script may have l
 from __future__ import annotations
 
 import os
+import platform
 import sys
 
 ENV = {
@@ -23,7 +25,16 @@ ENV = {
     "MKL_CBWR": "AVX2,STRICT",
     "ONEDNN_MAX_CPU_ISA": "AVX2",
     "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
+    # OpenBLAS's threaded reductions split by thread count, and its idle threads spin on the core the
+    # other process needs
+    "OPENBLAS_NUM_THREADS": "1",
 }
+# numpy's and scipy's OpenBLAS pick their kernels by CPU (Haswell's on an AMD Zen 5, SkylakeX's on an
+# AVX-512 Intel server), and those round differently: a run's alignment transform (/tf_static), a keyframe
+# decision and the summary's ATE came out different in their last bits (the poses and map did not).
+X86 = platform.machine().lower() in ("x86_64", "amd64")
+if X86:
+    ENV["OPENBLAS_CORETYPE"] = "Haswell"
 
 
 PROFILES = ("portable", "native")
@@ -62,6 +73,8 @@ def not_in_effect() -> list[str]:
     why = [f"{key}={os.environ.get(key, '')!r} (the profile's: {value!r})"
            for key, value in ENV.items() if os.environ.get(key) != value]
     why += [f"{m} loaded before the profile was applied" for m in sorted(_late)]
+    why += [f"{lib} runs at {arch}, {n} thread(s)" for lib, arch, n in blas_in_use()
+            if lib == "openblas" and (arch.lower() != ENV.get("OPENBLAS_CORETYPE", arch).lower() or n != 1)]
     torch = sys.modules.get("torch")
     if torch is not None and torch.backends.cpu.get_cpu_capability() == "AVX512":  # above the profile's AVX2
         why.append("torch runs at AVX512")
@@ -86,6 +99,14 @@ def configure_threads(threads: int) -> None:
         module.set_threads(threads)
 
 
+def blas_in_use() -> list[tuple[str, str, int]]:
+    """(library, kernel architecture, threads) of each BLAS loaded in this process (threadpoolctl)."""
+    from threadpoolctl import threadpool_info
+
+    return sorted({(i["internal_api"], str(i.get("architecture")), int(i["num_threads"]))
+                   for i in threadpool_info() if i.get("user_api") == "blas"})
+
+
 def describe(threads: int, kernel: bool = True) -> dict[str, str]:
     """The profile as run metadata: what decides whether two runs can be bit-identical
     (``kernel``: the run renders with the compiled kernel)."""
@@ -105,6 +126,7 @@ def describe(threads: int, kernel: bool = True) -> dict[str, str]:
         "profile_kernel_threads": str(threads),
         "profile_torch_version": torch.__version__,
         "profile_numpy_version": np.__version__,
+        "profile_blas": "; ".join(f"{lib} {arch} x{n}" for lib, arch, n in blas_in_use()) or "none",
     }
     for key in ENV:
         out[f"profile_env_{key}"] = os.environ.get(key, "")

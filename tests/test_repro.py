@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -89,6 +90,7 @@ def test_the_profile_is_recorded(machine_runs):
     assert meta["profile_torch_threads"] == "1" and meta["profile_kernel_threads"] == "2"
     assert meta["profile_torch_capability"] == "AVX2"
     assert meta["profile_env_MKL_CBWR"] == repro.ENV["MKL_CBWR"]
+    assert meta["profile_blas"] == "openblas Haswell x1"
 
 
 def test_profiles_that_change_results_are_named():
@@ -102,10 +104,10 @@ def test_profiles_that_change_results_are_named():
     assert repro.compare(base, dict(base, profile_in_effect="yes"))[1]  # runs before the key: as "yes"
 
 
-def _python(code: str) -> str:
+def _python(code: str, **extra: str) -> str:
     """``code`` in a fresh interpreter whose environment holds none of the profile's settings, as a user's
-    shell; its stdout."""
-    env = {k: v for k, v in gslog_env().items() if k not in repro.ENV and k != "GSLOG_PROFILE"}
+    shell (plus ``extra``); its stdout."""
+    env = {k: v for k, v in gslog_env().items() if k not in repro.ENV and k != "GSLOG_PROFILE"} | extra
     r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     return r.stdout
@@ -140,6 +142,32 @@ def test_a_library_run_says_when_numpy_loaded_before_the_profile(tiny_session, t
     r = run_gslog("diff", tmp_path / "first.mcap", tmp_path / "late.mcap", "--json")
     profile = json.loads(r.stdout)["profile"]
     assert "profile_in_effect" in profile["differ"] and not profile["identity_expected"]
+
+
+BLAS_PRODUCT = """
+import gslog, hashlib, numpy as np
+from slam import repro
+rng = np.random.default_rng(0)
+a, b = rng.standard_normal((300, 200)).astype(np.float32), rng.standard_normal((200, 100)).astype(np.float32)
+print(repro.blas_in_use(), repro.not_in_effect(), hashlib.sha256((a @ b).tobytes()).hexdigest())
+"""
+
+
+@pytest.mark.skipif(not repro.X86, reason="OpenBLAS's x86 kernels")
+def test_the_profile_pins_numpys_blas_kernels():
+    """numpy's OpenBLAS picks its kernels by CPU (SkylakeX's where AVX-512 is, Haswell's on an AVX2 CPU),
+    and they round a float32 product differently, as do its thread counts; under the profile every x86 CPU
+    from AVX2 up runs Haswell's at one thread, whatever the user's shell holds."""
+    pinned = _python(BLAS_PRODUCT).split()
+    assert " ".join(pinned[:-1]) == "[('openblas', 'Haswell', 1)] []"
+    assert _python(BLAS_PRODUCT, OPENBLAS_CORETYPE="Haswell", OPENBLAS_NUM_THREADS="1").split() == pinned
+    own = _python(BLAS_PRODUCT, GSLOG_PROFILE="native").split()  # no pin: OpenBLAS's own choice
+    if "SkylakeX" in " ".join(own):  # an AVX-512 CPU (the machines this was measured on)
+        assert own[-1] != pinned[-1]
+    if (os.cpu_count() or 1) > 1:  # its threads split this product's sums differently too
+        assert _python(BLAS_PRODUCT, OPENBLAS_CORETYPE="Haswell", OPENBLAS_NUM_THREADS="2").split()[-1] != pinned[-1]
+    chosen = _python(BLAS_PRODUCT, OPENBLAS_CORETYPE="Sandybridge").split()
+    assert "openblas runs at Sandybridge" in " ".join(chosen) and chosen[-1] != pinned[-1]
 
 
 def test_the_tests_run_under_the_profile():
