@@ -29,8 +29,8 @@ ENV = {
     # other process needs
     "OPENBLAS_NUM_THREADS": "1",
 }
-# numpy's and scipy's OpenBLAS pick their kernels by CPU (Haswell's on an AMD Zen 5, SkylakeX's on an
-# AVX-512 Intel server), and those round differently: a run's alignment transform (/tf_static), a keyframe
+# numpy's and scipy's OpenBLAS pick their kernels by CPU (SkylakeX's on an AVX-512 CPU, AMD Zen 5 included,
+# Haswell's on an AVX2 one), and those round differently: a run's alignment transform (/tf_static), a keyframe
 # decision and the summary's ATE came out different in their last bits (the poses and map did not).
 X86 = platform.machine().lower() in ("x86_64", "amd64")
 if X86:

@@ -50,18 +50,31 @@ def _series(t2: float, first: int) -> float:
     return acc
 
 
+def _coefficients(t2: float) -> tuple[float, float, float]:
+    """a = sin θ/θ, b = (1 − cos θ)/θ², c = (θ − sin θ)/θ³ of θ² = t2 (series below _SERIES_MAX_T2)."""
+    if t2 < _SERIES_MAX_T2:
+        return _series(t2, 1), _series(t2, 2), _series(t2, 3)
+    th = math.sqrt(t2)
+    return math.sin(th) / th, (1 - math.cos(th)) / t2, (th - math.sin(th)) / (t2 * th)
+
+
+def _mat3(A, B) -> list[list[float]]:
+    """A·B of 3×3 nested sequences, each entry summed left to right."""
+    return [[A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)] for i in range(3)]
+
+
+def _hat3(v) -> list[list[float]]:
+    return [[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]]
+
+
 def se3_exp_np(tau: np.ndarray) -> np.ndarray:
     """``se3_exp`` of a float64 twist (6,) in Python float arithmetic, for the tracker's loop: (4,4)
     float64; only +, −, ×, / (and sqrt, sin, cos for θ ≥ 0.1), so the same bits on every CPU."""
     r0, r1, r2, p0, p1, p2 = (float(x) for x in tau)
     t2 = p0 * p0 + p1 * p1 + p2 * p2
-    if t2 < _SERIES_MAX_T2:
-        a, b, c = _series(t2, 1), _series(t2, 2), _series(t2, 3)
-    else:
-        th = math.sqrt(t2)
-        a, b, c = math.sin(th) / th, (1 - math.cos(th)) / t2, (th - math.sin(th)) / (t2 * th)
-    K = ((0.0, -p2, p1), (p2, 0.0, -p0), (-p1, p0, 0.0))
-    K2 = tuple(tuple(K[i][0] * K[0][j] + K[i][1] * K[1][j] + K[i][2] * K[2][j] for j in range(3)) for i in range(3))
+    a, b, c = _coefficients(t2)
+    K = _hat3((p0, p1, p2))
+    K2 = _mat3(K, K)
     rho = (r0, r1, r2)
     out = np.eye(4)
     for i in range(3):
@@ -88,24 +101,14 @@ def _series_slope(t2: float, first: int) -> float:
     return acc
 
 
-def _coefficients(t2: float) -> tuple[float, float, float, float, float, float]:
-    """a, b, c of ``se3_exp`` and their derivatives with respect to θ² (series below _SERIES_MAX_T2)."""
+def _slopes(t2: float) -> tuple[float, float, float]:
+    """d/dθ² of ``_coefficients``' a, b, c (series below _SERIES_MAX_T2)."""
     if t2 < _SERIES_MAX_T2:
-        return (_series(t2, 1), _series(t2, 2), _series(t2, 3),
-                _series_slope(t2, 1), _series_slope(t2, 2), _series_slope(t2, 3))
+        return _series_slope(t2, 1), _series_slope(t2, 2), _series_slope(t2, 3)
     th = math.sqrt(t2)
     s, c = math.sin(th), math.cos(th)
-    return (s / th, (1 - c) / t2, (th - s) / (t2 * th),
-            (th * c - s) / (2 * t2 * th), (th * s - 2 * (1 - c)) / (2 * t2 * t2),
+    return ((th * c - s) / (2 * t2 * th), (th * s - 2 * (1 - c)) / (2 * t2 * t2),
             (3 * s - 2 * th - th * c) / (2 * t2 * t2 * th))
-
-
-def _mat3(A, B):
-    return [[A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)] for i in range(3)]
-
-
-def _hat3(v) -> list[list[float]]:
-    return [[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]]
 
 
 def se3_exp_grad_np(tau: np.ndarray, g_exp: np.ndarray) -> np.ndarray:
@@ -115,7 +118,7 @@ def se3_exp_grad_np(tau: np.ndarray, g_exp: np.ndarray) -> np.ndarray:
     phi = [float(x) for x in tau[3:]]
     G = g_exp.tolist()
     t2 = phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]
-    a, b, c, a1, b1, c1 = _coefficients(t2)
+    (a, b, c), (a1, b1, c1) = _coefficients(t2), _slopes(t2)
     K = _hat3(phi)
     K2 = _mat3(K, K)
     eye = [[1.0 if i == j else 0.0 for j in range(3)] for i in range(3)]
@@ -135,27 +138,27 @@ def se3_exp_grad_np(tau: np.ndarray, g_exp: np.ndarray) -> np.ndarray:
 
 
 class _PerturbedPose(torch.autograd.Function):
-    """Exp(τ)·T in float64 Python arithmetic with its closed-form gradients: two autograd nodes where
-    ``se3_exp(τ) @ T`` builds ~40 (their forward and backward cost more than the renderer's projection)."""
+    """Exp(τ)·T in float64 Python arithmetic with its closed-form gradients: one autograd node where
+    ``se3_exp(τ) @ T`` builds ~40 (0.12 against 0.51 ms a forward and backward)."""
 
     @staticmethod
     def forward(ctx, tau, T):
         t, M = tau.detach().double().cpu().numpy(), T.detach().double().cpu().numpy()
         E = se3_exp_np(t)
-        ctx.save_for_backward(tau, T)
         ctx.numpy = (t, M, E)
+        ctx.places = ((tau.dtype, tau.device), (T.dtype, T.device))
         return torch.from_numpy(matmul4(E, M)).to(dtype=T.dtype, device=T.device)
 
     @staticmethod
     def backward(ctx, g):
         t, M, E = ctx.numpy
-        tau, T = ctx.saved_tensors
+        (tau_dtype, tau_device), (T_dtype, T_device) = ctx.places
         G = g.detach().double().cpu().numpy()
         g_tau = g_T = None
         if ctx.needs_input_grad[0]:  # L = <G, E·M>: ∂L/∂E = G·Mᵀ
-            g_tau = torch.from_numpy(se3_exp_grad_np(t, matmul4(G, M.T))).to(dtype=tau.dtype, device=tau.device)
+            g_tau = torch.from_numpy(se3_exp_grad_np(t, matmul4(G, M.T))).to(dtype=tau_dtype, device=tau_device)
         if ctx.needs_input_grad[1]:
-            g_T = torch.from_numpy(matmul4(E.T, G)).to(dtype=T.dtype, device=T.device)
+            g_T = torch.from_numpy(matmul4(E.T, G)).to(dtype=T_dtype, device=T_device)
         return g_tau, g_T
 
 
