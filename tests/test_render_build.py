@@ -62,3 +62,22 @@ def test_a_dead_builders_locks_do_not_hang_the_next_build():
     finally:
         if not marker.exists():
             marker.write_text(saved)
+
+
+@pytest.mark.skipif(not (REPO / ".git").exists(), reason="--against reads a git revision")
+def test_the_benchmark_times_this_kernel_against_a_revisions():
+    """benchmarks/render.py --against REV: both kernels timed in one process, a paired ratio per phase and a
+    same-bytes check (HEAD's kernel here, the checkout's own source or a committed one); a revision git does
+    not know is one line and a non-zero exit."""
+    argv = [sys.executable, "benchmarks/render.py", "--res", "64x48", "--n", "300", "--pairs", "2"]
+    r = subprocess.run(argv + ["--against", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rows = [line for line in r.stdout.splitlines() if line.startswith("| 64x48 | 300 |")]
+    assert [row.split(" | ")[2] for row in rows] == ["projection", "binning", "raster fwd", "raster bwd",
+                                                      "splat bwd", "total", "outputs and gradients"]
+    if build.module_name() == build.module_name(subprocess.run(
+            ["git", "show", "HEAD:slam/render/csrc/render.cpp"], cwd=REPO, capture_output=True, text=True).stdout):
+        assert "the same bytes" in rows[-1]
+    bad = subprocess.run(argv + ["--against", "no-such-revision"], cwd=REPO, capture_output=True, text=True,
+                         timeout=600)
+    assert bad.returncode != 0 and "no-such-revision" in bad.stderr and "Traceback" not in bad.stderr
