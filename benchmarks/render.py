@@ -110,8 +110,8 @@ def compare(rev: str, resolutions: list[str], counts: list[int], pairs: int) -> 
                               capture_output=True, text=True).stdout
     except subprocess.CalledProcessError as exc:
         raise SystemExit(f"--against {rev}: {exc.stderr.strip()}") from None
-    same = build.module_name(text) == build.module_name()  # the same source: the same build
-    exts = {"this checkout": build.get(), rev: build.get() if same else build.build(text=text)}
+    one_build = build.module_name(text) == build.module_name()  # the same source: the same build
+    exts = {"this checkout": build.get(), rev: build.get() if one_build else build.build(text=text)}
     print(f"A = this checkout, B = {rev}; threads {torch.get_num_threads()}, kernel {build.get().simd()} "
           f"{build.get().arith()}, load average {os.getloadavg()[0]:.2f}")
     head = ["res", "N", "phase", "A median (min)", "B median (min)", "B / A paired median"]
