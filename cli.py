@@ -290,16 +290,20 @@ def export(run_file, ply, tum, at, mesh_path, voxel, session_path, sh_degree, po
 @click.option("--mesh-density", type=click.FloatRange(min=0, min_open=True), default=10000.0, show_default=True,
               help="Points sampled per square metre of each mesh for accuracy/completion/F1 (a perfect mesh: "
                    "0.5 cm accuracy, 95.7% F1 at the default).")
+@click.option("--worst", type=click.IntRange(min=0), default=5, show_default=True,
+              help="List the N frame-to-frame steps with the largest translation error (where tracking jumped).")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
-def evaluate(run_file, session_path, at, every, reference_mesh, mesh_path, voxel, mesh_density, as_json, no_progress):
+def evaluate(run_file, session_path, at, every, reference_mesh, mesh_path, voxel, mesh_density, worst, as_json,
+             no_progress):
     """The paper's evaluation of a run: ATE/RPE, PSNR/SSIM/depth L1 of renders, map size, speed, memory,
-    loops, and with --reference-mesh the TSDF mesh's accuracy/completion/F1 at 1 cm."""
+    loops, the worst frame-to-frame steps, and with --reference-mesh the TSDF mesh's accuracy/completion/F1
+    at 1 cm."""
     from gslog.evaluation import evaluate_run, format_report, to_json
 
     report = evaluate_run(run_file, session=session_path, time_ns=_seconds_ns(at), every=every,
                           reference_mesh=reference_mesh, mesh_out=mesh_path, voxel=voxel, density=mesh_density,
-                          progress=not no_progress)
+                          progress=not no_progress, worst=worst)
     click.echo(to_json(report) if as_json else format_report(report))
 
 

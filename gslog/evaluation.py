@@ -4,7 +4,10 @@ For the map at the end of the run (or at ``time_ns``) and the run's final pose e
 then (pose-graph corrections up to that time applied):
 
 - trajectory: ATE RMSE (SE(3) Umeyama, evo association; all frames and keyframes) and RPE
-  (1 frame, SE(3)) against the ground truth the run carries (gslog.metrics, as ``gslog diff``);
+  (1 frame, SE(3)) against the ground truth the run carries (gslog.metrics, as ``gslog diff``), and the
+  ``worst`` frame-to-frame steps by translation error (``worst_steps``): where a tracker jumped, with
+  what the run knows of each frame (keyframe, first frame tracked against a newly synced map, tracking
+  steps and loss), since a jump's cause is often the map the frame met rather than the frame;
 - rendering: the map rendered with slam.render at each evaluated frame's estimated pose, at the
   resolution the SLAM saw (the session's frames undistorted and scaled as ``gslog run`` did), against
   the input colour and depth: PSNR, SSIM and depth L1 (gslog.image_metrics), over two frame sets,
@@ -38,11 +41,12 @@ from gslog import run_format as R
 from gslog.errors import InputError
 from gslog.jsonout import dumps
 from gslog.trajectory import Trajectory
-from slam.events import KeyframeDecision, LoopCandidate, PoseGraphResult, SplatArrays, corrected_trajectory
+from slam.events import KeyframeDecision, LoopCandidate, PoseEstimate, PoseGraphResult, SplatArrays, corrected_trajectory
 from slam.types import Intrinsics
 
 LPIPS_NOTE = "not computed: LPIPS needs learned network weights that no package installable here ships"
 DEFAULT_EVERY = 5
+DEFAULT_WORST = 5  # frame-to-frame steps listed by their error
 FUSE_MIN_OPACITY = 0.5  # rendered depth is fused only where the map covers the pixel this much
 END = np.iinfo(np.int64).max
 FALSE_LOOP_M, FALSE_LOOP_DEG = 0.05, 2.0  # an accepted loop off the ground truth by more is a false loop
@@ -121,6 +125,8 @@ class RunState:
     ground_truth: Trajectory | None
     config: dict
     metadata: dict
+    tracking: dict  # stamp -> PoseEstimate
+    sync_stamps: np.ndarray  # log times of the synced map deltas (the front-end took up a new map there)
 
 
 def read_run(run_path: Path, time_ns: int | None) -> RunState:
@@ -138,22 +144,51 @@ def read_run(run_path: Path, time_ns: int | None) -> RunState:
             {e.stamp_ns for e in events if isinstance(e, KeyframeDecision) and e.is_keyframe},
             {e.keyframe_id: e.stamp_ns for e in events if isinstance(e, KeyframeDecision) and e.is_keyframe},
             [e for e in events if isinstance(e, LoopCandidate)], [e for e in events if isinstance(e, PoseGraphResult)],
-            run.map_at(time_ns), run.ground_truth(), run.config, run.metadata)
+            run.map_at(time_ns), run.ground_truth(), run.config, run.metadata,
+            {e.stamp_ns: e for e in events if isinstance(e, PoseEstimate)},
+            np.array([t for t, d in run.map_deltas() if d.synced and t <= end], dtype=np.int64))
 
 
-def _trajectory_metrics(st: RunState) -> dict:
+def _trajectory_metrics(st: RunState, worst: int) -> dict:
     out: dict = {"frames": len(st.trajectory), "keyframes": len(st.keyframe_stamps)}
     if st.ground_truth is None:
         return {**out, "unavailable": "the run carries no ground truth"}
     kf = st.trajectory.take(np.flatnonzero(np.isin(st.trajectory.stamps_ns, list(st.keyframe_stamps))))
     for name, fn in (("ate", lambda: metrics.ate(st.trajectory, st.ground_truth, "se3", "evo")),
-                     ("ate_keyframes", lambda: metrics.ate(kf, st.ground_truth, "se3", "evo")),
-                     ("rpe", lambda: metrics.rpe(st.trajectory, st.ground_truth, 1, "se3", "evo"))):
+                     ("ate_keyframes", lambda: metrics.ate(kf, st.ground_truth, "se3", "evo"))):
         try:
             out[name] = fn().to_dict()
         except ValueError as e:
             out[name] = {"unavailable": str(e)}
+    try:
+        rpe = metrics.rpe(st.trajectory, st.ground_truth, 1, "se3", "evo")
+    except ValueError as e:
+        out["rpe"] = {"unavailable": str(e)}
+    else:
+        out["rpe"] = rpe.to_dict()
+        out["worst_steps"] = worst_steps(st, rpe, worst)
     return out
+
+
+def worst_steps(st: RunState, rpe: metrics.RpeResult, n: int) -> dict:
+    """The ``n`` frame-to-frame steps with the largest translation error (RPE, one frame), worst first, each
+    with its frame and what the run recorded of it; and how many of all the steps and of these began the
+    frames tracked against a newly synced map (a sync logged since the step's earlier frame)."""
+    stamps = st.trajectory.stamps_ns
+    starts, ends = rpe.pair_idx.T
+    sync = np.searchsorted(st.sync_stamps, stamps[starts], "left") < np.searchsorted(st.sync_stamps, stamps[ends], "left")
+    order = np.argsort(-rpe.errors, kind="stable")[:max(0, n)]
+    steps = []
+    for k in order.tolist():
+        stamp = int(stamps[ends[k]])
+        tracked = st.tracking.get(stamp)
+        steps.append({"frame": int(st.frame_index[ends[k]]), "stamp_ns": stamp,
+                      "translation_m": float(rpe.errors[k]), "rotation_deg": float(rpe.rotation_errors[k]),
+                      "keyframe": stamp in st.keyframe_stamps, "after_sync": bool(sync[k]),
+                      "tracking_iterations": None if tracked is None else int(tracked.iterations),
+                      "tracking_loss": None if tracked is None else float(tracked.loss)})
+    return {"by": "translation", "steps": steps, "after_sync": int(sum(s["after_sync"] for s in steps)),
+            "all_steps": len(ends), "all_after_sync": int(sync.sum())}
 
 
 def map_size(splats: SplatArrays) -> dict:
@@ -310,7 +345,8 @@ def _mesh_against_reference(mesh, views: KeyframeViews, st: RunState, reference_
 
 def evaluate_run(run_path, *, session=None, time_ns: int | None = None, every: int = DEFAULT_EVERY,
                  reference_mesh=None, mesh_out=None, voxel: float = 0.01,
-                 density: float = meshes.DEFAULT_DENSITY, progress: bool = False, render: bool = True) -> dict:
+                 density: float = meshes.DEFAULT_DENSITY, progress: bool = False, render: bool = True,
+                 worst: int = DEFAULT_WORST) -> dict:
     """The evaluation report of a run (see the module docstring), JSON-ready; ``render`` False leaves
     out what needs renders (rendering, mesh), so the session is not needed."""
     if every < 1:
@@ -319,7 +355,7 @@ def evaluate_run(run_path, *, session=None, time_ns: int | None = None, every: i
     if reference_mesh is not None:
         meshes.read_mesh(reference_mesh)  # bad input fails before the renders
     st = read_run(run_path, time_ns)
-    report: dict = {"run": str(run_path), "time_ns": time_ns, "trajectory": _trajectory_metrics(st),
+    report: dict = {"run": str(run_path), "time_ns": time_ns, "trajectory": _trajectory_metrics(st, worst),
                     "map": map_size(st.splats), "resources": _resources(st.metadata), "loops": _loops(st)}
     session_path, why = _find_session(st, session) if render else (None, "not rendered")
     report["session"] = None if session_path is None else str(session_path)
@@ -420,6 +456,8 @@ def format_report(report: dict) -> str:
         d = tr["rpe"]
         lines.append("RPE RMSE    " + (f"n/a ({d['unavailable']})" if "unavailable" in d else
                                       f"{100 * d['translation_m']['rmse']:.2f} cm, {d['rotation_deg']['rmse']:.3f} deg per frame"))
+        if tr.get("worst_steps", {}).get("steps"):
+            lines += _worst_lines(tr["worst_steps"])
     rd = report["rendering"]
     if "unavailable" in rd:
         lines.append(f"rendering   n/a ({rd['unavailable']})")
@@ -457,6 +495,19 @@ def format_report(report: dict) -> str:
             lines.append(f"            ({m['reference_points']} reference / {m['reconstruction_points']} mesh points "
                          f"seen by a keyframe, sampled at {m['samples_per_m2']:.0f}/m²; {m['frame']})")
     return "\n".join(lines)
+
+
+def _worst_lines(w: dict) -> list[str]:
+    """The worst frame-to-frame steps, one per line: frame, its errors and what the run recorded of it."""
+    out = [f"worst steps {len(w['steps'])} by translation error; {w['after_sync']} of them the first frame on a newly "
+           f"synced map ({w['all_after_sync']} of all {w['all_steps']} steps are)"]
+    for s in w["steps"]:
+        notes = [n for n, on in (("keyframe", s["keyframe"]), ("first on a new map", s["after_sync"])) if on]
+        if s["tracking_iterations"] is not None:
+            notes.append(f"{s['tracking_iterations']} tracking steps, loss {_num(s['tracking_loss'], '.4f')}")
+        out.append(f"  frame {s['frame']:<6} {100 * s['translation_m']:.2f} cm, {s['rotation_deg']:.3f} deg  "
+                   f"({', '.join(notes)})")
+    return out
 
 
 def _frame_list(frames: list[int]) -> str:

@@ -257,6 +257,9 @@ class RpeResult:
     delta: int
     association: Association
     alignment: Alignment
+    errors: np.ndarray           # (K,) per-pair translation errors, metres
+    rotation_errors: np.ndarray  # (K,) per-pair rotation errors, degrees
+    pair_idx: np.ndarray         # (K, 2) estimate indices of each pair's two poses
 
     def to_dict(self) -> dict:
         return {
@@ -291,7 +294,7 @@ def rpe(estimate: Trajectory, reference: Trajectory, delta: int = 1, align: str 
     e = _inverse(q_rel) @ p_rel
     trans = np.linalg.norm(e[:, :3, 3], axis=1)
     rot = np.degrees(rotation_angle(e[:, :3, :3]))
-    return RpeResult(Stats.of(trans), Stats.of(rot), delta, a, al)
+    return RpeResult(Stats.of(trans), Stats.of(rot), delta, a, al, trans, rot, np.stack([a.est_idx[i], a.est_idx[j]], 1))
 
 
 @dataclass(frozen=True)

@@ -116,24 +116,28 @@ def exact_splats(src, displace: float = 0.0) -> SplatArrays:
                        active=np.ones(n, bool), t_c=np.zeros(n), d_c=np.ones(n), t_l=np.zeros(n))
 
 
-def write_run(path: Path, session: Path, src, splats: SplatArrays, last_events: tuple = ()) -> Path:
-    """A run file whose poses are the ground truth and whose map is ``splats`` (one delta); the last
-    frame also records ``last_events``."""
+def write_run(path: Path, session: Path, src, splats: SplatArrays, last_events: tuple = (), poses=None,
+              syncs: tuple = ()) -> Path:
+    """A run file whose poses are ``poses`` (default: the ground truth) and whose map is ``splats`` (one delta, at
+    frame 0), with empty synced deltas at the frames ``syncs``; the last frame also records ``last_events``."""
     cfg = load_config(None)
     meta = {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION, "session": session.name,
                              "session_hash": file_sha256(session)},
             R.CONFIG_METADATA: flatten_config(cfg.to_dict())}
     with RunRecorder(path, meta) as rec:
+        empty = np.zeros(0, np.int64)
         for i, T in enumerate(src.poses):
             stamp = src.stamp_ns(i)
             rec.ground_truth(stamp, T)
-            events = [PoseEstimate(stamp, i, T, 0, math.nan, True, np.zeros(2)),
+            events = [PoseEstimate(stamp, i, T if poses is None else poses[i], 10 + i, 0.01 * i, True, np.zeros(2)),
                       KeyframeDecision(stamp, i, i in KEYFRAMES, KEYFRAMES.index(i) if i in KEYFRAMES else -1,
                                        math.nan, math.nan, "first" if i == 0 else "distance" if i in KEYFRAMES else "")]
             if i == 0:
-                empty = np.zeros(0, np.int64)
                 events.append(MapDelta(stamp, 0, 0, 0, True, "init", splats, empty, SplatArrays.empty(), empty, empty,
                                        len(splats), len(splats), 0, math.nan))
+            elif i in syncs:
+                events.append(MapDelta(stamp, i, 0, syncs.index(i) + 1, True, "keyframe", SplatArrays.empty(), empty,
+                                       SplatArrays.empty(), empty, empty, len(splats), len(splats), 1, 0.0))
             rec.record(events + (list(last_events) if i == len(src.poses) - 1 else []))
     return path
 
@@ -353,3 +357,38 @@ def test_eval_counts_false_loops_against_the_ground_truth(room, tmp_path, gslog_
     assert loops["worst_m"] == pytest.approx(0.06, abs=1e-9) and loops["worst_deg"] == pytest.approx(0.0, abs=1e-6)
     assert "1 false (> 5 cm or 2° off the ground truth), worst 6.0 cm" in gslog_cli("eval", run, "--no-progress",
                                                                                     "--every", "100").stdout
+
+
+def test_eval_lists_the_worst_frame_to_frame_steps_as_evo_measures_them(tmp_path, gslog_cli):
+    """Two jumps put into an otherwise exact trajectory (2 cm at frame 5, 1 cm at frame 11, each the first frame
+    after a map sync) are the two worst steps, in that order, with evo's per-pair RPE; the flags say which
+    frames followed a sync, and the rest of the steps are exact."""
+    from evo.core import metrics as evo_metrics
+    from evo.core.trajectory import PoseTrajectory3D
+
+    src = SyntheticSource(frames=16, width=32, height=24)
+    session = tmp_path / "loop.mcap"
+    write_session(src, session)
+    jump = lambda dx, dy: np.block([[np.eye(3), np.array([[dx], [dy], [0.0]])], [np.zeros((1, 3)), np.ones((1, 1))]])  # noqa: E731
+    poses = [T if i < 5 else jump(0.02, 0) @ T if i < 11 else jump(0.02, 0.01) @ T for i, T in enumerate(src.poses)]
+    run = write_run(tmp_path / "jumps.mcap", session, src, SplatArrays.empty(), poses=poses, syncs=(4, 10))
+    r = gslog_cli("eval", run, "--json", "--no-progress", "--worst", "3", "--every", "100")
+    assert r.returncode == 0, r.stderr
+    worst = json.loads(r.stdout)["trajectory"]["worst_steps"]
+    steps = worst["steps"]
+    assert [s["frame"] for s in steps[:2]] == [5, 11] and len(steps) == 3
+    assert steps[0]["translation_m"] == pytest.approx(0.02, abs=1e-9)
+    assert steps[1]["translation_m"] == pytest.approx(0.01, abs=1e-9)
+    assert steps[2]["translation_m"] < 1e-9
+    assert [s["after_sync"] for s in steps[:2]] == [True, True] and (steps[0]["keyframe"], steps[1]["keyframe"]) == (False, False)
+    assert (steps[0]["tracking_iterations"], steps[0]["tracking_loss"]) == (15, pytest.approx(0.05))
+    assert (worst["all_steps"], worst["all_after_sync"]) == (15, 3)  # frames 1 (the first map), 5 and 11
+    # evo's RPE (1 frame, translation part) of the same two trajectories, pair by pair
+    stamps = np.array([src.stamp_ns(i) for i in range(len(poses))]) / 1e9
+    rpe = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, 1.0, evo_metrics.Unit.frames, all_pairs=False)
+    rpe.process_data((PoseTrajectory3D(poses_se3=list(src.poses), timestamps=stamps),
+                      PoseTrajectory3D(poses_se3=poses, timestamps=stamps)))
+    assert [s["translation_m"] for s in steps] == pytest.approx(sorted(rpe.error, reverse=True)[:3], abs=1e-12)
+    text = gslog_cli("eval", run, "--no-progress", "--worst", "2", "--every", "100").stdout
+    assert "worst steps 2 by translation error; 2 of them the first frame on a newly synced map (3 of all 15 steps are)" in text
+    assert "  frame 5      2.00 cm, 0.000 deg  (first on a new map, 15 tracking steps, loss 0.0500)" in text
