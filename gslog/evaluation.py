@@ -146,7 +146,7 @@ def read_run(run_path: Path, time_ns: int | None) -> RunState:
             [e for e in events if isinstance(e, LoopCandidate)], [e for e in events if isinstance(e, PoseGraphResult)],
             run.map_at(time_ns), run.ground_truth(), run.config, run.metadata,
             {e.stamp_ns: e for e in events if isinstance(e, PoseEstimate)},
-            np.array([t for t, d in run.map_deltas() if d.synced and t <= end], dtype=np.int64))
+            np.sort(np.array([t for t, d in run.map_deltas() if d.synced and t <= end], dtype=np.int64)))
 
 
 def _trajectory_metrics(st: RunState, worst: int) -> dict:
@@ -171,9 +171,10 @@ def _trajectory_metrics(st: RunState, worst: int) -> dict:
 
 
 def worst_steps(st: RunState, rpe: metrics.RpeResult, n: int) -> dict:
-    """The ``n`` frame-to-frame steps with the largest translation error (RPE, one frame), worst first, each
-    with its frame and what the run recorded of it; and how many of all the steps and of these began the
-    frames tracked against a newly synced map (a sync logged since the step's earlier frame)."""
+    """The ``n`` frame-to-frame steps with the largest translation error (RPE, one frame), worst first, each with
+    its later frame and what the run recorded of that frame; and how many of these and of all steps end on the
+    first frame tracked against a newly synced map (a synced delta logged at or after the step's earlier frame,
+    before its later one)."""
     stamps = st.trajectory.stamps_ns
     starts, ends = rpe.pair_idx.T
     sync = np.searchsorted(st.sync_stamps, stamps[starts], "left") < np.searchsorted(st.sync_stamps, stamps[ends], "left")
