@@ -105,11 +105,12 @@ def measure(session: Path, overrides: list[str], keep: Path | None = None, label
             keyframe_of = {k.keyframe_id: k.stamp_ns for _, k in r.events(R.KEYFRAME_TOPIC) if k.is_keyframe}
             loops = [x for x in loop_truth(verdicts, keyframe_of, truth) if x.candidate.accepted]
             frames = len(estimate)
+            seed = int(r.config["seed"])  # the run's own (a --set seed=N as well as --seeds)
     worst = max(loops, key=lambda x: x.pose_error_m, default=None)
     return dict(ate_cm=100 * a.rmse, drift_cm=100 * drift.rmse, rot_deg=a.rotation.rmse, align=align, keyframes=len(keyframe_of),
                 accepted=len(loops), rejected=len(verdicts) - len(loops), false=sum(x.false for x in loops),
                 worst=f"{100 * worst.pose_error_m:.1f}cm/{worst.pose_error_deg:.2f}d" if worst else "-",
-                fps=frames / wall, splats=result.splats)
+                fps=frames / wall, splats=result.splats, seed=seed)
 
 
 def _mean(runs: list[dict]) -> dict:
@@ -178,7 +179,7 @@ def main() -> None:
                                 continue
                             seeded[label].append(m)
                             totals["origin"] |= m["align"] == "origin"
-                            print(_row(s.name, res, noise, label, str(seed), m, off if label == "on" else None), flush=True)
+                            print(_row(s.name, res, noise, label, str(m["seed"]), m, off if label == "on" else None), flush=True)
                         if on is None:
                             continue
                         totals["false"] += on["false"]
