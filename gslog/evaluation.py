@@ -126,7 +126,7 @@ class RunState:
     config: dict
     metadata: dict
     tracking: dict  # stamp -> PoseEstimate
-    sync_stamps: np.ndarray  # log times of the synced map deltas (the front-end took up a new map there)
+    sync_stamps: np.ndarray  # per synced map delta, the last frame tracked before the front-end took it up
 
 
 def read_run(run_path: Path, time_ns: int | None) -> RunState:
@@ -145,8 +145,24 @@ def read_run(run_path: Path, time_ns: int | None) -> RunState:
             {e.keyframe_id: e.stamp_ns for e in events if isinstance(e, KeyframeDecision) and e.is_keyframe},
             [e for e in events if isinstance(e, LoopCandidate)], [e for e in events if isinstance(e, PoseGraphResult)],
             run.map_at(time_ns), run.ground_truth(), run.config, run.metadata,
-            {e.stamp_ns: e for e in events if isinstance(e, PoseEstimate)},
-            np.sort(np.array([t for t, d in run.map_deltas() if d.synced and t <= end], dtype=np.int64)))
+            {e.stamp_ns: e for e in events if isinstance(e, PoseEstimate)}, _syncs_taken_up(run, end))
+
+
+def _syncs_taken_up(run, end: int) -> np.ndarray:
+    """For each synced map delta, the stamp of the last frame tracked before the front-end took it up (sorted): the
+    frames after it are tracked against that map. A delta is stamped with the keyframe it answers, which with
+    ``sync_lag`` L is applied L keyframes later, so this follows the order the run wrote its messages in (their
+    MCAP sequence; older runs, unnumbered, keep log-time order and give each delta's own stamp)."""
+    written = sorted(((m.sequence, m.topic, m.log_time_ns) for m in run.raw_messages([R.TRACKING_TOPIC, R.MAP_DELTA_TOPIC])),
+                     key=lambda x: x[0])
+    synced = iter([d.synced for _, d in run.map_deltas()])  # the deltas in the order the back-end made them
+    last, out = None, []
+    for _, topic, t in written:
+        if topic == R.TRACKING_TOPIC:
+            last = t
+        elif next(synced) and (last if last is not None else t) <= end:
+            out.append(last if last is not None else t)
+    return np.sort(np.array(out, dtype=np.int64))
 
 
 def _trajectory_metrics(st: RunState, worst: int) -> dict:
@@ -173,8 +189,7 @@ def _trajectory_metrics(st: RunState, worst: int) -> dict:
 def worst_steps(st: RunState, rpe: metrics.RpeResult, n: int) -> dict:
     """The ``n`` frame-to-frame steps with the largest translation error (RPE, one frame), worst first, each with
     its later frame and what the run recorded of that frame; and how many of these and of all steps end on the
-    first frame tracked against a newly synced map (a synced delta logged at or after the step's earlier frame,
-    before its later one)."""
+    first frame tracked against a newly synced map (one the front-end took up after the step's earlier frame)."""
     stamps = st.trajectory.stamps_ns
     starts, ends = rpe.pair_idx.T
     sync = np.searchsorted(st.sync_stamps, stamps[starts], "left") < np.searchsorted(st.sync_stamps, stamps[ends], "left")

@@ -117,9 +117,11 @@ def exact_splats(src, displace: float = 0.0) -> SplatArrays:
 
 
 def write_run(path: Path, session: Path, src, splats: SplatArrays, last_events: tuple = (), poses=None,
-              syncs: tuple = ()) -> Path:
+              syncs: dict | None = None) -> Path:
     """A run file whose poses are ``poses`` (default: the ground truth) and whose map is ``splats`` (one delta, at
-    frame 0), with empty synced deltas at the frames ``syncs``; the last frame also records ``last_events``."""
+    frame 0), with an empty synced delta written after frame i for each ``syncs`` i: j, stamped with frame j (the
+    keyframe it answers, as the pipeline stamps a delta that reaches the front-end ``sync_lag`` keyframes later);
+    the last frame also records ``last_events``."""
     cfg = load_config(None)
     meta = {R.RUN_METADATA: {"format_version": R.FORMAT_VERSION, "session": session.name,
                              "session_hash": file_sha256(session)},
@@ -135,9 +137,10 @@ def write_run(path: Path, session: Path, src, splats: SplatArrays, last_events: 
             if i == 0:
                 events.append(MapDelta(stamp, 0, 0, 0, True, "init", splats, empty, SplatArrays.empty(), empty, empty,
                                        len(splats), len(splats), 0, math.nan))
-            elif i in syncs:
-                events.append(MapDelta(stamp, i, 0, syncs.index(i) + 1, True, "keyframe", SplatArrays.empty(), empty,
-                                       SplatArrays.empty(), empty, empty, len(splats), len(splats), 1, 0.0))
+            elif i in (syncs or {}):
+                events.append(MapDelta(src.stamp_ns(syncs[i]), syncs[i], 0, sorted(syncs).index(i) + 1, True, "keyframe",
+                                       SplatArrays.empty(), empty, SplatArrays.empty(), empty, empty, len(splats),
+                                       len(splats), 1, 0.0))
             rec.record(events + (list(last_events) if i == len(src.poses) - 1 else []))
     return path
 
@@ -361,8 +364,9 @@ def test_eval_counts_false_loops_against_the_ground_truth(room, tmp_path, gslog_
 
 def test_eval_lists_the_worst_frame_to_frame_steps_as_evo_measures_them(tmp_path, gslog_cli):
     """Two jumps put into an otherwise exact trajectory (2 cm at frame 5, 1 cm at frame 11, each the first frame
-    after a map sync) are the two worst steps, in that order, with evo's per-pair RPE; the flags say which
-    frames followed a sync, and the rest of the steps are exact."""
+    tracked on a newly synced map) are the two worst steps, in that order, with evo's per-pair RPE; the flags say
+    which frames came after the front-end took up a map, which is when the run wrote its delta, not the stamp the
+    delta carries (the keyframe it answers: frame 2 for the map taken up after frame 4), and the other steps are exact."""
     from evo.core import metrics as evo_metrics
     from evo.core.trajectory import PoseTrajectory3D
 
@@ -371,7 +375,7 @@ def test_eval_lists_the_worst_frame_to_frame_steps_as_evo_measures_them(tmp_path
     write_session(src, session)
     jump = lambda dx, dy: np.block([[np.eye(3), np.array([[dx], [dy], [0.0]])], [np.zeros((1, 3)), np.ones((1, 1))]])  # noqa: E731
     poses = [T if i < 5 else jump(0.02, 0) @ T if i < 11 else jump(0.02, 0.01) @ T for i, T in enumerate(src.poses)]
-    run = write_run(tmp_path / "jumps.mcap", session, src, SplatArrays.empty(), poses=poses, syncs=(4, 10))
+    run = write_run(tmp_path / "jumps.mcap", session, src, SplatArrays.empty(), poses=poses, syncs={4: 2, 10: 10})
     r = gslog_cli("eval", run, "--json", "--no-progress", "--worst", "3", "--every", "100")
     assert r.returncode == 0, r.stderr
     worst = json.loads(r.stdout)["trajectory"]["worst_steps"]
