@@ -160,8 +160,10 @@ def _syncs_taken_up(run, end: int) -> np.ndarray:
     for _, topic, t in written:
         if topic == R.TRACKING_TOPIC:
             last = t
-        elif next(synced) and (last if last is not None else t) <= end:
-            out.append(last if last is not None else t)
+        elif next(synced):
+            taken = t if last is None else last
+            if taken <= end:
+                out.append(taken)
     return np.sort(np.array(out, dtype=np.int64))
 
 
