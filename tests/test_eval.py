@@ -373,8 +373,11 @@ def test_eval_lists_the_worst_frame_to_frame_steps_as_evo_measures_them(tmp_path
     src = SyntheticSource(frames=16, width=32, height=24)
     session = tmp_path / "loop.mcap"
     write_session(src, session)
-    jump = lambda dx, dy: np.block([[np.eye(3), np.array([[dx], [dy], [0.0]])], [np.zeros((1, 3)), np.ones((1, 1))]])  # noqa: E731
-    poses = [T if i < 5 else jump(0.02, 0) @ T if i < 11 else jump(0.02, 0.01) @ T for i, T in enumerate(src.poses)]
+    def shifted(T, dx, dy):  # the camera moved in the world frame
+        S = np.eye(4)
+        S[:2, 3] = dx, dy
+        return S @ T
+    poses = [T if i < 5 else shifted(T, 0.02, 0) if i < 11 else shifted(T, 0.02, 0.01) for i, T in enumerate(src.poses)]
     run = write_run(tmp_path / "jumps.mcap", session, src, SplatArrays.empty(), poses=poses, syncs={4: 2, 10: 10})
     r = gslog_cli("eval", run, "--json", "--no-progress", "--worst", "3", "--every", "100")
     assert r.returncode == 0, r.stderr
