@@ -133,8 +133,8 @@ class BackEnd:
         """Realtime idle work: one more block of iterations on stored keyframes, then a sync."""
         msg = self._last_kf
         t0 = time.perf_counter()
-        loss = self.mapper.optimise(self.cfg.mapping.iterations)
-        events = self._sync(msg, "refine", self.cfg.mapping.iterations, loss)
+        loss = self.mapper.optimise(self.mapper.iterations)
+        events = self._sync(msg, "refine", self.mapper.iterations, loss)
         events.append(Timing(msg.stamp_ns, msg.frame_index, "mapping", (time.perf_counter() - t0) * 1e3))
         return events
 

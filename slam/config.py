@@ -135,9 +135,9 @@ class MappingConfig:
     """Back-end optimisation, pruning and the active/inactive state update."""
 
     first_iterations: int = 150  # on the first keyframe
-    # per keyframe message; 15 before: ATE over seeds 0-3 of the sample at 160x120 2.47 -> 2.47 mm, at 320x240
-    # 2.34 -> 2.37 mm (10: 2.91 and 2.40), a fifth of the mapping work less
-    iterations: int = 12
+    # per keyframe message; 0 (the default): from the frame the SLAM sees (Config.for_camera, iterations_for):
+    # SMALL_FRAME_ITERATIONS where it is too small for a coarser tracking level (160x120), else FRAME_ITERATIONS
+    iterations: int = 0
     pixel_fraction: float = 0.5  # share of a view's pixels (a seeded random window) each iteration's loss uses
     ssim_weight: float = 0.125  # colour loss (1-w)·L1 + w·(1-SSIM)
     depth_weight: float = 0.5  # w_d
@@ -155,6 +155,13 @@ class MappingConfig:
     prune_max_scale: float = 0.5  # metres
     prune_min_opacity: float = 0.1
     prune_keyframes: int = 1  # historical keyframes sampled for pruning per keyframe message
+
+    def iterations_for(self, width: int, height: int) -> int:
+        """The iterations per keyframe for ``width`` × ``height`` frames: ``iterations`` unless it is 0; else more
+        where a frame is too small for a coarser tracking level (whatever ``tracking.coarse_levels`` says)."""
+        if self.iterations:
+            return self.iterations
+        return SMALL_FRAME_ITERATIONS if coarse_levels_of(width, height, 1) == 0 else FRAME_ITERATIONS
 
 
 @dataclass
@@ -278,13 +285,14 @@ class Config:
 
     def for_camera(self, intrinsics) -> "Config":
         """Fill in, in place, what follows from the camera the SLAM sees (``intrinsics``, after
-        ``input.scale``): ``publish.means_bits`` 0 becomes the grid of :func:`camera_means_bits`, and
-        ``tracking.optimizer`` "auto" the optimizer of the frame's coarse levels. The run records, and its
-        back-end publishes on, the values filled in."""
+        ``input.scale``): ``publish.means_bits`` 0 becomes the grid of :func:`camera_means_bits`,
+        ``tracking.optimizer`` "auto" the optimizer of the frame's coarse levels and ``mapping.iterations`` 0 the
+        iterations of its size. The run records, and its back-end publishes on, the values filled in."""
         if self.publish.means_bits == 0:
             self.publish.means_bits = camera_means_bits(intrinsics.fx, intrinsics.fy)
         t = self.tracking
         t.optimizer = t.optimizer_for(coarse_levels_of(intrinsics.width, intrinsics.height, t.coarse_levels))
+        self.mapping.iterations = self.mapping.iterations_for(intrinsics.width, intrinsics.height)
         return self
 
     def torch_device(self) -> str:
@@ -357,6 +365,12 @@ def camera_means_bits(fx: float, fy: float) -> int:
     resolution, so a coarser camera gets a coarser grid and a smaller run."""
     return max(1, round(math.log2(8.0 * (fx + fy) / 2.0)))
 
+
+# mapping iterations per keyframe (mapping.iterations 0): above 160x120 15 before, ATE over seeds 0-3 of the sample
+# at 320x240 2.34 -> 2.37 mm (10: 2.40), a fifth of the mapping work less; at 160x120 (no coarser tracking level) 20,
+# benchmarks/accuracy.py tour1.25 over seeds 0-2 (docs/accuracy.md, "Mapping iterations at 160x120")
+FRAME_ITERATIONS = 12
+SMALL_FRAME_ITERATIONS = 20
 
 # pixels: the smallest side of a coarse tracking level (160x120 for a 320x240 input; a 160x120 input
 # has none: tracking from 80x60 cost 1.2-1.5x the ATE on the sample session)

@@ -56,6 +56,7 @@ class Mapper:
         self.map = GaussianMap(device)
         self.keyframes: dict[int, Keyframe] = {}
         self.voxels = VoxelHash(cfg.mapping.voxel_size)
+        self.iterations = cfg.mapping.iterations_for(K.width, K.height)  # per keyframe (0 in a config not yet filled in)
         self._init_rng = np.random.default_rng([cfg.seed, 1])
         self._sample_rng = np.random.default_rng([cfg.seed, 2])
         self._window_rng = np.random.default_rng([cfg.seed, 3])
@@ -87,7 +88,7 @@ class Mapper:
         if not first:
             self.update_state(kf)
         self.add_splats(kf, self.cfg.splat_init.first_sample_fraction if first else self.cfg.splat_init.sample_fraction)
-        n_iter = self.cfg.mapping.first_iterations if first else self.cfg.mapping.iterations
+        n_iter = self.cfg.mapping.first_iterations if first else self.iterations
         loss = self.optimise(n_iter, on_iteration)
         self.prune(kf.keyframe_id)
         return n_iter, loss

@@ -201,3 +201,22 @@ def test_the_optimizer_follows_the_frames_coarse_levels():
                          (48, 36, 1), (480, 240, 2)):
         K = Intrinsics(w, w, w / 2, h / 2, w, h)
         assert len(pyramid(K, torch.zeros(h, w, 3), torch.zeros(h, w), levels)) - 1 == coarse_levels_of(w, h, levels)
+
+
+def test_the_mapping_iterations_follow_the_frames_size():
+    """0 gives 20 iterations a keyframe to a frame too small for a coarser tracking level (160x120 and
+    below, an odd side) and 12 to a larger one, whatever tracking.coarse_levels says; a count set is kept,
+    and a mapper handed the unfilled 0 takes its own camera's count rather than none."""
+    import torch
+
+    from slam.mapping import Mapper
+    from slam.types import Intrinsics
+
+    k = Intrinsics(277.13, 277.13, 159.5, 119.5, 320, 240)
+    assert Config().mapping.iterations == 0
+    assert [Config().for_camera(k.scaled(s)).mapping.iterations for s in (0.25, 0.5, 1, 2)] == [20, 20, 12, 12]
+    assert Config().for_camera(Intrinsics(300, 300, 160.5, 120, 321, 240)).mapping.iterations == 20
+    assert Config().override(["tracking.coarse_levels=0"]).for_camera(k).mapping.iterations == 12
+    assert Config().override(["mapping.iterations=7"]).for_camera(k.scaled(0.5)).mapping.iterations == 7
+    assert Mapper(Config(), k.scaled(0.5), torch.device("cpu")).iterations == 20
+    assert Mapper(Config(), k, torch.device("cpu")).iterations == 12
