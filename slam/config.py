@@ -366,9 +366,10 @@ def camera_means_bits(fx: float, fy: float) -> int:
     return max(1, round(math.log2(8.0 * (fx + fy) / 2.0)))
 
 
-# mapping iterations per keyframe (mapping.iterations 0): above 160x120 15 before, ATE over seeds 0-3 of the sample
-# at 320x240 2.34 -> 2.37 mm (10: 2.40), a fifth of the mapping work less; at 160x120 (no coarser tracking level) 20,
-# benchmarks/accuracy.py tour1.25 over seeds 0-2 (docs/accuracy.md, "Mapping iterations at 160x120")
+# mapping iterations per keyframe where mapping.iterations is 0. 12 with a coarser tracking level (15 before: ATE over
+# seeds 0-3 of the sample at 320x240 2.34 -> 2.37 mm, 10 gave 2.40; a fifth of the mapping work less). 20 without one
+# (160x120; 12 before: benchmarks/accuracy.py tour1.25 over seeds 0-2, ATE cm loops on / off, noise-free 0.97 / 1.24
+# -> 0.82 / 1.03, Kinect 0.90 / 1.69 -> 0.73 / 1.28; the sample 0.82x the frames/s; docs/accuracy.md)
 FRAME_ITERATIONS = 12
 SMALL_FRAME_ITERATIONS = 20
 
