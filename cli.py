@@ -179,6 +179,8 @@ def config_show(session, preset, config_path, overrides, scale, seed, realtime, 
         click.echo("# publish.means_bits 0: the grid of the session's camera (`gslog config show SESSION` prints it)")
     if cfg.tracking.optimizer == "auto":
         click.echo("# tracking.optimizer auto: newton on frames without a coarser level, else adam (`gslog config show SESSION`)")
+    if cfg.mapping.iterations == 0:
+        click.echo("# mapping.iterations 0: 20 a keyframe on frames without a coarser level, else 12 (`gslog config show SESSION`)")
     click.echo(yaml.safe_dump(cfg.to_dict(), sort_keys=False), nl=False)
 
 

@@ -106,7 +106,8 @@ def _streams(path):
 def test_the_run_records_the_centres_grid_of_its_camera(tiny_session, tiny_run, gslog_cli):
     """publish.means_bits 0 ("from the camera") is filled in before the run starts; the run records the
     value its map is published on, and `gslog config show` prints the same for that session; so with
-    tracking.optimizer "auto" (Newton on a frame this small, without a coarser level)."""
+    tracking.optimizer "auto" (Newton on a frame this small, without a coarser level) and mapping.iterations 0
+    (20 on such a frame)."""
     from slam.config import camera_means_bits
 
     with open_session(tiny_session) as session:
@@ -116,6 +117,7 @@ def test_the_run_records_the_centres_grid_of_its_camera(tiny_session, tiny_run, 
         assert run.config["tracking"]["optimizer"] == "newton"
     shown = json.loads(gslog_cli("config", "show", tiny_session, "--json", "--scale", "2").stdout)["config"]
     assert shown["publish"]["means_bits"] == 9 and shown["tracking"]["optimizer"] == "newton"
+    assert shown["mapping"]["iterations"] == 20  # 0, from the frame's size
 
 
 def test_another_seed_gives_another_run(tiny_session, tiny_run, tmp_path, gslog_cli):

@@ -124,6 +124,7 @@ def test_run_preset_flag_and_config_show(gslog_cli, tmp_path):
     assert r.stdout.startswith("# effective config; preset 'tum' from ") and "tum.yaml" in r.stdout.splitlines()[0]
     assert r.stdout.splitlines()[1].startswith("# publish.means_bits 0: the grid of the session's camera")
     assert r.stdout.splitlines()[2].startswith("# tracking.optimizer auto: newton on frames without a coarser level")
+    assert r.stdout.splitlines()[3].startswith("# mapping.iterations 0: 20 a keyframe on frames without a coarser level")
     shown = yaml.safe_load(r.stdout)
     assert shown == load_config("tum", overrides=["seed=4"]).to_dict()
     p = tmp_path / "shown.yaml"
