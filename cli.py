@@ -167,7 +167,7 @@ def config_show(session, preset, config_path, overrides, scale, seed, realtime, 
 
     from gslog.jsonout import dumps
     from gslog.replay import session_config
-    from slam.config import preset_path
+    from slam.config import FRAME_ITERATIONS, SMALL_FRAME_ITERATIONS, preset_path
 
     cfg = session_config(session, config_path, _config_sets(overrides, scale, seed, realtime), preset)
     if as_json:
@@ -180,7 +180,8 @@ def config_show(session, preset, config_path, overrides, scale, seed, realtime, 
     if cfg.tracking.optimizer == "auto":
         click.echo("# tracking.optimizer auto: newton on frames without a coarser level, else adam (`gslog config show SESSION`)")
     if cfg.mapping.iterations == 0:
-        click.echo("# mapping.iterations 0: 20 a keyframe on frames without a coarser level, else 12 (`gslog config show SESSION`)")
+        click.echo(f"# mapping.iterations 0: {SMALL_FRAME_ITERATIONS} a keyframe on frames without a coarser level, else "
+                   f"{FRAME_ITERATIONS} (`gslog config show SESSION`)")
     click.echo(yaml.safe_dump(cfg.to_dict(), sort_keys=False), nl=False)
 
 
